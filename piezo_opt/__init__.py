@@ -1,0 +1,1 @@
+"""piezo_opt: model-free RBF feedforward design for piezo stages."""

@@ -1,0 +1,240 @@
+"""Compile CasADi step functions to C and run them over whole signals.
+
+A simulation of N samples is a recursion ``x[k+1], out[k] = step(x[k], w[k], p)``. This
+module turns a ``casadi.Function`` of that shape into a fast whole-run evaluator:
+
+* the step is wrapped in ``Function.mapaccum`` over a fixed *chunk* of samples, so one
+  compiled object serves signals of any length (the last chunk is padded and trimmed);
+* the chunk function is generated as C, compiled with the system C compiler (``-O3``) into a
+  shared object cached on disk by the hash of its source, and loaded with
+  ``casadi.external``; without a compiler (or if the build fails) the expanded SX function
+  runs in CasADi's virtual machine instead, with a warning;
+* data move through ``Function.buffer`` views of numpy arrays, avoiding the slow conversion
+  of large ``DM`` matrices.
+
+The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["ChunkedRunner", "StepEvaluator", "cache_dir", "compile_function"]
+
+_CFLAGS = ("-O3", "-fPIC", "-shared")
+
+
+def cache_dir() -> Path:
+    """Return the folder that holds compiled shared objects.
+
+    Returns
+    -------
+    pathlib.Path
+        ``$PIEZO_OPT_CACHE_DIR`` if that variable is set, else ``~/.cache/piezo_opt``.
+
+    """
+    env = os.environ.get("PIEZO_OPT_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "piezo_opt"
+
+
+def _c_compiler() -> str | None:
+    """Return the C compiler command, or None when there is none."""
+    for cand in (os.environ.get("CC"), "gcc", "cc"):
+        if cand and shutil.which(cand):
+            return cand
+    return None
+
+
+def compile_function(fun: ca.Function, *, use_compiler: bool = True) -> ca.Function:
+    """Compile a CasADi function to a shared object and load it back.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to compile (SX functions give the leanest code).
+    use_compiler : bool, default True
+        If False, skip compilation and return ``fun`` itself (the virtual machine).
+
+    Returns
+    -------
+    casadi.Function
+        An ``external`` function with the same name, inputs and outputs, or ``fun`` when no
+        C compiler is available or the build fails (a ``RuntimeWarning`` says why).
+
+    """
+    if not use_compiler:
+        return fun
+    cc = _c_compiler()
+    if cc is None:
+        warnings.warn(
+            "no C compiler found (gcc/cc, or $CC): running the CasADi virtual machine, "
+            "which is several times slower",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return fun
+    name = fun.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(fun)
+        gen.generate(tmp + os.sep)
+        source = Path(tmp, f"{name}.c").read_bytes()
+    digest = hashlib.sha256(source + " ".join((cc, *_CFLAGS)).encode()).hexdigest()[:16]
+    folder = cache_dir()
+    so_path = folder / f"{name}_{digest}.so"
+    if not so_path.exists():
+        try:
+            _build_shared_object(cc, name, source, so_path)
+        except (OSError, subprocess.CalledProcessError) as exc:
+            warnings.warn(
+                f"compiling {name!r} failed ({exc}); running the CasADi virtual machine",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return fun
+    return ca.external(name, str(so_path))
+
+
+def _build_shared_object(cc: str, name: str, source: bytes, so_path: Path) -> None:
+    """Compile C ``source`` into ``so_path`` atomically (temp file, then rename)."""
+    so_path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=so_path.parent) as tmp:
+        c_file = Path(tmp, f"{name}.c")
+        c_file.write_bytes(source)
+        out = Path(tmp, so_path.name)
+        subprocess.run(
+            [cc, *_CFLAGS, str(c_file), "-o", str(out), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+        os.replace(out, so_path)
+
+
+@dataclass
+class _Buffers:
+    """Numpy arrays bound to a CasADi function buffer."""
+
+    args: list[np.ndarray]
+    res: list[np.ndarray]
+    evaluate: object
+
+
+def _bind(fun: ca.Function, args: list[np.ndarray], res: list[np.ndarray]) -> _Buffers:
+    """Bind numpy arrays (contiguous float64) to the inputs and outputs of ``fun``."""
+    buf, evaluate = fun.buffer()
+    for i, arr in enumerate(args):
+        buf.set_arg(i, memoryview(arr))
+    for i, arr in enumerate(res):
+        buf.set_res(i, memoryview(arr))
+    # Keep ``buf`` alive together with the evaluator and the arrays it points to.
+    return _Buffers(args=[*args, buf], res=res, evaluate=evaluate)
+
+
+class StepEvaluator:
+    """Evaluate a one-sample step ``(x, w, p) -> (x_next, out)`` with little overhead.
+
+    Parameters
+    ----------
+    step : casadi.Function
+        Step function with inputs ``x`` (nx), ``w`` (nw), ``p`` (np) and outputs
+        ``x_next`` (nx), ``out`` (nout).
+    use_compiler : bool, default True
+        Compile the step to C when a compiler is present.
+
+    """
+
+    def __init__(self, step: ca.Function, *, use_compiler: bool = True) -> None:
+        fun = compile_function(step, use_compiler=use_compiler)
+        self.x = np.zeros(step.size1_in(0))
+        self.w = np.zeros(step.size1_in(1))
+        self.p = np.zeros(step.size1_in(2))
+        self.x_next = np.zeros(step.size1_out(0))
+        self.out = np.zeros(step.size1_out(1))
+        self._bufs = _bind(fun, [self.x, self.w, self.p], [self.x_next, self.out])
+
+    def __call__(self) -> None:
+        """Evaluate with the current contents of ``x``, ``w``, ``p`` in place."""
+        self._bufs.evaluate()
+
+
+class ChunkedRunner:
+    """Run a step function over a whole signal with a compiled ``mapaccum``.
+
+    Parameters
+    ----------
+    step : casadi.Function
+        Step function ``(x[nx], w[nw], p[np]) -> (x_next[nx], out[nout])``.
+    chunk : int, default 1000
+        Samples per compiled ``mapaccum`` call.
+    use_compiler : bool, default True
+        Compile to C when a compiler is present (else the CasADi virtual machine).
+
+    """
+
+    def __init__(self, step: ca.Function, *, chunk: int = 1000, use_compiler: bool = True):
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1 sample, got {chunk}")
+        self.chunk = int(chunk)
+        self.nx = step.size1_in(0)
+        self.nw = step.size1_in(1)
+        self.np_ = step.size1_in(2)
+        self.nout = step.size1_out(1)
+        acc = step.mapaccum(f"{step.name()}_x{self.chunk}", self.chunk)
+        self.compiled = compile_function(acc, use_compiler=use_compiler)
+        self.is_compiled = self.compiled.is_a("External")
+        self._x0 = np.zeros(self.nx)
+        self._w = np.zeros((self.chunk, self.nw))
+        self._p = np.zeros((self.chunk, self.np_))
+        self._xs = np.zeros((self.chunk, self.nx))
+        self._out = np.zeros((self.chunk, self.nout))
+        self._bufs = _bind(self.compiled, [self._x0, self._w, self._p], [self._xs, self._out])
+
+    def run(self, x0: np.ndarray, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run the recursion over all rows of ``w``.
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray, shape (nx,)
+            Initial state.
+        w : numpy.ndarray, shape (N, nw)
+            Per-sample inputs, one row per sample.
+        p : numpy.ndarray, shape (np,)
+            Parameters, constant over the run.
+
+        Returns
+        -------
+        out : numpy.ndarray, shape (N, nout)
+            Per-sample outputs.
+        x_final : numpy.ndarray, shape (nx,)
+            State after the last sample.
+
+        """
+        w = np.asarray(w, dtype=float)
+        n = w.shape[0]
+        if w.ndim != 2 or w.shape[1] != self.nw:
+            raise ValueError(f"w must have shape (N, {self.nw}), got {w.shape}")
+        out = np.empty((n, self.nout))
+        self._x0[:] = x0
+        self._p[:] = np.asarray(p, dtype=float)[None, :]
+        x_final = self._x0.copy()
+        for start in range(0, n, self.chunk):
+            stop = min(start + self.chunk, n)
+            m = stop - start
+            self._w[:m] = w[start:stop]
+            if m < self.chunk:
+                self._w[m:] = w[stop - 1]
+            self._bufs.evaluate()
+            out[start:stop] = self._out[:m]
+            x_final = self._xs[m - 1].copy()
+            self._x0[:] = x_final
+        return out, x_final
