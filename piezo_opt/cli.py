@@ -1,0 +1,142 @@
+"""Command-line interface: ``piezo-opt <command>``.
+
+Commands
+--------
+simulate
+    Track the Table III sine r = 50 − 40 cos(2π f t) µm on the built-in stage with a
+    controller and write ``metrics.json`` and figures.
+design-pid
+    Design the feedback loop for the built-in stage and write its report and Bode plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from piezo_opt import trajectories
+from piezo_opt.closed_loop import simulate
+from piezo_opt.feedback import design_for_stage, plot_loop
+from piezo_opt.io import save_figure, write_json
+from piezo_opt.plotting import plot_tracking
+from piezo_opt.progress import task
+from piezo_opt.stage import PiezoStage
+
+__all__ = ["main"]
+
+CONTROLLERS = ("pid",)
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    stage = PiezoStage(seed=args.seed)
+    traj = trajectories.sine(args.freq, n_periods=args.periods, fs_hz=stage.fs)
+    with task("designing the feedback loop (python-control)", quiet=args.quiet):
+        design = design_for_stage(stage)
+    with task(f"simulating {traj.duration_s:.3g} s at {args.freq:g} Hz", quiet=args.quiet):
+        res = simulate(stage, traj, feedback=design.controller(), seed=args.seed)
+    metrics = {
+        "controller": args.controller,
+        "freq_hz": args.freq,
+        "e_max_um": res.e_max_um,
+        "e_rms_um": res.e_rms_um,
+        "e_max_measured_um": res.e_max_measured_um,
+        "e_rms_measured_um": res.e_rms_measured_um,
+        "bandwidth_hz": design.bandwidth_hz,
+        "gain_margin_db": design.gain_margin_db,
+        "phase_margin_deg": design.phase_margin_deg,
+        "sensitivity_peak_db": design.sensitivity_peak_db,
+        "n_saturated": res.n_saturated,
+        "seed": args.seed,
+        "feedback": design.to_dict(),
+    }
+    with task(f"writing {out}", quiet=args.quiet):
+        write_json(out / "metrics.json", metrics, kind="simulate_metrics")
+        fig = plot_tracking(
+            [("PID", res)], title=f"PID only, r = 50 − 40 cos(2π·{args.freq:g} Hz·t) µm"
+        )
+        save_figure(fig, out / "tracking.png")
+        models = stage.design_models()
+        plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
+    print(
+        f"{args.controller} at {args.freq:g} Hz: e_max = {res.e_max_um:.4g} µm, "
+        f"e_rms = {res.e_rms_um:.4g} µm; bandwidth {design.bandwidth_hz:.1f} Hz, "
+        f"GM {design.gain_margin_db:.1f} dB, PM {design.phase_margin_deg:.1f} deg; "
+        f"{res.n_saturated} saturated samples"
+    )
+    return 0
+
+
+def _cmd_design_pid(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    stage = PiezoStage()
+    with task("designing the feedback loop (python-control)", quiet=args.quiet):
+        design = design_for_stage(stage)
+    write_json(out / "feedback.json", design.to_dict(), kind="feedback_design")
+    models = stage.design_models()
+    plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
+    print(
+        f"bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "
+        f"PM {design.phase_margin_deg:.1f} deg, Ms {design.sensitivity_peak_db:.2f} dB"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the ``piezo-opt`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="piezo-opt",
+        description="Model-free RBF feedforward design for piezoelectric stages.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="track a sine on the built-in stage")
+    sim.add_argument(
+        "--freq", type=_positive_float, default=10.0, help="sine frequency in Hz (default 10)"
+    )
+    sim.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="pid",
+        help="controller (default pid: feedback only)",
+    )
+    sim.add_argument(
+        "--periods",
+        type=int,
+        default=None,
+        help="number of periods (default: at least 2 and 0.1 s)",
+    )
+    sim.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    sim.add_argument("--out", default="results/simulate", help="output folder")
+    sim.add_argument("--quiet", action="store_true", help="no progress messages")
+    sim.set_defaults(func=_cmd_simulate)
+
+    pid = sub.add_parser("design-pid", help="design the feedback loop of the built-in stage")
+    pid.add_argument("--out", default="results/design-pid", help="output folder")
+    pid.add_argument("--quiet", action="store_true", help="no progress messages")
+    pid.set_defaults(func=_cmd_design_pid)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; return the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"piezo-opt {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
