@@ -5,14 +5,29 @@ Nothing here unpickles: loading a file never runs code.
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["SCHEMA_VERSION", "atomic_write", "save_figure", "write_json"]
+import numpy as np
+
+__all__ = [
+    "RUN_COLUMNS",
+    "SCHEMA_VERSION",
+    "RecordedRun",
+    "atomic_write",
+    "read_run_csv",
+    "save_figure",
+    "write_json",
+    "write_run_csv",
+]
 
 #: Version of the JSON layouts written by piezo_opt.
 SCHEMA_VERSION = 1
@@ -90,3 +105,211 @@ def save_figure(fig: Any, path: str | os.PathLike, **kwargs: Any) -> Path:
     fmt = Path(path).suffix.lstrip(".") or "png"
     opts = {"dpi": 200, "bbox_inches": "tight", **kwargs}
     return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, **opts))
+
+
+# -- recorded closed-loop runs (CSV) ------------------------------------------------------
+
+#: Columns of a recorded run, in file order, with their units.
+RUN_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("t_s", "s"),
+    ("r_um", "µm"),
+    ("u_ff_v", "V"),
+    ("u_fb_v", "V"),
+    ("y_um", "µm"),
+)
+_UNIT_SUFFIXES = {
+    "s": "s",
+    "ms": "ms",
+    "us": "µs",
+    "um": "µm",
+    "nm": "nm",
+    "mm": "mm",
+    "m": "m",
+    "v": "V",
+    "mv": "mV",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class RecordedRun:
+    """One closed-loop run as recorded on a stage (or exported from a simulation).
+
+    Attributes
+    ----------
+    t_s : numpy.ndarray
+        Sample times (s), uniformly spaced.
+    r_um : numpy.ndarray
+        Reference position (µm).
+    u_ff_v, u_fb_v : numpy.ndarray
+        Feedforward and feedback control (V); the applied control is their sum.
+    y_um : numpy.ndarray
+        Measured position (µm).
+    name : str
+        Label (e.g. the file name).
+    """
+
+    t_s: np.ndarray
+    r_um: np.ndarray
+    u_ff_v: np.ndarray
+    u_fb_v: np.ndarray
+    y_um: np.ndarray
+    name: str = "run"
+
+    @property
+    def u_v(self) -> np.ndarray:
+        """Total control ``u_ff + u_fb`` (V)."""
+        return self.u_ff_v + self.u_fb_v
+
+    @property
+    def fs_hz(self) -> float:
+        """Sample rate (Hz) from the time column."""
+        return (self.t_s.size - 1) / float(self.t_s[-1] - self.t_s[0])
+
+    @classmethod
+    def from_result(cls, result: Any, name: str = "simulated") -> RecordedRun:
+        """Record a ``TrackingResult`` as a real stage would: measured y, not true y."""
+        return cls(
+            t_s=np.asarray(result.t, dtype=float),
+            r_um=np.asarray(result.r, dtype=float),
+            u_ff_v=np.asarray(result.u_ff, dtype=float),
+            u_fb_v=np.asarray(result.u_fb, dtype=float),
+            y_um=np.asarray(result.y, dtype=float),
+            name=name,
+        )
+
+
+def _unit_mismatch(name: str) -> str | None:
+    """Explain why a header column looks like an expected one with another unit."""
+    if "_" not in name:
+        return None
+    stem, suffix = name.rsplit("_", 1)
+    for col, unit in RUN_COLUMNS:
+        col_stem, col_suffix = col.rsplit("_", 1)
+        if stem == col_stem and suffix.lower() != col_suffix and suffix.lower() in _UNIT_SUFFIXES:
+            return (
+                f"column {name!r} is in {_UNIT_SUFFIXES[suffix.lower()]}, expected {col!r} "
+                f"in {unit}: convert the data"
+            )
+    return None
+
+
+def read_run_csv(
+    path: str | os.PathLike,
+    *,
+    u_limits_v: tuple[float, float] = (0.0, 10.0),
+    rtol_dt: float = 1e-3,
+) -> RecordedRun:
+    """Read and validate a recorded run from CSV.
+
+    The file has a header line with the columns ``t_s, r_um, u_ff_v, u_fb_v, y_um`` (any
+    order; extra columns are ignored) and one row per sample.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        CSV file.
+    u_limits_v : tuple of float, default (0.0, 10.0)
+        Admissible range of the total control ``u_ff + u_fb`` (V).
+    rtol_dt : float, default 1e-3
+        Allowed relative deviation of the sample spacing from its mean.
+
+    Returns
+    -------
+    RecordedRun
+        The validated run.
+
+    Raises
+    ------
+    ValueError
+        Naming the row (1-based data row, the header is row 0) and column: a missing column
+        or one in another unit, a value that is not a number, NaN or inf, time that does not
+        increase or is not uniformly sampled, total control outside ``u_limits_v``.
+    """
+    path = Path(path)
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ValueError(f"{path}: the file is empty (expected a header line)") from None
+        rows = [row for row in reader if row and any(c.strip() for c in row)]
+    index = {}
+    for col, _unit in RUN_COLUMNS:
+        if col in header:
+            index[col] = header.index(col)
+            continue
+        for h in header:
+            why = _unit_mismatch(h)
+            if why and h.rsplit("_", 1)[0] == col.rsplit("_", 1)[0]:
+                raise ValueError(f"{path}: {why}")
+        raise ValueError(
+            f"{path}: missing column {col!r}; the header must contain "
+            f"{', '.join(c for c, _ in RUN_COLUMNS)} (found: {', '.join(header)})"
+        )
+    if len(rows) < 3:
+        raise ValueError(f"{path}: needs at least 3 data rows, found {len(rows)}")
+    data = np.empty((len(rows), len(RUN_COLUMNS)))
+    for i, row in enumerate(rows, start=1):
+        for j, (col, _unit) in enumerate(RUN_COLUMNS):
+            k = index[col]
+            try:
+                value = float(row[k])
+            except (IndexError, ValueError):
+                cell = row[k] if k < len(row) else "<missing>"
+                raise ValueError(
+                    f"{path}: row {i}, column {col!r}: {cell!r} is not a number"
+                ) from None
+            if not math.isfinite(value):
+                raise ValueError(f"{path}: row {i}, column {col!r}: value is {value}")
+            data[i - 1, j] = value
+    t = data[:, 0]
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.argmax(dt <= 0)) + 2
+        raise ValueError(f"{path}: row {i}, column 't_s': time does not increase ({t[i - 1]} s)")
+    mean_dt = float(np.mean(dt))
+    bad = np.flatnonzero(np.abs(dt - mean_dt) > rtol_dt * mean_dt)
+    if bad.size:
+        i = int(bad[0]) + 2
+        raise ValueError(
+            f"{path}: row {i}, column 't_s': sample spacing {dt[bad[0]]:.6g} s differs from "
+            f"the mean {mean_dt:.6g} s; the data must be uniformly sampled"
+        )
+    u = data[:, 2] + data[:, 3]
+    lo, hi = u_limits_v
+    out = np.flatnonzero((u < lo - 1e-9) | (u > hi + 1e-9))
+    if out.size:
+        i = int(out[0]) + 1
+        raise ValueError(
+            f"{path}: row {i}, columns 'u_ff_v' + 'u_fb_v' = {u[out[0]]:.6g} V is outside "
+            f"[{lo}, {hi}] V ({out.size} rows); record the applied (saturated) control"
+        )
+    return RecordedRun(*(data[:, j].copy() for j in range(len(RUN_COLUMNS))), name=path.stem)
+
+
+def write_run_csv(path: str | os.PathLike, run: RecordedRun) -> Path:
+    """Write a recorded run as CSV (header ``t_s,r_um,u_ff_v,u_fb_v,y_um``), atomically.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Destination file.
+    run : RecordedRun
+        The run; use ``RecordedRun.from_result`` for a simulated ``TrackingResult``.
+
+    Returns
+    -------
+    pathlib.Path
+        The destination path.
+    """
+    cols = np.column_stack([run.t_s, run.r_um, run.u_ff_v, run.u_fb_v, run.y_um])
+    if not np.all(np.isfinite(cols)):
+        raise ValueError("the run contains NaN or inf; nothing written")
+
+    def write(fh: IO[bytes]) -> None:
+        text = io.StringIO()
+        text.write(",".join(c for c, _ in RUN_COLUMNS) + "\n")
+        np.savetxt(text, cols, delimiter=",", fmt="%.17g")
+        fh.write(text.getvalue().encode())
+
+    return atomic_write(path, write)
