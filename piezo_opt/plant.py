@@ -23,7 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["FunctionPlant", "OpenLoopPlant", "Plant", "as_plant"]
+__all__ = ["FunctionPlant", "OpenLoopPlant", "Plant", "as_plant", "open_loop"]
 
 
 @runtime_checkable
@@ -170,3 +170,34 @@ def as_plant(obj: object, fs: float | None = None) -> Plant:
     raise TypeError(
         f"{type(obj).__name__} is not a Plant: it needs fs (Hz), reset(seed) and step(u) -> y"
     )
+
+
+def open_loop(plant: Plant, u: np.ndarray, *, seed: int | None = None) -> np.ndarray:
+    """Apply a control signal open loop and return the measured positions.
+
+    Parameters
+    ----------
+    plant : Plant
+        Any Plant; whole-run simulators (the built-in stage, ``OpenLoopPlant``) are run in
+        one call, others sample by sample after ``reset(seed)``.
+    u : numpy.ndarray, shape (N,)
+        Control voltage (V).
+    seed : int, optional
+        Noise seed for ``reset``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+        Measured position after each sample (µm).
+    """
+    u = np.asarray(u, dtype=float)
+    if u.ndim != 1 or not np.all(np.isfinite(u)):
+        raise ValueError("u must be a 1-D array of finite voltages (V)")
+    if isinstance(plant, OpenLoopPlant):
+        return plant.simulate(u)
+    whole_run = getattr(plant, "simulate", None)
+    if whole_run is not None and hasattr(plant, "params"):  # the built-in PiezoStage
+        return whole_run(u, seed=seed).y_um
+    plant = as_plant(plant)
+    plant.reset(seed)
+    return np.array([plant.step(v) for v in u])

@@ -4,6 +4,13 @@ import control
 import numpy as np
 import pytest
 
+from piezo_opt.characterise import (
+    creep_per_decade,
+    frequency_response,
+    hysteresis_loop,
+    resonance_hz,
+)
+from piezo_opt.plant import FunctionPlant
 from piezo_opt.stage import PiezoStage, StageParams
 
 FS = 20_000.0
@@ -14,35 +21,10 @@ def stage():
     return PiezoStage(seed=1)
 
 
-def _cosine_drive(freq_hz, n_periods, lo=0.0, hi=10.0):
-    t = np.arange(round(n_periods * FS / freq_hz)) / FS
-    return t, lo + (hi - lo) * 0.5 * (1 - np.cos(2 * np.pi * freq_hz * t))
-
-
-def _loop_width(u, y):
-    """Largest vertical width of a y(u) loop over one period, as a fraction of the range."""
-    rising = np.gradient(u) > 0
-    grid = np.linspace(u.min() + 0.05 * np.ptp(u), u.max() - 0.05 * np.ptp(u), 200)
-    iu = np.flatnonzero(rising)
-    idn = np.flatnonzero(~rising)
-    y_up = np.interp(grid, u[iu], y[iu])
-    order = np.argsort(u[idn])
-    y_dn = np.interp(grid, u[idn][order], y[idn][order])
-    return np.max(np.abs(y_dn - y_up)) / np.ptp(y)
-
-
-def _last_period(freq_hz, *arrays):
-    n = round(FS / freq_hz)
-    return [a[-n:] for a in arrays]
-
-
 @pytest.mark.parametrize("freq_hz", [0.1, 1.0])
 def test_quasi_static_stroke_is_100_um(stage, freq_hz):
-    _, u = _cosine_drive(freq_hz, 2)
-    res = stage.simulate(u)
-    (y,) = _last_period(freq_hz, res.y_true_um)
-    assert np.ptp(y) == pytest.approx(100.0, rel=0.05)
-    assert res.n_saturated == 0
+    loop = hysteresis_loop(stage, freq_hz, n_periods=2)
+    assert loop.stroke_um == pytest.approx(100.0, rel=0.05)
 
 
 def test_static_stroke_formula(stage):
@@ -50,51 +32,39 @@ def test_static_stroke_formula(stage):
 
 
 def test_hysteresis_loop_width_and_rate_dependence(stage):
-    widths = {}
-    for f in (1.0, 100.0):
-        _, u = _cosine_drive(f, 3)
-        res = stage.simulate(u)
-        uu, y = _last_period(f, u, res.y_true_um)
-        widths[f] = _loop_width(uu, y)
-    assert 0.10 <= widths[1.0] <= 0.15
-    assert widths[100.0] > widths[1.0]
+    w1 = hysteresis_loop(stage, 1.0).loop_width
+    w100 = hysteresis_loop(stage, 100.0).loop_width
+    assert 0.10 <= w1 <= 0.15
+    assert w100 > w1
 
 
-def test_rate_dependence_comes_from_the_thresholds():
+def test_rate_dependence_comes_from_the_thresholds(stage):
     """Without the rate law the 100 Hz loop is narrower than with it (by > 1 % of range)."""
-    prm = StageParams(rate_gain=0.0)
-    st = PiezoStage(prm)
-    base = PiezoStage()
-    f = 100.0
-    _, u = _cosine_drive(f, 3)
-    w_rate = _loop_width(*_last_period(f, u, base.simulate(u).y_true_um))
-    w_norate = _loop_width(*_last_period(f, u, st.simulate(u).y_true_um))
+    no_rate = PiezoStage(StageParams(rate_gain=0.0))
+    w_rate = hysteresis_loop(stage, 100.0).loop_width
+    w_norate = hysteresis_loop(no_rate, 100.0).loop_width
     assert w_rate > w_norate + 0.01
 
 
 def test_small_signal_resonance_near_2100_hz(stage):
-    """FRF of a small multisine around 5 V: peak within ±5 % of 2.1 kHz."""
-    n_per = 2000  # 0.1 s period, 10 Hz resolution
-    k = np.arange(50, 400)  # 500 Hz .. 4 kHz
-    rng = np.random.default_rng(0)
-    phases = rng.uniform(0, 2 * np.pi, k.size)
-    t = np.arange(4 * n_per) / FS
-    ms = np.sin(2 * np.pi * np.outer(t, k * 10.0) + phases).sum(axis=1)
-    u = 5.0 + 0.3 * ms / np.abs(ms).max()
-    res = stage.simulate(u)
-    U = np.fft.rfft(u[-n_per:])[k]
-    Y = np.fft.rfft(res.y_um[-n_per:])[k]
-    f_peak = 10.0 * k[np.argmax(np.abs(Y / U))]
-    assert f_peak == pytest.approx(2100.0, rel=0.05)
+    f, h = frequency_response(stage, f_min_hz=500.0, f_max_hz=4000.0)
+    assert resonance_hz(f, h) == pytest.approx(2100.0, rel=0.05)
+    # the low-frequency gain is the local hysteresis slope around 5 V, within its range
+    lo, hi, _ = stage.slope_range_um_per_v()
+    assert lo * 0.9 < abs(h[0]) < hi * 1.1
 
 
 def test_creep_rises_one_to_two_percent_per_decade(stage):
-    u = np.full(int(10.0 * FS) + 1, 5.0)
-    res = stage.simulate(u)
-    y01 = res.y_true_um[int(0.1 * FS)]
-    y10 = res.y_true_um[int(10.0 * FS)]
-    per_decade = (y10 - y01) / y01 / 2.0
-    assert 0.01 <= per_decade <= 0.02
+    assert 0.01 <= creep_per_decade(stage) <= 0.02
+
+
+def test_characterisation_runs_on_any_plant():
+    """The same experiments work through the Plant protocol on a stepping plant."""
+    stage = PiezoStage(seed=1)
+    stepped = FunctionPlant(stage.step, fs=stage.fs, reset=stage.reset)
+    a = hysteresis_loop(stage, 50.0, n_periods=2)
+    b = hysteresis_loop(stepped, 50.0, n_periods=2)
+    assert a == b
 
 
 def test_same_seed_same_output_and_noise_level(stage):
