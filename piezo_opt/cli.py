@@ -7,6 +7,8 @@ simulate
     controller and write ``metrics.json`` and figures.
 design-pid
     Design the feedback loop for the built-in stage and write its report and Bode plot.
+identify
+    Identify an MPI or Hammerstein model from a recorded CSV (model-based baselines).
 characterise
     Measure the built-in stage (stroke, hysteresis, creep, resonance), design its feedback
     loop and tabulate PID-only tracking errors; writes ``characterise.json``.
@@ -20,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from piezo_opt import trajectories
+from piezo_opt.baselines.cli import register_identify
 from piezo_opt.characterise import (
     creep_per_decade,
     frequency_response,
@@ -215,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     cha.add_argument("--out", default="results/characterise", help="output folder")
     cha.add_argument("--quiet", action="store_true", help="no progress messages")
     cha.set_defaults(func=_cmd_characterise)
+
+    register_identify(sub)
     return parser
 
 
