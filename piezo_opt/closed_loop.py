@@ -23,7 +23,7 @@ import numpy as np
 
 from piezo_opt.compiled import ChunkedRunner
 from piezo_opt.metrics import e_max, e_rms, window_mask
-from piezo_opt.plant import Plant, as_plant
+from piezo_opt.plant import OpenLoopPlant, Plant, as_plant
 from piezo_opt.stage.stage import PiezoStage, check_signal
 from piezo_opt.trajectories import Trajectory
 
@@ -352,7 +352,16 @@ def simulate(
             "casadi_function(); use path='step'"
         )
     use_compiled = compiled_ok and path != "step"
-    if use_compiled:
+    if isinstance(plant, OpenLoopPlant):
+        if feedback is not None:
+            plant.step(0.0)  # raises the explanatory TypeError
+        lo, hi = u_limits_v
+        u = np.clip(u_ff, lo, hi)
+        y_after = plant.simulate(u)
+        y = np.concatenate([[float(y_initial_um)], y_after[:-1]])
+        y_true, u_fb = None, np.zeros_like(u)
+        n_sat = int(np.count_nonzero((u_ff < lo) | (u_ff > hi)))
+    elif use_compiled:
         y, y_true, u_fb, u, n_sat = _run_compiled(plant, fb, trajectory, u_ff, seed, y_initial_um)
     else:
         y, y_true, u_fb, u, n_sat = _run_steps(

@@ -119,7 +119,7 @@ class OpenLoopPlant:
         raise TypeError(
             "this plant wraps a whole-run simulate(u, fs) function and is open loop only: "
             "it cannot run with feedback. Wrap a per-sample step function (FunctionPlant) "
-            "or pass feedback=None."
+            "for closed-loop runs; feedforward-only runs (feedback=None) work as they are."
         )
 
     def simulate(self, u: np.ndarray) -> np.ndarray:

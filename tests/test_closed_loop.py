@@ -118,3 +118,13 @@ def test_bad_inputs(stage, pid):
         simulate(OpenLoopPlant(lambda u, fs: u, fs=20_000.0), traj, feedback=pid)
     with pytest.raises(ValueError, match="window"):
         simulate(stage, traj, window="first")
+
+
+def test_open_loop_plant_runs_feedforward_only():
+    """A whole-run simulator tracks with feedforward alone; y[k] is the measurement at k."""
+    plant = OpenLoopPlant(lambda u, fs: 10.0 * u, fs=20_000.0)
+    traj = trajectories.sine(10.0, n_periods=2)
+    res = simulate(plant, traj, traj.r / 10.0)
+    np.testing.assert_allclose(res.y[1:], traj.r[:-1])
+    assert res.y[0] == 0.0
+    assert res.n_saturated == 0
