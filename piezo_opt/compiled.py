@@ -29,7 +29,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["ChunkedRunner", "StepEvaluator", "cache_dir", "compile_function"]
+__all__ = ["ChunkedMap", "ChunkedRunner", "StepEvaluator", "cache_dir", "compile_function"]
 
 _CFLAGS = ("-O3", "-fPIC", "-shared")
 
@@ -238,3 +238,72 @@ class ChunkedRunner:
             x_final = self._xs[m - 1].copy()
             self._x0[:] = x_final
         return out, x_final
+
+
+class ChunkedMap:
+    """Evaluate a per-sample function ``f(theta, x_k) -> out_k`` over many samples.
+
+    ``theta`` is shared by all samples; ``x_k`` is one row of a data matrix. The function is
+    mapped over a fixed chunk of samples (``Function.map`` with ``theta`` not repeated),
+    compiled like :class:`ChunkedRunner`, and evaluated chunk by chunk into numpy arrays.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        ``f(theta[nt], x[nx]) -> out[nout]``.
+    chunk : int, default 2000
+        Samples per compiled call.
+    use_compiler : bool, default True
+        Compile to C when a compiler is present.
+    reduce : bool, default False
+        Sum the outputs over the samples instead of returning one row per sample (padding
+        rows of the last chunk are zero-weighted: the caller's function must return zero for
+        an all-zero ``x`` row).
+    """
+
+    def __init__(
+        self,
+        fun: ca.Function,
+        *,
+        chunk: int = 2000,
+        use_compiler: bool = True,
+        reduce: bool = False,
+    ):
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1 sample, got {chunk}")
+        self.chunk = int(chunk)
+        self.reduce = reduce
+        self.nt = fun.size1_in(0)
+        self.nx = fun.size1_in(1)
+        self.nout = fun.size1_out(0)
+        name = f"{fun.name()}_{'sum' if reduce else 'map'}{self.chunk}"
+        mapped = fun.map(name, "serial", self.chunk, [0], [0] if reduce else [])
+        self.compiled = compile_function(mapped, use_compiler=use_compiler)
+        self._theta = np.zeros(self.nt)
+        self._x = np.zeros((self.chunk, self.nx))
+        self._out = np.zeros((1, self.nout) if reduce else (self.chunk, self.nout))
+        self._bufs = _bind(self.compiled, [self._theta, self._x], [self._out])
+
+    def __call__(self, theta: np.ndarray, x: np.ndarray, out: np.ndarray | None = None):
+        """Evaluate for every row of ``x`` (N, nx).
+
+        Returns an (N, nout) array, or the (nout,) sum over rows when ``reduce`` is set.
+        """
+        n = x.shape[0]
+        if self.reduce:
+            total = np.zeros(self.nout)
+        elif out is None:
+            out = np.empty((n, self.nout))
+        self._theta[:] = theta
+        for start in range(0, n, self.chunk):
+            stop = min(start + self.chunk, n)
+            m = stop - start
+            self._x[:m] = x[start:stop]
+            if m < self.chunk:
+                self._x[m:] = 0.0 if self.reduce else x[stop - 1]
+            self._bufs.evaluate()
+            if self.reduce:
+                total += self._out[0]
+            else:
+                out[start:stop] = self._out[:m]
+        return total if self.reduce else out

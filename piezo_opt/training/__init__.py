@@ -1,0 +1,1 @@
+"""Training of the RBF network: offline NLP (IPOPT), gradient descent, datasets."""

@@ -1,0 +1,259 @@
+"""Training data for the RBF network: features X (N×4) and target control U (N, V).
+
+Targets follow the paper: U = u_ff + u_fb, the total control of a closed-loop run. The
+features come either from the reference (paper: r, v, a, jerk of the trajectory) or from
+the measured output (direct inverse learning, DESIGN.md §5): the measured position after
+each sample, low-passed without phase lag and differentiated numerically, paired with the
+control that produced it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+
+from piezo_opt import trajectories
+from piezo_opt.io import RecordedRun
+from piezo_opt.rbf import check_features, check_targets
+
+__all__ = ["FEATURE_SOURCES", "Dataset", "dataset_from_runs", "output_features", "training_runs"]
+
+FEATURE_SOURCES = ("reference", "output")
+
+
+def output_features(y_um: np.ndarray, fs_hz: float, filter_hz: float) -> np.ndarray:
+    """Features [y, ẏ, ÿ, jerk] of a measured position, zero-phase low-passed.
+
+    Parameters
+    ----------
+    y_um : numpy.ndarray
+        Measured position (µm).
+    fs_hz : float
+        Sample rate (Hz).
+    filter_hz : float
+        Corner of the 4th-order Butterworth low-pass applied forwards and backwards (Hz).
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, 4)
+        Position (µm), velocity (µm/s), acceleration (µm/s²), jerk (µm/s³).
+    """
+    if not 0 < filter_hz < fs_hz / 2:
+        raise ValueError(f"filter_hz must be in (0, fs/2 = {fs_hz / 2:g} Hz), got {filter_hz}")
+    sos = butter(4, filter_hz, fs=fs_hz, output="sos")
+    y_f = sosfiltfilt(sos, np.asarray(y_um, dtype=float))
+    t = np.arange(y_f.size) / fs_hz
+    return trajectories.from_samples(t, y_f, fs_hz=fs_hz).features()
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Features and targets for training.
+
+    Attributes
+    ----------
+    X : numpy.ndarray, shape (N, 4)
+        Features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
+    U : numpy.ndarray, shape (N,)
+        Target control (V).
+    features : {'reference', 'output'}
+        Where the features come from.
+    n_runs : int
+        Number of runs the samples were taken from.
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    features: str = "reference"
+    n_runs: int = 1
+
+    def __post_init__(self) -> None:
+        X = check_features(self.X)
+        U = check_targets(self.U, X.shape[0])
+        if self.features not in FEATURE_SOURCES:
+            raise ValueError(f"features must be one of {FEATURE_SOURCES}, got {self.features!r}")
+        object.__setattr__(self, "X", X)
+        object.__setattr__(self, "U", U)
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples N."""
+        return int(self.U.size)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[Dataset]) -> Dataset:
+        """Stack data sets with the same feature source."""
+        if not parts:
+            raise ValueError("no data sets to concatenate")
+        sources = {p.features for p in parts}
+        if len(sources) != 1:
+            raise ValueError(f"cannot mix feature sources {sorted(sources)}")
+        return cls(
+            np.vstack([p.X for p in parts]),
+            np.concatenate([p.U for p in parts]),
+            parts[0].features,
+            sum(p.n_runs for p in parts),
+        )
+
+    @classmethod
+    def from_signals(
+        cls,
+        *,
+        t_s: np.ndarray,
+        r_um: np.ndarray,
+        u_v: np.ndarray,
+        y_um: np.ndarray,
+        reference_features: np.ndarray | None = None,
+        features: str = "reference",
+        filter_hz: float = 1000.0,
+        select: np.ndarray | None = None,
+        max_samples: int | None = None,
+    ) -> Dataset:
+        """Build a data set from the signals of one run.
+
+        Parameters
+        ----------
+        t_s, r_um, u_v, y_um : numpy.ndarray
+            Time (s), reference (µm), total control u_ff + u_fb (V) and measured position
+            (µm) at each sample (y[k] measured at sample k, before u[k] acts).
+        reference_features : numpy.ndarray, optional
+            Analytic reference features (N×4); default numerical derivatives of ``r_um``.
+        features : {'reference', 'output'}
+            Feature source. With 'output', u[k] is paired with the features of y[k + 1],
+            the position it produced.
+        filter_hz : float, default 1000
+            Low-pass corner for output features (Hz).
+        select : numpy.ndarray of bool, optional
+            Samples to keep (e.g. the steady-state part of the run).
+        max_samples : int, optional
+            Keep at most this many samples, evenly spread.
+
+        Returns
+        -------
+        Dataset
+            The samples.
+        """
+        t_s = np.asarray(t_s, dtype=float)
+        fs = (t_s.size - 1) / float(t_s[-1] - t_s[0])
+        n = t_s.size
+        if features == "reference":
+            X = (
+                np.asarray(reference_features, dtype=float)
+                if reference_features is not None
+                else trajectories.from_samples(t_s, r_um, fs_hz=fs).features()
+            )
+            U = np.asarray(u_v, dtype=float)
+        elif features == "output":
+            fy = output_features(y_um, fs, filter_hz)
+            X = np.vstack([fy[1:], fy[-1:]])
+            U = np.asarray(u_v, dtype=float)
+            X, U = X[: n - 1], U[: n - 1]
+        else:
+            raise ValueError(f"features must be one of {FEATURE_SOURCES}, got {features!r}")
+        keep = np.ones(U.size, dtype=bool) if select is None else np.asarray(select)[: U.size]
+        idx = np.flatnonzero(keep)
+        if max_samples is not None and idx.size > max_samples:
+            idx = idx[np.linspace(0, idx.size - 1, max_samples).round().astype(int)]
+        return cls(X[idx], U[idx], features, 1)
+
+    @classmethod
+    def from_result(cls, result: Any, *, skip_periods: int = 1, **kwargs: Any) -> Dataset:
+        """Build a data set from a closed-loop ``TrackingResult``.
+
+        Parameters
+        ----------
+        result : TrackingResult
+            The run; its measured y is used (as on a real stage) and, for reference
+            features, the trajectory's analytic derivatives.
+        skip_periods : int, default 1
+            Periods of a periodic reference dropped at the start (transient).
+        **kwargs
+            ``features``, ``filter_hz``, ``max_samples`` of :meth:`from_signals`.
+        """
+        traj = result.trajectory
+        select = None
+        if traj.period_s is not None and skip_periods > 0:
+            select = traj.t >= skip_periods * traj.period_s - 0.5 / traj.fs_hz
+        return cls.from_signals(
+            t_s=traj.t,
+            r_um=traj.r,
+            u_v=result.u_ff + result.u_fb,
+            y_um=result.y,
+            reference_features=traj.features(),
+            select=select,
+            **kwargs,
+        )
+
+    @classmethod
+    def from_recorded(cls, run: RecordedRun, **kwargs: Any) -> Dataset:
+        """Build a data set from a recorded CSV run (``io.read_run_csv``).
+
+        Reference features are numerical derivatives of the recorded reference.
+        """
+        return cls.from_signals(t_s=run.t_s, r_um=run.r_um, u_v=run.u_v, y_um=run.y_um, **kwargs)
+
+
+def training_runs(
+    plant: Any,
+    feedback: Any,
+    *,
+    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    samples_per_freq: int = 5000,
+    feedforward: Any = None,
+    seed: int | None = 0,
+) -> list[Any]:
+    """Closed-loop runs tracking the Table III sines, long enough for the requested data.
+
+    Parameters
+    ----------
+    plant : Plant
+        The stage (any Plant).
+    feedback : Feedback
+        Feedback law (e.g. the designed PID).
+    freqs_hz : sequence of float, default (1, 10, 50, 100)
+        Sine frequencies (Hz).
+    samples_per_freq : int, default 5000
+        Steady-state samples wanted per frequency (after the first period).
+    feedforward : optional
+        Feedforward during the runs (None: feedback only, the paper's first run).
+    seed : int, optional
+        Noise seed.
+
+    Returns
+    -------
+    list of TrackingResult
+        One run per frequency.
+    """
+    from piezo_opt.closed_loop import simulate  # closed_loop imports nothing from here
+
+    runs = []
+    for f in freqs_hz:
+        per = max(1, math.floor(plant.fs / f + 0.5))
+        n_periods = 1 + max(1, math.ceil(samples_per_freq / per))
+        traj = trajectories.sine(f, n_periods=n_periods, fs_hz=plant.fs)
+        runs.append(simulate(plant, traj, feedforward, feedback, seed=seed))
+    return runs
+
+
+def dataset_from_runs(
+    runs: Sequence[Any], *, samples_per_run: int | None = 5000, **kwargs: Any
+) -> Dataset:
+    """Concatenate the steady-state samples of closed-loop runs into one data set.
+
+    Parameters
+    ----------
+    runs : sequence of TrackingResult
+        Runs, e.g. from :func:`training_runs`.
+    samples_per_run : int, optional
+        Samples kept per run, evenly spread (None keeps all).
+    **kwargs
+        ``features`` and ``filter_hz`` of :meth:`Dataset.from_signals`.
+    """
+    return Dataset.concatenate(
+        [Dataset.from_result(r, max_samples=samples_per_run, **kwargs) for r in runs]
+    )

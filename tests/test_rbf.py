@@ -1,0 +1,201 @@
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from piezo_opt import trajectories
+from piezo_opt.rbf import (
+    FeatureScaler,
+    NotFittedError,
+    RBFNetwork,
+    pack_theta,
+    rbf_forward,
+    unpack_theta,
+)
+from piezo_opt.training.offline import FitError, residual_jacobian_function
+
+
+def _features(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.column_stack(
+        [
+            rng.uniform(10, 90, n),
+            rng.uniform(-2.5e4, 2.5e4, n),
+            rng.uniform(-1.6e7, 1.6e7, n),
+            rng.uniform(-1e10, 1e10, n),
+        ]
+    )
+
+
+def _truth(j=15, seed=1):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.7, 0.7, (j, 4))
+    b = rng.uniform(0.8, 1.5, j)
+    w = rng.uniform(0.5, 1.5, j) * 5 / j
+    return c, b, w
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    X = _features(400)
+    sc = FeatureScaler.from_data(X)
+    c, b, w = _truth()
+    U = rbf_forward(sc.transform(X), c, b, w)
+    net = RBFNetwork(seed=0, max_iter=60)
+    return net.fit(X, U), X, U
+
+
+def test_forward_numpy_equals_casadi():
+    c, b, w = _truth()
+    x = np.random.default_rng(2).uniform(-1, 1, (7, 4))
+    theta = pack_theta(c, b, w)
+    sym = ca.SX.sym("t", theta.size)
+    cs, bs, ws = unpack_theta(sym, 15)
+    xs = ca.SX.sym("x", 7, 4)
+    f = ca.Function("f", [xs, sym], [rbf_forward(xs, cs, bs, ws)])
+    np.testing.assert_allclose(np.array(f(x, theta)).ravel(), rbf_forward(x, c, b, w), rtol=1e-14)
+    c2, b2, w2 = unpack_theta(theta, 15)
+    for got, want in ((c2, c), (b2, b), (w2, w)):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_eq3_and_eq7_by_hand():
+    c = np.array([[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    b = np.array([1.0, 0.5])
+    w = np.array([2.0, 3.0])
+    x = np.array([[0.5, 0.0, 0.0, 0.0]])
+    expected = 2 * np.exp(-0.25 / 2) + 3 * np.exp(-0.25 / 0.5)
+    assert rbf_forward(x, c, b, w)[0] == pytest.approx(expected, rel=1e-15)
+
+
+def test_ad_gradient_equals_finite_differences():
+    """∂/∂θ of ½ Σ (U − U_n)² from CasADi AD against central differences (rel. 1e-6)."""
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, (50, 4))
+    u = rng.uniform(0, 10, 50)
+    theta = pack_theta(*_truth())
+    f = residual_jacobian_function(15)
+    out = np.array(f.map(50)(theta, np.column_stack([x, u]).T)).T
+    e, jac = out[:, 0], out[:, 1:]
+    grad = jac.T @ e
+
+    def loss(th):
+        return 0.5 * np.sum((u - rbf_forward(x, *unpack_theta(th, 15))) ** 2)
+
+    h = 1e-6
+    fd = np.array(
+        [(loss(theta + h * d) - loss(theta - h * d)) / (2 * h) for d in np.eye(theta.size)]
+    )
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+
+
+def test_scaler_maps_to_unit_box_and_compresses():
+    X = _features(1000)
+    sc = FeatureScaler.from_data(X)
+    xs = sc.transform(X)
+    assert np.all(xs >= -1 - 1e-12) and np.all(xs <= 1 + 1e-12)
+    assert xs[:, 0].min() == pytest.approx(-1) and xs[:, 0].max() == pytest.approx(1)
+    small = X[:1].copy()
+    small[0, 1:] = 1e-3 * np.array(sc.half_range[1:])
+    assert sc.transform(small)[0, 1:] == pytest.approx([0.1, 0.1, 0.1])
+    lin = FeatureScaler.from_data(X, "linear")
+    assert lin.transform(small)[0, 1:] == pytest.approx([1e-3, 1e-3, 1e-3])
+    assert FeatureScaler.from_dict(sc.to_dict()) == sc
+
+
+def test_fit_respects_bounds_and_reduces_sse(fitted):
+    net, X, U = fitted
+    rep = net.fit_report_
+    assert rep.success
+    b_min, b_max = net.width_bounds
+    assert np.all(net.widths_ >= b_min - 1e-12) and np.all(net.widths_ <= b_max + 1e-12)
+    un = net.predict(X)
+    assert un.min() >= -1e-6 and un.max() <= 10 + 1e-6
+    assert rep.max_violation_v <= 1e-6
+    assert rep.sse == pytest.approx(np.sum((U - un) ** 2), rel=1e-9)
+    assert rep.rms_v < 0.05 * np.std(U)
+    assert net.centers_.shape == (15, 4) and net.weights_.shape == (15,)
+
+
+def test_output_bound_is_enforced_on_every_sample():
+    """Targets above 10 V: the fit saturates at the bound instead of following them."""
+    X = _features(250, seed=4)
+    U = 1.0 + 11.0 * (X[:, 0] - 10) / 80  # 1 V .. 12 V
+    net = RBFNetwork(n_hidden=6, seed=0, max_iter=300).fit(X, U)
+    un = net.predict(X)
+    assert un.max() <= 10 + 1e-6
+    assert un.max() > 9.5
+    assert net.fit_report_.max_violation_v <= 1e-6
+
+
+def test_to_casadi_matches_predict(fitted):
+    net, X, _ = fitted
+    f = net.to_casadi()
+    assert f.name() == "rbf_feedforward"
+    assert f.name_in() == ["X", "theta"] and f.name_out() == ["u"]
+    got = np.array([float(f(x, net.theta_)) for x in X[:20]])
+    np.testing.assert_allclose(got, net.predict(X[:20]), rtol=1e-12)
+
+
+def test_json_round_trip_is_exact(fitted, tmp_path):
+    net, X, _ = fitted
+    path = net.save(tmp_path / "model.json")
+    back = RBFNetwork.load(path)
+    np.testing.assert_array_equal(back.predict(X), net.predict(X))
+    assert back.get_params() == net.get_params()
+    data = json.loads(path.read_text())
+    assert data["schema_version"] == 1 and data["kind"] == "rbf_network"
+    assert data["fit_report"]["solver"] == "ipopt"
+
+
+def test_bad_model_files(fitted, tmp_path):
+    net, _, _ = fitted
+    good = json.loads(net.save(tmp_path / "m.json").read_text())
+    cases = {
+        "kind": {**good, "kind": "mpi_model"},
+        "schema": {**good, "schema_version": 99},
+        "shape": {**good, "widths": good["widths"][:-1]},
+        "zero width": {**good, "widths": [0.0] * 15},
+        "missing": {k: v for k, v in good.items() if k != "scaler"},
+    }
+    for name, data in cases.items():
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps(data))
+        with pytest.raises(ValueError):
+            RBFNetwork.load(p)
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a JSON"):
+        RBFNetwork.load(tmp_path / "junk.json")
+
+
+def test_errors_before_fit_and_on_bad_input():
+    net = RBFNetwork()
+    with pytest.raises(NotFittedError):
+        net.predict(_features(3))
+    with pytest.raises(NotFittedError):
+        net.feedforward(trajectories.sine(10.0))
+    X = _features(50)
+    bad = X.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(ValueError, match="row 7, column a_um_per_s2"):
+        net.fit(bad, np.ones(50))
+    with pytest.raises(ValueError, match=r"shape \(N, 4\)"):
+        net.fit(X[:, :3], np.ones(50))
+    with pytest.raises(ValueError, match="U must have shape"):
+        net.fit(X, np.ones(49))
+    with pytest.raises(ValueError, match="singularity"):
+        RBFNetwork(width_bounds=(0.0, 2.0)).fit(X, np.ones(50))
+    with pytest.raises(ValueError, match="hessian"):
+        RBFNetwork(hessian="newton").fit(X, np.ones(50))
+
+
+def test_failed_fit_raises_and_keeps_previous_parameters(fitted):
+    net, X, U = fitted
+    before = net.theta_.copy()
+    net.max_iter = 25
+    with pytest.raises(FitError) as exc:
+        net.fit(X, np.full(U.size, 20.0))  # infeasible: all targets above the 10 V bound
+    net.max_iter = 60
+    assert exc.value.report.success is False
+    np.testing.assert_array_equal(net.theta_, before)
