@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from piezo_opt import trajectories
+from piezo_opt.feedback import DiscretePID, PIDGains
+from piezo_opt.io import RecordedRun
+from piezo_opt.stage import PiezoStage
+from piezo_opt.training.dataset import Dataset, dataset_from_runs, output_features, training_runs
+
+
+@pytest.fixture(scope="module")
+def runs():
+    pid = DiscretePID(PIDGains(kp=0.005, ki=12.0, notch_hz=2100.0))
+    return training_runs(PiezoStage(), pid, freqs_hz=(10.0, 100.0), samples_per_freq=1000)
+
+
+def test_reference_dataset_targets_are_the_total_control(runs):
+    res = runs[0]
+    ds = Dataset.from_result(res, max_samples=None)
+    keep = res.t >= 0.1 - 0.5 / 20_000  # first period (10 Hz) skipped
+    np.testing.assert_array_equal(ds.U, (res.u_ff + res.u_fb)[keep])
+    np.testing.assert_array_equal(ds.X, res.trajectory.features()[keep])
+    assert ds.features == "reference"
+
+
+def test_default_training_set_balances_frequencies(runs):
+    ds = dataset_from_runs(runs, samples_per_run=1000)
+    assert ds.n_samples == 2000 and ds.n_runs == 2
+    assert np.all(np.isfinite(ds.X))
+
+
+def test_output_features_follow_the_measured_position(runs):
+    res = runs[1]  # 100 Hz
+    ds = Dataset.from_result(res, features="output", max_samples=None, skip_periods=0)
+    # u[k] is paired with the position it produced, y[k + 1]
+    diff = ds.X[200:, 0] - res.y[201:]  # after the start-up; the filter removes mode ringing
+    assert np.sqrt(np.mean(diff**2)) < 0.1 and np.max(np.abs(diff)) < 0.5
+    assert ds.U.size == res.y.size - 1
+
+
+def test_output_features_of_a_known_sine():
+    fs = 20_000.0
+    traj = trajectories.sine(50.0, n_periods=4, fs_hz=fs)
+    noisy = traj.r + np.random.default_rng(0).normal(0, 0.0025, traj.n_samples)
+    f = output_features(noisy, fs, 1000.0)
+    mid = slice(2000, 6000)
+    np.testing.assert_allclose(f[mid, 1], traj.v[mid], atol=0.01 * np.abs(traj.v).max())
+    np.testing.assert_allclose(f[mid, 2], traj.a[mid], atol=0.02 * np.abs(traj.a).max())
+    with pytest.raises(ValueError, match="filter_hz"):
+        output_features(noisy, fs, 15_000.0)
+
+
+def test_recorded_run_gives_the_same_targets(runs):
+    res = runs[0]
+    run = RecordedRun.from_result(res)
+    ds = Dataset.from_recorded(run)
+    np.testing.assert_array_equal(ds.U, res.u_ff + res.u_fb)
+    # numerical derivatives of the recorded reference agree with the analytic ones
+    mid = slice(100, -100)
+    np.testing.assert_allclose(
+        ds.X[mid, 1], res.trajectory.v[mid], atol=1e-3 * np.abs(res.trajectory.v).max()
+    )
+
+
+def test_bad_datasets():
+    with pytest.raises(ValueError, match="non-finite"):
+        Dataset(np.full((3, 4), np.nan), np.ones(3))
+    with pytest.raises(ValueError, match="features"):
+        Dataset(np.ones((3, 4)), np.ones(3), features="model")
+    a = Dataset(np.ones((3, 4)), np.ones(3))
+    b = Dataset(np.ones((3, 4)), np.ones(3), features="output")
+    with pytest.raises(ValueError, match="mix"):
+        Dataset.concatenate([a, b])
