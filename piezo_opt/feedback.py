@@ -1431,4 +1431,12 @@ def design_for_stage(stage: PiezoStage, **kwargs: Any) -> FeedbackDesign:
     FeedbackDesign
         Gains and the python-control bandwidth (Hz) and margins (dB, deg).
     """
-    return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+    key = (stage.params, tuple(sorted(kwargs.items())))
+    if key not in _STAGE_DESIGNS:
+        _STAGE_DESIGNS[key] = design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+    return _STAGE_DESIGNS[key]
+
+
+#: Designs already computed in this process, by stage parameters and options (the design is
+#: deterministic and FeedbackDesign is immutable).
+_STAGE_DESIGNS: dict[tuple, FeedbackDesign] = {}
