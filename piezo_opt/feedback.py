@@ -1432,6 +1432,10 @@ def design_for_stage(stage: PiezoStage, **kwargs: Any) -> FeedbackDesign:
         Gains and the python-control bandwidth (Hz) and margins (dB, deg).
     """
     key = (stage.params, tuple(sorted(kwargs.items())))
+    try:
+        hash(key)
+    except TypeError:  # unhashable options: design without the cache
+        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
     if key not in _STAGE_DESIGNS:
         _STAGE_DESIGNS[key] = design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
     return _STAGE_DESIGNS[key]
