@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from piezo_opt.characterise import frequency_response
+from piezo_opt.feedback import analyse_loop
+from piezo_opt.plant import FunctionPlant
+from piezo_opt.stage import PiezoStage
+from piezo_opt.system_id import design_for_plant, fit_loop_model
+
+
+def test_fit_recovers_a_known_loop_model():
+    from piezo_opt.system_id import LoopModelFit
+
+    true = LoopModelFit(8.0, 3000.0, 1500.0, 0.03, 0.0, 1)
+    model = true.model(20_000.0)
+    state = {"x": np.zeros(model.nstates)}
+    a, b, c, d = (np.asarray(m) for m in (model.A, model.B, model.C, model.D))
+
+    def step(u):  # returns y after the sample, as a Plant does
+        state["x"] = a @ state["x"] + b.ravel() * u
+        return float((c @ state["x"]).item() + d.item() * 0.0)
+
+    plant = FunctionPlant(step, fs=20_000.0, reset=lambda: state.update(x=np.zeros(model.nstates)))
+    f, h = frequency_response(
+        plant, f_min_hz=50, f_max_hz=6000, resolution_hz=50, u_offset_v=0.0, u_amplitude_v=1.0
+    )
+    fit = fit_loop_model(f, h, 20_000.0)
+    assert fit.gain_um_per_v == pytest.approx(8.0, rel=1e-3)
+    assert fit.mode_hz == pytest.approx(1500.0, rel=1e-3)
+    assert fit.damping == pytest.approx(0.03, rel=1e-2)
+    assert fit.rms_error < 1e-3
+
+
+def test_black_box_design_meets_margins_on_the_true_stage():
+    """The stage hidden behind a step function: identified models, then the true models."""
+    stage = PiezoStage(seed=0)
+    black_box = FunctionPlant(stage.step, fs=stage.fs, reset=stage.reset)
+    design, models = design_for_plant(black_box)
+    assert len(models) == 5
+    for label, g in stage.design_models().items():
+        rep = analyse_loop(g, design.gains)
+        assert rep.stable, label
+        assert rep.gain_margin_db >= 6.0, label
+        assert rep.phase_margin_deg >= 45.0, label
+        assert rep.sensitivity_peak_db <= 6.0, label
+    assert design.bandwidth_hz > 100.0
