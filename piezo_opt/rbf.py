@@ -40,6 +40,9 @@ __all__ = [
 #: Names and units of the four input features (eq. 1).
 FEATURE_NAMES: tuple[str, ...] = ("r_um", "v_um_per_s", "a_um_per_s2", "jerk_um_per_s3")
 N_FEATURES = 4
+#: Compressions of the scaled derivative features (see FeatureScaler).
+COMPRESSIONS = ("asinh", "cbrt", "linear")
+_ASINH_EPS = 0.01
 #: Hessian options of the offline fit.
 HESSIANS = ("least-squares", "gauss-newton", "exact", "limited-memory")
 _MODEL_KIND = "rbf_network"
@@ -106,11 +109,14 @@ class FeatureScaler:
     """Map raw features [r, v, a, jerk] to scaled features in [−1, 1].
 
     Each feature is shifted and divided so that its training range maps onto [−1, 1]
-    (``x = (X − center) / half_range``); with ``compress='cbrt'`` the scaled v, a and jerk
-    are then passed through a signed cube root. Dividing the derivatives by their maxima over
-    a 1–100 Hz data set leaves the 1 Hz features at 1e-2…1e-6, too small for the network to
-    tell a rising from a falling branch (DESIGN.md §5); the cube root lifts them to 0.2…0.01
-    while keeping sign and order.
+    (``x = (X − center) / half_range``); the scaled v, a and jerk are then compressed.
+    Dividing the derivatives by their maxima over a 1–100 Hz data set leaves the 1 Hz
+    features at 1e-2…1e-6, too small for the network to tell a rising from a falling branch
+    (DESIGN.md §5). ``'asinh'`` (default) maps x to ``asinh(x/ε)/asinh(1/ε)`` with ε = 0.01:
+    smooth, odd, 1 → 1, and 0.01 → 0.17; ``'cbrt'`` (signed cube root, 0.01 → 0.22) lifts as
+    much but has an infinite slope at 0, so the feedforward jumps when the velocity changes
+    sign (measured: 1 Hz e_max 0.23 µm against e_rms 0.006 µm); ``'linear'`` is the paper's
+    plain scaling.
 
     Parameters
     ----------
@@ -118,13 +124,13 @@ class FeatureScaler:
         Centre of each feature's training range (µm, µm/s, µm/s², µm/s³).
     half_range : tuple of float
         Half of each feature's training range (same units), > 0.
-    compress : {'cbrt', 'linear'}
+    compress : {'asinh', 'cbrt', 'linear'}
         Compression of the derivative features after scaling.
     """
 
     center: tuple[float, ...]
     half_range: tuple[float, ...]
-    compress: str = "cbrt"
+    compress: str = "asinh"
 
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=float)
@@ -133,13 +139,13 @@ class FeatureScaler:
             raise ValueError("FeatureScaler needs 4 centres and 4 half ranges (r, v, a, jerk)")
         if not (np.all(np.isfinite(c)) and np.all(np.isfinite(s)) and np.all(s > 0)):
             raise ValueError(f"FeatureScaler half ranges must be finite and > 0, got {s}")
-        if self.compress not in ("cbrt", "linear"):
-            raise ValueError(f"compress must be 'cbrt' or 'linear', got {self.compress!r}")
+        if self.compress not in COMPRESSIONS:
+            raise ValueError(f"compress must be one of {COMPRESSIONS}, got {self.compress!r}")
         object.__setattr__(self, "center", tuple(float(v) for v in c))
         object.__setattr__(self, "half_range", tuple(float(v) for v in s))
 
     @classmethod
-    def from_data(cls, X: np.ndarray, compress: str = "cbrt") -> FeatureScaler:
+    def from_data(cls, X: np.ndarray, compress: str = "asinh") -> FeatureScaler:
         """Fit the scaling to training features ``X`` (N×4, raw units).
 
         The position is scaled by its range; the derivatives are scaled symmetrically by
@@ -161,12 +167,16 @@ class FeatureScaler:
             cols = []
             for i in range(N_FEATURES):
                 xi = (X[:, i] - self.center[i]) / self.half_range[i]
-                if i > 0 and self.compress == "cbrt":
+                if i > 0 and self.compress == "asinh":
+                    xi = ca.asinh(xi / _ASINH_EPS) / math.asinh(1.0 / _ASINH_EPS)
+                elif i > 0 and self.compress == "cbrt":
                     xi = ca.sign(xi) * ca.power(ca.fabs(xi), 1.0 / 3.0)
                 cols.append(xi)
             return ca.horzcat(*cols) if n else X
         xs = (np.asarray(X, dtype=float) - np.asarray(self.center)) / np.asarray(self.half_range)
-        if self.compress == "cbrt":
+        if self.compress == "asinh":
+            xs[:, 1:] = np.arcsinh(xs[:, 1:] / _ASINH_EPS) / math.asinh(1.0 / _ASINH_EPS)
+        elif self.compress == "cbrt":
             xs[:, 1:] = np.cbrt(xs[:, 1:])
         return xs
 
@@ -232,7 +242,7 @@ class RBFNetwork:
         Bounds on the output U_n on the training samples (V).
     regularization : float or tuple of float, default 1e-6
         λ of eq. 15, one value or one per group (C, b, w).
-    compress : {'cbrt', 'linear'}, default 'cbrt'
+    compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
         Feature compression (see :class:`FeatureScaler`); 'linear' is the paper's scaling.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT. Default 'least-squares': the exact Lagrangian Hessian
@@ -262,7 +272,7 @@ class RBFNetwork:
         width_bounds: tuple[float, float] = (0.05, 2.0),
         output_bounds: tuple[float, float] = (0.0, 10.0),
         regularization: float | tuple[float, float, float] = 1e-6,
-        compress: str = "cbrt",
+        compress: str = "asinh",
         hessian: str = "least-squares",
         max_iter: int = 500,
         tol: float = 1e-8,

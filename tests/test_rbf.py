@@ -98,9 +98,14 @@ def test_scaler_maps_to_unit_box_and_compresses():
     assert xs[:, 0].min() == pytest.approx(-1) and xs[:, 0].max() == pytest.approx(1)
     small = X[:1].copy()
     small[0, 1:] = 1e-3 * np.array(sc.half_range[1:])
-    assert sc.transform(small)[0, 1:] == pytest.approx([0.1, 0.1, 0.1])
+    expected = np.arcsinh(0.1) / np.arcsinh(100.0)
+    assert sc.transform(small)[0, 1:] == pytest.approx([expected] * 3)
+    cube = FeatureScaler.from_data(X, "cbrt")
+    assert cube.transform(small)[0, 1:] == pytest.approx([0.1, 0.1, 0.1])
     lin = FeatureScaler.from_data(X, "linear")
     assert lin.transform(small)[0, 1:] == pytest.approx([1e-3, 1e-3, 1e-3])
+    with pytest.raises(ValueError, match="compress"):
+        FeatureScaler.from_data(X, "log")
     assert FeatureScaler.from_dict(sc.to_dict()) == sc
 
 
