@@ -9,6 +9,9 @@ design-pid
     Design the feedback loop for the built-in stage and write its report and Bode plot.
 identify
     Identify an MPI or Hammerstein model from a recorded CSV (model-based baselines).
+reproduce
+    Run the paper's studies (Table III, Figs. 3–9) on the built-in stage or any Plant and
+    write ``report.md``, ``metrics.json`` and figures.
 characterise
     Measure the built-in stage (stroke, hysteresis, creep, resonance), design its feedback
     loop and tabulate PID-only tracking errors; writes ``characterise.json``.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -173,6 +177,34 @@ def _cmd_characterise(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from piezo_opt.reproduce import load_plant, run_reproduce
+
+    plant = load_plant(args.plant) if args.plant else None
+    t0 = time.perf_counter()
+
+    def progress(line: str) -> None:
+        if not args.quiet:
+            print(f"[{time.perf_counter() - t0:6.1f} s] {line}", file=sys.stderr, flush=True)
+
+    metrics = run_reproduce(
+        args.out,
+        plant=plant,
+        plant_name=args.plant or "built-in PiezoStage",
+        freqs_hz=args.freqs,
+        seed=args.seed,
+        quick=args.quick,
+        progress=progress,
+    )
+    table = metrics["table3"]
+    print(f"{'controller':<18}" + "".join(f"{f + ' Hz':>20}" for f in next(iter(table.values()))))
+    for name, per in table.items():
+        cells = "".join(f"{m['e_max_um']:>9.4f} /{m['e_rms_um']:>8.4f}" for m in per.values())
+        print(f"{name:<18}{cells}")
+    print(f"(e_max / e_rms in µm) wrote {Path(args.out) / 'report.md'} and metrics.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the ``piezo-opt`` argument parser."""
     parser = argparse.ArgumentParser(
@@ -220,6 +252,26 @@ def build_parser() -> argparse.ArgumentParser:
     cha.set_defaults(func=_cmd_characterise)
 
     register_identify(sub)
+
+    rep = sub.add_parser("reproduce", help="run the paper's studies (Table III, Figs. 3-9)")
+    rep.add_argument(
+        "--quick", action="store_true", help="reduced settings for a smoke run (under a minute)"
+    )
+    rep.add_argument("--out", default="results/reproduce", help="output folder")
+    rep.add_argument(
+        "--plant",
+        default=None,
+        help="a Plant as module:attr (instance, class or zero-argument factory)",
+    )
+    rep.add_argument(
+        "--freqs",
+        type=_parse_freqs,
+        default=[1.0, 10.0, 50.0, 100.0],
+        help="Table III frequencies in Hz (default 1,10,50,100)",
+    )
+    rep.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    rep.add_argument("--quiet", action="store_true", help="no progress messages")
+    rep.set_defaults(func=_cmd_reproduce)
     return parser
 
 

@@ -12,7 +12,14 @@ from matplotlib.figure import Figure
 
 from piezo_opt.closed_loop import TrackingResult
 
-__all__ = ["CONTROLLER_COLORS", "controller_color", "plot_tracking"]
+__all__ = [
+    "CONTROLLER_COLORS",
+    "controller_color",
+    "plot_errors",
+    "plot_learning_curve",
+    "plot_tracking",
+    "plot_tracking_grid",
+]
 
 #: Colour of each controller in every figure (colour-blind-safe Okabe–Ito palette).
 CONTROLLER_COLORS: dict[str, str] = {
@@ -90,4 +97,115 @@ def plot_tracking(
         ax.grid(True, alpha=0.3)
     if title:
         fig.suptitle(title)
+    return fig
+
+
+def plot_tracking_grid(results: dict[str, dict[str, TrackingResult]]) -> Figure:
+    """Fig. 3: reference and position over the last period, one panel per frequency.
+
+    Parameters
+    ----------
+    results : dict
+        ``results[controller][freq]`` = TrackingResult (as from ``reproduce.table3``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One axis per frequency: position (µm) against time (ms).
+    """
+    freqs = list(next(iter(results.values())))
+    n = len(freqs)
+    cols = 2 if n > 1 else 1
+    rows = (n + cols - 1) // cols
+    fig = Figure(figsize=(7.0, 2.6 * rows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax, f in zip(axes, freqs, strict=False):
+        first = next(iter(results.values()))[f]
+        mask = first.window
+        t_ms = 1e3 * (first.t[mask] - first.t[mask][0])
+        ax.plot(
+            t_ms,
+            first.r[mask],
+            color=controller_color("reference"),
+            ls="--",
+            lw=1.2,
+            label="reference",
+        )
+        for name, runs in results.items():
+            res = runs[f]
+            y = res.y_true if res.y_true is not None else res.y
+            ax.plot(t_ms, y[mask], color=controller_color(name), lw=0.9, label=name)
+        ax.set_title(f"{f} Hz")
+        ax.set_xlabel("time in period (ms)")
+        ax.set_ylabel("position (µm)")
+        ax.grid(True, alpha=0.3)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7, loc="best")
+    return fig
+
+
+def plot_errors(results: dict[str, TrackingResult], *, title: str) -> Figure:
+    """Figs. 4–7: tracking error of every controller over the last period, one axis.
+
+    Parameters
+    ----------
+    results : dict
+        ``results[controller]`` = TrackingResult for one trajectory.
+    title : str
+        Figure title.
+    """
+    fig = Figure(figsize=(6.4, 3.4), layout="constrained")
+    ax = fig.subplots()
+    for name, res in results.items():
+        mask = res.window
+        t_ms = 1e3 * (res.t[mask] - res.t[mask][0])
+        ax.plot(
+            t_ms,
+            res.e[mask],
+            color=controller_color(name),
+            lw=0.9,
+            label=f"{name} (e_rms {res.e_rms_um:.3g} µm)",
+        )
+    ax.set_xlabel("time in period (ms)")
+    ax.set_ylabel("error r − y (µm)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    return fig
+
+
+def plot_learning_curve(
+    curves: dict[str, Sequence[dict[str, float]]],
+    *,
+    title: str,
+    reference_levels: dict[str, float] | None = None,
+) -> Figure:
+    """Figs. 8–9: e_max and e_rms (µm) per run, one line per learner.
+
+    Parameters
+    ----------
+    curves : dict
+        Label → list of ``{e_max_um, e_rms_um}``, one per run.
+    title : str
+        Figure title.
+    reference_levels : dict, optional
+        Label → e_rms level (µm) drawn as a horizontal line (e.g. offline only).
+    """
+    fig = Figure(figsize=(6.4, 3.4), layout="constrained")
+    ax_max, ax_rms = fig.subplots(1, 2, sharex=True)
+    for label, curve in curves.items():
+        runs = np.arange(1, len(curve) + 1)
+        color = controller_color(label)
+        ax_max.semilogy(runs, [c["e_max_um"] for c in curve], "o-", color=color, label=label)
+        ax_rms.semilogy(runs, [c["e_rms_um"] for c in curve], "o-", color=color, label=label)
+    for label, level in (reference_levels or {}).items():
+        ax_rms.axhline(level, color=controller_color(label), ls="--", lw=1, label=label)
+    ax_max.set_ylabel("e_max (µm)")
+    ax_rms.set_ylabel("e_rms (µm)")
+    for ax in (ax_max, ax_rms):
+        ax.set_xlabel("run")
+        ax.grid(True, which="both", alpha=0.3)
+    ax_rms.legend(fontsize=7, loc="best")
+    fig.suptitle(title)
     return fig
