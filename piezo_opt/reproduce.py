@@ -8,7 +8,8 @@ Every controller is a feedforward plus the designed feedback loop, run through
 * ``IFF+FB`` — inverse MPI feedforward with the PID (identified from data);
 * ``OfflineRBFNN+FB`` — the RBF network trained once (IPOPT) on PID-only closed-loop runs
   at all Table III frequencies, with the PID;
-* ``OnlineRBFNN+FB`` — the same network refined run to run (Algorithm 2), with the PID.
+* ``OnlineRBFNN+FB`` — the same network refined run to run (Algorithm 2, 10 runs; 4 in
+  quick mode) on each trajectory, then run once more with the best network, with the PID.
 
 On a user plant the baselines are identified on it, the PID is designed from linear models
 identified on it and the network is trained on its data: nothing uses the built-in stage's
@@ -390,7 +391,13 @@ def run_reproduce(
     out = Path(out_dir)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
-    results = table3(ctx, freqs_hz)
+    n_runs = 4 if quick else 10
+
+    def online_after_runs(traj: trajectories.Trajectory) -> TrackingResult:
+        _, learner = online_learning(ctx, traj, n_runs=n_runs)
+        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
+
+    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": online_after_runs})
     metrics: dict[str, Any] = {"table3": table3_metrics(results)}
     online = _online_studies(ctx, max(freqs_hz), progress)
     metrics.update(online.pop("metrics"))
@@ -406,6 +413,104 @@ def run_reproduce(
     return metrics
 
 
+def _curve_metrics(curve: Any) -> dict[str, dict[str, float]]:
+    """``{run: {e_max_um, e_rms_um}}`` of a learning curve."""
+    return {str(r.run): {"e_max_um": r.e_max_um, "e_rms_um": r.e_rms_um} for r in curve.runs}
+
+
+def online_learning(
+    ctx: StudyContext,
+    trajectory: trajectories.Trajectory,
+    *,
+    n_runs: int,
+    trigger_um: float | None = None,
+) -> tuple[Any, Any]:
+    """Run-to-run learning (Algorithm 2) from the offline network on one trajectory.
+
+    Returns
+    -------
+    curve : LearningCurve
+        e_max, e_rms (µm) per run.
+    learner : RunToRunLearner
+        The learner (``network_``, ``last_result_``).
+    """
+    from piezo_opt.training.online import RunToRunLearner
+
+    learner = RunToRunLearner(
+        network=ctx.network,
+        n_runs=n_runs,
+        trigger_um=trigger_um,
+        seed=ctx.seed,
+        epochs=100 if ctx.quick else 300,
+    )
+    curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
+    return curve, learner
+
+
 def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> dict:
-    """Figs. 8 and 9 (run-to-run learning); empty until the online learner is available."""
-    return {"metrics": {"online_100hz": {}, "unknown_trajectory": {}}, "figures": lambda out: []}
+    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
+    from piezo_opt.io import save_figure
+    from piezo_opt.plotting import plot_learning_curve, plot_tracking
+
+    plant = ctx.plant
+    n_runs = 4 if ctx.quick else 10
+    n_periods = 3 if ctx.quick else 5
+    _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs)")
+    sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
+    curve_sine, _ = online_learning(ctx, sine, n_runs=n_runs)
+
+    _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
+    # twice the sine period keeps the profile's velocity and jerk near the trained range
+    poly = trajectories.polynomial(period_s=2.0 / freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
+    trigger = 2.0 * offline_sine.e_rms_um
+    curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
+
+    metrics = {
+        "online_100hz": _curve_metrics(curve_sine),
+        "unknown_trajectory": _curve_metrics(curve_poly),
+        "online_settings": {
+            "freq_hz": float(freq_hz),
+            "n_runs": n_runs,
+            "offline_only_sine": metrics_of(offline_sine),
+            "offline_only_polynomial": metrics_of(offline_poly),
+            "unknown_trajectory_trigger_um": trigger,
+            "unknown_trajectory_triggered_at_run": curve_poly.triggered_at_run,
+            "stop_reasons": {"sine": curve_sine.stop_reason, "polynomial": curve_poly.stop_reason},
+        },
+    }
+
+    def figures(out: Path) -> list[str]:
+        names = [
+            "fig8_online_learning.png",
+            "fig9_unknown_trajectory.png",
+            "fig9_unknown_trajectory_tracking.png",
+        ]
+        save_figure(
+            plot_learning_curve(
+                {"OnlineRBFNN+FB": metrics["online_100hz"].values()},
+                title=f"Online learning at {freq_hz:g} Hz",
+                reference_levels={"OfflineRBFNN+FB": offline_sine.e_rms_um},
+            ),
+            out / names[0],
+        )
+        save_figure(
+            plot_learning_curve(
+                {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
+                title="Unknown trajectory (4th-order polynomial profile)",
+                reference_levels={"OfflineRBFNN+FB": offline_poly.e_rms_um},
+            ),
+            out / names[1],
+        )
+        final = learner_poly.last_result_
+        save_figure(
+            plot_tracking(
+                [("OfflineRBFNN+FB", offline_poly), ("OnlineRBFNN+FB", final)],
+                title="Unknown trajectory: offline network vs. after online learning",
+            ),
+            out / names[2],
+        )
+        return names
+
+    return {"metrics": metrics, "figures": figures}

@@ -1,0 +1,121 @@
+import json
+
+import pytest
+
+from piezo_opt.cli import main
+
+USER_PLANT = '''
+"""A user's own stage: one play operator, a first-order lag and a 1.5 kHz mode."""
+import math
+
+
+class UserStage:
+    fs = 20_000.0
+
+    def __init__(self):
+        w = 2 * math.pi * 1500.0
+        dt = 1.0 / self.fs
+        self.a = math.exp(-2 * math.pi * 3000.0 * dt)
+        self.w, self.dt, self.z = w, dt, 0.08
+        self.reset()
+
+    def reset(self, seed=None):
+        self.v = 0.0
+        self.play = 0.3
+        self.x = [0.0, 0.0]
+
+    def step(self, u):
+        u = min(max(u, 0.0), 10.0)
+        self.v = self.a * self.v + (1 - self.a) * u
+        self.play = max(self.v - 0.3, min(self.v + 0.3, self.play))
+        f = 8.0 * (0.7 * self.v + 0.3 * self.play)
+        x, xd = self.x
+        for _ in range(4):  # semi-implicit Euler substeps of the mode
+            h = self.dt / 4
+            xd += h * (self.w ** 2 * (f - x) - 2 * self.z * self.w * xd)
+            x += h * xd
+        self.x = [x, xd]
+        return x
+'''
+
+KEYS = ("table3", "online_100hz", "unknown_trajectory")
+CONTROLLERS = ("PID", "IFF", "IFF+FB", "OfflineRBFNN+FB", "OnlineRBFNN+FB")
+
+
+def _run(out, *extra):
+    assert main(["reproduce", "--quick", "--quiet", "--out", str(out), *extra]) == 0
+    return json.loads((out / "metrics.json").read_text())
+
+
+def _finite(obj):
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, float):
+        return obj == obj and abs(obj) != float("inf")
+    return True
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    return out, _run(out, "--freqs", "10,100")
+
+
+def test_reproduce_quick_writes_report_metrics_and_figures(quick):
+    out, m = quick
+    for key in KEYS:
+        assert m[key], key
+    assert set(m["table3"]) == set(CONTROLLERS)
+    for per in m["table3"].values():
+        assert set(per) == {"10", "100"}
+        for cell in per.values():
+            assert set(cell) == {"e_max_um", "e_rms_um"}
+            assert 0 < cell["e_rms_um"] <= cell["e_max_um"]
+    assert _finite(m)
+    report = (out / "report.md").read_text()
+    assert "Table III" in report and "paper e_max" in report
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert "fig3_tracking.png" in pngs and "fig8_online_learning.png" in pngs
+    assert any(p.startswith("fig9_") for p in pngs)
+    assert len(pngs) >= 6
+    for p in out.glob("*.png"):
+        assert p.read_bytes()[:4] == b"\x89PNG"
+    assert "bandwidth_hz" in m["feedback"]
+
+
+def test_same_seed_gives_identical_metrics(quick, tmp_path):
+    _, first = quick
+    again = _run(tmp_path, "--freqs", "10,100")
+    for key in KEYS:
+        assert again[key] == first[key]
+
+
+def test_reproduce_runs_on_a_user_plant(tmp_path, monkeypatch):
+    (tmp_path / "user_stage.py").write_text(USER_PLANT)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    m = _run(tmp_path / "out", "--plant", "user_stage:UserStage", "--freqs", "20,100")
+    assert set(m["table3"]) == set(CONTROLLERS)
+    assert _finite(m)
+    # the loop was designed on identified models of the user's plant, not the built-in stage
+    assert m["feedback"]["bandwidth_hz"] > 0
+    pid = m["table3"]["PID"]["20"]["e_rms_um"]
+    assert m["table3"]["IFF+FB"]["20"]["e_rms_um"] < pid
+
+
+def test_bad_plant_spec_is_a_clear_error(tmp_path, capsys):
+    code = main(["reproduce", "--quick", "--quiet", "--out", str(tmp_path), "--plant", "nope"])
+    assert code == 2
+    assert "module:attr" in capsys.readouterr().err
+    code = main(
+        [
+            "reproduce",
+            "--quick",
+            "--quiet",
+            "--out",
+            str(tmp_path),
+            "--plant",
+            "no_such_module_xyz:Plant",
+        ]
+    )
+    assert code == 2
+    assert "cannot import" in capsys.readouterr().err
