@@ -7,6 +7,8 @@ simulate
     controller and write ``metrics.json`` and figures.
 design-pid
     Design the feedback loop for the built-in stage and write its report and Bode plot.
+train
+    Train the RBF network offline (IPOPT) from recorded CSV runs.
 identify
     Identify an MPI or Hammerstein model from a recorded CSV (model-based baselines).
 reproduce
@@ -39,6 +41,7 @@ from piezo_opt.io import save_figure, write_json
 from piezo_opt.plotting import plot_tracking
 from piezo_opt.progress import task
 from piezo_opt.stage import PiezoStage
+from piezo_opt.training.cli import register_train
 
 __all__ = ["main"]
 
@@ -252,6 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     cha.set_defaults(func=_cmd_characterise)
 
     register_identify(sub)
+    register_train(sub)
 
     rep = sub.add_parser("reproduce", help="run the paper's studies (Table III, Figs. 3-9)")
     rep.add_argument(

@@ -167,12 +167,17 @@ class RecordedRun:
 
     @classmethod
     def from_result(cls, result: Any, name: str = "simulated") -> RecordedRun:
-        """Record a ``TrackingResult`` as a real stage would: measured y, not true y."""
+        """Record a ``TrackingResult`` as a real stage would: measured y, not true y.
+
+        ``u_fb_v`` is the feedback actually applied, ``u − u_ff`` with u the saturated total
+        control, so that ``u_ff + u_fb`` is the voltage the stage received.
+        """
+        u_ff = np.asarray(result.u_ff, dtype=float)
         return cls(
             t_s=np.asarray(result.t, dtype=float),
             r_um=np.asarray(result.r, dtype=float),
-            u_ff_v=np.asarray(result.u_ff, dtype=float),
-            u_fb_v=np.asarray(result.u_fb, dtype=float),
+            u_ff_v=u_ff,
+            u_fb_v=np.asarray(result.u, dtype=float) - u_ff,
             y_um=np.asarray(result.y, dtype=float),
             name=name,
         )

@@ -18,7 +18,7 @@ def test_reference_dataset_targets_are_the_total_control(runs):
     res = runs[0]
     ds = Dataset.from_result(res, max_samples=None)
     keep = res.t >= 0.1 - 0.5 / 20_000  # first period (10 Hz) skipped
-    np.testing.assert_array_equal(ds.U, (res.u_ff + res.u_fb)[keep])
+    np.testing.assert_array_equal(ds.U, res.u[keep])
     np.testing.assert_array_equal(ds.X, res.trajectory.features()[keep])
     assert ds.features == "reference"
 

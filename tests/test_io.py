@@ -81,3 +81,15 @@ def test_write_json_has_schema_and_refuses_nan(tmp_path):
         write_json(tmp_path / "n.json", {"a": float("nan")}, kind="metrics")
     assert not (tmp_path / "n.json").exists()
     assert [f.name for f in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_saturated_run_round_trips(tmp_path):
+    """The recorded feedback is the applied one: u_ff + u_fb stays within [0, 10] V."""
+    stage = PiezoStage()
+    traj = trajectories.sine(10.0, n_periods=2)
+    res = simulate(stage, traj, traj.r / 8.0, DiscretePID(PIDGains(kp=0.005, ki=12.0)))
+    assert res.n_saturated > 0
+    run = RecordedRun.from_result(res)
+    np.testing.assert_allclose(run.u_v, res.u)
+    back = read_run_csv(write_run_csv(tmp_path / "sat.csv", run))
+    np.testing.assert_allclose(back.u_v, res.u, atol=1e-12)

@@ -1,6 +1,7 @@
 """Training data for the RBF network: features X (N×4) and target control U (N, V).
 
-Targets follow the paper: U = u_ff + u_fb, the total control of a closed-loop run. The
+Targets follow the paper: U = u_ff + u_fb, the total control of a closed-loop run, as
+applied (saturated to the voltage range). The
 features come either from the reference (paper: r, v, a, jerk of the trajectory) or from
 the measured output (direct inverse learning, DESIGN.md §5): the measured position after
 each sample, low-passed without phase lag and differentiated numerically, paired with the
@@ -182,7 +183,7 @@ class Dataset:
         return cls.from_signals(
             t_s=traj.t,
             r_um=traj.r,
-            u_v=result.u_ff + result.u_fb,
+            u_v=result.u,
             y_um=result.y,
             reference_features=traj.features(),
             select=select,
