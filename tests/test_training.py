@@ -1,0 +1,316 @@
+import argparse
+import csv
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from piezo_opt import trajectories
+from piezo_opt.closed_loop import simulate
+from piezo_opt.feedback import design_for_stage
+from piezo_opt.io import RecordedRun, write_run_csv
+from piezo_opt.rbf import FeatureScaler, NotFittedError, RBFNetwork, pack_theta, rbf_forward
+from piezo_opt.stage import PiezoStage
+from piezo_opt.training.cli import register_train
+from piezo_opt.training.gradient_descent import (
+    DEFAULT_LEARNING_RATES,
+    LossGradient,
+    fit_gradient_descent,
+)
+from piezo_opt.training.offline import FitError, initial_theta
+from piezo_opt.training.selection import kfold_indices, select_hidden_nodes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _features(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.column_stack(
+        [
+            rng.uniform(10, 90, n),
+            rng.uniform(-2.5e4, 2.5e4, n),
+            rng.uniform(-1.6e7, 1.6e7, n),
+            rng.uniform(-1e10, 1e10, n),
+        ]
+    )
+
+
+def _truth(j=9, seed=1):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.7, 0.7, (j, 4))
+    b = rng.uniform(0.6, 1.2, j)
+    w = rng.uniform(0.5, 1.5, j) * 5 / j
+    return c, b, w
+
+
+@pytest.fixture(scope="module")
+def small():
+    """400 samples of a known 9-node network plus 10 mV noise."""
+    X = _features(400)
+    U = rbf_forward(FeatureScaler.from_data(X).transform(X), *_truth())
+    U = U + np.random.default_rng(5).normal(0.0, 0.01, U.size)
+    return X, U
+
+
+@pytest.fixture(scope="module")
+def gd_fit(small):
+    X, U = small
+    net = RBFNetwork(9, width_bounds=(0.3, 0.6), seed=0)
+    report = fit_gradient_descent(net, X, U, max_iter=300)
+    return net, report
+
+
+# -- gradient descent --------------------------------------------------------------------
+def test_gd_decreases_sse_monotonically_and_keeps_widths_in_bounds(gd_fit, small):
+    X, U = small
+    net, rep = gd_fit
+    hist = net.fit_history_
+    assert rep.solver == "gradient-descent"
+    assert rep.status == "max_iter" and rep.iterations == 300 and not rep.converged
+    assert hist.iteration.tolist() == list(range(301))
+    assert np.all(np.diff(hist.objective) <= 0)
+    assert np.all(np.diff(hist.sse) <= 1e-12 * hist.sse[:-1])
+    assert hist.sse[-1] < 0.7 * hist.sse[0]
+    assert np.all(np.diff(hist.wall_time_s) >= 0) and hist.wall_time_s[-1] <= rep.wall_time_s
+    assert np.all(net.widths_ >= 0.3) and np.all(net.widths_ <= 0.6)
+    assert np.any(net.widths_ == 0.3) or np.any(net.widths_ == 0.6)  # the projection acted
+    assert rep.sse == pytest.approx(hist.sse[-1], rel=1e-12)
+    assert rep.sse == pytest.approx(np.sum((U - net.predict(X)) ** 2), rel=1e-9)
+    assert rep.rms_v == pytest.approx(np.sqrt(rep.sse / 400))
+    assert net.fit_report_ is rep and rep.success and rep.max_violation_v == 0.0
+
+
+def test_ipopt_reaches_lower_sse_than_gd_from_the_same_start(gd_fit, small):
+    X, U = small
+    _, rep_gd = gd_fit
+    net = RBFNetwork(9, width_bounds=(0.3, 0.6), seed=0, max_iter=100).fit(X, U)
+    assert net.fit_report_.sse <= rep_gd.sse
+    assert net.fit_report_.sse < 0.5 * rep_gd.sse
+    # same initialisation: the same loss at iteration 0 (widths inside their bounds, where
+    # IPOPT does not move the starting point)
+    f0 = []
+    gd = RBFNetwork(9, seed=0)
+    fit_gradient_descent(gd, X, U, max_iter=0)
+    RBFNetwork(9, seed=0, max_iter=1).fit(X, U, progress=lambda k, f: f0.append(f))
+    assert f0[0] == pytest.approx(gd.fit_history_.objective[0], rel=1e-9)
+
+
+def test_gd_gradient_equals_central_finite_differences(small):
+    X, U = small
+    x = FeatureScaler.from_data(X).transform(X[:60])
+    u = U[:60]
+    lam = (1e-3, 1e-2, 1e-1)  # also checks the λθ part, per group
+    loss = LossGradient(9, x, u, lam)
+    c, b, w = _truth()
+    theta = pack_theta(c + 0.05, b * 1.1, w - 0.1)
+    _, grad, sse = loss(theta)
+    e = u - rbf_forward(x, c + 0.05, b * 1.1, w - 0.1)
+    assert sse == pytest.approx(e @ e, rel=1e-12)
+    h = 1e-6
+    fd = np.array(
+        [(loss(theta + h * d)[0] - loss(theta - h * d)[0]) / (2 * h) for d in np.eye(theta.size)]
+    )
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+
+
+def test_gd_target_sse_and_time_budget(small):
+    X, U = small
+    sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).sse
+    target = 0.6 * sse0
+    net = RBFNetwork(9, seed=0)
+    rep = fit_gradient_descent(net, X, U, max_iter=10_000, target_sse=target)
+    hist = net.fit_history_
+    assert rep.status == "target_reached" and rep.converged
+    assert hist.sse[0] == sse0 and rep.sse <= target < hist.sse[-2]
+    assert hist.time_to_reach(target) == pytest.approx(hist.wall_time_s[-1])
+    assert hist.time_to_reach(0.0) is None
+    assert hist.sse_at(hist.wall_time_s[-1]) == rep.sse
+    assert hist.sse_at(-1.0) == np.inf
+    rep0 = fit_gradient_descent(RBFNetwork(9), X, U, max_iter=10, time_budget_s=0.0)
+    assert rep0.status == "time_budget" and rep0.iterations == 0
+
+
+def test_gd_armijo_decreases_with_steps_that_fixed_step_cannot_take(small):
+    X, U = small
+    big = tuple(64 * v for v in DEFAULT_LEARNING_RATES)
+    net = RBFNetwork(9, seed=0)
+    rep = fit_gradient_descent(net, X, U, learning_rates=big, max_iter=60, step="armijo")
+    assert np.all(np.diff(net.fit_history_.objective) <= 0)
+    assert rep.sse < net.fit_history_.sse[0]
+    assert rep.hessian == "none, armijo step"
+
+
+def test_gd_divergence_raises_and_leaves_the_network_unfitted(small):
+    X, U = small
+    net = RBFNetwork(9, seed=0)
+    with pytest.raises(FitError, match="diverged") as info:
+        fit_gradient_descent(net, X, U, learning_rates=(0.0, 0.0, 1e3), max_iter=50)
+    assert info.value.report.status == "diverged" and not info.value.report.success
+    with pytest.raises(NotFittedError):
+        net.predict(X)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"learning_rates": (0.1, 0.1)}, "learning_rates"),
+        ({"learning_rates": (0.1, -1.0, 0.1)}, "learning_rates"),
+        ({"step": "newton"}, "step"),
+        ({"max_iter": -1}, "max_iter"),
+    ],
+)
+def test_gd_rejects_bad_settings(small, kwargs, match):
+    X, U = small
+    with pytest.raises(ValueError, match=match):
+        fit_gradient_descent(RBFNetwork(9), X, U, **kwargs)
+
+
+def test_gd_seed_changes_the_start_and_is_reproducible(small):
+    X, U = small
+    runs = [fit_gradient_descent(RBFNetwork(9), X, U, max_iter=5, seed=s).sse for s in (0, 0, 3)]
+    assert runs[0] == runs[1] != runs[2]
+    x = FeatureScaler.from_data(X).transform(X)
+    th = initial_theta(x, U, 9, (0.05, 2.0), np.random.default_rng([0, 0]))
+    net = RBFNetwork(9, max_iter=0)
+    fit_gradient_descent(net, X, U, max_iter=0)
+    np.testing.assert_array_equal(net.theta_, th)
+
+
+# -- hidden-node selection ---------------------------------------------------------------
+def test_kfold_indices_partition_and_determinism():
+    folds = kfold_indices(103, 5, seed=7)
+    assert len(folds) == 5 and sorted(len(f) for f in folds) == [20, 20, 21, 21, 21]
+    np.testing.assert_array_equal(np.sort(np.concatenate(folds)), np.arange(103))
+    again = kfold_indices(103, 5, seed=7)
+    assert all(np.array_equal(a, b) for a, b in zip(folds, again, strict=True))
+    other = kfold_indices(103, 5, seed=8)
+    assert not all(np.array_equal(a, b) for a, b in zip(folds, other, strict=True))
+    blocks = kfold_indices(10, 2, shuffle=False)
+    np.testing.assert_array_equal(blocks[0], np.arange(5))
+    with pytest.raises(ValueError, match="k_folds"):
+        kfold_indices(10, 1)
+
+
+def test_select_hidden_nodes_on_a_known_9_node_network(small, tmp_path):
+    X, U = small
+    seen = []
+    sel = select_hidden_nodes(
+        X,
+        U,
+        candidates=(3, 7, 9),
+        k_folds=3,
+        seed=0,
+        max_iter=40,
+        constraint_samples=50,
+        progress=lambda j, f, rep: seen.append((j, f)),
+    )
+    assert [s.n_hidden for s in sel.scores] == [3, 7, 9]
+    assert seen == [(j, f) for j in (3, 7, 9) for f in range(3)]
+    for s in sel.scores:
+        assert s.n_failed == 0 and len(s.fold_val_sse_per_sample) == 3
+        assert np.isfinite(s.val_sse_per_sample_mean) and s.val_sse_per_sample_std > 0
+        assert s.val_sse_per_sample_mean == pytest.approx(np.mean(s.fold_val_sse_per_sample))
+        assert 0 < s.train_sse_per_sample_mean and s.fit_time_s > 0
+    assert sel.best_n_hidden >= 7 and sel.best_n_hidden_1se >= 7
+    three = sel.score(3).val_sse_per_sample_mean
+    assert three > 2 * sel.score(sel.best_n_hidden).val_sse_per_sample_mean
+    assert sel.n_samples == 400 and sel.k_folds == 3
+    rows = list(csv.DictReader(sel.to_csv(tmp_path / "t.csv").open()))
+    assert [int(r["n_hidden"]) for r in rows] == [3, 7, 9]
+    assert float(rows[2]["val_sse_per_sample_mean_v2"]) == pytest.approx(
+        sel.score(9).val_sse_per_sample_mean, rel=1e-9
+    )
+    # same seed, same folds, same scores
+    again = select_hidden_nodes(
+        X, U, candidates=(9,), k_folds=3, seed=0, max_iter=40, constraint_samples=50
+    )
+    assert again.score(9).fold_val_sse_per_sample == sel.score(9).fold_val_sse_per_sample
+    assert sel.to_dict()["best_n_hidden"] == sel.best_n_hidden
+
+
+def test_select_hidden_nodes_rejects_bad_candidates(small):
+    X, U = small
+    with pytest.raises(ValueError, match="candidates"):
+        select_hidden_nodes(X, U, candidates=())
+    with pytest.raises(ValueError, match="n_hidden"):
+        select_hidden_nodes(X, U, candidates=(7,), n_hidden=3)
+
+
+# -- CLI -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """CSV exports of simulated closed-loop PID runs at 10 Hz and 50 Hz."""
+    stage = PiezoStage(seed=0)
+    pid = design_for_stage(stage).controller()
+    folder = tmp_path_factory.mktemp("runs")
+    paths = []
+    for f, periods in ((10.0, 2), (50.0, 6)):
+        res = simulate(stage, trajectories.sine(f, n_periods=periods, fs_hz=stage.fs), None, pid)
+        paths.append(write_run_csv(folder / f"run_{f:g}hz.csv", RecordedRun.from_result(res)))
+    return paths
+
+
+def _train(argv):
+    parser = argparse.ArgumentParser(prog="piezo-opt")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register_train(sub)
+    args = parser.parse_args(["train", *argv])
+    return args.func(args)
+
+
+def test_cli_train_writes_a_loadable_model(recorded, tmp_path, capsys):
+    out = tmp_path / "model.json"
+    argv = ["--data", str(recorded[0]), "--data", str(recorded[1]), "--out", str(out)]
+    rc = _train([*argv, "--hidden", "7", "--max-iter", "25", "--seed", "1"])
+    captured = capsys.readouterr()
+    assert rc == 0
+    assert "IPOPT iteration    0" in captured.err and "IPOPT iteration   20" in captured.err
+    assert "IPOPT iteration    5" not in captured.err
+    assert "ipopt (least-squares)" in captured.out and str(out) in captured.out
+    net = RBFNetwork.load(out)
+    assert net.n_hidden == 7 and net.seed == 1
+    traj = trajectories.sine(10.0, n_periods=1)
+    u = net.predict(traj.features())
+    assert u.shape == (traj.n_samples,) and np.all(np.isfinite(u))
+    assert 0.5 < np.mean(u) < 9.5
+
+
+def test_cli_train_output_features(recorded, tmp_path, capsys):
+    out = tmp_path / "model_out.json"
+    argv = ["--data", str(recorded[1]), "--out", str(out), "--features", "output"]
+    rc = _train([*argv, "--max-iter", "20", "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    net = RBFNetwork.load(out)
+    assert np.all(np.isfinite(net.predict(trajectories.sine(50.0, n_periods=1).features())))
+
+
+def test_cli_train_bad_csv_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_s,r_um,u_fb_v,y_um\n0,1,2,3\n1,1,2,3\n2,1,2,3\n")
+    out = tmp_path / "m.json"
+    assert _train(["--data", str(bad), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "piezo-opt train: error:" in err and "missing column 'u_ff_v'" in err
+    assert not out.exists()
+
+
+def test_cli_train_missing_file_exits_2(tmp_path, capsys):
+    missing = tmp_path / "nope.csv"
+    assert _train(["--data", str(missing), "--out", str(tmp_path / "m.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "piezo-opt train: error:" in err and "nope.csv" in err
+
+
+# -- the node-sweep study ----------------------------------------------------------------
+def test_node_sweep_quick_writes_csv_and_png(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("node_sweep", ROOT / "studies" / "node_sweep.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    assert study.main(["--quick", "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "node_sweep.csv").open()))
+    assert [int(r["n_hidden"]) for r in rows] == list(study.QUICK["candidates"])
+    assert all(float(r["val_sse_per_sample_mean_v2"]) > 0 for r in rows)
+    png = (tmp_path / "node_sweep.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert "best:" in capsys.readouterr().out
