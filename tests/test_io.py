@@ -87,7 +87,8 @@ def test_saturated_run_round_trips(tmp_path):
     """The recorded feedback is the applied one: u_ff + u_fb stays within [0, 10] V."""
     stage = PiezoStage()
     traj = trajectories.sine(10.0, n_periods=2)
-    res = simulate(stage, traj, traj.r / 8.0, DiscretePID(PIDGains(kp=0.005, ki=12.0)))
+    u_ff = np.where(traj.t < 0.05, 12.0, traj.r / 10.0)  # 12 V for the first 50 ms
+    res = simulate(stage, traj, u_ff, DiscretePID(PIDGains(kp=0.005, ki=12.0)))
     assert res.n_saturated > 0
     run = RecordedRun.from_result(res)
     np.testing.assert_allclose(run.u_v, res.u)
