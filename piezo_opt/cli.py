@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from piezo_opt import trajectories
+from piezo_opt.argtypes import frequency_list, positive_float
 from piezo_opt.baselines.cli import register_identify
 from piezo_opt.characterise import (
     creep_per_decade,
@@ -46,13 +47,6 @@ from piezo_opt.training.cli import register_train
 __all__ = ["main"]
 
 CONTROLLERS = ("pid",)
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -108,18 +102,6 @@ def _cmd_design_pid(args: argparse.Namespace) -> int:
         f"PM {design.phase_margin_deg:.1f} deg, Ms {design.sensitivity_peak_db:.2f} dB"
     )
     return 0
-
-
-def _parse_freqs(text: str) -> list[float]:
-    try:
-        freqs = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated Hz values, got {text!r}"
-        ) from None
-    if not freqs or any(f <= 0 for f in freqs):
-        raise argparse.ArgumentTypeError(f"frequencies must be > 0 Hz, got {text!r}")
-    return freqs
 
 
 def _cmd_characterise(args: argparse.Namespace) -> int:
@@ -218,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("simulate", help="track a sine on the built-in stage")
     sim.add_argument(
-        "--freq", type=_positive_float, default=10.0, help="sine frequency in Hz (default 10)"
+        "--freq", type=positive_float, default=10.0, help="sine frequency in Hz (default 10)"
     )
     sim.add_argument(
         "--controller",
@@ -245,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     cha = sub.add_parser("characterise", help="measure the built-in stage and its PID loop")
     cha.add_argument(
         "--freqs",
-        type=_parse_freqs,
+        type=frequency_list,
         default=[1.0, 10.0, 50.0, 100.0],
         help="comma-separated frequencies in Hz (default 1,10,50,100)",
     )
@@ -269,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--freqs",
-        type=_parse_freqs,
+        type=frequency_list,
         default=[1.0, 10.0, 50.0, 100.0],
         help="Table III frequencies in Hz (default 1,10,50,100)",
     )

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from piezo_opt.argtypes import nonnegative_int, positive_float, positive_int
 from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
 from piezo_opt.baselines.mpi import MPIModel, identify_mpi, predict_delayed
 from piezo_opt.io import SCHEMA_VERSION, read_run_csv, write_json
@@ -169,27 +170,6 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-
-def _nonnegative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
-
-
 def register_identify(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``identify`` subcommand to an ``argparse`` subparsers object.
 
@@ -238,18 +218,18 @@ def register_identify(subparsers: Any) -> argparse.ArgumentParser:
         metavar="FILE.csv",
         help="hammerstein only: broadband record for the linear part (default --data)",
     )
-    p.add_argument("--n-play", type=_positive_int, default=7, help="play operators (default 7)")
-    p.add_argument("--n-dz", type=_positive_int, default=3, help="dead zones (default 3)")
+    p.add_argument("--n-play", type=positive_int, default=7, help="play operators (default 7)")
+    p.add_argument("--n-dz", type=positive_int, default=3, help="dead zones (default 3)")
     p.add_argument(
         "--delay-samples",
-        type=_nonnegative_int,
+        type=nonnegative_int,
         default=1,
         help="samples between u and its effect in y (default 1: y[k] is measured before "
         "u[k] acts, as recorded by piezo-opt)",
     )
     p.add_argument(
         "--lowpass-hz",
-        type=_positive_float,
+        type=positive_float,
         default=None,
         help="low-pass the static fit equation at this frequency in Hz (records with "
         "dynamics; default none, automatic for a single-record hammerstein)",

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
+from piezo_opt.argtypes import positive_int
 from piezo_opt.io import read_run_csv
 from piezo_opt.progress import task
 from piezo_opt.rbf import HESSIANS, RBFNetwork
@@ -80,16 +81,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
-
-
 def register_train(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``train`` subcommand to an ``argparse`` subparsers object.
 
@@ -122,7 +113,7 @@ def register_train(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, metavar="MODEL.json", help="model JSON file to write")
     p.add_argument(
-        "--hidden", type=_positive_int, default=15, help="hidden nodes (default 15, the paper)"
+        "--hidden", type=positive_int, default=15, help="hidden nodes (default 15, the paper)"
     )
     p.add_argument(
         "--features",
@@ -131,7 +122,7 @@ def register_train(subparsers: Any) -> argparse.ArgumentParser:
         help="features from the reference r (default, the paper) or the measured output y",
     )
     p.add_argument(
-        "--max-iter", type=_positive_int, default=500, help="IPOPT iteration limit (default 500)"
+        "--max-iter", type=positive_int, default=500, help="IPOPT iteration limit (default 500)"
     )
     p.add_argument(
         "--hessian",
