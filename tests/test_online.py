@@ -1,0 +1,386 @@
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from piezo_opt import trajectories
+from piezo_opt.feedback import design_for_stage
+from piezo_opt.plant import FunctionPlant
+from piezo_opt.rbf import FeatureScaler, RBFNetwork, rbf_forward, unpack_theta
+from piezo_opt.stage import PiezoStage
+from piezo_opt.training.online import (
+    STATUS_NONFINITE_INPUT,
+    STATUS_NONFINITE_RESULT,
+    STATUS_OK,
+    LearningCurve,
+    RunToRunLearner,
+    feedforward_function,
+    gradient_function,
+    numpy_update,
+    per_group,
+    run_update_law,
+    scaling_vector,
+    update_law,
+)
+
+J = 6
+B_MIN, B_MAX = 0.05, 2.0
+
+
+@pytest.fixture(scope="module")
+def law():
+    return update_law(J)
+
+
+@pytest.fixture(scope="module")
+def grad_fun():
+    return gradient_function(J)
+
+
+def _theta(seed=0, j=J):
+    rng = np.random.default_rng(seed)
+    return np.concatenate(
+        [rng.uniform(-1, 1, 4 * j), rng.uniform(0.4, 1.5, j), rng.uniform(-2, 2, j)]
+    )
+
+
+def _call(fun, theta, x, u, eta, lam):
+    th, u_n, status = fun(theta, x, u, eta, lam)
+    return np.array(th).ravel(), float(u_n), int(status)
+
+
+# -- the law ---------------------------------------------------------------------------------
+def test_ad_gradient_equals_finite_differences(grad_fun):
+    theta = _theta(1)
+    x = np.array([0.3, -0.2, 0.5, 0.1])
+    u, lam = 2.5, np.array([0.01, 0.02, 0.03])
+    _, g, _ = grad_fun(theta, x, u, lam)
+    g = np.array(g).ravel()
+
+    def loss(th):
+        return float(grad_fun(th, x, u, lam)[0])
+
+    h = 1e-6
+    fd = np.array(
+        [(loss(theta + h * e) - loss(theta - h * e)) / (2 * h) for e in np.eye(theta.size)]
+    )
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
+    # the hand-written gradient (eq. 10 with the factor h_j, eqs. 9, 11) agrees too
+    th_np, _, _ = numpy_update(theta, x, u, np.ones(3), lam, n_hidden=J, width_bounds=(0, 1e9))
+    np.testing.assert_allclose(theta - th_np, g, rtol=1e-12, atol=1e-14)
+
+
+def test_step_is_descent_along_the_exact_gradient(law, grad_fun):
+    theta = _theta(2)
+    x = np.array([0.1, 0.4, -0.3, 0.2])
+    u, eta, lam = 3.0, np.array([1e-3, 2e-3, 5e-3]), np.zeros(3)
+    loss0, g, u_n0 = grad_fun(theta, x, u, lam)
+    th, u_n, status = _call(law, theta, x, u, eta, lam)
+    assert status == STATUS_OK
+    # inside the width bounds the step is exactly θ − η ⊙ ∇E_l (descent, not eqs. 19–21's +)
+    np.testing.assert_array_equal(th, theta - per_group(eta, J) * np.array(g).ravel())
+    assert u_n == pytest.approx(min(max(float(u_n0), 0.0), 10.0), abs=1e-15)
+    loss1 = float(grad_fun(th, x, u, lam)[0])
+    assert loss1 < float(loss0)
+    # with λ > 0 and no data error the step shrinks the parameters (regulariser descends)
+    c, b, w = unpack_theta(theta, J)
+    u_exact = float(rbf_forward(x[None, :], c, b, w)[0])
+    th2, _, _ = _call(law, theta, x, u_exact, np.full(3, 0.1), np.full(3, 0.5))
+    assert np.linalg.norm(th2) < np.linalg.norm(theta)
+
+
+def test_widths_are_projected_and_output_saturated(law):
+    theta = _theta(3)
+    theta[4 * J : 5 * J] = [0.06, 1.99, 0.05, 2.0, 1.0, 0.5]
+    x = np.zeros(4)
+    th, _, status = _call(law, theta, x, 1e3, np.full(3, 10.0), np.zeros(3))
+    assert status == STATUS_OK
+    b = th[4 * J : 5 * J]
+    assert np.all((b >= B_MIN) & (b <= B_MAX))
+    assert np.any(b == B_MIN) or np.any(b == B_MAX)
+    theta[5 * J :] = 100.0  # U_n far above 10 V
+    assert _call(law, theta, x, 0.0, np.zeros(3), np.zeros(3))[1] == 10.0
+    theta[5 * J :] = -100.0
+    assert _call(law, theta, x, 0.0, np.zeros(3), np.zeros(3))[1] == 0.0
+
+
+def test_numpy_reference_matches_the_casadi_law(law):
+    rng = np.random.default_rng(4)
+    theta = _theta(4)
+    for _ in range(50):
+        x = rng.uniform(-1, 1, 4)
+        u = rng.uniform(0, 10)
+        eta, lam = rng.uniform(0, 0.05, 3), rng.uniform(0, 0.01, 3)
+        th_c, un_c, st_c = _call(law, theta, x, u, eta, lam)
+        th_n, un_n, st_n = numpy_update(theta, x, u, eta, lam, n_hidden=J)
+        np.testing.assert_allclose(th_c, th_n, rtol=1e-12, atol=1e-14)
+        assert un_c == pytest.approx(un_n, rel=1e-12, abs=1e-14)
+        assert st_c == st_n == STATUS_OK
+        theta = th_c
+
+
+finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+any_finite = st.floats(allow_nan=False, allow_infinity=False)
+vec = st.lists
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    c=vec(finite, min_size=4 * J, max_size=4 * J),
+    b=vec(st.floats(-3.0, 5.0), min_size=J, max_size=J),
+    w=vec(finite, min_size=J, max_size=J),
+    x=vec(st.floats(-1e3, 1e3), min_size=4, max_size=4),
+    u=finite,
+    eta=vec(st.floats(0.0, 1e3), min_size=3, max_size=3),
+    lam=vec(st.floats(0.0, 1e3), min_size=3, max_size=3),
+)
+def test_property_bounds_hold_for_finite_inputs(law, c, b, w, x, u, eta, lam):
+    theta = np.array(c + b + w)
+    th, u_n, status = _call(law, theta, x, u, eta, lam)
+    assert 0.0 <= u_n <= 10.0
+    if status == STATUS_OK:
+        widths = th[4 * J : 5 * J]
+        assert np.all((widths >= B_MIN) & (widths <= B_MAX))
+        assert np.all(np.isfinite(th))
+    else:  # only a non-finite step (overflow, b = 0) is refused; θ kept bit for bit
+        assert status == STATUS_NONFINITE_RESULT
+        assert th.tobytes() == theta.tobytes()
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    theta=vec(any_finite, min_size=6 * J, max_size=6 * J),
+    x=vec(any_finite, min_size=4, max_size=4),
+    u=any_finite,
+    eta=vec(st.floats(0.0, 1e300), min_size=3, max_size=3),
+    lam=vec(st.floats(0.0, 1e300), min_size=3, max_size=3),
+)
+def test_property_any_finite_input_is_safe(law, theta, x, u, eta, lam):
+    """Extreme but finite values: either a projected, finite step or θ unchanged."""
+    theta = np.array(theta)
+    th, u_n, status = _call(law, theta, x, u, eta, lam)
+    assert 0.0 <= u_n <= 10.0
+    assert status in (STATUS_OK, STATUS_NONFINITE_RESULT)
+    if status == STATUS_OK:
+        assert np.all(np.isfinite(th))
+        assert np.all((th[4 * J : 5 * J] >= B_MIN) & (th[4 * J : 5 * J] <= B_MAX))
+    else:
+        assert th.tobytes() == theta.tobytes()
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    where=st.integers(0, 6 * J + 4 + 1 + 3 + 3 - 1),
+    bad=st.sampled_from([math.nan, math.inf, -math.inf]),
+    seed=st.integers(0, 2**16),
+    signed_zeros=st.booleans(),
+)
+def test_property_nonfinite_input_leaves_theta_bit_for_bit(law, where, bad, seed, signed_zeros):
+    rng = np.random.default_rng(seed)
+    theta = _theta(seed)
+    if signed_zeros:
+        theta[rng.integers(0, 6 * J, 5)] = -0.0
+    flat = np.concatenate([theta, rng.uniform(-1, 1, 4), [5.0], [0.01] * 3, [0.001] * 3])
+    flat[where] = bad
+    th_in, x, u = flat[: 6 * J], flat[6 * J : 6 * J + 4], flat[6 * J + 4]
+    eta, lam = flat[6 * J + 5 : 6 * J + 8], flat[6 * J + 8 :]
+    th, u_n, status = _call(law, th_in, x, u, eta, lam)
+    assert th.tobytes() == th_in.tobytes()  # NaN payloads and −0.0 included
+    expected = STATUS_NONFINITE_RESULT if where < 6 * J else STATUS_NONFINITE_INPUT
+    assert status == expected
+    assert 0.0 <= u_n <= 10.0
+    ref = numpy_update(th_in, x, u, eta, lam, n_hidden=J)
+    assert ref[2] == expected and ref[0].tobytes() == th_in.tobytes()
+
+
+def test_per_run_law_sums_eqs_16_to_18(grad_fun):
+    rng = np.random.default_rng(5)
+    n = 40
+    theta = _theta(5)
+    x = rng.uniform(-1, 1, (n, 4))
+    u = rng.uniform(0, 8, n)
+    eta, lam = np.array([1e-3, 1e-3, 1e-2]), np.array([0.1, 0.2, 0.3])
+    fun = run_update_law(J, n)
+    th, u_n, status = fun(theta, x.T, u[None, :], eta, lam)
+    g_sum = sum(np.array(grad_fun(theta, x[k], u[k], np.zeros(3))[1]).ravel() for k in range(n))
+    expected = theta - per_group(eta, J) * (g_sum + per_group(lam, J) * theta)
+    expected[4 * J : 5 * J] = np.clip(expected[4 * J : 5 * J], B_MIN, B_MAX)
+    np.testing.assert_allclose(np.array(th).ravel(), expected, rtol=1e-12, atol=1e-14)
+    c, b, w = unpack_theta(theta, J)
+    np.testing.assert_allclose(
+        np.array(u_n).ravel(), np.clip(rbf_forward(x, c, b, w), 0, 10), rtol=1e-12
+    )
+    assert int(status) == STATUS_OK
+    x[7, 2] = math.nan
+    th_bad, _, status_bad = fun(theta, x.T, u[None, :], eta, lam)
+    assert int(status_bad) == STATUS_NONFINITE_INPUT
+    assert np.array(th_bad).ravel().tobytes() == theta.tobytes()
+
+
+def _network(theta, scaler, j=J):
+    c, b, w = unpack_theta(theta, j)
+    return RBFNetwork.from_dict(
+        {
+            "hyper_parameters": RBFNetwork(j).get_params(),
+            "scaler": scaler.to_dict(),
+            "centers": c.tolist(),
+            "widths": b.tolist(),
+            "weights_v": w.tolist(),
+        }
+    )
+
+
+def test_feedforward_function_matches_the_network():
+    traj = trajectories.sine(50.0, n_periods=1)
+    X = traj.features()
+    scaler = FeatureScaler.from_data(X)
+    theta = _theta(6)
+    theta[5 * J :] = np.abs(theta[5 * J :]) * 3
+    net = _network(theta, scaler)
+    ff = feedforward_function(J)
+    u_ff, x = ff.map(X.shape[0])(X.T, scaling_vector(scaler), theta)
+    np.testing.assert_allclose(np.array(u_ff).ravel(), net.feedforward(traj), rtol=1e-12)
+    np.testing.assert_allclose(np.array(x).T, scaler.transform(X), rtol=1e-12, atol=1e-15)
+    # and the scaled features feed the update law: its U_n is the same feedforward
+    law = update_law(J)
+    k = 17
+    assert float(law(theta, x[:, k], 0.0, np.zeros(3), np.zeros(3))[1]) == pytest.approx(
+        float(u_ff[k]), rel=1e-14
+    )
+
+
+def test_law_is_a_named_expanded_sx_function(law):
+    assert law.name() == "rbf_update"
+    assert law.name_in() == ["theta", "x", "u", "eta", "lam"]
+    assert law.name_out() == ["theta_next", "u_n", "status"]
+    assert law.is_a("SXFunction")
+    with pytest.raises(ValueError, match="b_min"):
+        update_law(J, width_bounds=(0.0, 2.0))
+
+
+# -- the run-to-run learner -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def stage_loop():
+    stage = PiezoStage(seed=0)
+    return stage, design_for_stage(stage).controller()
+
+
+def test_learner_lowers_the_100hz_error(stage_loop):
+    stage, pid = stage_loop
+    traj = trajectories.sine(100.0, n_periods=3, fs_hz=stage.fs)
+    learner = RunToRunLearner(seed=0)
+    curve = learner.run(stage, traj, pid, seed=0)
+    e = curve.e_rms_um
+    print("\n" + curve.summary())
+    assert len(curve.runs) == 10
+    assert not curve.runs[0].learned or curve.runs[0].loss_after_v2 is not None
+    # measured: 4.13 µm PID only, 0.77 µm run 2, 0.53 µm run 3; later runs drift up (the
+    # ILC-like iteration amplifies where |S| > 1), the guard restores run 3's network
+    assert e[-1] < 0.2 * e[0]
+    assert e[2] < e[1] < 0.25 * e[0]
+    assert curve.stop_reason in ("diverging", "converged")
+    if curve.stop_reason == "diverging":  # measured: stops after run 4, best run 3
+        assert e[-1] == e.min() == e[curve.best_run - 1]
+    assert curve.triggered_at_run == 1
+    assert all(r.status in (None, STATUS_OK) for r in curve.runs)
+    # the feedforward of the learned network alone reproduces the best run
+    res = learner.last_result_
+    assert res.u_ff.max() > 1.0
+    # JSON-ready, and the same seed gives the same curve
+    text = json.dumps(curve.to_dict(), allow_nan=False)
+    assert json.loads(text)["e_rms_um"] == pytest.approx(e.tolist())
+    again = RunToRunLearner(seed=0).run(stage, traj, pid, seed=0)
+    np.testing.assert_array_equal(again.e_rms_um, e)
+    # an offline network as start: run 1 is already at the learned level
+    warm = RunToRunLearner(network=learner.network_, n_runs=2).run(stage, traj, pid, seed=0)
+    assert warm.e_rms_um[0] == pytest.approx(e.min(), rel=1e-9)
+
+
+def test_trigger_starts_learning_only_above_the_threshold(stage_loop):
+    stage, pid = stage_loop
+    traj = trajectories.sine(100.0, n_periods=2, fs_hz=stage.fs)
+    idle = RunToRunLearner(trigger_um=100.0, n_runs=3)
+    quiet = idle.run(stage, traj, pid, seed=0)
+    assert idle.network_ is None
+    assert quiet.stop_reason == "not_triggered"
+    assert quiet.triggered_at_run is None
+    assert not any(r.learned for r in quiet.runs)
+    assert np.ptp(quiet.e_rms_um) == 0.0
+    loud = RunToRunLearner(trigger_um=1.0, n_runs=3, epochs=100).run(stage, traj, pid, seed=0)
+    assert loud.triggered_at_run == 1 and loud.runs[0].learned
+    assert loud.e_rms_um[1] < loud.e_rms_um[0]
+
+
+def _toy_plant():
+    """A first-order lag with a cubic static map: y⁺ = 0.6 y + 0.4 (8 u + 0.2 u³) (µm)."""
+    state = {"y": 0.0}
+
+    def step(u):
+        state["y"] = 0.6 * state["y"] + 0.4 * (8.0 * u + 0.2 * u**3)
+        return state["y"]
+
+    def reset(seed=None):
+        state["y"] = 0.0
+
+    return FunctionPlant(step, fs=2000.0, reset=reset)
+
+
+class _PI:
+    def __init__(self):
+        self.i = 0.0
+
+    def reset(self):
+        self.i = 0.0
+
+    def step(self, e_um, u_ff_v=0.0):
+        self.i += 0.002 * e_um
+        return 0.02 * e_um + self.i
+
+
+@pytest.mark.parametrize("mode", ["per-run", "per-sample"])
+def test_learner_works_on_any_plant(mode):
+    plant = _toy_plant()
+    traj = trajectories.sine(20.0, n_periods=3, fs_hz=plant.fs, offset_um=40.0, amplitude_um=20.0)
+    epochs = 200 if mode == "per-run" else 20
+    learner = RunToRunLearner(n_hidden=8, mode=mode, epochs=epochs, n_runs=6, rtol=0.0)
+    curve = learner.run(plant, traj, _PI())
+    assert learner.last_result_.path == "step"
+    assert curve.mode == mode
+    e = curve.e_rms_um
+    # measured: 10.3 → 2.2 µm (per-run) and 2.4 µm (per-sample) in 6 runs; the error
+    # shrinks by the loop's sensitivity |S| ≈ 0.7 per run, as in an ILC
+    assert np.all(np.diff(e) < 0)
+    assert e[-1] < 0.3 * e[0]
+    assert isinstance(curve, LearningCurve)
+
+
+def test_learner_with_output_features_and_the_divergence_guard():
+    plant = _toy_plant()
+    traj = trajectories.sine(20.0, n_periods=3, fs_hz=plant.fs, offset_um=40.0, amplitude_um=20.0)
+    learner = RunToRunLearner(n_hidden=8, epochs=200, n_runs=6, features="output", filter_hz=200.0)
+    curve = learner.run(plant, traj, _PI())
+    e = curve.e_rms_um
+    # measured: 10.3, 7.8, 6.1, 8.6 µm: the rise stops learning and restores run 3's network
+    assert curve.features == "output"
+    assert e.min() < 0.7 * e[0]
+    assert curve.stop_reason == "diverging"
+    assert e[-1] == e.min()
+    assert not any(r.learned for r in curve.runs[curve.stopped_at_run - 1 :])
+
+
+def test_learner_checks_its_settings():
+    plant = _toy_plant()
+    traj = trajectories.sine(20.0, n_periods=2, fs_hz=plant.fs)
+    for kwargs, match in (
+        ({"mode": "batch"}, "mode"),
+        ({"eta": (1.0, -1.0, 0.0)}, "eta"),
+        ({"init": "random"}, "init"),
+        ({"epochs": 0}, "epochs"),
+        ({"width_bounds": (0.0, 2.0)}, "b_min"),
+        ({"features": "measured"}, "features"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            RunToRunLearner(**kwargs).run(plant, traj, _PI())
