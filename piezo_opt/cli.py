@@ -9,6 +9,8 @@ design-pid
     Design the feedback loop for the built-in stage and write its report and Bode plot.
 train
     Train the RBF network offline (IPOPT) from recorded CSV runs.
+codegen
+    Export the online update law and the feedforward as C code for an embedded controller.
 identify
     Identify an MPI or Hammerstein model from a recorded CSV (model-based baselines).
 reproduce
@@ -37,6 +39,7 @@ from piezo_opt.characterise import (
     resonance_hz,
 )
 from piezo_opt.closed_loop import simulate
+from piezo_opt.codegen import register_codegen
 from piezo_opt.feedback import design_for_stage, plot_loop
 from piezo_opt.io import save_figure, write_json
 from piezo_opt.plotting import plot_tracking
@@ -238,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_identify(sub)
     register_train(sub)
+    register_codegen(sub)
 
     rep = sub.add_parser("reproduce", help="run the paper's studies (Table III, Figs. 3-9)")
     rep.add_argument(

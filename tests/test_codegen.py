@@ -1,0 +1,334 @@
+import argparse
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from piezo_opt import codegen, trajectories
+from piezo_opt.rbf import FeatureScaler, RBFNetwork, unpack_theta
+from piezo_opt.training.online import (
+    STATUS_NONFINITE_INPUT,
+    STATUS_OK,
+    feedforward_function,
+    scaling_vector,
+    update_law,
+)
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+J = 15
+STRICT = ["-O2", "-Wall", "-Wextra", "-Werror"]
+
+
+def _model(j=J, compress="asinh"):
+    rng = np.random.default_rng(0)
+    X = trajectories.sine(100.0, n_periods=1).features()
+    scaler = FeatureScaler.from_data(X, compress)
+    theta = np.concatenate(
+        [rng.uniform(-0.8, 0.8, 4 * j), rng.uniform(0.5, 1.5, j), rng.uniform(0.1, 1.0, j)]
+    )
+    c, b, w = unpack_theta(theta, j)
+    return RBFNetwork.from_dict(
+        {
+            "hyper_parameters": RBFNetwork(j).get_params(),
+            "scaler": scaler.to_dict(),
+            "centers": c.tolist(),
+            "widths": b.tolist(),
+            "weights_v": w.tolist(),
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def model():
+    return _model()
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, model):
+    """Double and float code for the model, each built by its Makefile with -Werror."""
+    out = {}
+    for precision in codegen.PRECISIONS:
+        folder = tmp_path_factory.mktemp(precision)
+        gen = codegen.generate(folder, precision=precision, model=model)
+        codegen.build(folder, cflags=STRICT)
+        out[precision] = gen
+    return out
+
+
+def _stream(n, seed=0):
+    """Scaled features and targets of a 100 Hz sine with noise (n samples)."""
+    rng = np.random.default_rng(seed)
+    p = 2 * np.pi * np.arange(n) / 200.0
+    x = np.column_stack([-np.cos(p), np.sin(p), np.cos(p), -np.sin(p)])
+    x += 0.01 * rng.standard_normal(x.shape)
+    u = 5.0 - 4.0 * np.cos(p) + 0.3 * np.sin(2 * p)
+    return x, u
+
+
+ETA = np.array([1e-3, 1e-3, 1e-2])
+LAM = np.array([0.0, 1e-4, 1e-4])
+
+
+def test_generate_writes_the_files(built):
+    gen = built["double"]
+    names = set(gen.files)
+    for name in (
+        "rbf_update.c",
+        "rbf_update.h",
+        "rbf_feedforward.c",
+        "rbf_feedforward.h",
+        "rbf_params.h",
+        "rbf_config.h",
+        "main_example.c",
+        "Makefile",
+        "CMakeLists.txt",
+        "README.md",
+        "manifest.json",
+    ):
+        assert name in names and (gen.out_dir / name).exists()
+    assert "rbf_float_math.h" in built["float"].files
+    assert gen.sizes["rbf_update"] == {"sz_arg": 5, "sz_res": 3, "sz_iw": 0, "sz_w": 0}
+    assert gen.sizes["rbf_feedforward"]["sz_w"] == 0
+    readme = (gen.out_dir / "README.md").read_text()
+    for needle in ("sz_w = 0", "must not alias", "RBF_THETA0", "row-major", "heap"):
+        assert needle in readme
+    assert "expf" in (built["float"].out_dir / "README.md").read_text()
+
+
+def test_double_build_matches_casadi_over_a_stream(built, model):
+    loaded = codegen.load(built["double"].out_dir)
+    law = update_law(J)
+    x, u = _stream(1500)
+    th_c = th_py = model.theta_.copy()
+    worst = 0.0
+    for k in range(x.shape[0]):
+        out_c = loaded.update(th_c, x[k], u[k], ETA, LAM)
+        out_py = law(th_py, x[k], u[k], ETA, LAM)
+        th_c, th_py = np.array(out_c[0]).ravel(), np.array(out_py[0]).ravel()
+        assert int(out_c[2]) == int(out_py[2]) == STATUS_OK
+        worst = max(worst, float(abs(out_c[1] - out_py[1])), np.max(np.abs(th_c - th_py)))
+    assert worst <= 1e-12
+    # learning happened: the recursion moved the parameters
+    assert np.max(np.abs(th_c - model.theta_)) > 1e-2
+    # a NaN sample: θ copied bit for bit, flag set
+    bad = loaded.update(th_c, [np.nan, 0, 0, 0], 1.0, ETA, LAM)
+    assert np.array(bad[0]).ravel().tobytes() == th_c.tobytes()
+    assert int(bad[2]) == STATUS_NONFINITE_INPUT
+    # feedforward: raw features in, saturated u_ff and scaled x out, as the network
+    traj = trajectories.sine(100.0, n_periods=1)
+    X = traj.features()
+    ff = feedforward_function(J, compress=model.scaler_.compress)
+    scaling = scaling_vector(model.scaler_)
+    u_ff = np.array([float(loaded.feedforward(X[k], scaling, model.theta_)[0]) for k in range(50)])
+    np.testing.assert_allclose(u_ff, model.feedforward(traj)[:50], rtol=1e-12, atol=1e-14)
+    xs = np.array(loaded.feedforward(X[7], scaling, model.theta_)[1]).ravel()
+    np.testing.assert_allclose(xs, model.scaler_.transform(X[7:8])[0], rtol=1e-12, atol=1e-15)
+    assert float(ff(X[7], scaling, model.theta_)[0]) == pytest.approx(u_ff[7], rel=1e-13)
+
+
+HARNESS = r"""
+#include <stdio.h>
+#include "rbf_config.h"
+#include "rbf_update.h"
+int main(void) {
+  static rbf_real theta[RBF_N_THETA], theta_next[RBF_N_THETA];
+  rbf_real x[4], u, eta[3], lam[3], u_n, status;
+  const casadi_real* arg[RBF_UPDATE_SZ_ARG] = {theta, x, &u, eta, lam};
+  casadi_real* res[RBF_UPDATE_SZ_RES] = {theta_next, &u_n, &status};
+  double v;
+  int i;
+  for (;;) {
+    for (i = 0; i < RBF_N_THETA + 11; ++i) {
+      if (scanf("%lf", &v) != 1) return 0;
+      if (i < RBF_N_THETA) theta[i] = (rbf_real)v;
+      else if (i < RBF_N_THETA + 4) x[i - RBF_N_THETA] = (rbf_real)v;
+      else if (i == RBF_N_THETA + 4) u = (rbf_real)v;
+      else if (i < RBF_N_THETA + 8) eta[i - RBF_N_THETA - 5] = (rbf_real)v;
+      else lam[i - RBF_N_THETA - 8] = (rbf_real)v;
+    }
+    rbf_update(arg, res, 0, 0, 0);
+    for (i = 0; i < RBF_N_THETA; ++i) printf("%.9g ", (double)theta_next[i]);
+    printf("%.9g %d\n", (double)u_n, (int)status);
+  }
+}
+"""
+
+
+def test_float_build_matches_through_a_c_harness(built, model, tmp_path):
+    folder = built["float"].out_dir
+    (tmp_path / "harness.c").write_text(HARNESS)
+    exe = tmp_path / "harness"
+    subprocess.run(
+        [
+            "gcc",
+            *STRICT,
+            "-I",
+            str(folder),
+            "-o",
+            str(exe),
+            str(tmp_path / "harness.c"),
+            str(folder / "rbf_update.c"),
+            "-lm",
+        ],
+        check=True,
+    )
+    # the double recursion gives realistic states; each float update is compared with the
+    # double update from the same (float-rounded) inputs
+    law = update_law(J)
+    x, u = _stream(1200, seed=1)
+    theta = model.theta_.copy()
+    rows, expected = [], []
+    for k in range(x.shape[0]):
+        inputs = np.concatenate([theta, x[k], [u[k]], ETA, LAM]).astype(np.float32)
+        rows.append(" ".join(f"{v:.9g}" for v in inputs))
+        args = inputs.astype(float)
+        out = law(args[: 6 * J], args[6 * J : 6 * J + 4], args[6 * J + 4], args[-6:-3], args[-3:])
+        expected.append(np.concatenate([np.array(out[0]).ravel(), [float(out[1])]]))
+        theta = np.array(law(theta, x[k], u[k], ETA, LAM)[0]).ravel()
+    proc = subprocess.run(
+        [str(exe)], input="\n".join(rows) + "\n", capture_output=True, text=True, check=True
+    )
+    got = np.array([[float(v) for v in line.split()] for line in proc.stdout.splitlines()])
+    assert got.shape == (x.shape[0], 6 * J + 2)
+    assert np.all(got[:, -1] == STATUS_OK)
+    ref = np.array(expected)
+    rel = np.max(np.abs(got[:, :-1] - ref), axis=1) / np.max(np.abs(ref), axis=1)
+    assert rel.max() <= 1e-5
+    # the whole float recursion stays close to the double one too
+    theta_f = model.theta_.astype(np.float32).astype(float)
+    rows = []
+    for k in range(200):
+        inputs = np.concatenate([theta_f, x[k], [u[k]], ETA, LAM])
+        line = subprocess.run(
+            [str(exe)],
+            input=" ".join(f"{v:.9g}" for v in inputs) + "\n",
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
+        theta_f = np.array([float(v) for v in line[: 6 * J]])
+        rows.append(theta_f)
+    theta_d = model.theta_.copy()
+    for k in range(200):
+        theta_d = np.array(law(theta_d, x[k], u[k], ETA, LAM)[0]).ravel()
+    assert np.max(np.abs(theta_f - theta_d)) / np.max(np.abs(theta_d)) <= 1e-5
+
+
+def _undefined_symbols(obj):
+    out = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True, check=True)
+    return {line.split()[-1].split("@")[0] for line in out.stdout.splitlines() if line.strip()}
+
+
+@pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm")
+def test_objects_use_no_heap_and_float_math_in_float(built, tmp_path):
+    for precision, gen in built.items():
+        for name in ("rbf_update", "rbf_feedforward"):
+            obj = tmp_path / f"{name}_{precision}.o"
+            subprocess.run(
+                ["gcc", *STRICT, "-c", str(gen.out_dir / f"{name}.c"), "-o", str(obj)],
+                check=True,
+            )
+            syms = _undefined_symbols(obj)
+            assert not syms & {"malloc", "calloc", "realloc", "free"}, syms
+            if precision == "float":
+                assert syms <= {"expf", "asinhf", "powf", "fabsf", "fminf", "fmaxf"}, syms
+            else:
+                assert syms <= {"exp", "asinh", "pow", "fabs", "fmin", "fmax"}, syms
+        update_syms = _undefined_symbols(tmp_path / f"rbf_update_{precision}.o")
+        assert update_syms == ({"expf"} if precision == "float" else {"exp"})
+
+
+def test_makefile_builds_and_runs_main_example(built):
+    for precision, gen in built.items():
+        exe = gen.out_dir / "main_example"
+        assert exe.exists() and (gen.out_dir / codegen.LIBRARY).exists()
+        out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout
+        assert f"precision {precision}, params trained" in out
+        assert "updates: 4000, rejected: 0" in out
+        # the RMS of U − U_n per period falls as the loop learns
+        rows = [line.split() for line in out.splitlines() if re.match(r"^\s+\d+\s", line)]
+        rms = np.array([float(r[1]) for r in rows])
+        assert rms.size == 20 and rms[-1] < 0.5 * rms[0]
+    subprocess.run(
+        ["make", "-C", str(built["double"].out_dir), "clean"], check=True, capture_output=True
+    )
+    assert not (built["double"].out_dir / "main_example").exists()
+    subprocess.run(["make", "-C", str(built["double"].out_dir)], check=True, capture_output=True)
+    assert (built["double"].out_dir / "main_example").exists()
+
+
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="needs cmake")
+def test_cmake_builds_main_example(built, tmp_path):
+    src = built["float"].out_dir
+    subprocess.run(["cmake", "-S", str(src), "-B", str(tmp_path)], check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(tmp_path)], check=True, capture_output=True)
+    out = subprocess.run([str(tmp_path / "main_example")], capture_output=True, text=True)
+    assert out.returncode == 0 and "rejected: 0" in out.stdout
+
+
+def test_params_header_holds_the_model_exactly(built, model):
+    text = (built["double"].out_dir / "rbf_params.h").read_text()
+
+    def array(name):
+        body = text.split(name)[1].split("{")[1].split("}")[0]
+        return np.array([float(v) for v in body.replace("\n", " ").split(",")])
+
+    np.testing.assert_array_equal(array("RBF_THETA0"), model.theta_)
+    np.testing.assert_array_equal(array("RBF_SCALING"), scaling_vector(model.scaler_))
+    assert "#define RBF_PARAMS_TRAINED 1" in text
+    demo = codegen.params_header(None, 4)
+    assert "#define RBF_PARAMS_TRAINED 0" in demo and "DEMO" in demo
+    config = (built["float"].out_dir / "rbf_config.h").read_text()
+    assert '#define RBF_PRECISION "float"' in config and "#define RBF_N_THETA 90" in config
+
+
+def test_load_refuses_a_float_build_and_a_missing_library(built, tmp_path):
+    with pytest.raises(ValueError, match="garbage"):
+        codegen.load(built["float"].out_dir)
+    codegen.generate(tmp_path, n_hidden=3)
+    with pytest.raises(ValueError, match="not built"):
+        codegen.load(tmp_path)
+    with pytest.raises(ValueError, match="manifest"):
+        codegen.load(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="precision"):
+        codegen.generate(tmp_path, precision="half")
+
+
+def _parser():
+    parser = argparse.ArgumentParser(prog="piezo-opt")
+    codegen.register_codegen(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def test_cli_codegen(tmp_path, capsys):
+    model = _model(j=5, compress="cbrt")
+    path = model.save(tmp_path / "model.json")
+    out = tmp_path / "code"
+    args = _parser().parse_args(
+        ["codegen", "--out", str(out), "--precision", "float", "--model", str(path), "--build"]
+    )
+    assert args.func(args) == 0
+    assert "J = 5, float, trained model" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["n_hidden"] == 5 and manifest["compress"] == "cbrt"
+    assert (out / "main_example").exists()
+    # cbrt compression: pow in the source, mapped to powf in the float object
+    assert "pow(" in (out / "rbf_feedforward.c").read_text()
+    if shutil.which("nm"):
+        assert "powf" in _undefined_symbols(out / codegen.LIBRARY)
+    demo = tmp_path / "demo"
+    args = _parser().parse_args(["codegen", "--out", str(demo), "--hidden", "4"])
+    assert args.func(args) == 0
+    assert "#define RBF_N_HIDDEN 4" in (demo / "rbf_config.h").read_text()
+    (tmp_path / "bad.json").write_text('{"kind": "benchmark"}')
+    args = _parser().parse_args(
+        ["codegen", "--out", str(demo), "--model", str(tmp_path / "bad.json")]
+    )
+    assert args.func(args) == 2
+    assert "not an RBF network model" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["codegen", "--out", str(demo), "--hidden", "0"])
