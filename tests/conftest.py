@@ -1,4 +1,4 @@
-"""Shared test set-up: headless matplotlib and a private compile cache."""
+"""Shared test set-up: headless matplotlib with its cache in the temp folder."""
 
 import os
 import tempfile
