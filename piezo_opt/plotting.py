@@ -29,8 +29,9 @@ CONTROLLER_COLORS: dict[str, str] = {
     "IFF+FB": "#009E73",
     "OfflineRBFNN+FB": "#D55E00",
     "OnlineRBFNN+FB": "#CC79A7",
+    "Online from PID only": "#56B4E9",
 }
-_FALLBACK = ("#56B4E9", "#F0E442", "#999999")
+_FALLBACK = ("#999999", "#882255", "#44AA99")
 
 
 def controller_color(name: str) -> str:

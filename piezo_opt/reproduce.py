@@ -424,8 +424,12 @@ def online_learning(
     *,
     n_runs: int,
     trigger_um: float | None = None,
+    from_offline: bool = True,
 ) -> tuple[Any, Any]:
-    """Run-to-run learning (Algorithm 2) from the offline network on one trajectory.
+    """Run-to-run learning (Algorithm 2) on one trajectory.
+
+    Starts from the offline network (``from_offline``) or, as in the paper's Algorithm 2,
+    from feedback only with a network initialised on the first run's data.
 
     Returns
     -------
@@ -437,7 +441,7 @@ def online_learning(
     from piezo_opt.training.online import RunToRunLearner
 
     learner = RunToRunLearner(
-        network=ctx.network,
+        network=ctx.network if from_offline else None,
         n_runs=n_runs,
         trigger_um=trigger_um,
         seed=ctx.seed,
@@ -459,6 +463,7 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
     sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
     curve_sine, _ = online_learning(ctx, sine, n_runs=n_runs)
+    curve_pid, _ = online_learning(ctx, sine, n_runs=n_runs, from_offline=False)
 
     _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
     # twice the sine period keeps the profile's velocity and jerk near the trained range
@@ -470,6 +475,7 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
     metrics = {
         "online_100hz": _curve_metrics(curve_sine),
         "unknown_trajectory": _curve_metrics(curve_poly),
+        "online_100hz_from_pid_only": _curve_metrics(curve_pid),
         "online_settings": {
             "freq_hz": float(freq_hz),
             "n_runs": n_runs,
@@ -477,7 +483,11 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
             "offline_only_polynomial": metrics_of(offline_poly),
             "unknown_trajectory_trigger_um": trigger,
             "unknown_trajectory_triggered_at_run": curve_poly.triggered_at_run,
-            "stop_reasons": {"sine": curve_sine.stop_reason, "polynomial": curve_poly.stop_reason},
+            "stop_reasons": {
+                "sine": curve_sine.stop_reason,
+                "sine_from_pid_only": curve_pid.stop_reason,
+                "polynomial": curve_poly.stop_reason,
+            },
         },
     }
 
@@ -489,7 +499,10 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
         ]
         save_figure(
             plot_learning_curve(
-                {"OnlineRBFNN+FB": metrics["online_100hz"].values()},
+                {
+                    "OnlineRBFNN+FB": metrics["online_100hz"].values(),
+                    "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
+                },
                 title=f"Online learning at {freq_hz:g} Hz",
                 reference_levels={"OfflineRBFNN+FB": offline_sine.e_rms_um},
             ),
