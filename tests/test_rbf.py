@@ -3,6 +3,7 @@ import json
 import casadi as ca
 import numpy as np
 import pytest
+from rbf_cases import known_network, random_features
 
 from piezo_opt import trajectories
 from piezo_opt.rbf import (
@@ -16,29 +17,13 @@ from piezo_opt.rbf import (
 from piezo_opt.training.offline import FitError, residual_jacobian_function
 
 
-def _features(n, seed=0):
-    rng = np.random.default_rng(seed)
-    return np.column_stack(
-        [
-            rng.uniform(10, 90, n),
-            rng.uniform(-2.5e4, 2.5e4, n),
-            rng.uniform(-1.6e7, 1.6e7, n),
-            rng.uniform(-1e10, 1e10, n),
-        ]
-    )
-
-
-def _truth(j=15, seed=1):
-    rng = np.random.default_rng(seed)
-    c = rng.uniform(-0.7, 0.7, (j, 4))
-    b = rng.uniform(0.8, 1.5, j)
-    w = rng.uniform(0.5, 1.5, j) * 5 / j
-    return c, b, w
+def _truth():
+    return known_network(15)
 
 
 @pytest.fixture(scope="module")
 def fitted():
-    X = _features(400)
+    X = random_features(400)
     sc = FeatureScaler.from_data(X)
     c, b, w = _truth()
     U = rbf_forward(sc.transform(X), c, b, w)
@@ -91,7 +76,7 @@ def test_ad_gradient_equals_finite_differences():
 
 
 def test_scaler_maps_to_unit_box_and_compresses():
-    X = _features(1000)
+    X = random_features(1000)
     sc = FeatureScaler.from_data(X)
     xs = sc.transform(X)
     assert np.all(xs >= -1 - 1e-12) and np.all(xs <= 1 + 1e-12)
@@ -125,7 +110,7 @@ def test_fit_respects_bounds_and_reduces_sse(fitted):
 
 def test_output_bound_is_enforced_on_every_sample():
     """Targets above 10 V: the fit saturates at the bound instead of following them."""
-    X = _features(250, seed=4)
+    X = random_features(250, seed=4)
     U = 1.0 + 11.0 * (X[:, 0] - 10) / 80  # 1 V .. 12 V
     net = RBFNetwork(n_hidden=6, seed=0, max_iter=300).fit(X, U)
     un = net.predict(X)
@@ -177,10 +162,10 @@ def test_bad_model_files(fitted, tmp_path):
 def test_errors_before_fit_and_on_bad_input():
     net = RBFNetwork()
     with pytest.raises(NotFittedError):
-        net.predict(_features(3))
+        net.predict(random_features(3))
     with pytest.raises(NotFittedError):
         net.feedforward(trajectories.sine(10.0))
-    X = _features(50)
+    X = random_features(50)
     bad = X.copy()
     bad[7, 2] = np.nan
     with pytest.raises(ValueError, match="row 7, column a_um_per_s2"):

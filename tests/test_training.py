@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rbf_cases import known_network, random_features
 
 from piezo_opt import trajectories
 from piezo_opt.closed_loop import simulate
@@ -24,30 +25,14 @@ from piezo_opt.training.selection import kfold_indices, select_hidden_nodes
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _features(n, seed=0):
-    rng = np.random.default_rng(seed)
-    return np.column_stack(
-        [
-            rng.uniform(10, 90, n),
-            rng.uniform(-2.5e4, 2.5e4, n),
-            rng.uniform(-1.6e7, 1.6e7, n),
-            rng.uniform(-1e10, 1e10, n),
-        ]
-    )
-
-
-def _truth(j=9, seed=1):
-    rng = np.random.default_rng(seed)
-    c = rng.uniform(-0.7, 0.7, (j, 4))
-    b = rng.uniform(0.6, 1.2, j)
-    w = rng.uniform(0.5, 1.5, j) * 5 / j
-    return c, b, w
+def _truth():
+    return known_network(9, widths=(0.6, 1.2))
 
 
 @pytest.fixture(scope="module")
 def small():
     """400 samples of a known 9-node network plus 10 mV noise."""
-    X = _features(400)
+    X = random_features(400)
     U = rbf_forward(FeatureScaler.from_data(X).transform(X), *_truth())
     U = U + np.random.default_rng(5).normal(0.0, 0.01, U.size)
     return X, U
@@ -276,7 +261,7 @@ def test_cli_train_writes_a_loadable_model(recorded, tmp_path, capsys):
     assert 0.5 < np.mean(u) < 9.5
 
 
-def test_cli_train_output_features(recorded, tmp_path, capsys):
+def test_cli_train_outputrandom_features(recorded, tmp_path, capsys):
     out = tmp_path / "model_out.json"
     argv = ["--data", str(recorded[1]), "--out", str(out), "--features", "output"]
     rc = _train([*argv, "--max-iter", "20", "--quiet"])

@@ -1,0 +1,25 @@
+"""Synthetic RBF problems shared by the network and training tests."""
+
+import numpy as np
+
+
+def random_features(n, seed=0):
+    """Features spanning the Table III range: r (µm), v (µm/s), a (µm/s²), jerk (µm/s³)."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack(
+        [
+            rng.uniform(10, 90, n),
+            rng.uniform(-2.5e4, 2.5e4, n),
+            rng.uniform(-1.6e7, 1.6e7, n),
+            rng.uniform(-1e10, 1e10, n),
+        ]
+    )
+
+
+def known_network(j, seed=1, widths=(0.8, 1.5)):
+    """Centres, widths and weights (V) of a known j-node network with outputs near 5 V."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.7, 0.7, (j, 4))
+    b = rng.uniform(*widths, j)
+    w = rng.uniform(0.5, 1.5, j) * 5 / j
+    return c, b, w
