@@ -317,7 +317,14 @@ class RBFNetwork:
         return np.broadcast_to(np.asarray(self.regularization, dtype=float), (3,)).copy()
 
     # -- fitting --------------------------------------------------------------------------
-    def fit(self, X: np.ndarray, U: np.ndarray, *, progress: Any = None) -> RBFNetwork:
+    def fit(
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        *,
+        init: RBFNetwork | None = None,
+        progress: Any = None,
+    ) -> RBFNetwork:
         """Fit the network to features ``X`` (N×4, raw units) and targets ``U`` (N, V).
 
         Solves the bounded NLP of :func:`piezo_opt.training.offline.fit_nlp` with IPOPT.
@@ -330,6 +337,11 @@ class RBFNetwork:
             Features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
         U : numpy.ndarray, shape (N,)
             Target control (V), e.g. u_ff + u_fb of closed-loop runs.
+        init : RBFNetwork, optional
+            A fitted network with the same ``n_hidden`` to start from (warm start): its
+            parameters replace the k-means++ initialisation and its feature scaling is kept,
+            e.g. to refine a model on newly recorded data. Widths outside ``width_bounds``
+            are clipped into them.
         progress : callable, optional
             ``progress(iteration, objective)`` called during the solve.
 
@@ -343,8 +355,21 @@ class RBFNetwork:
         self._check_hyper()
         X = check_features(X)
         U = check_targets(U, X.shape[0])
-        scaler = FeatureScaler.from_data(X, self.compress)
-        theta, report = fit_nlp(self, scaler.transform(X), U, progress=progress)
+        theta0 = None
+        if init is None:
+            scaler = FeatureScaler.from_data(X, self.compress)
+        else:
+            if not isinstance(init, RBFNetwork):
+                raise TypeError(f"init must be a fitted RBFNetwork, got {type(init).__name__}")
+            init._check_fitted()
+            if init.n_hidden != self.n_hidden:
+                raise ValueError(
+                    f"init has {init.n_hidden} hidden nodes, this network {self.n_hidden}"
+                )
+            scaler = init.scaler_
+            b = np.clip(init.widths_, *(float(v) for v in self.width_bounds))
+            theta0 = pack_theta(init.centers_, b, init.weights_)
+        theta, report = fit_nlp(self, scaler.transform(X), U, theta0=theta0, progress=progress)
         self._set_fitted(scaler, theta, report)
         return self
 

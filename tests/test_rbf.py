@@ -189,3 +189,49 @@ def test_failed_fit_raises_and_keeps_previous_parameters(fitted):
     net.max_iter = 60
     assert exc.value.report.success is False
     np.testing.assert_array_equal(net.theta_, before)
+
+
+def _network_from(theta, scaler, n_hidden=15):
+    c, b, w = unpack_theta(theta, n_hidden)
+    return RBFNetwork.from_dict(
+        {
+            "hyper_parameters": RBFNetwork(n_hidden).get_params(),
+            "scaler": scaler.to_dict(),
+            "centers": c.tolist(),
+            "widths": b.tolist(),
+            "weights_v": w.tolist(),
+        }
+    )
+
+
+def test_known_15_node_network_is_recovered_to_sse_1e_8():
+    """Data of a known 15-node RBF; IPOPT from the truth perturbed by 5 % (seeded).
+
+    Measured: the perturbed start has SSE ≈ 1 V²; the fit ends at ≈ 1e-9 V². From the
+    k-means++ start the same problem stalls near 1e-6 V² (see the issue's closing note).
+    """
+    X = random_features(300)
+    sc = FeatureScaler.from_data(X)
+    c, b, w = _truth()
+    U = rbf_forward(sc.transform(X), c, b, w)
+    truth = pack_theta(c, b, w)
+    start = truth * (1 + 0.05 * np.random.default_rng(0).normal(size=truth.size))
+    init = _network_from(start, sc)
+    sse0 = float(np.sum((U - init.predict(X)) ** 2))
+    net = RBFNetwork(15, regularization=0.0, max_iter=300, seed=0).fit(X, U, init=init)
+    rep = net.fit_report_
+    assert sse0 > 0.1
+    assert rep.success and rep.sse <= 1e-8
+    assert rep.sse == pytest.approx(np.sum((U - net.predict(X)) ** 2), rel=1e-6, abs=1e-12)
+    assert net.scaler_ is init.scaler_
+    np.testing.assert_allclose(net.predict(X), U, atol=1e-4)
+
+
+def test_warm_start_rejects_bad_init(fitted):
+    net, X, U = fitted
+    with pytest.raises(ValueError, match="hidden nodes"):
+        RBFNetwork(7).fit(X, U, init=net)
+    with pytest.raises(NotFittedError):
+        RBFNetwork(15).fit(X, U, init=RBFNetwork(15))
+    with pytest.raises(TypeError, match="fitted RBFNetwork"):
+        RBFNetwork(15).fit(X, U, init=net.theta_)

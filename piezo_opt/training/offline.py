@@ -457,6 +457,7 @@ def fit_nlp(
     x: np.ndarray,
     u: np.ndarray,
     *,
+    theta0: np.ndarray | None = None,
     progress: Callable[[int, float], None] | None = None,
 ) -> tuple[np.ndarray, FitReport]:
     """Fit θ by IPOPT on scaled features ``x`` and targets ``u`` (V).
@@ -469,6 +470,9 @@ def fit_nlp(
         Scaled features.
     u : numpy.ndarray, shape (N,)
         Targets (V).
+    theta0 : numpy.ndarray, optional
+        Starting θ (warm start, one start); default the seeded initialisation of
+        :func:`initial_theta`, ``net.n_starts`` times.
     progress : callable, optional
         ``progress(iteration, objective)`` called every IPOPT iteration.
 
@@ -489,9 +493,15 @@ def fit_nlp(
     lo, hi = net.output_bounds
     best: tuple[float, np.ndarray, str, bool, int, int] | None = None
     total_iter = 0
-    for start in range(max(1, int(net.n_starts))):
-        rng = np.random.default_rng([int(net.seed), start])
-        theta = initial_theta(x, u, net.n_hidden, tuple(net.width_bounds), rng)
+    n_starts = 1 if theta0 is not None else max(1, int(net.n_starts))
+    for start in range(n_starts):
+        if theta0 is not None:
+            theta = np.array(theta0, dtype=float)
+            if theta.shape != (6 * net.n_hidden,) or not np.all(np.isfinite(theta)):
+                raise ValueError(f"theta0 must be {6 * net.n_hidden} finite values")
+        else:
+            rng = np.random.default_rng([int(net.seed), start])
+            theta = initial_theta(x, u, net.n_hidden, tuple(net.width_bounds), rng)
         cons_idx = _constraint_subset(x, u, int(net.constraint_samples))
         for _round in range(_MAX_REFINE_ROUNDS + 1):
             theta, status, success, iters = _solve(net, x, u, cons_idx, theta, residuals, progress)
