@@ -16,6 +16,9 @@ identify
 reproduce
     Run the paper's studies (Table III, Figs. 3–9) on the built-in stage or any Plant and
     write ``report.md``, ``metrics.json`` and figures.
+sweep
+    Design studies at scale: ``sweep robustness`` (controllers on N perturbed stages) and
+    ``sweep hyper`` (hidden nodes × λ × η), on local processes or a Dask cluster.
 characterise
     Measure the built-in stage (stroke, hysteresis, creep, resonance), design its feedback
     loop and tabulate PID-only tracking errors; writes ``characterise.json``.
@@ -45,6 +48,7 @@ from piezo_opt.io import save_figure, write_json
 from piezo_opt.plotting import plot_tracking
 from piezo_opt.progress import task
 from piezo_opt.stage import PiezoStage
+from piezo_opt.sweep_cli import register_sweep
 from piezo_opt.training.cli import register_train
 
 __all__ = ["main"]
@@ -262,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     rep.add_argument("--quiet", action="store_true", help="no progress messages")
     rep.set_defaults(func=_cmd_reproduce)
+    register_sweep(sub)
     return parser
 
 
@@ -271,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, RuntimeError, OSError) as exc:
+    except (ValueError, RuntimeError, OSError, ImportError) as exc:
         print(f"piezo-opt {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,105 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from piezo_opt.robustness import (
+    CONTROLLERS,
+    ONLINE_CONTROLLER,
+    RobustnessConfig,
+    evaluate_stage,
+    nominal_bundle,
+    run_robustness,
+    stage_cases,
+)
+from piezo_opt.stage import StageVariation
+from piezo_opt.sweep import read_sweep_csv
+
+FREQS = (10.0, 100.0)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return RobustnessConfig(
+        n_stages=3, freqs_hz=FREQS, online_runs=2, online_freqs_hz=(50.0,), quick=True
+    )
+
+
+@pytest.fixture(scope="module")
+def bundle(config):
+    return nominal_bundle(config)
+
+
+def test_unperturbed_stage_reproduces_the_nominal_errors(bundle, config):
+    """With no variation every drawn stage is the nominal one: Table III exactly."""
+    flat = RobustnessConfig(**{**config.__dict__, "variation": StageVariation.none()})
+    rows = evaluate_stage(stage_cases(flat)[1], bundle, flat)
+    tracking = [r for r in rows if r["controller"] != ONLINE_CONTROLLER]
+    assert len(tracking) == len(FREQS) * len(CONTROLLERS)
+    for r in tracking:
+        ref = bundle.nominal_metrics[r["controller"]][f"{r['freq_hz']:g}"]
+        assert r["e_rms_um"] == pytest.approx(ref["e_rms_um"], rel=1e-12)
+        assert r["e_max_um"] == pytest.approx(ref["e_max_um"], rel=1e-12)
+        assert r["mode_freq_hz"] == bundle.nominal.mode_freq_hz
+
+
+def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkeypatch):
+    import piezo_opt.robustness as rob
+
+    monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
+    result, summary = run_robustness(tmp_path, config, workers=1)
+    rows = read_sweep_csv(tmp_path / "robustness.csv")
+    per_stage = len(FREQS) * len(CONTROLLERS) + 1
+    assert result.n_ok == 3 and result.n_failed == 0 and len(rows) == 3 * per_stage
+    assert {r["case_id"] for r in rows} == {"stage-0000", "stage-0001", "stage-0002"}
+    for r in rows:
+        assert r["status"] == "ok"
+        assert 0 < r["e_rms_um"] <= r["e_max_um"] and math.isfinite(r["e_max_um"])
+        assert 0.8 * 2100 / math.sqrt(1.3) <= r["mode_freq_hz"] <= 1.2 * 2100
+    online = [r for r in rows if r["controller"] == ONLINE_CONTROLLER]
+    assert len(online) == 3
+    for r in online:
+        assert r["freq_hz"] == 50.0 and r["online_runs"] >= 1
+        assert r["e_rms_best_um"] <= min(r["e_rms_first_um"], r["e_rms_um"])
+        assert r["predicted_verdict"] in ("contracts", "diverges", "stalls")
+        assert r["measured_verdict"] in ("contracts", "diverges", "stalls")
+    pid = [r["e_rms_um"] for r in rows if r["controller"] == "PID" and r["freq_hz"] == 100.0]
+    s = summary["controllers"]["PID"]["100"]
+    assert s["n"] == 3 and s["e_rms_um_median"] == pytest.approx(np.median(pid))
+    assert s["e_rms_um_max"] == pytest.approx(max(pid))
+    saved = json.loads((tmp_path / "robustness_summary.json").read_text())
+    assert saved["kind"] == "robustness_summary" and saved["n_stages"] == 3
+    for name in ("robustness_errors.png", "robustness_vs_parameter.png", "robustness_online.png"):
+        assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_a_stage_that_cannot_be_built_is_a_failed_row(bundle, monkeypatch, tmp_path):
+    """A mode above fs/2 is not a valid stage: that case fails, the sweep completes."""
+    import piezo_opt.robustness as rob
+
+    monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
+    bad = RobustnessConfig(
+        n_stages=2,
+        freqs_hz=FREQS,
+        online_runs=0,
+        quick=True,
+        variation=StageVariation(resonance_factor=(1.0, 6.0)),
+    )
+    result, summary = run_robustness(tmp_path, bad, workers=1)
+    status = {r["case_id"]: r for r in result.rows}
+    failed = [r for r in result.rows if r["status"] == "failed"]
+    assert failed and summary["n_failed"] == len({r["case_id"] for r in failed})
+    assert all("mode" in r["error"] for r in failed)
+    assert result.n_ok + result.n_failed == 2 and len(status) == 2
+
+
+def test_config_rejects_bad_settings():
+    with pytest.raises(ValueError, match="n_stages"):
+        RobustnessConfig(n_stages=0)
+    with pytest.raises(ValueError, match="online_runs"):
+        RobustnessConfig(online_runs=1)
+    with pytest.raises(ValueError, match="freqs_hz"):
+        RobustnessConfig(freqs_hz=(10.0, -1.0))
+    with pytest.raises(TypeError, match="StageVariation"):
+        RobustnessConfig(variation={"resonance_factor": (1, 1)})
