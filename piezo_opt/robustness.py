@@ -258,8 +258,8 @@ def _tracking_rows(
     return rows
 
 
-def _measured_verdict(e_rms_um: np.ndarray, tol: float = 0.02) -> str:
-    """Verdict of a guarded learning curve: its ratios up to the first rise (guard)."""
+def _measured_verdict(e_rms_um: np.ndarray, tol: float) -> str:
+    """Verdict of a guarded learning curve: its ratios up to the first rise (the guard)."""
     from piezo_opt.analysis import measured_verdict
 
     ratios = e_rms_um[1:] / e_rms_um[:-1]
@@ -269,10 +269,23 @@ def _measured_verdict(e_rms_um: np.ndarray, tol: float = 0.02) -> str:
     return measured_verdict(ratios, tol=tol)
 
 
+def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
+    """Return the nominal PI + notch's stability and margins on this unit's linear model."""
+    from piezo_opt.feedback import analyse_loop
+
+    rep = analyse_loop(stage.linear_model(), bundle.design.gains)
+    return {
+        "loop_stable": bool(rep.stable),
+        "loop_gain_margin_db": float(rep.gain_margin_db),
+        "loop_phase_margin_deg": float(rep.phase_margin_deg),
+        "loop_sensitivity_peak_db": float(rep.sensitivity_peak_db),
+    }
+
+
 def _online_rows(
     stage: PiezoStage, bundle: NominalBundle, config: RobustnessConfig
 ) -> list[dict[str, Any]]:
-    from piezo_opt.analysis import convergence_check
+    from piezo_opt.analysis import predict_and_measure
     from piezo_opt.training.online import RunToRunLearner
 
     rows = []
@@ -284,20 +297,17 @@ def _online_rows(
             seed=config.seed,
             epochs=config.online_epochs,
         )
-        curve = learner.run(stage, traj, bundle.design.controller(), seed=config.seed)
-        e_rms = np.asarray(curve.e_rms_um, dtype=float)
+        pid = bundle.design.controller()
         try:
-            check = convergence_check(
-                stage,
-                bundle.design,
-                network=bundle.network_model(),
-                trajectory=traj,
-                learner=learner,
+            check, curve, cmp = predict_and_measure(
+                stage, pid, traj, learner, controller=bundle.design.gains, seed=config.seed
             )
             predicted, rho = check.verdict, float(check.contraction)
-        except (ValueError, RuntimeError) as exc:  # e.g. the unit's linearised loop is unstable
-            predicted, rho = f"not predicted: {exc}", math.nan
-        measured = _measured_verdict(e_rms)
+            predicted_ratio, tol = cmp.get("predicted_first_ratio"), check.tol
+        except (ValueError, RuntimeError) as exc:  # e.g. this unit's linear loop is unstable
+            curve = learner.run(stage, traj, pid, seed=config.seed)
+            predicted, rho, predicted_ratio, tol = f"not predicted: {exc}", math.nan, None, 1e-3
+        e_rms = np.asarray(curve.e_rms_um, dtype=float)
         rows.append(
             {
                 "controller": ONLINE_CONTROLLER,
@@ -310,7 +320,9 @@ def _online_rows(
                 "online_stop_reason": str(curve.stop_reason),
                 "predicted_verdict": predicted,
                 "predicted_contraction": rho,
-                "measured_verdict": measured,
+                "predicted_first_ratio": math.nan if predicted_ratio is None else predicted_ratio,
+                "measured_first_ratio": float(e_rms[1] / e_rms[0]) if e_rms.size > 1 else math.nan,
+                "measured_verdict": _measured_verdict(e_rms, tol),
             }
         )
     return rows
@@ -332,14 +344,16 @@ def evaluate_stage(case: Case, bundle: NominalBundle, config: RobustnessConfig) 
     -------
     list of dict
         One row per controller × frequency: e_max_um, e_rms_um (µm, last period, true
-        position), saturated_fraction, and the drawn stage parameters (units in their
-        names); online rows also carry the first / best e_rms (µm) and the predicted and
-        measured learning verdicts.
+        position), saturated_fraction, the drawn stage parameters (units in their names)
+        and the nominal loop's stability and margins on this unit (dB, deg); online rows
+        also carry the first / best e_rms (µm), the predicted and measured first-run error
+        ratio and learning verdicts.
     """
     params, drawn = draw_stage(
         config.variation, bundle.nominal, config.seed, int(case.params["stage_index"])
     )
     stage = PiezoStage(params=params, seed=config.seed)
+    drawn = {**drawn, **_loop_columns(stage, bundle)}
     rows = _tracking_rows(stage, bundle, config)
     if config.online_runs:
         rows += _online_rows(stage, bundle, config)
@@ -387,6 +401,16 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
         "controllers": {},
         "online": {},
     }
+    stages = {r["case_id"]: r for r in ok}
+    if stages and "loop_stable" in next(iter(stages.values())):
+        stable = [bool(r["loop_stable"]) for r in stages.values()]
+        gm = np.array([r["loop_gain_margin_db"] for r in stages.values()], dtype=float)
+        pm = np.array([r["loop_phase_margin_deg"] for r in stages.values()], dtype=float)
+        out["loop"] = {
+            "unstable_stages": int(len(stable) - sum(stable)),
+            "gain_margin_db_p5": float(np.nanpercentile(gm, 5)),
+            "phase_margin_deg_p5": float(np.nanpercentile(pm, 5)),
+        }
     names = [*CONTROLLERS, ONLINE_CONTROLLER]
     freqs = sorted({float(r["freq_hz"]) for r in ok})
     for name in names:
@@ -445,6 +469,13 @@ def _online_summary(sel: list[dict], bundle: NominalBundle | None, key: str) -> 
         summary["nominal_offline_e_rms_um"] = ref["e_rms_um"]
         summary["recovered_fraction"] = float(np.mean(final <= 1.1 * ref["e_rms_um"]))
     return summary
+
+
+def _median_abs_diff(sel: list[dict]) -> float | None:
+    """Median |predicted − measured| first-run error ratio over the predicted units."""
+    d = np.array([r["predicted_first_ratio"] - r["measured_first_ratio"] for r in sel], float)
+    d = d[np.isfinite(d)]
+    return float(np.median(np.abs(d))) if d.size else None
 
 
 def markdown_summary(summary: dict, freqs_hz: Sequence[float] | None = None) -> str:
