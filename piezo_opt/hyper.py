@@ -89,7 +89,7 @@ from piezo_opt.closed_loop import simulate
 from piezo_opt.feedback import DiscretePID, PIDGains
 from piezo_opt.rbf import RBFNetwork
 from piezo_opt.stage import PiezoStage, StageParams
-from piezo_opt.sweep import Case, SweepResult, run_sweep
+from piezo_opt.sweep import Case, SweepResult, code_fingerprint, run_sweep
 
 __all__ = [
     "MAX_STEP_FRACTION",
@@ -1008,6 +1008,7 @@ def run_hyper(
         "settings": settings.to_dict(),
         "n_samples": int(bundle.U.size),
         "bundle_sha256": bundle.fingerprint(),
+        "code": code_fingerprint(),
     }
     if say is not None:
         say(

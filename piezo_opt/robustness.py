@@ -35,7 +35,7 @@ from piezo_opt.closed_loop import simulate
 from piezo_opt.feedback import FeedbackDesign
 from piezo_opt.rbf import RBFNetwork
 from piezo_opt.stage import PiezoStage, StageParams, StageVariation, draw_stage
-from piezo_opt.sweep import Case, SweepResult, run_sweep
+from piezo_opt.sweep import Case, SweepResult, code_fingerprint, run_sweep
 
 __all__ = [
     "CONTROLLERS",
@@ -549,7 +549,12 @@ def run_robustness(
     config = RobustnessConfig() if config is None else config
     out = Path(out_dir)
     bundle = nominal_bundle(config, progress=say)
-    sweep_config = {"study": "robustness", **config.to_dict(), "controllers": bundle.fingerprint()}
+    sweep_config = {
+        "study": "robustness",
+        **config.to_dict(),
+        "controllers": bundle.fingerprint(),
+        "code": code_fingerprint(),
+    }
     func = functools.partial(evaluate_stage, bundle=bundle, config=config)
     result = run_sweep(
         func,

@@ -65,10 +65,28 @@ __all__ = [
     "Case",
     "ProgressBar",
     "SweepResult",
+    "code_fingerprint",
     "read_journal",
     "read_sweep_csv",
     "run_sweep",
 ]
+
+
+def code_fingerprint() -> str:
+    """SHA-256 of the piezo_opt package's source files (first 16 hex digits).
+
+    Studies put it in their sweep configuration, so ``resume`` refuses to mix rows computed
+    by different code.
+    """
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
 
 #: Version of the journal layout.
 JOURNAL_SCHEMA_VERSION = 1

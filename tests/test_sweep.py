@@ -272,3 +272,11 @@ def test_stage_cases_in_worker_processes(tmp_path):
         assert row["mode_freq_hz"] == drawn["mode_freq_hz"]
         assert math.isfinite(row["e_rms_um"]) and 1.0 < row["e_rms_um"] < 15.0
         assert row["n_saturated"] == 0
+
+
+def test_code_fingerprint_is_stable_and_hex():
+    from piezo_opt.sweep import code_fingerprint
+
+    a, b = code_fingerprint(), code_fingerprint()
+    assert a == b and len(a) == 16
+    int(a, 16)
