@@ -55,14 +55,21 @@ def _ipopt(X: np.ndarray, U: np.ndarray, hessian: str, max_iter: int) -> dict[st
     """Fit with IPOPT recording (iteration, 2·objective, wall time)."""
     net = RBFNetwork(hessian=hessian, max_iter=max_iter)
     hist: list[tuple[int, float, float]] = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         net.fit(X, U, progress=lambda k, f: hist.append((k, 2.0 * f, time.perf_counter() - t0)))
         report, error = net.fit_report_, None
     except FitError as exc:
         report, error, net = exc.report, str(exc), None
-    wall = time.perf_counter() - t0
-    return {"net": net, "report": report, "error": error, "wall_s": wall, "history": hist}
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {
+        "net": net,
+        "report": report,
+        "error": error,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "history": hist,
+    }
 
 
 def _first_below(hist: list[tuple[int, float, float]], target: float) -> tuple[int, float] | None:
@@ -177,6 +184,8 @@ def main() -> None:
                 "iterations": rep.iterations,
                 "status": rep.status,
                 "fit_wall_s": run["wall_s"],
+                "fit_cpu_s": run["cpu_s"],
+                "ms_per_iteration": 1e3 * run["wall_s"] / max(rep.iterations, 1),
                 "final_sse_v2": rep.sse,
                 "time_to_target_s": t_hit,
                 "iterations_to_target": None if conf is None else conf["iterations"],
@@ -221,18 +230,21 @@ def main() -> None:
         f"{gd_rep.wall_time_s:.1f} s"
     )
     head = (
-        f"{'solver':<26} {'fit (s)':>8} {'iters':>6} {'final SSE':>10} {'t→GD SSE (s)':>13} "
+        f"{'solver':<26} {'fit (s)':>8} {'cpu (s)':>8} {'ms/iter':>8} {'iters':>6} "
+        f"{'final SSE':>10} {'t→GD SSE (s)':>13} "
         f"{'ratio':>7} {'SSE in GD budget':>17} {'GD SSE at fit time':>19}"
     )
     print(head)
     print(
-        f"{'gradient descent':<26} {gd_rep.wall_time_s:>8.1f} {gd_rep.iterations:>6} "
+        f"{'gradient descent':<26} {gd_rep.wall_time_s:>8.1f} {'—':>8} "
+        f"{1e3 * gd_rep.wall_time_s / max(gd_rep.iterations, 1):>8.2f} {gd_rep.iterations:>6} "
         f"{target:>10.4g} {gd_rep.wall_time_s:>13.1f} {1.0:>7.1f} {target:>17.4g} {'—':>19}"
     )
     for r in rows:
         bound = "≤" if r["sse_within_gd_budget_is_bound"] else ""
         print(
-            f"{'IPOPT ' + r['hessian']:<26} {r['fit_wall_s']:>8.1f} {r['iterations']:>6} "
+            f"{'IPOPT ' + r['hessian']:<26} {r['fit_wall_s']:>8.1f} {r['fit_cpu_s']:>8.1f} "
+            f"{r['ms_per_iteration']:>8.1f} {r['iterations']:>6} "
             f"{r['final_sse_v2']:>10.4g} {_fmt(r['time_to_target_s'], '.2f'):>13} "
             f"{_fmt(r['speedup_vs_gd'], '.1f'):>7} "
             f"{bound + _fmt(r['sse_within_gd_budget_v2'], '.4g'):>17} "
@@ -245,8 +257,9 @@ def main() -> None:
             f"{_fmt(c['ipopt_time_s_upper'], '.2f')} s (ratio {_fmt(c['ratio'], '.1f')})"
         )
     print(
-        f"default IPOPT fit: {ref['wall_s']:.1f} s for {ref['report'].iterations} iterations "
-        f"({ref['report'].status}); within 10 % of its final SSE after "
+        f"default IPOPT fit: {ref['wall_s']:.1f} s ({ref['cpu_s']:.1f} s CPU) for "
+        f"{ref['report'].iterations} iterations ({ref['report'].status}); "
+        f"within 10 % of its final SSE after "
         f"{_fmt(near['within_10pct_s'], '.1f')} s, within 1 % after "
         f"{_fmt(near['within_1pct_s'], '.1f')} s"
     )
@@ -282,7 +295,7 @@ def main() -> None:
             for h, run in ipopt.items()
         },
         "checkpoints_least_squares": checkpoints,
-        "default_fit": {"wall_s": ref["wall_s"], **near},
+        "default_fit": {"wall_s": ref["wall_s"], "cpu_s": ref["cpu_s"], **near},
         "closed_loop": loop,
         "targets": {
             "speedup_min": 20.0,

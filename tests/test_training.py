@@ -299,3 +299,106 @@ def test_node_sweep_quick_writes_csv_and_png(tmp_path, capsys):
     png = (tmp_path / "node_sweep.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert "best:" in capsys.readouterr().out
+
+
+# -- the offline fit's compiled least-squares pieces ---------------------------------------
+def _ad_lagrangian(x, u, xc, lam_diag, n_hidden):
+    """CasADi AD reference: (θ, σ, λ_g) -> (f, ∇f, triu ∇²(σ f + λ_gᵀ g))."""
+    import casadi as ca
+
+    from piezo_opt.rbf import unpack_theta
+
+    th = ca.MX.sym("theta", 6 * n_hidden)
+    sigma = ca.MX.sym("sigma")
+    lam_g = ca.MX.sym("lam_g", xc.shape[0])
+    c, b, w = unpack_theta(th, n_hidden)
+    f = 0.5 * ca.sumsqr(u - rbf_forward(ca.DM(x), c, b, w)) + 0.5 * ca.sum1(ca.DM(lam_diag) * th**2)
+    lag = sigma * f + ca.dot(lam_g, rbf_forward(ca.DM(xc), c, b, w))
+    hess = ca.triu(ca.hessian(lag, th)[0])
+    return ca.Function("ref", [th, sigma, lam_g], [f, ca.gradient(f, th), hess])
+
+
+def test_least_squares_objective_gradient_and_hessian_equal_casadi_ad():
+    """The callbacks IPOPT gets (compiled per-sample terms, padded chunks) against AD."""
+    import casadi as ca
+
+    from piezo_opt.training import offline
+
+    rng = np.random.default_rng(11)
+    j, n, m = 5, 37, 6  # 37 samples in chunks of 8: the last chunk is padded
+    x = rng.uniform(-1, 1, (n, 4))
+    u = rng.uniform(0, 10, n)
+    theta = pack_theta(rng.uniform(-0.7, 0.7, (j, 4)), rng.uniform(0.5, 1.5, j), rng.normal(size=j))
+    lam_diag = np.concatenate([np.full(4 * j, 1e-3), np.full(j, 1e-2), np.full(j, 1e-1)])
+    ref = _ad_lagrangian(x, u, x[:m], lam_diag, j)
+    sigma, lam_g = 0.7, rng.normal(size=m)
+    f_ref, g_ref, h_ref = (np.array(ca.DM(v)) for v in ref(theta, sigma, lam_g))
+    res = offline._Residuals(j, x, u, chunk=8)
+    state = offline._LeastSquaresState(res, lam_diag, True)
+    hess = offline._LeastSquaresHessian(state, x[:m], 4 * m, True)
+    obj = offline._Objective(state)
+    th = ca.MX.sym("theta", 6 * j)
+    fg = ca.Function("fg", [th], [obj(th), ca.gradient(obj(th), th)])
+    res.residuals(theta + 0.1)  # stale node outputs must not be reused
+    f, g = (np.array(v) for v in fg(theta))
+    h = np.array(ca.DM(hess(theta, x[:m].ravel(order="F"), sigma, lam_g)))
+    scale = np.abs(h_ref).max()
+    assert f == pytest.approx(f_ref, rel=1e-13)
+    np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-12 * np.abs(g_ref).max())
+    np.testing.assert_allclose(h, h_ref, rtol=0, atol=1e-12 * scale)
+    # Jacobian and residuals also match the AD residual Jacobian used elsewhere
+    e, jac = res(theta)
+    ad = np.array(offline.residual_jacobian_function(j).map(n)(theta, np.column_stack([x, u]).T)).T
+    np.testing.assert_allclose(e, ad[:, 0], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(jac, ad[:, 1:], rtol=0, atol=1e-13)
+
+
+def test_output_hessian_function_equals_casadi_hessian():
+    import casadi as ca
+
+    from piezo_opt.rbf import unpack_theta
+    from piezo_opt.training.offline import output_hessian_function
+
+    j = 4
+    fun, rows, cols = output_hessian_function(j)
+    assert rows.size == 20 * j and np.all(rows <= cols)
+    th = ca.SX.sym("theta", 6 * j)
+    xs = ca.SX.sym("x", 1, 4)
+    c, b, w = unpack_theta(th, j)
+    ref = ca.Function("h", [th, xs], [ca.hessian(rbf_forward(xs, c, b, w), th)[0]])
+    rng = np.random.default_rng(2)
+    theta = pack_theta(rng.uniform(-0.7, 0.7, (j, 4)), rng.uniform(0.3, 1.5, j), rng.normal(size=j))
+    for xk in rng.uniform(-1, 1, (3, 4)):
+        full = np.array(ref(theta, xk))
+        got = np.zeros_like(full)
+        got[rows, cols] = np.array(fun(theta, np.append(xk, 2.5))).ravel()
+        tol = 1e-12 * np.abs(full).max()
+        np.testing.assert_allclose(got, 2.5 * np.triu(full), rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize("hessian", ["least-squares", "gauss-newton", "exact", "limited-memory"])
+def test_every_hessian_option_fits_within_bounds(small, hessian):
+    X, U = small
+    sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).sse
+    net = RBFNetwork(9, seed=0, max_iter=40, hessian=hessian).fit(X, U)
+    rep = net.fit_report_
+    assert rep.success and rep.hessian == hessian and rep.iterations > 0
+    assert rep.sse < 0.5 * sse0
+    assert rep.sse == pytest.approx(np.sum((U - net.predict(X)) ** 2), rel=1e-9)
+    assert np.all(net.widths_ >= 0.05) and np.all(net.widths_ <= 2.0)
+
+
+def test_fit_runs_blas_single_threaded_and_restores_the_thread_counts(small):
+    from piezo_opt.training.offline import _openblas_libraries
+
+    libs = _openblas_libraries()
+    if not libs:
+        pytest.skip("no OpenBLAS found in this process")
+    before = [get() for get, _ in libs]
+    inside = []
+    X, U = small
+    RBFNetwork(9, seed=0, max_iter=3).fit(
+        X, U, progress=lambda k, f: inside.append([get() for get, _ in libs])
+    )
+    assert inside and all(counts == [1] * len(libs) for counts in inside)
+    assert [get() for get, _ in libs] == before
