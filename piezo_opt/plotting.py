@@ -379,7 +379,13 @@ def plot_error_vs_parameter(
             alpha=0.7,
         )
         ax.set_xlabel(param, fontsize=8)
-        ax.set_title(f"{name} (Spearman ρ {entry['spearman_rho'][param]:+.2f})", fontsize=8)
+        rho = entry["spearman_rho"].get(param)
+        rho_dev = entry.get("spearman_rho_abs_deviation", {}).get(param)
+        if rho_dev is not None and (rho is None or abs(rho_dev) > abs(rho)):
+            label = f"Spearman ρ {rho_dev:+.2f} vs |x − median|"
+        else:
+            label = f"Spearman ρ {rho:+.2f}"
+        ax.set_title(f"{name} ({label})", fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel(f"e_rms at {f:g} Hz (µm)")
     return fig

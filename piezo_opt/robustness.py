@@ -386,9 +386,12 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
     dict
         ``controllers[name][f"{f:g}"]``: n, median / p95 / max of e_rms_um and e_max_um (µm),
         the nominal e_rms_um, and the stage parameter with the largest |Spearman ρ| against
-        e_rms; ``online[f"{f:g}"]``: units that improved, that recovered the nominal offline
-        error (within 10 %), and the agreement of predicted and measured learning verdicts;
-        ``n_stages``, ``n_failed``.
+        e_rms, of the parameter or of its distance from the median (which catches errors
+        growing both ways from the nominal); ``online[f"{f:g}"]``: units that improved,
+        that recovered the nominal offline error (within 10 %), the agreement of predicted
+        and measured learning verdicts and first-run error ratios; ``loop``: units on which
+        the nominal loop is unstable, 5th-percentile margins (dB, deg); ``n_stages``,
+        ``n_failed``.
     """
     ok = [r for r in rows if r.get("status", "ok") == "ok"]
     failed = {r["case_id"] for r in rows if r.get("status") == "failed"}
@@ -420,13 +423,20 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
                 continue
             e_rms = np.array([r["e_rms_um"] for r in sel], dtype=float)
             e_max = np.array([r["e_max_um"] for r in sel], dtype=float)
-            ranks = {
-                p: _spearman(np.array([r[p] for r in sel], dtype=float), e_rms)
+            params = {
+                p: np.array([r[p] for r in sel], dtype=float)
                 for p in _RANKED_PARAMETERS
                 if p in sel[0]
             }
-            finite = {p: v for p, v in ranks.items() if v is not None}
-            top = max(finite, key=lambda p: abs(finite[p])) if finite else None
+            ranks = {p: _spearman(x, e_rms) for p, x in params.items()}
+            # |x - median| catches errors that grow both ways from the nominal (a V shape)
+            ranks_dev = {p: _spearman(np.abs(x - np.median(x)), e_rms) for p, x in params.items()}
+            influence = {
+                p: max(abs(v) for v in (ranks[p], ranks_dev[p]) if v is not None)
+                for p in params
+                if ranks[p] is not None or ranks_dev[p] is not None
+            }
+            top = max(influence, key=influence.get) if influence else None
             entry = {
                 "n": len(sel),
                 "e_rms_um_median": float(np.median(e_rms)),
@@ -436,6 +446,7 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
                 "e_max_um_p95": float(np.percentile(e_max, 95)),
                 "most_influential_parameter": top,
                 "spearman_rho": ranks,
+                "spearman_rho_abs_deviation": ranks_dev,
             }
             key = _fkey(f)
             if bundle is not None:
@@ -461,6 +472,8 @@ def _online_summary(sel: list[dict], bundle: NominalBundle | None, key: str) -> 
         "verdict_agreement": float(
             np.mean([p == m for p, m in zip(predicted, measured, strict=True)])
         ),
+        "first_ratio_abs_error_median": _median_abs_diff(sel),
+        "first_ratio_sign_agreement": _sign_agreement(sel),
         "predicted": {v: predicted.count(v) for v in sorted(set(predicted))},
         "measured": {v: measured.count(v) for v in sorted(set(measured))},
     }
@@ -476,6 +489,14 @@ def _median_abs_diff(sel: list[dict]) -> float | None:
     d = np.array([r["predicted_first_ratio"] - r["measured_first_ratio"] for r in sel], float)
     d = d[np.isfinite(d)]
     return float(np.median(np.abs(d))) if d.size else None
+
+
+def _sign_agreement(sel: list[dict]) -> float | None:
+    """Fraction of predicted units where predicted and measured first ratios agree on < 1."""
+    p = np.array([r["predicted_first_ratio"] for r in sel], float)
+    m = np.array([r["measured_first_ratio"] for r in sel], float)
+    ok = np.isfinite(p) & np.isfinite(m)
+    return float(np.mean((p[ok] < 1) == (m[ok] < 1))) if ok.any() else None
 
 
 def markdown_summary(summary: dict, freqs_hz: Sequence[float] | None = None) -> str:

@@ -64,6 +64,12 @@ def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkey
         assert r["e_rms_best_um"] <= min(r["e_rms_first_um"], r["e_rms_um"])
         assert r["predicted_verdict"] in ("contracts", "diverges", "stalls")
         assert r["measured_verdict"] in ("contracts", "diverges", "stalls")
+    d = [abs(r["predicted_first_ratio"] - r["measured_first_ratio"]) for r in online]
+    d = [v for v in d if math.isfinite(v)]
+    if d:
+        assert summary["online"]["50"]["first_ratio_abs_error_median"] == pytest.approx(
+            float(np.median(d))
+        )
     pid = [r["e_rms_um"] for r in rows if r["controller"] == "PID" and r["freq_hz"] == 100.0]
     s = summary["controllers"]["PID"]["100"]
     assert s["n"] == 3 and s["e_rms_um_median"] == pytest.approx(np.median(pid))
@@ -103,3 +109,22 @@ def test_config_rejects_bad_settings():
         RobustnessConfig(freqs_hz=(10.0, -1.0))
     with pytest.raises(TypeError, match="StageVariation"):
         RobustnessConfig(variation={"resonance_factor": (1, 1)})
+
+
+def test_two_local_workers_and_a_dask_cluster_give_the_same_table(bundle, monkeypatch, tmp_path):
+    """The robustness sweep itself: process pool (2 workers) and LocalCluster, same seed."""
+    import distributed
+
+    import piezo_opt.robustness as rob
+
+    monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
+    cfg = RobustnessConfig(n_stages=3, freqs_hz=FREQS, online_runs=0, quick=True)
+    pool, _ = run_robustness(tmp_path / "pool", cfg, workers=2)
+    with distributed.LocalCluster(
+        n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None
+    ) as cluster:
+        dask, _ = run_robustness(tmp_path / "dask", cfg, scheduler=cluster.scheduler_address)
+    assert pool.n_ok == dask.n_ok == 3
+    assert pool.rows == dask.rows
+    a = (tmp_path / "pool" / "robustness.csv").read_bytes()
+    assert a == (tmp_path / "dask" / "robustness.csv").read_bytes()
