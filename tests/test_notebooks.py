@@ -2,10 +2,10 @@
 
 from pathlib import Path
 
+# in the test extra: a missing install must fail the run, not skip these tests
+import jupytext
+import nbclient
 import pytest
-
-jupytext = pytest.importorskip("jupytext")
-nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.py"))
 

@@ -16,7 +16,8 @@ CONFIG = {"study": "toy", "n": 6}
 
 @pytest.fixture(scope="module")
 def cluster():
-    distributed = pytest.importorskip("dask.distributed")
+    import distributed  # in the test extra: a missing install fails, not skips
+
     with distributed.LocalCluster(
         n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None
     ) as cl:
