@@ -1,6 +1,7 @@
 import argparse
 import csv
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -259,6 +260,31 @@ def test_cli_train_writes_a_loadable_model(recorded, tmp_path, capsys):
     u = net.predict(traj.features())
     assert u.shape == (traj.n_samples,) and np.all(np.isfinite(u))
     assert 0.5 < np.mean(u) < 9.5
+
+
+def _objective_at_iteration_0(err):
+    line = next(x for x in err.splitlines() if "IPOPT iteration    0" in x)
+    return float(line.split("=")[-1].split()[0])
+
+
+def test_cli_train_init_starts_from_a_saved_model(recorded, tmp_path, capsys):
+    first = tmp_path / "first.json"
+    argv = ["--data", str(recorded[0]), "--hidden", "7"]
+    assert _train([*argv, "--out", str(first), "--max-iter", "25"]) == 0
+    cold = _objective_at_iteration_0(capsys.readouterr().err)
+    saved = json.loads(first.read_text())["fit_report"]["sse"]
+    refined = tmp_path / "refined.json"
+    rc = _train([*argv, "--out", str(refined), "--max-iter", "10", "--init", str(first)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    warm = _objective_at_iteration_0(captured.err)
+    # the warm start begins where the saved model ended (½ SSE plus the tiny λ term)
+    assert warm == pytest.approx(0.5 * saved, rel=1e-3) and warm < 0.5 * cold
+    assert RBFNetwork.load(refined).scaler_ == RBFNetwork.load(first).scaler_
+    rc = _train(
+        [*argv[:2], "--hidden", "9", "--out", str(tmp_path / "x.json"), "--init", str(first)]
+    )
+    assert rc == 2 and "hidden nodes" in capsys.readouterr().err
 
 
 def test_cli_train_outputrandom_features(recorded, tmp_path, capsys):

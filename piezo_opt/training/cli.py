@@ -63,8 +63,12 @@ def _train(args: argparse.Namespace) -> tuple[RBFNetwork, Path]:
             file=sys.stderr,
             flush=True,
         )
+    init = None
+    if args.init is not None:
+        with task(f"reading the starting model {args.init}", quiet=quiet):
+            init = RBFNetwork.load(args.init)
     progress = None if quiet else _progress_printer(sys.stderr)
-    net.fit(data.X, data.U, progress=progress)
+    net.fit(data.X, data.U, init=init, progress=progress)
     out = net.save(args.out)
     return net, out
 
@@ -131,6 +135,13 @@ def register_train(subparsers: Any) -> argparse.ArgumentParser:
         help="Hessian given to IPOPT (default least-squares)",
     )
     p.add_argument("--seed", type=int, default=0, help="initialisation seed (default 0)")
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="MODEL.json",
+        help="start from this saved model (same --hidden; its feature scaling is kept), "
+        "e.g. to refine it on newly recorded runs",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=_cmd_train)
     return p
