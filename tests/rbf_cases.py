@@ -2,6 +2,8 @@
 
 import numpy as np
 
+from piezo_opt.rbf import RBFNetwork, unpack_theta
+
 
 def random_features(n, seed=0):
     """Features spanning the Table III range: r (µm), v (µm/s), a (µm/s²), jerk (µm/s³)."""
@@ -23,3 +25,17 @@ def known_network(j, seed=1, widths=(0.8, 1.5)):
     b = rng.uniform(*widths, j)
     w = rng.uniform(0.5, 1.5, j) * 5 / j
     return c, b, w
+
+
+def network_from(theta, scaler, n_hidden):
+    """A fitted RBFNetwork with parameters θ and a FeatureScaler, through the JSON form."""
+    c, b, w = unpack_theta(theta, n_hidden)
+    return RBFNetwork.from_dict(
+        {
+            "hyper_parameters": RBFNetwork(n_hidden).get_params(),
+            "scaler": scaler.to_dict(),
+            "centers": c.tolist(),
+            "widths": b.tolist(),
+            "weights_v": w.tolist(),
+        }
+    )

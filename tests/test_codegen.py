@@ -6,9 +6,10 @@ import subprocess
 
 import numpy as np
 import pytest
+from rbf_cases import network_from
 
 from piezo_opt import codegen, trajectories
-from piezo_opt.rbf import FeatureScaler, RBFNetwork, unpack_theta
+from piezo_opt.rbf import FeatureScaler
 from piezo_opt.training.online import (
     STATUS_NONFINITE_INPUT,
     STATUS_OK,
@@ -30,16 +31,7 @@ def _model(j=J, compress="asinh"):
     theta = np.concatenate(
         [rng.uniform(-0.8, 0.8, 4 * j), rng.uniform(0.5, 1.5, j), rng.uniform(0.1, 1.0, j)]
     )
-    c, b, w = unpack_theta(theta, j)
-    return RBFNetwork.from_dict(
-        {
-            "hyper_parameters": RBFNetwork(j).get_params(),
-            "scaler": scaler.to_dict(),
-            "centers": c.tolist(),
-            "widths": b.tolist(),
-            "weights_v": w.tolist(),
-        }
-    )
+    return network_from(theta, scaler, j)
 
 
 @pytest.fixture(scope="module")

@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rbf_cases import network_from
 
 from piezo_opt import trajectories
 from piezo_opt.feedback import design_for_stage
 from piezo_opt.plant import FunctionPlant
-from piezo_opt.rbf import FeatureScaler, RBFNetwork, rbf_forward, unpack_theta
+from piezo_opt.rbf import FeatureScaler, rbf_forward, unpack_theta
 from piezo_opt.stage import PiezoStage
 from piezo_opt.training.online import (
     STATUS_NONFINITE_INPUT,
@@ -220,26 +221,13 @@ def test_per_run_law_sums_eqs_16_to_18(grad_fun):
     assert np.array(th_bad).ravel().tobytes() == theta.tobytes()
 
 
-def _network(theta, scaler, j=J):
-    c, b, w = unpack_theta(theta, j)
-    return RBFNetwork.from_dict(
-        {
-            "hyper_parameters": RBFNetwork(j).get_params(),
-            "scaler": scaler.to_dict(),
-            "centers": c.tolist(),
-            "widths": b.tolist(),
-            "weights_v": w.tolist(),
-        }
-    )
-
-
 def test_feedforward_function_matches_the_network():
     traj = trajectories.sine(50.0, n_periods=1)
     X = traj.features()
     scaler = FeatureScaler.from_data(X)
     theta = _theta(6)
     theta[5 * J :] = np.abs(theta[5 * J :]) * 3
-    net = _network(theta, scaler)
+    net = network_from(theta, scaler, J)
     ff = feedforward_function(J)
     u_ff, x = ff.map(X.shape[0])(X.T, scaling_vector(scaler), theta)
     np.testing.assert_allclose(np.array(u_ff).ravel(), net.feedforward(traj), rtol=1e-12)

@@ -3,7 +3,7 @@ import json
 import casadi as ca
 import numpy as np
 import pytest
-from rbf_cases import known_network, random_features
+from rbf_cases import known_network, network_from, random_features
 
 from piezo_opt import trajectories
 from piezo_opt.rbf import (
@@ -191,19 +191,6 @@ def test_failed_fit_raises_and_keeps_previous_parameters(fitted):
     np.testing.assert_array_equal(net.theta_, before)
 
 
-def _network_from(theta, scaler, n_hidden=15):
-    c, b, w = unpack_theta(theta, n_hidden)
-    return RBFNetwork.from_dict(
-        {
-            "hyper_parameters": RBFNetwork(n_hidden).get_params(),
-            "scaler": scaler.to_dict(),
-            "centers": c.tolist(),
-            "widths": b.tolist(),
-            "weights_v": w.tolist(),
-        }
-    )
-
-
 def test_known_15_node_network_is_recovered_to_sse_1e_8():
     """Data of a known 15-node RBF; IPOPT from the truth perturbed by 5 % (seeded).
 
@@ -216,7 +203,7 @@ def test_known_15_node_network_is_recovered_to_sse_1e_8():
     U = rbf_forward(sc.transform(X), c, b, w)
     truth = pack_theta(c, b, w)
     start = truth * (1 + 0.05 * np.random.default_rng(0).normal(size=truth.size))
-    init = _network_from(start, sc)
+    init = network_from(start, sc, 15)
     sse0 = float(np.sum((U - init.predict(X)) ** 2))
     net = RBFNetwork(15, regularization=0.0, max_iter=300, seed=0).fit(X, U, init=init)
     rep = net.fit_report_
