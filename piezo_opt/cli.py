@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -46,7 +45,7 @@ from piezo_opt.codegen import register_codegen
 from piezo_opt.feedback import design_for_stage, plot_loop
 from piezo_opt.io import save_figure, write_json
 from piezo_opt.plotting import plot_tracking
-from piezo_opt.progress import task
+from piezo_opt.progress import task, timestamped
 from piezo_opt.stage import PiezoStage
 from piezo_opt.sweep_cli import register_sweep
 from piezo_opt.training.cli import register_train
@@ -173,12 +172,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from piezo_opt.reproduce import load_plant, run_reproduce
 
     plant = load_plant(args.plant) if args.plant else None
-    t0 = time.perf_counter()
-
-    def progress(line: str) -> None:
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:6.1f} s] {line}", file=sys.stderr, flush=True)
-
+    progress = timestamped(quiet=args.quiet)
     metrics = run_reproduce(
         args.out,
         plant=plant,

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TextIO
 
-__all__ = ["task"]
+__all__ = ["task", "timestamped"]
 
 
 @contextmanager
@@ -36,3 +36,23 @@ def task(label: str, *, stream: TextIO | None = None, quiet: bool = False) -> It
         raise
     if not quiet:
         print(f" done ({time.perf_counter() - t0:.2f} s)", file=out, flush=True)
+
+
+def timestamped(*, stream: TextIO | None = None, quiet: bool = False) -> Callable[[str], None]:
+    """Return a printer of progress lines prefixed by the seconds since its creation (s).
+
+    Parameters
+    ----------
+    stream : file-like, optional
+        Where to print; default standard error.
+    quiet : bool, default False
+        Print nothing.
+    """
+    t0 = time.perf_counter()
+
+    def say(line: str) -> None:
+        if not quiet:
+            out = sys.stderr if stream is None else stream
+            print(f"[{time.perf_counter() - t0:6.1f} s] {line}", file=out, flush=True)
+
+    return say

@@ -14,23 +14,12 @@ submits the same cases to an existing ``dask.distributed`` cluster instead.
 from __future__ import annotations
 
 import argparse
-import sys
-import time
 from pathlib import Path
 
 from piezo_opt.argtypes import frequency_list, nonnegative_int, positive_int
+from piezo_opt.progress import timestamped
 
 __all__ = ["register_sweep"]
-
-
-def _say(args: argparse.Namespace):
-    t0 = time.perf_counter()
-
-    def say(line: str) -> None:
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:6.1f} s] {line}", file=sys.stderr, flush=True)
-
-    return say
 
 
 def _progress(args: argparse.Namespace):
@@ -57,7 +46,7 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         resume=args.resume,
         progress=_progress(args),
-        say=_say(args),
+        say=timestamped(quiet=args.quiet),
     )
     print(markdown_summary(summary, config.freqs_hz))
     print(
@@ -79,6 +68,7 @@ def _cmd_hyper(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         resume=args.resume,
         progress=_progress(args),
+        say=timestamped(quiet=args.quiet),
     )
     print(
         f"{result.n_ok} cases ok, {result.n_failed} failed, {result.n_skipped} from the "

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
 from piezo_opt.argtypes import positive_int
 from piezo_opt.hyper import format_summary, run_hyper
+from piezo_opt.progress import timestamped
 from piezo_opt.sweep import ProgressBar
 
 
@@ -44,12 +44,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.workers is not None and args.scheduler is not None:
         parser.error("give either --workers or --scheduler, not both")
-    t0 = time.perf_counter()
-
-    def say(line: str) -> None:
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:6.1f} s] {line}", file=sys.stderr, flush=True)
-
+    say = timestamped(quiet=args.quiet)
     out = Path(args.out)
     result = run_hyper(
         out,

@@ -1,4 +1,5 @@
 import json
+import re
 
 import pytest
 
@@ -47,3 +48,16 @@ def test_out_of_range_frequency_is_a_clear_error(tmp_path, capsys):
     assert code == 2
     assert "Nyquist" in capsys.readouterr().err
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_timestamped_progress_prefixes_seconds_and_can_be_quiet():
+    import io
+
+    from piezo_opt.progress import timestamped
+
+    buf = io.StringIO()
+    timestamped(stream=buf)("training the network")
+    assert re.fullmatch(r"\[ +\d+\.\d s\] training the network\n", buf.getvalue())
+    quiet = io.StringIO()
+    timestamped(stream=quiet, quiet=True)("nothing")
+    assert quiet.getvalue() == ""
