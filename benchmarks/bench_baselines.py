@@ -8,7 +8,7 @@ f = 1, 10, 50, 100 Hz (``trajectories.sine(f)``: 2, 2, 5 and 10 periods from the
 state); e_max and e_rms over the last period, from the true (noise-free) position.
 
 Controllers, all identified from simulated measurements by
-:func:`piezo_opt.baselines.identify_baselines` (never from the stage's parameters):
+:func:`piezo_opt.baselines.identification.identify_baselines` (never from the stage's parameters):
 
 * IFF: inverse Hammerstein feedforward (MPI with 7 plays and 3 dead zones + 2nd-order mode
   with dead time), open loop;
@@ -28,11 +28,11 @@ import platform
 import time
 from pathlib import Path
 
-from piezo_opt import trajectories
-from piezo_opt.baselines import identify_baselines
-from piezo_opt.feedback import design_for_stage
+from piezo_opt.baselines.identification import identify_baselines
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
-from piezo_opt.stage import PiezoStage
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 
 FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
 

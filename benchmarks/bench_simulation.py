@@ -15,11 +15,11 @@ import statistics
 import time
 from pathlib import Path
 
-from piezo_opt import trajectories
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import design_for_stage
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
-from piezo_opt.stage import PiezoStage
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 
 
 def _time(fn, repeat: int) -> list[float]:

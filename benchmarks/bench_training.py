@@ -38,15 +38,15 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt import trajectories
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import design_for_stage
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
-from piezo_opt.rbf import RBFNetwork
-from piezo_opt.stage import PiezoStage
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 from piezo_opt.training.gradient_descent import DEFAULT_LEARNING_RATES, fit_gradient_descent
-from piezo_opt.training.offline import FitError
+from piezo_opt.training.solve import FitError
 
 FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
 

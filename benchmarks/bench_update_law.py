@@ -7,13 +7,13 @@ Workload: the 4-15-1 network's per-sample update (eqs. 15–21, descent, project
 guard), one call per sample with the parameters fed back (a recursion, as in a control
 loop), inputs cycling through 1,000 precomputed samples.
 
-* (a) generated C (``piezo_opt.codegen.generate``) in a compiled harness: the harness and
+* (a) generated C (``piezo_opt.codegen.generator.generate``) in a compiled harness: the harness and
   the generated ``rbf_update.c`` compiled together into one static executable, 1,000,000
   calls, best of ``--repeat`` rounds (all executables run in turn each round); double and
   float, with the Makefile's default flags (``-O2``) and with ``-O3 -march=native``; also
   the double code through the ``-fPIC`` shared library called from the same harness;
 * (b) the CasADi ``Function`` called from Python (the SX virtual machine), numpy in/out;
-* (c) a straightforward numpy implementation (:func:`piezo_opt.training.online.numpy_update`).
+* (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`).
 
 Also timed: the generated feedforward (``rbf_feedforward``, raw features in), the other
 per-sample call of a controller. Timings are the best of ``--repeat`` runs; the JSON records
@@ -39,7 +39,7 @@ import numpy as np
 
 from piezo_opt import codegen
 from piezo_opt.io import write_json
-from piezo_opt.training.online import numpy_update, update_law
+from piezo_opt.learning.law import numpy_update, update_law
 
 J = 15
 ETA = (1e-4, 1e-4, 1e-3)

@@ -26,13 +26,14 @@ import tempfile
 
 from IPython.display import Image, display
 
-from piezo_opt import trajectories
-from piezo_opt.characterise import hysteresis_loop
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import design_for_stage, plot_loop
-from piezo_opt.plotting import plot_tracking
-from piezo_opt.rbf import RBFNetwork
-from piezo_opt.stage import PiezoStage
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.plant.characterise import hysteresis_loop
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plotting.loop import plot_loop
+from piezo_opt.plotting.tracking import plot_tracking
+from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 
 QUICK = os.environ.get("PIEZO_OPT_QUICK") == "1"

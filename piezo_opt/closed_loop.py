@@ -6,7 +6,7 @@ sample; ``y_initial_um`` before the first), forms ``e[k] = r[k] − y[k]``, the 
 applies it for one sample. Every controller of a study is a feedforward signal plus an
 optional feedback block run through this one function, so their numbers are comparable.
 
-On the built-in :class:`~piezo_opt.stage.PiezoStage` the whole loop (feedforward signal,
+On the built-in :class:`~piezo_opt.plant.stage.PiezoStage` the whole loop (feedforward signal,
 feedback law and stage) runs as one compiled CasADi ``mapaccum``; any other Plant runs in a
 Python step loop. Both give the same numbers on the built-in stage.
 """
@@ -23,9 +23,9 @@ import numpy as np
 
 from piezo_opt.compiled import ChunkedRunner
 from piezo_opt.metrics import e_max, e_rms, window_mask
-from piezo_opt.plant import OpenLoopPlant, Plant, as_plant
-from piezo_opt.stage.stage import PiezoStage, check_signal
-from piezo_opt.trajectories import Trajectory
+from piezo_opt.plant.protocol import OpenLoopPlant, Plant, as_plant
+from piezo_opt.plant.stage import PiezoStage, check_signal
+from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = ["Feedback", "TrackingResult", "simulate"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from piezo_opt.trajectories import Trajectory
+from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = ["e_max", "e_rms", "window_mask"]
 

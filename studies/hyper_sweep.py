@@ -1,6 +1,6 @@
 """Hyper-parameter sweep of the RBF feedforward: hidden nodes × λ × online step fraction.
 
-A thin script over :func:`piezo_opt.hyper.run_hyper`. On the built-in stage with the
+A thin script over :func:`piezo_opt.studies.hyper.run_hyper`. On the built-in stage with the
 designed PI + notch loop it records the training set once, then for every (n_hidden, λ) of
 the grid cross-validates the IPOPT fit, fits the whole set, tracks the Table III sines with
 the network (OfflineRBFNN+FB) and learns online run to run at the highest frequency for
@@ -19,10 +19,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from piezo_opt.argtypes import positive_int
-from piezo_opt.hyper import format_summary, run_hyper
+from piezo_opt.cli.argtypes import positive_int
 from piezo_opt.progress import timestamped
-from piezo_opt.sweep import ProgressBar
+from piezo_opt.studies.hyper import format_summary, run_hyper
+from piezo_opt.sweep.runner import ProgressBar
 
 
 def main(argv: Sequence[str] | None = None) -> int:

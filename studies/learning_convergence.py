@@ -1,11 +1,11 @@
 """Learning convergence: predicted against measured run-to-run contraction of the learner.
 
-A thin script over :mod:`piezo_opt.analysis`. On the built-in stage with the designed PI +
-notch it starts the run-to-run learner from the network of its first run
-(:func:`~piezo_opt.analysis.warm_start`) at each sine frequency and, for three settings of
-the learning rate, predicts the contraction ``ρ = |1 − L T|`` (and its harmonic-coupled
-form) with :func:`~piezo_opt.analysis.convergence_check`, then measures the learning curve
-with the learner's stops switched off:
+A thin script over :mod:`piezo_opt.learning.convergence`. On the built-in stage with the
+designed PI + notch it starts the run-to-run learner from the network of its first run
+(:func:`~piezo_opt.learning.convergence.warm_start`) at each sine frequency and, for three
+settings of the learning rate, predicts the contraction ``ρ = |1 − L T|`` (and its harmonic-coupled
+form) with :func:`~piezo_opt.learning.convergence.convergence_check`, then measures the
+learning curve with the learner's stops switched off:
 
 * ``default``: η 'auto' (step fraction 0.5), 300 epochs per run;
 * ``too large, 1 epoch``: step fraction 1.25 (2.5× the default rates), one epoch: the step
@@ -32,13 +32,13 @@ from typing import Any
 
 from matplotlib.figure import Figure
 
-from piezo_opt import trajectories
-from piezo_opt.analysis import measured_contraction, predict_and_measure, warm_start
-from piezo_opt.feedback import design_for_stage
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import save_figure, write_json
-from piezo_opt.plotting import plot_convergence
-from piezo_opt.stage import PiezoStage
-from piezo_opt.training.online import RunToRunLearner
+from piezo_opt.learning.convergence import measured_contraction, predict_and_measure, warm_start
+from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plotting.learning import plot_convergence
+from piezo_opt.signals import trajectories
 
 #: Learner settings compared (besides network, n_runs and the switched-off stops).
 CASES: dict[str, dict[str, Any]] = {

@@ -18,10 +18,10 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 
-from piezo_opt.feedback import design_for_stage
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import save_figure
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.progress import task
-from piezo_opt.stage import PiezoStage
 from piezo_opt.training.dataset import FEATURE_SOURCES, dataset_from_runs, training_runs
 from piezo_opt.training.selection import NodeSelection, select_hidden_nodes
 

@@ -1,4 +1,4 @@
-"""Robustness over unit-to-unit stage variation (a thin script over piezo_opt.robustness).
+"""Robustness over unit-to-unit stage variation (a thin script over piezo_opt.studies.robustness).
 
 Every Table III controller is designed and trained once on the nominal built-in stage and
 evaluated on ``--n`` perturbed stages (resonance ±20 %, damping ×0.5–2, hysteresis weights

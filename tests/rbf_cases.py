@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from piezo_opt.rbf import RBFNetwork, unpack_theta
+from piezo_opt.rbf.core import unpack_theta
+from piezo_opt.rbf.network import RBFNetwork
 
 
 def random_features(n, seed=0):

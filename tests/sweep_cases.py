@@ -49,10 +49,11 @@ def stage_case(variation, seed, ki, case):
     A fixed gain ``ki`` (V/(µm·s)) instead of ``design_for_stage``: the robust design takes
     about 10 s per process, too slow for a unit test.
     """
-    from piezo_opt import trajectories
     from piezo_opt.closed_loop import simulate
-    from piezo_opt.feedback import DiscretePID, PIDGains
-    from piezo_opt.stage import PiezoStage, StageParams, draw_stage
+    from piezo_opt.control.pid import DiscretePID, PIDGains
+    from piezo_opt.plant.stage import PiezoStage, StageParams
+    from piezo_opt.plant.variation import draw_stage
+    from piezo_opt.signals import trajectories
 
     params, drawn = draw_stage(variation, StageParams(), seed, case.params["index"])
     stage = PiezoStage(params, seed=case.params["index"])

@@ -6,8 +6,8 @@ import control
 import numpy as np
 import pytest
 
-from piezo_opt import trajectories
-from piezo_opt.analysis import (
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.learning.convergence import (
     MAX_HALVINGS,
     ConvergenceCheck,
     compare_contraction,
@@ -19,17 +19,17 @@ from piezo_opt.analysis import (
     learning_samples,
     measured_contraction,
     measured_verdict,
-    network_jacobian,
     predict_and_measure,
     predicted_error_ratio,
     warm_start,
 )
-from piezo_opt.feedback import design_for_stage
-from piezo_opt.plotting import plot_convergence
-from piezo_opt.rbf import rbf_forward, unpack_theta
-from piezo_opt.stage import PiezoStage, StageParams
+from piezo_opt.learning.law import run_update_law
+from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plotting.learning import plot_convergence
+from piezo_opt.rbf.core import network_jacobian, rbf_forward, unpack_theta
+from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import Dataset
-from piezo_opt.training.online import RunToRunLearner, run_update_law
 
 FS = 1000.0
 TS = 1.0 / FS

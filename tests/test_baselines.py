@@ -9,30 +9,35 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from piezo_opt import trajectories
-from piezo_opt.baselines import (
+from piezo_opt.baselines.hammerstein import (
     HammersteinFeedforward,
     HammersteinModel,
     LinearDynamics,
+    identify_linear_dynamics,
+)
+from piezo_opt.baselines.identification import (
+    _signal_trajectory,
+    dynamic_excitation,
+    identify_baselines,
+)
+from piezo_opt.baselines.mpi import (
     MPIFeedforward,
     MPIModel,
     check_invertible,
-    dynamic_excitation,
-    identify_baselines,
-    identify_linear_dynamics,
     identify_mpi,
-    load_model,
     mpi_forward_step,
-    register_identify,
 )
-from piezo_opt.baselines.pipeline import _signal_trajectory
+from piezo_opt.baselines.recorded import load_model
+from piezo_opt.cli.identify import register_identify
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import DiscretePID, PIDGains, design_for_stage
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.io import RecordedRun, write_json, write_run_csv
-from piezo_opt.plant import FunctionPlant
-from piezo_opt.stage import PiezoStage, StageParams
-from piezo_opt.stage.dynamics import mode_zoh
-from piezo_opt.stage.hysteresis import mpi_response
+from piezo_opt.plant.dynamics import mode_zoh
+from piezo_opt.plant.hysteresis import mpi_response
+from piezo_opt.plant.protocol import FunctionPlant
+from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.signals import trajectories
 
 FS = 20_000.0
 

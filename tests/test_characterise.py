@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from piezo_opt.characterise import frequency_response, loop_width, resonance_hz
-from piezo_opt.plant import FunctionPlant
+from piezo_opt.control.identification import frequency_response, resonance_hz
+from piezo_opt.plant.characterise import loop_width
+from piezo_opt.plant.protocol import FunctionPlant
 
 
 def test_loop_width_of_an_ellipse():

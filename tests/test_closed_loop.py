@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from piezo_opt import trajectories
 from piezo_opt.closed_loop import TrackingResult, simulate
-from piezo_opt.feedback import DiscretePID, PIDGains
-from piezo_opt.plant import FunctionPlant, OpenLoopPlant
-from piezo_opt.stage import PiezoStage
+from piezo_opt.control.pid import DiscretePID, PIDGains
+from piezo_opt.plant.protocol import FunctionPlant, OpenLoopPlant
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 
 
 @pytest.fixture(scope="module")

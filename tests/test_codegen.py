@@ -8,15 +8,17 @@ import numpy as np
 import pytest
 from rbf_cases import network_from
 
-from piezo_opt import codegen, trajectories
-from piezo_opt.rbf import FeatureScaler
-from piezo_opt.training.online import (
+from piezo_opt import codegen
+from piezo_opt.cli.codegen import register_codegen
+from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
     STATUS_OK,
     feedforward_function,
     scaling_vector,
     update_law,
 )
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.signals import trajectories
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
@@ -292,7 +294,7 @@ def test_load_refuses_a_float_build_and_a_missing_library(built, tmp_path):
 
 def _parser():
     parser = argparse.ArgumentParser(prog="piezo-opt")
-    codegen.register_codegen(parser.add_subparsers(dest="command", required=True))
+    register_codegen(parser.add_subparsers(dest="command", required=True))
     return parser
 
 

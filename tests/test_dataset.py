@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from piezo_opt import trajectories
-from piezo_opt.feedback import DiscretePID, PIDGains
+from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.io import RecordedRun
-from piezo_opt.stage import PiezoStage
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import Dataset, dataset_from_runs, output_features, training_runs
 
 

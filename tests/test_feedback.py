@@ -1,4 +1,4 @@
-"""Tests for piezo_opt.feedback (PI/notch design, discrete controller, anti-windup, plots)."""
+"""Tests for piezo_opt.control.pid (PI/notch design, discrete controller, anti-windup, plots)."""
 
 from __future__ import annotations
 
@@ -13,15 +13,10 @@ import control
 import numpy as np
 import pytest
 
-from piezo_opt.feedback import (
-    DiscretePID,
-    FeedbackDesign,
-    PIDGains,
-    analyse_loop,
-    controller_tf,
-    design_pid,
-    plot_loop,
-)
+from piezo_opt.control.design import FeedbackDesign, design_pid
+from piezo_opt.control.loop import analyse_loop
+from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
+from piezo_opt.plotting.loop import plot_loop
 
 FS = 20_000.0
 TS = 1.0 / FS
@@ -30,7 +25,7 @@ ZETA = 0.02
 F_AMP = 5000.0
 
 # dense grids used by the tests to recompute |S| and the margins with python-control (up to
-# just below Nyquist); deliberately different from the grids used inside piezo_opt.feedback
+# just below Nyquist); deliberately different from the grids used inside piezo_opt.control.pid
 OMEGA_DENSE = 2.0 * np.pi * np.logspace(-1.0, math.log10(0.5 * FS * (1.0 - 1e-5)), 20_000)
 OMEGA_MARGINS = 2.0 * np.pi * np.logspace(-1.3, math.log10(0.5 * FS * (1.0 - 1e-5)), 5_000)
 

@@ -4,10 +4,11 @@ import control
 import numpy as np
 import pytest
 
-from piezo_opt import trajectories
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import controller_tf, design_for_stage
-from piezo_opt.stage import PiezoStage
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.control.pid import controller_tf
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Hyper-parameter sweep (piezo_opt.hyper): grid checks, the quick sweep, its files, resume."""
+"""Hyper-parameter sweep (piezo_opt.studies.hyper): grid, the quick sweep, its files, resume."""
 
 import json
 import math
@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from piezo_opt.hyper import (
+from piezo_opt.studies.hyper import (
     MAX_STEP_FRACTION,
     QUICK_GRID,
     QUICK_SETTINGS,
@@ -20,7 +20,7 @@ from piezo_opt.hyper import (
     run_hyper,
     summarise,
 )
-from piezo_opt.sweep import read_journal, read_sweep_csv
+from piezo_opt.sweep.runner import read_journal, read_sweep_csv
 
 FREQS = [f"{f:g}Hz" for f in QUICK_SETTINGS.freqs_hz]
 #: Columns that are wall times: they differ between a run and its resumed copy.
@@ -227,7 +227,7 @@ def test_resume_after_partial_run_gives_the_same_table(quick_sweep, tmp_path):
 
 
 def test_failed_cases_do_not_break_summary_and_figures(quick_sweep, tmp_path):
-    from piezo_opt.hyper import plot_closed_loop, plot_cv_sse
+    from piezo_opt.plotting.hyper import plot_closed_loop, plot_cv_sse
 
     _, result = quick_sweep
     failed_id = result.rows[0]["case_id"]

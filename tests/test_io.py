@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
-from piezo_opt import trajectories
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import DiscretePID, PIDGains
+from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.io import RecordedRun, read_run_csv, write_json, write_run_csv
-from piezo_opt.stage import PiezoStage
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 
 HEADER = "t_s,r_um,u_ff_v,u_fb_v,y_um\n"
 

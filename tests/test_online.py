@@ -7,25 +7,24 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rbf_cases import network_from
 
-from piezo_opt import trajectories
-from piezo_opt.feedback import design_for_stage
-from piezo_opt.plant import FunctionPlant
-from piezo_opt.rbf import FeatureScaler, rbf_forward, unpack_theta
-from piezo_opt.stage import PiezoStage
-from piezo_opt.training.online import (
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
     STATUS_NONFINITE_RESULT,
     STATUS_OK,
-    LearningCurve,
-    RunToRunLearner,
     feedforward_function,
     gradient_function,
     numpy_update,
-    per_group,
     run_update_law,
     scaling_vector,
     update_law,
 )
+from piezo_opt.learning.learner import LearningCurve, RunToRunLearner
+from piezo_opt.plant.protocol import FunctionPlant
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.rbf.core import per_group, rbf_forward, unpack_theta
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.signals import trajectories
 
 J = 6
 B_MIN, B_MAX = 0.05, 2.0

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from piezo_opt.plant import FunctionPlant, OpenLoopPlant, Plant, as_plant
-from piezo_opt.stage import PiezoStage
+from piezo_opt.plant.protocol import FunctionPlant, OpenLoopPlant, Plant, as_plant
+from piezo_opt.plant.stage import PiezoStage
 
 
 def test_piezo_stage_is_a_plant():

@@ -5,16 +5,12 @@ import numpy as np
 import pytest
 from rbf_cases import known_network, network_from, random_features
 
-from piezo_opt import trajectories
-from piezo_opt.rbf import (
-    FeatureScaler,
-    NotFittedError,
-    RBFNetwork,
-    pack_theta,
-    rbf_forward,
-    unpack_theta,
-)
-from piezo_opt.training.offline import FitError, residual_jacobian_function
+from piezo_opt.rbf.core import pack_theta, rbf_forward, unpack_theta
+from piezo_opt.rbf.network import NotFittedError, RBFNetwork
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.signals import trajectories
+from piezo_opt.training.problem import residual_jacobian_function
+from piezo_opt.training.solve import FitError
 
 
 def _truth():

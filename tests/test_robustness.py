@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_opt.robustness import (
+from piezo_opt.plant.variation import StageVariation
+from piezo_opt.studies.robustness import (
     CONTROLLERS,
     ONLINE_CONTROLLER,
     RobustnessConfig,
@@ -13,8 +14,7 @@ from piezo_opt.robustness import (
     run_robustness,
     stage_cases,
 )
-from piezo_opt.stage import StageVariation
-from piezo_opt.sweep import read_sweep_csv
+from piezo_opt.sweep.runner import read_sweep_csv
 
 FREQS = (10.0, 100.0)
 
@@ -45,7 +45,7 @@ def test_unperturbed_stage_reproduces_the_nominal_errors(bundle, config):
 
 
 def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkeypatch):
-    import piezo_opt.robustness as rob
+    import piezo_opt.studies.robustness as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     result, summary = run_robustness(tmp_path, config, workers=1)
@@ -82,7 +82,7 @@ def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkey
 
 def test_a_stage_that_cannot_be_built_is_a_failed_row(bundle, monkeypatch, tmp_path):
     """A mode above fs/2 is not a valid stage: that case fails, the sweep completes."""
-    import piezo_opt.robustness as rob
+    import piezo_opt.studies.robustness as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     bad = RobustnessConfig(
@@ -115,7 +115,7 @@ def test_two_local_workers_and_a_dask_cluster_give_the_same_table(bundle, monkey
     """The robustness sweep itself: process pool (2 workers) and LocalCluster, same seed."""
     import distributed
 
-    import piezo_opt.robustness as rob
+    import piezo_opt.studies.robustness as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     cfg = RobustnessConfig(n_stages=3, freqs_hz=FREQS, online_runs=0, quick=True)

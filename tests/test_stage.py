@@ -4,14 +4,10 @@ import control
 import numpy as np
 import pytest
 
-from piezo_opt.characterise import (
-    creep_per_decade,
-    frequency_response,
-    hysteresis_loop,
-    resonance_hz,
-)
-from piezo_opt.plant import FunctionPlant
-from piezo_opt.stage import PiezoStage, StageParams
+from piezo_opt.control.identification import frequency_response, resonance_hz
+from piezo_opt.plant.characterise import creep_per_decade, hysteresis_loop
+from piezo_opt.plant.protocol import FunctionPlant
+from piezo_opt.plant.stage import PiezoStage, StageParams
 
 FS = 20_000.0
 

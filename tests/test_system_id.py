@@ -1,15 +1,15 @@
 import numpy as np
 import pytest
 
-from piezo_opt.characterise import frequency_response
-from piezo_opt.feedback import analyse_loop
-from piezo_opt.plant import FunctionPlant
-from piezo_opt.stage import PiezoStage
-from piezo_opt.system_id import design_for_plant, fit_loop_model
+from piezo_opt.control.design import design_for_plant
+from piezo_opt.control.identification import fit_loop_model, frequency_response
+from piezo_opt.control.loop import analyse_loop
+from piezo_opt.plant.protocol import FunctionPlant
+from piezo_opt.plant.stage import PiezoStage
 
 
 def test_fit_recovers_a_known_loop_model():
-    from piezo_opt.system_id import LoopModelFit
+    from piezo_opt.control.identification import LoopModelFit
 
     true = LoopModelFit(8.0, 3000.0, 1500.0, 0.03, 0.0, 1)
     model = true.model(20_000.0)

@@ -8,20 +8,23 @@ import numpy as np
 import pytest
 from rbf_cases import known_network, random_features
 
-from piezo_opt import trajectories
+from piezo_opt.cli.train import register_train
 from piezo_opt.closed_loop import simulate
-from piezo_opt.feedback import design_for_stage
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import RecordedRun, write_run_csv
-from piezo_opt.rbf import FeatureScaler, NotFittedError, RBFNetwork, pack_theta, rbf_forward
-from piezo_opt.stage import PiezoStage
-from piezo_opt.training.cli import register_train
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.rbf.core import pack_theta, rbf_forward
+from piezo_opt.rbf.network import NotFittedError, RBFNetwork
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.signals import trajectories
 from piezo_opt.training.gradient_descent import (
     DEFAULT_LEARNING_RATES,
     LossGradient,
     fit_gradient_descent,
 )
-from piezo_opt.training.offline import FitError, initial_theta
+from piezo_opt.training.init import initial_theta
 from piezo_opt.training.selection import kfold_indices, select_hidden_nodes
+from piezo_opt.training.solve import FitError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -332,7 +335,7 @@ def _ad_lagrangian(x, u, xc, lam_diag, n_hidden):
     """CasADi AD reference: (θ, σ, λ_g) -> (f, ∇f, triu ∇²(σ f + λ_gᵀ g))."""
     import casadi as ca
 
-    from piezo_opt.rbf import unpack_theta
+    from piezo_opt.rbf.core import unpack_theta
 
     th = ca.MX.sym("theta", 6 * n_hidden)
     sigma = ca.MX.sym("sigma")
@@ -348,7 +351,7 @@ def test_least_squares_objective_gradient_and_hessian_equal_casadi_ad():
     """The callbacks IPOPT gets (compiled per-sample terms, padded chunks) against AD."""
     import casadi as ca
 
-    from piezo_opt.training import offline
+    from piezo_opt.training import problem as offline
 
     rng = np.random.default_rng(11)
     j, n, m = 5, 37, 6  # 37 samples in chunks of 8: the last chunk is padded
@@ -382,8 +385,8 @@ def test_least_squares_objective_gradient_and_hessian_equal_casadi_ad():
 def test_output_hessian_function_equals_casadi_hessian():
     import casadi as ca
 
-    from piezo_opt.rbf import unpack_theta
-    from piezo_opt.training.offline import output_hessian_function
+    from piezo_opt.rbf.core import unpack_theta
+    from piezo_opt.training.problem import output_hessian_function
 
     j = 4
     fun, rows, cols = output_hessian_function(j)
@@ -415,7 +418,7 @@ def test_every_hessian_option_fits_within_bounds(small, hessian):
 
 
 def test_fit_runs_blas_single_threaded_and_restores_the_thread_counts(small):
-    from piezo_opt.training.offline import _openblas_libraries
+    from piezo_opt.training.solve import _openblas_libraries
 
     libs = _openblas_libraries()
     if not libs:

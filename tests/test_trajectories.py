@@ -1,4 +1,4 @@
-"""Tests for piezo_opt.trajectories (units: µm, s, Hz)."""
+"""Tests for piezo_opt.signals.trajectories (units: µm, s, Hz)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from piezo_opt import trajectories as tr
-from piezo_opt.trajectories import Trajectory
+from piezo_opt.signals import excitation as ex
+from piezo_opt.signals import trajectories as tr
+from piezo_opt.signals.trajectories import Trajectory
 
 FS_FINE = 1e6  # high rate for the finite-difference cross-checks
 
@@ -82,7 +83,7 @@ def test_sine_length_options():
 
 
 def test_last_period_mask_non_periodic_and_too_short():
-    c = tr.chirp(1.0, 10.0, 0.1)
+    c = ex.chirp(1.0, 10.0, 0.1)
     assert c.period_s is None
     assert c.last_period_mask().all()
     short = tr.sine(10.0, duration_s=0.05)
@@ -206,48 +207,48 @@ def test_polynomial_errors(kwargs, match):
 def test_multisine_values_and_period():
     freqs, amps = [10.0, 20.0, 35.0], [5.0, 4.0, 3.0]
     phases = [0.1, 0.2, 0.3]
-    traj = tr.multisine(freqs, amps, phases_rad=phases, duration_s=0.4)
+    traj = ex.multisine(freqs, amps, phases_rad=phases, duration_s=0.4)
     t = traj.t
     expected = 50.0 + sum(
         a * np.sin(2 * np.pi * f * t + p) for f, a, p in zip(freqs, amps, phases, strict=True)
     )
     np.testing.assert_allclose(traj.r, expected, atol=1e-10)
     assert traj.period_s == pytest.approx(0.2)  # gcd(10, 20, 35) = 5 Hz
-    assert tr.multisine([1.5, 2.5], [1.0, 1.0]).period_s == pytest.approx(2.0)
-    assert tr.multisine([10.0, 10.0 * math.sqrt(2)], [1.0, 1.0]).period_s is None
+    assert ex.multisine([1.5, 2.5], [1.0, 1.0]).period_s == pytest.approx(2.0)
+    assert ex.multisine([10.0, 10.0 * math.sqrt(2)], [1.0, 1.0]).period_s is None
     # default length for a periodic multisine: whole periods covering max(2 periods, 0.1 s)
-    assert tr.multisine(freqs, amps).n_samples == 2 * 4000
+    assert ex.multisine(freqs, amps).n_samples == 2 * 4000
 
 
 def test_multisine_phases():
     freqs, amps = [1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 1.0, 1.0]
-    a = tr.multisine(freqs, amps, duration_s=0.1)
-    b = tr.multisine(freqs, amps, duration_s=0.1)
+    a = ex.multisine(freqs, amps, duration_s=0.1)
+    b = ex.multisine(freqs, amps, duration_s=0.1)
     np.testing.assert_array_equal(a.r, b.r)  # Schroeder phases are deterministic
     schroeder = np.mod(-np.pi * np.arange(1, 5) * np.arange(0, 4) / 4, 2 * np.pi)
-    c = tr.multisine(freqs, amps, phases_rad=schroeder, duration_s=0.1)
+    c = ex.multisine(freqs, amps, phases_rad=schroeder, duration_s=0.1)
     np.testing.assert_allclose(a.r, c.r, atol=1e-12)
-    s1 = tr.multisine(freqs, amps, seed=3, duration_s=0.1)
-    s2 = tr.multisine(freqs, amps, seed=3, duration_s=0.1)
-    s3 = tr.multisine(freqs, amps, seed=4, duration_s=0.1)
+    s1 = ex.multisine(freqs, amps, seed=3, duration_s=0.1)
+    s2 = ex.multisine(freqs, amps, seed=3, duration_s=0.1)
+    s3 = ex.multisine(freqs, amps, seed=4, duration_s=0.1)
     np.testing.assert_array_equal(s1.r, s2.r)
     assert np.max(np.abs(s1.r - s3.r)) > 1e-3
     with pytest.raises(ValueError, match="seed"):
-        tr.multisine(freqs, amps, seed=1, phases_rad=[0, 0, 0, 0])
+        ex.multisine(freqs, amps, seed=1, phases_rad=[0, 0, 0, 0])
 
 
 def test_multisine_derivatives_match_finite_differences():
-    traj = tr.multisine([7.0, 31.0, 90.0], [10.0, 5.0, 2.0], seed=0, duration_s=0.02, fs_hz=FS_FINE)
+    traj = ex.multisine([7.0, 31.0, 90.0], [10.0, 5.0, 2.0], seed=0, duration_s=0.02, fs_hz=FS_FINE)
     _assert_derivative_chain(traj, rtol=1e-5)
 
 
 def test_multisine_stroke_uses_sampled_range():
     # aligned peaks: 50 + 40 + 40 = 130 µm is out of stroke
     with pytest.raises(ValueError, match="out of stroke"):
-        tr.multisine([10.0, 20.0], [40.0, 40.0], phases_rad=[np.pi / 2, np.pi / 2])
+        ex.multisine([10.0, 20.0], [40.0, 40.0], phases_rad=[np.pi / 2, np.pi / 2])
     # the amplitude sum (56 µm) exceeds the half-stroke, but max|sin x + sin 2x| = 1.76,
     # so the sampled signal (50 ± 49.3 µm) fits and is accepted
-    traj = tr.multisine([10.0, 20.0], [28.0, 28.0], phases_rad=[0.0, 0.0])
+    traj = ex.multisine([10.0, 20.0], [28.0, 28.0], phases_rad=[0.0, 0.0])
     assert 0.0 <= traj.r.min() < 1.5
     assert 98.5 < traj.r.max() <= 100.0
 
@@ -265,7 +266,7 @@ def _last_cycle_frequency(traj: Trajectory, offset: float) -> tuple[float, float
 
 @pytest.mark.parametrize("method", ["linear", "logarithmic"])
 def test_chirp_derivatives_match_finite_differences(method):
-    traj = tr.chirp(5.0, 200.0, 0.05, method=method, fs_hz=FS_FINE)
+    traj = ex.chirp(5.0, 200.0, 0.05, method=method, fs_hz=FS_FINE)
     assert traj.r[0] == pytest.approx(10.0, abs=1e-12)
     assert traj.v[0] == 0.0
     assert traj.period_s is None
@@ -275,7 +276,7 @@ def test_chirp_derivatives_match_finite_differences(method):
 @pytest.mark.parametrize("method", ["linear", "logarithmic"])
 def test_chirp_frequency_sweep(method):
     f0, f1, dur = 2.0, 100.0, 1.0
-    traj = tr.chirp(f0, f1, dur, method=method)
+    traj = ex.chirp(f0, f1, dur, method=method)
     assert traj.n_samples == 20_000
     assert np.min(traj.r) >= 10.0 and np.max(traj.r) <= 90.0
 
@@ -299,7 +300,7 @@ def test_chirp_frequency_sweep(method):
 
 
 def test_chirp_log_equal_frequencies_is_sine():
-    c = tr.chirp(5.0, 5.0, 0.4, method="logarithmic")
+    c = ex.chirp(5.0, 5.0, 0.4, method="logarithmic")
     s = tr.sine(5.0, duration_s=0.4)
     np.testing.assert_allclose(c.r, s.r, atol=1e-12)
     np.testing.assert_allclose(c.jerk, s.jerk, atol=1e-9 * np.max(np.abs(s.jerk)))
@@ -307,7 +308,7 @@ def test_chirp_log_equal_frequencies_is_sine():
 
 def test_chirp_bad_method():
     with pytest.raises(ValueError, match="method"):
-        tr.chirp(1.0, 10.0, 0.1, method="quadratic")
+        ex.chirp(1.0, 10.0, 0.1, method="quadratic")
 
 
 # --------------------------------------------------------------------------------------
@@ -319,9 +320,9 @@ def test_chirp_bad_method():
         lambda: tr.sine(10_000.0),
         lambda: tr.sine(15_000.0),
         lambda: tr.sine(600.0, fs_hz=1000.0),
-        lambda: tr.multisine([10.0, 12_000.0], [1.0, 1.0]),
-        lambda: tr.chirp(1.0, 10_000.0, 0.1),
-        lambda: tr.chirp(20_000.0, 10.0, 0.1),
+        lambda: ex.multisine([10.0, 12_000.0], [1.0, 1.0]),
+        lambda: ex.chirp(1.0, 10_000.0, 0.1),
+        lambda: ex.chirp(20_000.0, 10.0, 0.1),
     ],
 )
 def test_nyquist_errors(build):
@@ -335,7 +336,7 @@ def test_nyquist_errors(build):
     [
         lambda: tr.sine(10.0, amplitude_um=60.0),
         lambda: tr.sine(10.0, offset_um=80.0, amplitude_um=30.0),
-        lambda: tr.chirp(1.0, 10.0, 0.1, offset_um=10.0, amplitude_um=20.0),
+        lambda: ex.chirp(1.0, 10.0, 0.1, offset_um=10.0, amplitude_um=20.0),
         lambda: tr.polynomial(low_um=-1.0),
         lambda: tr.sine(10.0, stroke_um=(20.0, 100.0)),
     ],
@@ -358,9 +359,9 @@ def test_stroke_boundary_is_allowed():
         lambda: tr.sine(10.0, offset_um=float("nan")),
         lambda: tr.sine(10.0, amplitude_um=float("inf")),
         lambda: tr.sine(10.0, fs_hz=float("nan")),
-        lambda: tr.multisine([10.0, float("nan")], [1.0, 1.0]),
-        lambda: tr.multisine([10.0], [float("nan")]),
-        lambda: tr.chirp(1.0, 10.0, float("nan")),
+        lambda: ex.multisine([10.0, float("nan")], [1.0, 1.0]),
+        lambda: ex.multisine([10.0], [float("nan")]),
+        lambda: ex.chirp(1.0, 10.0, float("nan")),
         lambda: tr.polynomial(period_s=float("inf")),
     ],
 )
@@ -379,12 +380,12 @@ def test_non_finite_arguments(build):
         (lambda: tr.sine(10.0, n_periods=2, duration_s=0.1), "not both"),
         (lambda: tr.polynomial(n_periods=2, duration_s=0.1), "not both"),
         (lambda: tr.sine(10.0, duration_s=5e-5), "2 samples"),
-        (lambda: tr.chirp(1.0, 10.0, 1e-5), "2 samples"),
+        (lambda: ex.chirp(1.0, 10.0, 1e-5), "2 samples"),
         (lambda: tr.sine(10.0, n_periods=0), "n_periods"),
         (lambda: tr.sine(10.0, n_periods=1.5), "n_periods"),
         (lambda: tr.sine(10.0, amplitude_um=-1.0), "amplitude_um"),
-        (lambda: tr.multisine([10.0, 20.0], [1.0]), "amplitudes_um"),
-        (lambda: tr.multisine([], []), "freqs_hz"),
+        (lambda: ex.multisine([10.0, 20.0], [1.0]), "amplitudes_um"),
+        (lambda: ex.multisine([], []), "freqs_hz"),
     ],
 )
 def test_other_argument_errors(build, match):

@@ -7,12 +7,12 @@ plant (noisy, finite data, fewer operators than the truth), never from its param
   identification by bounded linear least squares, inverse feedforward;
 * :mod:`piezo_opt.baselines.hammerstein`: static MPI followed by linear dynamics, their
   identification and the inverse feedforward;
-* :mod:`piezo_opt.baselines.pipeline`: :func:`identify_baselines`, the whole pipeline on any
-  Plant, giving the IFF and IFF+FB controllers;
-* :mod:`piezo_opt.baselines.cli`: the ``identify`` subcommand and :func:`load_model`.
+* :mod:`piezo_opt.baselines.identification`: :func:`identify_baselines`, the whole pipeline on
+  any Plant, giving the IFF and IFF+FB controllers;
+* :mod:`piezo_opt.baselines.recorded`: identification from a recorded run and
+  :func:`load_model`.
 """
 
-from piezo_opt.baselines.cli import load_model, register_identify
 from piezo_opt.baselines.hammerstein import (
     HammersteinFeedforward,
     HammersteinFit,
@@ -23,24 +23,30 @@ from piezo_opt.baselines.hammerstein import (
     identify_hammerstein,
     identify_linear_dynamics,
 )
-from piezo_opt.baselines.mpi import (
-    MPIFeedforward,
-    MPIFit,
-    MPIModel,
-    check_invertible,
-    identify_mpi,
-    mpi_forward_step,
-    mpi_inverse_step,
-)
-from piezo_opt.baselines.pipeline import (
+from piezo_opt.baselines.identification import (
     BaselineController,
     Baselines,
     dynamic_excitation,
     identify_baselines,
     static_excitation,
 )
+from piezo_opt.baselines.mpi import (
+    MPIFeedforward,
+    MPIFit,
+    MPIModel,
+    check_invertible,
+    default_play_thresholds,
+    identify_mpi,
+    mpi_forward_step,
+    mpi_inverse_step,
+    predict_delayed,
+    preview_reference,
+    wiped_out_index,
+)
+from piezo_opt.baselines.recorded import MODEL_KINDS, load_model
 
 __all__ = [
+    "MODEL_KINDS",
     "BaselineController",
     "Baselines",
     "HammersteinFeedforward",
@@ -52,6 +58,7 @@ __all__ = [
     "MPIFit",
     "MPIModel",
     "check_invertible",
+    "default_play_thresholds",
     "dynamic_excitation",
     "estimate_frf",
     "identify_baselines",
@@ -61,6 +68,8 @@ __all__ = [
     "load_model",
     "mpi_forward_step",
     "mpi_inverse_step",
-    "register_identify",
+    "predict_delayed",
+    "preview_reference",
     "static_excitation",
+    "wiped_out_index",
 ]

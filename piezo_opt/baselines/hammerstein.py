@@ -42,7 +42,7 @@ from scipy import signal
 from scipy.optimize import least_squares
 
 from piezo_opt.baselines.mpi import MPIFit, MPIModel, identify_mpi
-from piezo_opt.trajectories import Trajectory
+from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
     "HammersteinFeedforward",

@@ -39,8 +39,8 @@ dead zones and is returned in the canonical scaling ``Σ w_i = 1``, ``ws_0 = 1``
 (:meth:`MPIModel.normalized`).
 
 Every expression builder here works on numpy values and on CasADi ``SX`` symbols alike and
-reuses :func:`piezo_opt.stage.hysteresis.play_update` and
-:func:`~piezo_opt.stage.hysteresis.deadzone_superposition`.
+reuses :func:`piezo_opt.plant.hysteresis.play_update` and
+:func:`~piezo_opt.plant.hysteresis.deadzone_superposition`.
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ import numpy as np
 from scipy import signal
 from scipy.optimize import lsq_linear
 
-from piezo_opt.stage.hysteresis import deadzone_superposition, play_update
-from piezo_opt.trajectories import Trajectory
+from piezo_opt.plant.hysteresis import deadzone_superposition, play_update
+from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
     "MPIFeedforward",
@@ -72,8 +72,11 @@ __all__ = [
     "wiped_out_index",
 ]
 
+
 #: Default number of play operators (r_0 = 0 included) identified from data.
 DEFAULT_N_PLAY = 7
+
+
 #: Default number of dead zones (the linear first one included) identified from data.
 DEFAULT_N_DZ = 3
 
@@ -224,7 +227,7 @@ class MPIModel:
 
         Parameters
         ----------
-        params : piezo_opt.stage.StageParams
+        params : piezo_opt.plant.stage.StageParams
             Stage parameters; the rate dependence, creep and dynamics are not included.
 
         Returns

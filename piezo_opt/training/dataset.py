@@ -18,11 +18,18 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
-from piezo_opt import trajectories
 from piezo_opt.io import RecordedRun
-from piezo_opt.rbf import check_features, check_targets
+from piezo_opt.rbf.core import check_features, check_targets
+from piezo_opt.signals import trajectories
 
-__all__ = ["FEATURE_SOURCES", "Dataset", "dataset_from_runs", "output_features", "training_runs"]
+__all__ = [
+    "FEATURE_SOURCES",
+    "Dataset",
+    "dataset_from_runs",
+    "output_features",
+    "training_runs",
+]
+
 
 FEATURE_SOURCES = ("reference", "output")
 
@@ -230,7 +237,7 @@ def training_runs(
     list of TrackingResult
         One run per frequency.
     """
-    from piezo_opt.closed_loop import simulate  # closed_loop imports nothing from here
+    from piezo_opt.closed_loop import simulate
 
     runs = []
     for f in freqs_hz:

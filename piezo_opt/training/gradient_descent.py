@@ -1,6 +1,6 @@
 """The paper's Algorithm 1: batch gradient descent on the RBF network (eqs. 8–14).
 
-The loss is the offline NLP's objective (:mod:`piezo_opt.training.offline`)::
+The loss is the offline NLP's objective (:mod:`piezo_opt.training.solve`)::
 
     f(θ) = ½ Σ_k (U_k − U_n(x_k; θ))²  +  ½ Σ_g λ_g ‖θ_g‖²        (eq. 8 plus eq. 15's λ)
 
@@ -19,7 +19,7 @@ Differences from the paper (DESIGN.md §5), all deliberate:
   9–11) is η_g / N.
 * Widths are projected onto [b_min, b_max] with b_min > 0 (b = 0 is a singularity of eq. 3)
   after each step: this is projected gradient descent.
-* The initialisation is the NLP's (:func:`~piezo_opt.training.offline.initial_theta`,
+* The initialisation is the NLP's (:func:`~piezo_opt.training.init.initial_theta`,
   seeded k-means++ centres, neighbour-distance widths, least-squares weights), not the
   paper's random assignment, so that gradient descent and IPOPT start from the same point.
 * The output bound 0 ≤ U_n ≤ 10 V is not enforced (there is no simple projection for it); it
@@ -39,8 +39,11 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.rbf import FeatureScaler, check_features, check_targets
-from piezo_opt.training.offline import FitError, FitReport, _Residuals, initial_theta
+from piezo_opt.rbf.core import check_features, check_targets
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.training.init import initial_theta
+from piezo_opt.training.problem import _Residuals
+from piezo_opt.training.solve import FitError, FitReport
 
 __all__ = [
     "DEFAULT_LEARNING_RATES",
@@ -52,6 +55,7 @@ __all__ = [
     "gradient_descent",
 ]
 
+
 #: Default per-sample step sizes (η1 centres, η2 widths, η3 weights), measured on the
 #: default training set (closed-loop PID runs at 1, 10, 50, 100 Hz, 20,000 samples,
 #: 15 nodes, 'asinh' features): the largest values on a grid of factors of 2 for which the
@@ -60,13 +64,25 @@ __all__ = [
 #: 124 %; 2η2: from iteration 5; 2η3: from iteration 99); halving all three is slower
 #: (SSE 1388 V² after 300 iterations against 918 V²).
 DEFAULT_LEARNING_RATES: tuple[float, float, float] = (0.04, 0.01, 0.25)
+
+
 #: Step rules: the paper's fixed step, or Armijo backtracking on the same direction.
 STEP_RULES = ("fixed", "armijo")
+
+
 _VIOLATION_TOL_V = 1e-6
+
+
 #: A loss this many times its initial value counts as diverged.
 _DIVERGENCE_FACTOR = 1e6
+
+
 _ARMIJO_C = 1e-4
+
+
 _ARMIJO_SHRINK = 0.5
+
+
 _ARMIJO_MAX_HALVINGS = 40
 
 
@@ -324,7 +340,7 @@ def fit_gradient_descent(
     seed: int | None = None,
     progress: Callable[[int, float], None] | None = None,
 ) -> FitReport:
-    """Fit an :class:`~piezo_opt.rbf.RBFNetwork` in place by the paper's gradient descent.
+    """Fit an :class:`~piezo_opt.rbf.network.RBFNetwork` in place by the paper's gradient descent.
 
     The counterpart of ``net.fit(X, U)`` (IPOPT): the same feature scaling, loss (with the
     network's λ), width bounds and initialisation, so the two can be compared from the same

@@ -3,7 +3,7 @@
 The paper bounds the number of hidden nodes by eq. 2 (7–17 in its text; eq. 2 itself gives
 3–17 for 4 inputs and 1 output, DESIGN.md §5) and picks the count with the smallest SSE,
 using cross-validation against overfitting. :func:`select_hidden_nodes` fits one
-:class:`~piezo_opt.rbf.RBFNetwork` (IPOPT) per candidate and fold on the training part of
+:class:`~piezo_opt.rbf.network.RBFNetwork` (IPOPT) per candidate and fold on the training part of
 each fold and scores it on the held-out part.
 
 The SSE is reported *per sample* (the mean squared error, V²) so training and validation
@@ -26,10 +26,17 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.io import atomic_write
-from piezo_opt.rbf import RBFNetwork, check_features, check_targets
-from piezo_opt.training.offline import FitError, FitReport
+from piezo_opt.rbf.core import check_features, check_targets
+from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.training.solve import FitError, FitReport
 
-__all__ = ["CandidateScore", "NodeSelection", "kfold_indices", "select_hidden_nodes"]
+__all__ = [
+    "CandidateScore",
+    "NodeSelection",
+    "kfold_indices",
+    "select_hidden_nodes",
+]
+
 
 #: Node counts of the paper's range (eq. 2, text: 7–17).
 PAPER_CANDIDATES = tuple(range(7, 18))
@@ -79,7 +86,7 @@ class CandidateScore:
     fit_time_s : float
         Mean wall time of one fold's fit (s).
     n_failed : int
-        Folds whose fit raised :class:`~piezo_opt.training.offline.FitError` (left out of
+        Folds whose fit raised :class:`~piezo_opt.training.solve.FitError` (left out of
         the means).
     fold_val_sse_per_sample : tuple of float
         Validation SSE per sample of each fold (V²; NaN for a failed fold).
@@ -230,7 +237,7 @@ def select_hidden_nodes(
     progress : callable, optional
         ``progress(n_hidden, fold, report)`` after each fit (``report`` None if it failed).
     **net_kwargs
-        Other :class:`~piezo_opt.rbf.RBFNetwork` hyper-parameters (``max_iter``,
+        Other :class:`~piezo_opt.rbf.network.RBFNetwork` hyper-parameters (``max_iter``,
         ``hessian``, ``regularization``, …).
 
     Returns

@@ -1,0 +1,157 @@
+"""``piezo-opt identify``: identify an MPI or Hammerstein model from a recorded run.
+
+The record is a CSV as read by :func:`piezo_opt.io.read_run_csv` (columns ``t_s, r_um,
+u_ff_v, u_fb_v, y_um``); the applied input is ``u = u_ff + u_fb`` (V) and y the measured
+position (µm), with y[k] the position before u[k] acts (the convention of
+:func:`piezo_opt.closed_loop.simulate`; ``--delay-samples`` changes it). Thresholds come
+from the data range and any output offset is absorbed, so a record from a real actuator
+works as well as a simulated one. The model is written as JSON (schema version, no pickle)
+with ``fit_rmse_um`` and, with ``--validate``, ``validation_rmse_um``: the model run on the
+other record's input and compared with its measured output.
+
+:func:`register_identify` adds the subcommand to a parser; :func:`load_model` reads a
+written model back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
+from piezo_opt.baselines.mpi import MPIModel, identify_mpi, predict_delayed
+from piezo_opt.io import SCHEMA_VERSION, read_run_csv
+from piezo_opt.progress import task
+
+__all__ = [
+    "MODEL_KINDS",
+    "load_model",
+]
+
+
+#: JSON ``kind`` of each model type.
+MODEL_KINDS: dict[str, str] = {"mpi": "mpi_model", "hammerstein": "hammerstein_model"}
+
+
+def load_model(path: str | Path) -> MPIModel | HammersteinModel:
+    """Load a model written by ``piezo-opt identify``.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        JSON file.
+
+    Returns
+    -------
+    MPIModel or HammersteinModel
+        The model, validated (invertibility included).
+
+    Raises
+    ------
+    ValueError
+        If the file is not JSON, has another schema version, holds another kind of data
+        (e.g. a benchmark or a feedback design) or an invalid model; the message names the
+        file and what was found.
+    OSError
+        If the file cannot be read.
+
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, found {type(data).__name__}")
+    version = data.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})"
+        )
+    kind = data.get("kind")
+    if kind not in MODEL_KINDS.values():
+        raise ValueError(
+            f"{path}: holds kind {kind!r}, not a baseline model (expected "
+            f"{' or '.join(repr(k) for k in MODEL_KINDS.values())}, as written by "
+            "`piezo-opt identify`)"
+        )
+    if "model" not in data:
+        raise ValueError(f"{path}: the {kind} file has no 'model' entry")
+    try:
+        if kind == MODEL_KINDS["mpi"]:
+            return MPIModel.from_dict(data["model"])
+        return HammersteinModel.from_dict(data["model"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: invalid {kind}: {exc}") from None
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((a - b) ** 2)))
+
+
+def _identify(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the identification; return the JSON payload."""
+    quiet = args.quiet
+    limits = tuple(getattr(args, "u_limits_v", None) or (0.0, 10.0))
+    if not limits[0] < limits[1]:
+        raise ValueError(f"--u-limits-v must be LOW HIGH with LOW < HIGH, got {limits}")
+    with task(f"reading {args.data}", quiet=quiet):
+        run = read_run_csv(args.data, u_limits_v=limits)
+    val = None
+    if args.validate is not None:
+        with task(f"reading {args.validate}", quiet=quiet):
+            val = read_run_csv(args.validate, u_limits_v=limits)
+    dyn = None
+    if getattr(args, "dynamics_data", None) is not None:
+        if args.model != "hammerstein":
+            raise ValueError("--dynamics-data is only used with --model hammerstein")
+        with task(f"reading {args.dynamics_data}", quiet=quiet):
+            dyn = read_run_csv(args.dynamics_data, u_limits_v=limits)
+    u, y, fs = run.u_v, run.y_um, run.fs_hz
+    d = args.delay_samples
+    opts: dict[str, Any] = {"n_play": args.n_play, "n_dz": args.n_dz, "delay_samples": d}
+    if getattr(args, "lowpass_hz", None) is not None:
+        opts.update(lowpass_hz=args.lowpass_hz, fs_hz=fs)
+    payload: dict[str, Any] = {
+        "model_type": args.model,
+        "data": {"file": str(args.data), "n_samples": int(u.size), "fs_hz": fs},
+    }
+    if args.model == "mpi":
+        with task(f"identifying an MPI model from {u.size} samples", quiet=quiet):
+            fit = identify_mpi(u, y, **opts)
+        model: MPIModel | HammersteinModel = fit.model
+        payload["fit_rmse_um"] = fit.fit_rmse_um
+        payload["identification"] = fit.report()
+    else:
+        with task(f"identifying a Hammerstein model from {u.size} samples", quiet=quiet):
+            hfit = identify_hammerstein(
+                u,
+                y,
+                fs,
+                u_dynamic_v=None if dyn is None else dyn.u_v,
+                y_dynamic_um=None if dyn is None else dyn.y_um,
+                **opts,
+            )
+        model = hfit.model
+        first = d
+        payload["fit_rmse_um"] = _rmse(model.predict(u, fs)[first:], y[first:])
+        payload["identification"] = hfit.report()
+        if dyn is not None:
+            payload["dynamics_data"] = {"file": str(args.dynamics_data), "n_samples": dyn.t_s.size}
+    payload["model"] = model.to_dict()
+    if val is not None:
+        if isinstance(model, MPIModel):
+            pred = predict_delayed(model, val.u_v, d)
+        else:
+            pred = model.predict(val.u_v, val.fs_hz)
+        payload["validation_rmse_um"] = _rmse(pred[d:], val.y_um[d:])
+        payload["validation"] = {"file": str(args.validate), "n_samples": int(val.t_s.size)}
+    for key in ("fit_rmse_um", "validation_rmse_um"):
+        if key in payload and not math.isfinite(payload[key]):
+            raise ValueError(f"the identified model gives a non-finite {key}")
+    return payload

@@ -1,0 +1,66 @@
+"""``piezo-opt codegen``: write (and optionally build) the C code of the learning law."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from piezo_opt.cli.argtypes import positive_int
+from piezo_opt.codegen.builder import build
+from piezo_opt.codegen.generator import PRECISIONS, generate
+
+__all__ = [
+    "register_codegen",
+]
+
+
+# -- command line ----------------------------------------------------------------------------
+def _cmd_codegen(args: argparse.Namespace) -> int:
+    """Generate (and optionally build) the C code; return the exit code."""
+    try:
+        gen = generate(args.out, n_hidden=args.hidden, precision=args.precision, model=args.model)
+        lib = build(args.out) if args.build else None
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"piezo-opt codegen: error: {exc}", file=sys.stderr)
+        return 2
+    what = "trained model" if gen.has_model else "demo parameters"
+    print(
+        f"wrote {len(gen.files)} files to {gen.out_dir} (J = {gen.n_hidden}, {gen.precision}, "
+        f"{what})" + (f"; built {lib}" if lib is not None else "")
+    )
+    return 0
+
+
+def register_codegen(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``codegen`` subcommand to an ``argparse`` subparsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        Result of ``parser.add_subparsers()``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The new subparser (``func`` set to the command, which returns the exit code: 0, or
+        2 with a message on standard error).
+    """
+    p = subparsers.add_parser(
+        "codegen",
+        help="generate C code for the RBF feedforward and its online update law",
+        description=(
+            "Write C code (CasADi code generation) for the per-sample online update law "
+            "and the network evaluation, with a Makefile, CMakeLists.txt, an example loop "
+            "and a README; with --model the trained parameters go into rbf_params.h."
+        ),
+    )
+    p.add_argument("--out", required=True, help="folder to write the code into")
+    p.add_argument(
+        "--precision", choices=PRECISIONS, default="double", help="floating type (default double)"
+    )
+    p.add_argument("--hidden", type=positive_int, default=15, help="hidden nodes J without --model")
+    p.add_argument("--model", default=None, metavar="MODEL.json", help="trained RBFNetwork (JSON)")
+    p.add_argument("--build", action="store_true", help="also run the build (make or gcc)")
+    p.set_defaults(func=_cmd_codegen)
+    return p

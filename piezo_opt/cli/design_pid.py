@@ -1,0 +1,27 @@
+"""``piezo-opt design-pid``: the loop design of the built-in stage and its figure."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.io import write_json
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plotting.loop import plot_loop
+from piezo_opt.progress import task
+
+
+def _cmd_design_pid(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    stage = PiezoStage()
+    with task("designing the feedback loop (python-control)", quiet=args.quiet):
+        design = design_for_stage(stage)
+    write_json(out / "feedback.json", design.to_dict(), kind="feedback_design")
+    models = stage.design_models()
+    plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
+    print(
+        f"bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "
+        f"PM {design.phase_margin_deg:.1f} deg, Ms {design.sensitivity_peak_db:.2f} dB"
+    )
+    return 0

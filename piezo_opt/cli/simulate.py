@@ -1,0 +1,57 @@
+"""``piezo-opt simulate``: PID-only tracking of a Table III sine on the built-in stage."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from piezo_opt.closed_loop import simulate
+from piezo_opt.control.design import design_for_stage
+from piezo_opt.io import save_figure, write_json
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plotting.loop import plot_loop
+from piezo_opt.plotting.tracking import plot_tracking
+from piezo_opt.progress import task
+from piezo_opt.signals import trajectories
+
+CONTROLLERS = ("pid",)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    stage = PiezoStage(seed=args.seed)
+    traj = trajectories.sine(args.freq, n_periods=args.periods, fs_hz=stage.fs)
+    with task("designing the feedback loop (python-control)", quiet=args.quiet):
+        design = design_for_stage(stage)
+    with task(f"simulating {traj.duration_s:.3g} s at {args.freq:g} Hz", quiet=args.quiet):
+        res = simulate(stage, traj, feedback=design.controller(), seed=args.seed)
+    metrics = {
+        "controller": args.controller,
+        "freq_hz": args.freq,
+        "e_max_um": res.e_max_um,
+        "e_rms_um": res.e_rms_um,
+        "e_max_measured_um": res.e_max_measured_um,
+        "e_rms_measured_um": res.e_rms_measured_um,
+        "bandwidth_hz": design.bandwidth_hz,
+        "gain_margin_db": design.gain_margin_db,
+        "phase_margin_deg": design.phase_margin_deg,
+        "sensitivity_peak_db": design.sensitivity_peak_db,
+        "n_saturated": res.n_saturated,
+        "seed": args.seed,
+        "feedback": design.to_dict(),
+    }
+    with task(f"writing {out}", quiet=args.quiet):
+        write_json(out / "metrics.json", metrics, kind="simulate_metrics")
+        fig = plot_tracking(
+            [("PID", res)], title=f"PID only, r = 50 − 40 cos(2π·{args.freq:g} Hz·t) µm"
+        )
+        save_figure(fig, out / "tracking.png")
+        models = stage.design_models()
+        plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
+    print(
+        f"{args.controller} at {args.freq:g} Hz: e_max = {res.e_max_um:.4g} µm, "
+        f"e_rms = {res.e_rms_um:.4g} µm; bandwidth {design.bandwidth_hz:.1f} Hz, "
+        f"GM {design.gain_margin_db:.1f} dB, PM {design.phase_margin_deg:.1f} deg; "
+        f"{res.n_saturated} saturated samples"
+    )
+    return 0

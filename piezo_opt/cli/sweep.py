@@ -1,0 +1,135 @@
+"""``piezo-opt sweep``: design studies at scale, on local processes or a Dask cluster.
+
+``piezo-opt sweep robustness`` evaluates every Table III controller (designed and trained
+once on the nominal stage) on N perturbed stages (:mod:`piezo_opt.studies.robustness`);
+``piezo-opt sweep hyper`` sweeps the network's hidden nodes × λ × η
+(:mod:`piezo_opt.studies.hyper`). Both write their cases as they finish to a journal in ``--out``:
+``--resume`` continues an interrupted sweep, and a failing case is a row with its error.
+``--workers N`` runs N local processes (default all cores); ``--scheduler tcp://host:port``
+submits the same cases to an existing ``dask.distributed`` cluster instead.
+
+:func:`register_sweep` adds the subcommand to a parser.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from piezo_opt.cli.argtypes import frequency_list, nonnegative_int, positive_int
+from piezo_opt.progress import timestamped
+
+__all__ = [
+    "register_sweep",
+]
+
+
+def _progress(args: argparse.Namespace):
+    from piezo_opt.sweep.runner import ProgressBar
+
+    return None if args.quiet else ProgressBar()
+
+
+def _cmd_robustness(args: argparse.Namespace) -> int:
+    from piezo_opt.studies.robustness import RobustnessConfig, markdown_summary, run_robustness
+
+    config = RobustnessConfig(
+        n_stages=args.n,
+        seed=args.seed,
+        freqs_hz=tuple(args.freqs),
+        online_runs=args.online_runs,
+        online_freqs_hz=tuple(args.online_freqs),
+        quick=args.quick,
+    )
+    result, summary = run_robustness(
+        args.out,
+        config,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        resume=args.resume,
+        progress=_progress(args),
+        say=timestamped(quiet=args.quiet),
+    )
+    print(markdown_summary(summary, config.freqs_hz))
+    print(
+        f"(e_rms over {result.n_ok} stages, {result.n_failed} failed, "
+        f"{result.n_skipped} from the journal; {result.wall_time_s:.1f} s) "
+        f"wrote {Path(args.out) / 'robustness.csv'} and robustness_summary.json"
+    )
+    return 0
+
+
+def _cmd_hyper(args: argparse.Namespace) -> int:
+    from piezo_opt.studies.hyper import run_hyper
+
+    result = run_hyper(
+        args.out,
+        seed=args.seed,
+        quick=args.quick,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        resume=args.resume,
+        progress=_progress(args),
+        say=timestamped(quiet=args.quiet),
+    )
+    print(
+        f"{result.n_ok} cases ok, {result.n_failed} failed, {result.n_skipped} from the "
+        f"journal ({result.wall_time_s:.1f} s); wrote {Path(args.out) / 'hyper.csv'}"
+    )
+    return 0
+
+
+def _common(p: argparse.ArgumentParser, out: str) -> None:
+    p.add_argument("--out", default=out, help=f"output folder (default {out})")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="local worker processes (default: all cores)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        help="dask.distributed scheduler address, e.g. tcp://host:8786 (instead of --workers)",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue the sweep whose journal is in --out"
+    )
+    p.add_argument("--quick", action="store_true", help="reduced nominal training (smoke runs)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def register_sweep(sub: argparse._SubParsersAction) -> None:
+    """Add ``sweep robustness`` and ``sweep hyper`` to the ``piezo-opt`` subcommands."""
+    sweep = sub.add_parser("sweep", help="design studies at scale (robustness, hyper)")
+    studies = sweep.add_subparsers(dest="study", required=True)
+
+    rob = studies.add_parser(
+        "robustness", help="Table III controllers on N perturbed stages (unit-to-unit variation)"
+    )
+    rob.add_argument("--n", type=positive_int, default=200, help="perturbed stages (default 200)")
+    rob.add_argument(
+        "--freqs",
+        type=frequency_list,
+        default=[1.0, 10.0, 50.0, 100.0],
+        help="Table III frequencies in Hz (default 1,10,50,100)",
+    )
+    rob.add_argument(
+        "--online-runs",
+        type=nonnegative_int,
+        default=5,
+        help="runs of each unit's own online learning (default 5; 0: none)",
+    )
+    rob.add_argument(
+        "--online-freqs",
+        type=frequency_list,
+        default=[10.0, 50.0, 100.0],
+        help="frequencies of the online learning in Hz (default 10,50,100)",
+    )
+    _common(rob, "results/robustness")
+    rob.set_defaults(func=_cmd_robustness)
+
+    hyp = studies.add_parser("hyper", help="hidden nodes x lambda x eta grid of the RBF network")
+    _common(hyp, "results/hyper")
+    hyp.set_defaults(func=_cmd_hyper)

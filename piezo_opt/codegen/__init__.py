@@ -1,0 +1,19 @@
+"""C code of the online update law and the feedforward.
+
+Generate, build and load are separate steps (:func:`generate`, :func:`build`, :func:`load`).
+"""
+
+from piezo_opt.codegen.builder import build
+from piezo_opt.codegen.generator import LIBRARY, PRECISIONS, GeneratedCode, generate, params_header
+from piezo_opt.codegen.loader import LoadedCode, load
+
+__all__ = [
+    "LIBRARY",
+    "PRECISIONS",
+    "GeneratedCode",
+    "LoadedCode",
+    "build",
+    "generate",
+    "load",
+    "params_header",
+]

@@ -1,0 +1,706 @@
+"""C code for the online update law and the feedforward: generate, build, load.
+
+Three separate steps, in the style of acados:
+
+* :func:`generate` writes plain C99 for a controller: ``rbf_update.c/.h`` (the
+  per-sample update law of :func:`piezo_opt.learning.law.update_law`),
+  ``rbf_feedforward.c/.h`` (network evaluation on raw features,
+  :func:`~piezo_opt.learning.law.feedforward_function`), ``rbf_config.h`` (sizes,
+  bounds, precision), ``rbf_params.h`` (the trained θ and feature scaling of a model as C
+  initialisers, or demo values without a model), ``main_example.c``, a ``Makefile``, a
+  ``CMakeLists.txt``, a ``README.md`` for the embedded engineer and ``manifest.json``;
+* :func:`build` compiles them with the system C compiler (``make`` when present, else
+  direct compiler calls) into ``librbf.so`` and ``main_example``;
+* :func:`load` loads a double-precision build back into Python as CasADi functions
+  (``casadi.external``).
+
+The generated functions use no heap (CasADi SX code: local variables only, no work
+array). The update law calls only ``exp``; the feedforward also the compression's
+``asinh`` (or ``pow`` for 'cbrt'); ``fmin``/``fmax`` are emitted as comparisons. In the
+float build ``casadi_real`` is ``float``, numeric literals get an ``f`` suffix and
+``rbf_float_math.h`` maps the math calls to ``expf``, ``asinhf``, … (without it, C
+evaluates ``exp`` of a float in double precision: slower, DESIGN.md §6). A float build
+cannot be loaded with ``casadi.external`` (it would return garbage): test it through a C
+harness.
+
+:func:`register_codegen` adds the ``piezo-opt codegen`` subcommand.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from piezo_opt.io import SCHEMA_VERSION, atomic_write
+from piezo_opt.learning.law import (
+    DEFAULT_OUTPUT_BOUNDS,
+    DEFAULT_WIDTH_BOUNDS,
+    feedforward_function,
+    scaling_vector,
+    update_law,
+)
+from piezo_opt.rbf.core import N_FEATURES
+from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.signals import trajectories
+
+__all__ = [
+    "LIBRARY",
+    "PRECISIONS",
+    "GeneratedCode",
+    "generate",
+    "params_header",
+]
+
+
+#: Floating-point types the code can be generated for.
+PRECISIONS = ("double", "float")
+
+
+#: Name of the shared library :func:`build` makes.
+LIBRARY = "librbf.so"
+
+
+_MANIFEST = "manifest.json"
+
+
+_MANIFEST_KIND = "rbf_codegen"
+
+
+_UPDATE = "rbf_update"
+
+
+_FEEDFORWARD = "rbf_feedforward"
+
+
+#: Flags of :func:`build` (and of the generated Makefile's default ``CFLAGS``).
+DEFAULT_CFLAGS = ("-O2", "-Wall", "-Wextra")
+
+
+#: Math calls the generated code may make, and their float versions.
+_FLOAT_MATH = {
+    name: name + "f"
+    for name in (
+        "exp",
+        "log",
+        "pow",
+        "sqrt",
+        "fabs",
+        "fmin",
+        "fmax",
+        "asinh",
+        "sinh",
+        "cosh",
+        "tanh",
+        "sin",
+        "cos",
+        "tan",
+        "atan",
+        "atan2",
+        "floor",
+        "ceil",
+        "erf",
+    )
+}
+
+
+_TWO_ARGS = ("pow", "fmin", "fmax", "atan2")
+
+
+# CasADi's generated code has a fixed calling convention: some arguments go unused.
+_PRAGMA = '#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n'
+
+
+@dataclass(frozen=True)
+class GeneratedCode:
+    """What :func:`generate` wrote.
+
+    Attributes
+    ----------
+    out_dir : pathlib.Path
+        The folder.
+    files : tuple of str
+        File names written.
+    n_hidden : int
+        Hidden nodes J (θ has 6J entries).
+    precision : str
+        'double' or 'float'.
+    sizes : dict
+        Static sizes of each function: ``{'rbf_update': {'sz_arg', 'sz_res', 'sz_iw',
+        'sz_w'}, 'rbf_feedforward': {...}}`` (pointer slots and work entries).
+    has_model : bool
+        Whether ``rbf_params.h`` holds a trained model (else demo values).
+    """
+
+    out_dir: Path
+    files: tuple[str, ...]
+    n_hidden: int
+    precision: str
+    sizes: dict[str, dict[str, int]]
+    has_model: bool
+
+
+# -- helpers -----------------------------------------------------------------------------
+def _load_model(model: RBFNetwork | str | os.PathLike | None) -> RBFNetwork | None:
+    if model is None or isinstance(model, RBFNetwork):
+        if model is not None:
+            model._check_fitted()
+        return model
+    return RBFNetwork.load(model)
+
+
+def _c_number(value: float, precision: str) -> str:
+    """Return a C literal that round-trips ``value`` in the given precision."""
+    text = repr(float(value))
+    if "e" not in text and "." not in text and "inf" not in text and "nan" not in text:
+        text += ".0"
+    return text + ("f" if precision == "float" else "")
+
+
+def _c_array(name: str, values: np.ndarray, precision: str, per_line: int = 4) -> str:
+    vals = [_c_number(v, precision) for v in np.ravel(values)]
+    rows = [", ".join(vals[i : i + per_line]) for i in range(0, len(vals), per_line)]
+    body = ",\n    ".join(rows)
+    return f"static const rbf_real {name}[{len(vals)}] = {{\n    {body}\n}};\n"
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda fh: fh.write(text.encode()))
+
+
+def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
+    """Write ``<name>.c/.h`` for ``fun`` with the precision's types and math calls."""
+    # static_aux: CasADi's helpers (casadi_fabs, ...) become static, so that a -fPIC
+    # build inlines them instead of calling through the PLT
+    opts: dict[str, Any] = {"with_header": True, "static_aux": True}
+    if precision == "float":
+        opts.update(casadi_real="float", casadi_int="int")
+    name = fun.name()
+    cg = ca.CodeGenerator(f"{name}.c", opts)
+    cg.add(fun)
+    cg.generate(str(out_dir) + os.sep)
+    c_file = out_dir / f"{name}.c"
+    source = c_file.read_text()
+    if "#include <math.h>" not in source:
+        raise RuntimeError(f"unexpected CasADi output for {name}: no '#include <math.h>'")
+    source = _comparison_minmax(source)
+    if precision == "float":
+        source = source.replace(
+            "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"', 1
+        )
+        source = _float_literals(source)
+    _write_text(c_file, _PRAGMA + source)
+
+
+def _comparison_minmax(source: str) -> str:
+    """Make CasADi's ``casadi_fmin``/``casadi_fmax`` helpers comparisons, not libm calls.
+
+    C's ``fmin``/``fmax`` are library calls unless ``-ffast-math`` (which would also remove
+    the NaN tests); as comparisons they compile to single min/max instructions. The results
+    differ only for NaN operands, and no output of the generated functions is computed
+    from a NaN operand of fmin/fmax (the update's guard and U_n's finiteness test replace
+    those values), so the C code gives the CasADi function's numbers.
+    """
+    for name, op in (("fmax", ">"), ("fmin", "<")):
+        helper = f"casadi_{name}(casadi_real x, casadi_real y)"
+        if helper in source:
+            body = f"  return {name}(x, y);"
+            if body not in source:
+                raise RuntimeError(f"unexpected CasADi output: no '{body.strip()}' in {helper}")
+            source = source.replace(body, f"  return x{op}y ? x : y;")
+    return source
+
+
+_LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:e[+-]?\d+)?|\d+e[+-]?\d+)(?![\w.])")
+
+
+_ASSIGNMENT = re.compile(r"^\s+a\d+=")
+
+
+def _float_literals(source: str) -> str:
+    """Give the numeric literals of the generated statements an ``f`` suffix.
+
+    CasADi writes constants such as ``(2.*a07)``; with ``casadi_real = float`` a double
+    literal promotes the operation to double (two conversions per operation).
+    """
+    lines = source.splitlines()
+    for i, line in enumerate(lines):
+        if _ASSIGNMENT.match(line):
+            lines[i] = _LITERAL.sub(lambda m: m.group(1) + "f", line)
+    return "\n".join(lines) + "\n"
+
+
+def params_header(
+    model: RBFNetwork | None,
+    n_hidden: int,
+    precision: str = "double",
+) -> str:
+    """C initialiser header ``rbf_params.h`` for a trained model (or demo values).
+
+    Parameters
+    ----------
+    model : RBFNetwork or None
+        Fitted network: its θ = [C row-major, b, w] and feature scaling [center,
+        half_range]. None writes demo values (centres spread over [−0.8, 0.8], widths 1,
+        weights 0.3 V, the scaling of the 100 Hz Table III sine) and
+        ``RBF_PARAMS_TRAINED 0``.
+    n_hidden : int
+        Hidden nodes J (must match the model).
+    precision : {'double', 'float'}
+        Literal suffix.
+
+    Returns
+    -------
+    str
+        The header text.
+    """
+    j = n_hidden
+    if model is not None:
+        if model.n_hidden != j:
+            raise ValueError(f"model has {model.n_hidden} hidden nodes, the code {j}")
+        theta = model.theta_
+        scaling = scaling_vector(model.scaler_)
+        lam = model.lambdas
+        origin = "trained model (RBFNetwork.save JSON)"
+        trained = 1
+    else:
+        grid = np.linspace(-0.8, 0.8, j)
+        centers = np.column_stack([grid, np.sin(3.0 * grid), np.cos(2.0 * grid), -grid])
+        theta = np.concatenate([centers.ravel(), np.ones(j), np.full(j, 0.3)])
+        demo = FeatureScaler.from_data(trajectories.sine(100.0, n_periods=1).features())
+        scaling = scaling_vector(demo)
+        lam = np.zeros(3)
+        origin = "DEMO VALUES, not a trained model: generate with a model to get real ones"
+        trained = 0
+    return (
+        "/* rbf_params.h: parameters of the RBF feedforward, written by piezo_opt.codegen.\n"
+        f" * Source: {origin}.\n"
+        " * theta = [C (J x 4, row-major: c_11 c_12 c_13 c_14 c_21 ...), b (J), w (J, V)]\n"
+        " * scaling = [center (4), half_range (4)] of [r um, v um/s, a um/s^2, jerk um/s^3]\n"
+        " */\n"
+        "#ifndef RBF_PARAMS_H\n#define RBF_PARAMS_H\n\n"
+        '#include "rbf_config.h"\n\n'
+        f"#define RBF_PARAMS_TRAINED {trained}\n\n"
+        + _c_array("RBF_THETA0", theta, precision)
+        + "\n"
+        + _c_array("RBF_SCALING", scaling, precision)
+        + "\n/* regularisation of the offline fit (C, b, w), a starting point for lam */\n"
+        + _c_array("RBF_LAM_OFFLINE", lam, precision, per_line=3)
+        + "\n#endif /* RBF_PARAMS_H */\n"
+    )
+
+
+def _config_header(
+    n_hidden: int,
+    precision: str,
+    compress: str,
+    width_bounds: tuple[float, float],
+    output_bounds: tuple[float, float],
+    sizes: dict[str, dict[str, int]],
+) -> str:
+    u, f = sizes[_UPDATE], sizes[_FEEDFORWARD]
+    return (
+        "/* rbf_config.h: sizes and constants of the generated RBF code (piezo_opt.codegen) */\n"
+        "#ifndef RBF_CONFIG_H\n#define RBF_CONFIG_H\n\n"
+        f"#ifndef casadi_real\n#define casadi_real {precision}\n#endif\n"
+        "typedef casadi_real rbf_real;\n\n"
+        f'#define RBF_PRECISION "{precision}"\n'
+        f"#define RBF_N_HIDDEN {n_hidden}            /* J */\n"
+        f"#define RBF_N_FEATURES {N_FEATURES}           /* r, v, a, jerk */\n"
+        f"#define RBF_N_THETA {6 * n_hidden}            /* 4J centres, J widths, J weights */\n"
+        f"#define RBF_N_SCALING {2 * N_FEATURES}            /* center (4), half_range (4) */\n"
+        f'#define RBF_COMPRESS "{compress}"       /* compression of scaled v, a, jerk */\n'
+        f"#define RBF_B_MIN {_c_number(width_bounds[0], precision)}\n"
+        f"#define RBF_B_MAX {_c_number(width_bounds[1], precision)}\n"
+        f"#define RBF_U_MIN_V {_c_number(output_bounds[0], precision)}\n"
+        f"#define RBF_U_MAX_V {_c_number(output_bounds[1], precision)}\n\n"
+        "/* status returned by rbf_update in res[2] */\n"
+        "#define RBF_STATUS_OK 0                /* step applied */\n"
+        "#define RBF_STATUS_NONFINITE_INPUT 1   /* NaN/inf in x, U, eta, lam: theta kept */\n"
+        "#define RBF_STATUS_NONFINITE_RESULT 2  /* NaN/inf in theta, step, U_n: theta kept */\n\n"
+        "/* static work sizes (pointer slots and work entries): no heap is used */\n"
+        f"#define RBF_UPDATE_SZ_ARG {u['sz_arg']}\n#define RBF_UPDATE_SZ_RES {u['sz_res']}\n"
+        f"#define RBF_UPDATE_SZ_IW {u['sz_iw']}\n#define RBF_UPDATE_SZ_W {u['sz_w']}\n"
+        f"#define RBF_FF_SZ_ARG {f['sz_arg']}\n#define RBF_FF_SZ_RES {f['sz_res']}\n"
+        f"#define RBF_FF_SZ_IW {f['sz_iw']}\n#define RBF_FF_SZ_W {f['sz_w']}\n\n"
+        "#endif /* RBF_CONFIG_H */\n"
+    )
+
+
+def _float_math_header() -> str:
+    lines = [
+        "/* rbf_float_math.h: map the double math calls of CasADi's generated code to their",
+        " * float versions (casadi_real = float alone still calls double exp, pow, ...). */",
+        "#ifndef RBF_FLOAT_MATH_H",
+        "#define RBF_FLOAT_MATH_H",
+        "#include <math.h>",
+    ]
+    for name, fname in _FLOAT_MATH.items():
+        args = "x, y" if name in _TWO_ARGS else "x"
+        lines.append(f"#define {name}({args}) {fname}({args})")
+    lines.append("#endif /* RBF_FLOAT_MATH_H */")
+    return "\n".join(lines) + "\n"
+
+
+def _sizes_of(fun: ca.Function) -> dict[str, int]:
+    # SX code keeps its work in local variables: the generated *_SZ_W is 0 whatever
+    # fun.sz_w() says for the virtual machine; take the generated header's numbers.
+    return {"sz_arg": int(fun.sz_arg()), "sz_res": int(fun.sz_res()), "sz_iw": 0, "sz_w": 0}
+
+
+def _header_sizes(out_dir: Path, name: str) -> dict[str, int]:
+    text = (out_dir / f"{name}.h").read_text()
+    sizes = {}
+    for key in ("ARG", "RES", "IW", "W"):
+        m = re.search(rf"#define {name}_SZ_{key} (\d+)", text)
+        if m is None:
+            raise RuntimeError(f"{name}.h has no {name}_SZ_{key}")
+        sizes[f"sz_{key.lower()}"] = int(m.group(1))
+    return sizes
+
+
+_MAIN_EXAMPLE = r"""/* main_example.c: feed samples of a 100 Hz sine to the RBF feedforward and the
+ * online update law, print the results. Written by piezo_opt.codegen.
+ *
+ * Per control sample k:
+ *   1. raw features X = [r, v, a, jerk] of the reference (um, um/s, um/s^2, um/s^3);
+ *   2. rbf_feedforward(X, scaling, theta)     -> u_ff (V, saturated) and scaled x;
+ *   3. the feedback u_fb from the error, U = u_ff + u_fb (here a synthetic target);
+ *   4. rbf_update(theta, x, U, eta, lam)     -> theta_next, U_n, status.
+ * theta_next must not alias theta: two buffers are swapped after each update.
+ * No heap allocation: every array is static or on the stack.
+ */
+#include <math.h>
+#include <stdio.h>
+
+#include "rbf_config.h"
+#include "rbf_feedforward.h"
+#include "rbf_params.h"
+#include "rbf_update.h"
+
+#define N_PERIODS 20
+#define SAMPLES_PER_PERIOD 200 /* 100 Hz at 20 kHz */
+
+static rbf_real theta_a[RBF_N_THETA], theta_b[RBF_N_THETA];
+
+int main(void) {
+  const double pi = 3.14159265358979323846;
+  const double fs_hz = 20000.0, f_hz = 100.0, amp_um = 40.0, offset_um = 50.0;
+  const double w = 2.0 * pi * f_hz;
+  const rbf_real eta[3] = {1e-3f, 1e-3f, 2e-2f}; /* learning rates (C, b, w) */
+  const rbf_real lam[3] = {0, 0, 1e-6f};         /* regularisation (C, b, w) */
+  rbf_real *theta = theta_a, *theta_next = theta_b, *tmp;
+  rbf_real X[RBF_N_FEATURES], x[RBF_N_FEATURES], u_ff, u_target, u_n, status;
+  const casadi_real *ff_arg[RBF_FF_SZ_ARG];
+  casadi_real *ff_res[RBF_FF_SZ_RES];
+  const casadi_real *up_arg[RBF_UPDATE_SZ_ARG];
+  casadi_real *up_res[RBF_UPDATE_SZ_RES];
+  int k, i, n_bad = 0, n = N_PERIODS * SAMPLES_PER_PERIOD;
+  double sse = 0.0;
+
+  for (i = 0; i < RBF_N_THETA; ++i) theta[i] = RBF_THETA0[i];
+  printf("RBF code: J = %d, precision %s, params %s\n", RBF_N_HIDDEN, RBF_PRECISION,
+         RBF_PARAMS_TRAINED ? "trained" : "demo");
+  printf("%6s %12s %10s %10s\n", "period", "rms(U-U_n)V", "u_ff_V", "rejected");
+  for (k = 0; k < n; ++k) {
+    double t = k / fs_hz, c = cos(w * t), s = sin(w * t);
+    X[0] = (rbf_real)(offset_um - amp_um * c);
+    X[1] = (rbf_real)(amp_um * w * s);
+    X[2] = (rbf_real)(amp_um * w * w * c);
+    X[3] = (rbf_real)(-amp_um * w * w * w * s);
+
+    ff_arg[0] = X; ff_arg[1] = RBF_SCALING; ff_arg[2] = theta;
+    ff_res[0] = &u_ff; ff_res[1] = x;
+    rbf_feedforward(ff_arg, ff_res, 0, 0, 0);
+
+    /* stand-in for u_ff + u_fb of a real loop: a smooth function of the reference */
+    u_target = (rbf_real)(X[0] / 10.0 + 0.3 * s);
+
+    up_arg[0] = theta; up_arg[1] = x; up_arg[2] = &u_target; up_arg[3] = eta; up_arg[4] = lam;
+    up_res[0] = theta_next; up_res[1] = &u_n; up_res[2] = &status;
+    rbf_update(up_arg, up_res, 0, 0, 0);
+    if (status != RBF_STATUS_OK) ++n_bad;
+    tmp = theta; theta = theta_next; theta_next = tmp;
+
+    sse += ((double)u_target - (double)u_n) * ((double)u_target - (double)u_n);
+    if ((k + 1) % SAMPLES_PER_PERIOD == 0) {
+      printf("%6d %12.6f %10.5f %10d\n", (k + 1) / SAMPLES_PER_PERIOD,
+             sqrt(sse / SAMPLES_PER_PERIOD), (double)u_ff, n_bad);
+      sse = 0.0;
+    }
+  }
+  printf("updates: %d, rejected: %d\n", n, n_bad);
+  return 0;
+}
+"""
+
+
+_MAKEFILE = """# Makefile for the generated RBF feedforward code (piezo_opt.codegen)
+CC ?= cc
+CFLAGS ?= {cflags}
+LDLIBS = -lm
+SRC = rbf_update.c rbf_feedforward.c
+HDR = rbf_update.h rbf_feedforward.h rbf_config.h rbf_params.h{float_hdr}
+
+all: main_example {library}
+
+main_example: main_example.c $(SRC) $(HDR)
+\t$(CC) $(CFLAGS) -o $@ main_example.c $(SRC) $(LDLIBS)
+
+{library}: $(SRC) $(HDR)
+\t$(CC) $(CFLAGS) -fPIC -shared -o $@ $(SRC) $(LDLIBS)
+
+%.o: %.c $(HDR)
+\t$(CC) $(CFLAGS) -c -o $@ $<
+
+clean:
+\trm -f main_example {library} *.o
+
+.PHONY: all clean
+"""
+
+
+_CMAKE = """# CMakeLists.txt for the generated RBF feedforward code (piezo_opt.codegen)
+cmake_minimum_required(VERSION 3.10)
+project(rbf_feedforward C)
+set(CMAKE_C_STANDARD 99)
+set(RBF_SOURCES rbf_update.c rbf_feedforward.c)
+add_library(rbf STATIC ${{RBF_SOURCES}})
+target_include_directories(rbf PUBLIC ${{CMAKE_CURRENT_SOURCE_DIR}})
+target_compile_options(rbf PRIVATE {cflags})
+find_library(MATH_LIBRARY m)
+if(MATH_LIBRARY)
+  target_link_libraries(rbf PUBLIC ${{MATH_LIBRARY}})
+endif()
+add_executable(main_example main_example.c)
+target_link_libraries(main_example PRIVATE rbf)
+"""
+
+
+def _readme(
+    n_hidden: int,
+    precision: str,
+    compress: str,
+    width_bounds: tuple[float, float],
+    output_bounds: tuple[float, float],
+    sizes: dict[str, dict[str, int]],
+    has_model: bool,
+) -> str:
+    j = n_hidden
+    u, f = sizes[_UPDATE], sizes[_FEEDFORWARD]
+    float_note = (
+        "This is the **float** build: `casadi_real` is `float`, numeric literals carry an "
+        "`f` suffix and every generated `.c` file includes `rbf_float_math.h`, which maps "
+        "the math calls (`exp`, `asinh`, `pow`, `fabs`, …) to their float versions "
+        "(`expf`, `asinhf`, …); without it C would evaluate them in double. Do not add "
+        "`-ffast-math`: it removes the NaN/inf tests of the update law."
+        if precision == "float"
+        else "This is the **double** build (`casadi_real` = `double`); "
+        "`piezo_opt.codegen.load(out_dir)` loads `librbf.so` back into Python."
+    )
+    model_note = (
+        "`rbf_params.h` holds the trained model's θ and feature scaling."
+        if has_model
+        else "`rbf_params.h` holds **demo values** (no model was given): regenerate with "
+        "`--model model.json` for real parameters."
+    )
+    return f"""# Generated RBF feedforward and online update law (J = {j}, {precision})
+
+Written by `piezo_opt.codegen.generate` (CasADi {ca.__version__} code generation). Plain C99,
+no heap allocation, no global state, thread-safe (every function is reentrant).
+
+{float_note}
+
+## Files
+
+| file | content |
+|---|---|
+| `rbf_feedforward.c/.h` | `rbf_feedforward`: network evaluation on raw features (eqs. 1, 3, 7) |
+| `rbf_update.c/.h` | `rbf_update`: one step of the online learning law (eqs. 15–21, descent) |
+| `rbf_config.h` | sizes (`RBF_N_THETA` …), bounds, status codes, `rbf_real` |
+| `rbf_params.h` | `RBF_THETA0[{6 * j}]`, `RBF_SCALING[8]` (C initialisers) |
+| `rbf_float_math.h` | float build only: `exp` → `expf` etc. |
+| `main_example.c` | a loop that feeds samples and prints results |
+| `Makefile`, `CMakeLists.txt` | build (`make` gives `main_example` and `librbf.so`) |
+
+## Calling convention
+
+Both functions have CasADi's signature
+
+```c
+int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+```
+
+`arg` and `res` are arrays of pointers to your buffers; `iw`, `w` may be NULL (the static
+work sizes are 0) and `mem` is 0. The return value is 0.
+
+| function | `arg` (inputs) | `res` (outputs) |
+|---|---|---|
+| `rbf_feedforward` | `X[4]` raw, `scaling[8]`, `theta[{6 * j}]` | `u_ff` (V), `x[4]` scaled |
+| `rbf_update` | `theta[{6 * j}]`, `x[4]`, `U`, `eta[3]`, `lam[3]` | `theta_next`, `U_n`, `status` |
+
+`u_ff` is saturated to the output bounds; `x` are the scaled features for `rbf_update`;
+`theta_next` has {6 * j} entries like `theta`;
+`U` is the learning target (V); `eta` and `lam` hold one value per group (C, b, w).
+
+Static sizes (also in `rbf_config.h`): `rbf_update` sz_arg = {u["sz_arg"]}, sz_res =
+{u["sz_res"]}, sz_iw = {u["sz_iw"]}, sz_w = {u["sz_w"]}; `rbf_feedforward` sz_arg =
+{f["sz_arg"]}, sz_res = {f["sz_res"]}, sz_iw = {f["sz_iw"]}, sz_w = {f["sz_w"]}. Declare the
+pointer arrays on the stack, e.g. `const casadi_real* arg[RBF_UPDATE_SZ_ARG]`.
+
+**`theta_next` must not alias `theta`**: the generated code reads inputs while it writes
+outputs. Keep two buffers and swap the pointers after each update (see `main_example.c`).
+
+## Per control sample
+
+1. Raw features X = [r (µm), v (µm/s), a (µm/s²), jerk (µm/s³)] of the reference.
+2. `rbf_feedforward(X, RBF_SCALING, theta)` → `u_ff` and the scaled features `x`. The
+   scaling is x_i = (X_i − center_i) / half_range_i, then for v, a and jerk the model's
+   `{compress}` compression (`asinh`: asinh(x/0.01)/asinh(100); `cbrt`: signed cube root;
+   `linear`: none), which keeps slow and fast motions apart.
+3. Feedback: `u_fb` from the error; the total U = u_ff + u_fb is the learning target.
+4. `rbf_update(theta, x, U, eta, lam)` → `theta_next`, `U_n` (the network output before the
+   step, saturated to [{output_bounds[0]:g}, {output_bounds[1]:g}] V) and `status`.
+
+The update is θ⁺ = P(θ − η ⊙ ∇E_l) with E_l = ½ (U − U_n)² + ½ Σ_g λ_g ‖θ_g‖² (eq. 15),
+the exact gradient, one η and λ per group (C, b, w), and P the projection of the widths onto
+[{width_bounds[0]:g}, {width_bounds[1]:g}]. It descends: the paper's eqs. 19–21 add η·Δ,
+which would ascend the regulariser. If any input or result is NaN or ±inf, `theta_next` is
+an exact copy of `theta` and `status` is 1 (NaN/inf in `x`, `U`, `eta` or `lam`) or 2
+(NaN/inf in `theta`, in the step or in `U_n`); `U_n` is then 0 V if it is not finite itself.
+Do not compile with `-ffast-math` (or `-ffinite-math-only`): it removes these tests.
+
+## Parameter layout
+
+θ = [C (J×4, row-major: c_11 c_12 c_13 c_14 c_21 …), b (J), w (J, V)], {6 * j} values,
+in the network's scaled-feature space; `scaling` = [center (4), half_range (4)].
+
+## Trained parameters
+
+{model_note} To make it from a model saved by `RBFNetwork.save` (JSON, kind
+`rbf_network`): `piezo-opt codegen --out DIR --model model.json`, or in Python
+`piezo_opt.codegen.generate(DIR, model="model.json")`. By hand: θ is
+`centers` (row-major) + `widths` + `weights_v`, scaling is `scaler.center` +
+`scaler.half_range`.
+
+## Build
+
+`make` (flags: `CFLAGS="{" ".join(DEFAULT_CFLAGS)}"` by default; the code also compiles with
+`-Werror`), or `cmake -S . -B build && cmake --build build`. The generated files silence
+`-Wunused-parameter`: CasADi's fixed signature has arguments a function may not use.
+"""
+
+
+# -- the three steps -------------------------------------------------------------------------
+def generate(
+    out_dir: str | os.PathLike,
+    *,
+    n_hidden: int = 15,
+    precision: str = "double",
+    model: RBFNetwork | str | os.PathLike | None = None,
+    width_bounds: tuple[float, float] | None = None,
+    output_bounds: tuple[float, float] | None = None,
+    compress: str | None = None,
+) -> GeneratedCode:
+    """Write the C code of the per-sample update law and the feedforward.
+
+    Parameters
+    ----------
+    out_dir : str or os.PathLike
+        Folder to write into (created if missing; existing files of the same names are
+        replaced).
+    n_hidden : int, default 15
+        Hidden nodes J; ignored when ``model`` is given (its J is used).
+    precision : {'double', 'float'}, default 'double'
+        Floating-point type of ``casadi_real``; 'float' also maps the math calls.
+    model : RBFNetwork or path, optional
+        Fitted network (or its JSON file from :meth:`RBFNetwork.save`): its θ and feature
+        scaling go into ``rbf_params.h`` and its bounds and compression into the code.
+    width_bounds : (float, float), optional
+        Width projection [b_min, b_max]; default the model's, else (0.05, 2).
+    output_bounds : (float, float), optional
+        Saturation of U_n and u_ff (V); default the model's, else (0, 10).
+    compress : {'asinh', 'cbrt', 'linear'}, optional
+        Feature compression; default the model's, else FeatureScaler's default.
+
+    Returns
+    -------
+    GeneratedCode
+        Paths, sizes and settings.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    net = _load_model(model)
+    if net is not None:
+        n_hidden = int(net.n_hidden)
+        width_bounds = width_bounds or tuple(net.width_bounds)
+        output_bounds = output_bounds or tuple(net.output_bounds)
+        compress = compress or net.scaler_.compress
+    wb = tuple(float(v) for v in (width_bounds or DEFAULT_WIDTH_BOUNDS))
+    ob = tuple(float(v) for v in (output_bounds or DEFAULT_OUTPUT_BOUNDS))
+    compress = compress or FeatureScaler.__dataclass_fields__["compress"].default
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in (LIBRARY, "main_example", *(f"{n}.o" for n in (_UPDATE, _FEEDFORWARD))):
+        (out / stale).unlink(missing_ok=True)  # never load a build of other sources
+    upd = update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
+    ff = feedforward_function(n_hidden, compress=compress, output_bounds=ob, name=_FEEDFORWARD)
+    for fun in (upd, ff):
+        _generate_function(fun, out, precision)
+    sizes = {name: _header_sizes(out, name) for name in (_UPDATE, _FEEDFORWARD)}
+    files = [f"{n}{ext}" for n in (_UPDATE, _FEEDFORWARD) for ext in (".c", ".h")]
+    texts = {
+        "rbf_config.h": _config_header(n_hidden, precision, compress, wb, ob, sizes),
+        "rbf_params.h": params_header(net, n_hidden, precision),
+        "main_example.c": _MAIN_EXAMPLE,
+        "Makefile": _MAKEFILE.format(
+            cflags=" ".join(DEFAULT_CFLAGS),
+            library=LIBRARY,
+            float_hdr=" rbf_float_math.h" if precision == "float" else "",
+        ),
+        "CMakeLists.txt": _CMAKE.format(cflags=" ".join(DEFAULT_CFLAGS)),
+        "README.md": _readme(n_hidden, precision, compress, wb, ob, sizes, net is not None),
+    }
+    if precision == "float":
+        texts["rbf_float_math.h"] = _float_math_header()
+    else:
+        (out / "rbf_float_math.h").unlink(missing_ok=True)
+    for name, text in texts.items():
+        _write_text(out / name, text)
+        files.append(name)
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "kind": _MANIFEST_KIND,
+        "n_hidden": n_hidden,
+        "precision": precision,
+        "compress": compress,
+        "width_bounds": list(wb),
+        "output_bounds": list(ob),
+        "sizes": sizes,
+        "has_model": net is not None,
+        "casadi_version": ca.__version__,
+        "files": sorted(files),
+    }
+    _write_text(out / _MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    files.append(_MANIFEST)
+    return GeneratedCode(out, tuple(files), n_hidden, precision, sizes, net is not None)
+
+
+def _manifest(out_dir: Path) -> dict[str, Any]:
+    path = out_dir / _MANIFEST
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{out_dir}: no {_MANIFEST}; run codegen.generate first") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a JSON file ({exc})") from None
+    if not isinstance(data, dict) or data.get("kind") != _MANIFEST_KIND:
+        raise ValueError(f"{path}: not a piezo_opt codegen manifest")
+    return data

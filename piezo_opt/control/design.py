@@ -1,0 +1,609 @@
+"""Feedback loop design under margin constraints.
+
+The PI(D) + notch optimiser, the design for the built-in stage and the design for a black-box
+plant from identified linear models (V in, µm out).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any, NamedTuple
+
+import control
+import numpy as np
+import scipy.optimize
+
+from piezo_opt.control.identification import (
+    identify_design_models,
+)
+from piezo_opt.control.loop import (
+    LoopReport,
+    _check_model,
+    _eval_at,
+    _freqresp,
+    _frequency_grid,
+    _json_value,
+    analyse_loop,
+)
+from piezo_opt.control.pid import (
+    _SQRT_HALF,
+    STRUCTURES,
+    DiscretePID,
+    PIDGains,
+    _prefilter_freqresp,
+)
+from piezo_opt.plant.protocol import Plant
+from piezo_opt.plant.stage import PiezoStage
+
+__all__ = [
+    "FeedbackDesign",
+    "design_for_plant",
+    "design_for_stage",
+    "design_pid",
+]
+
+
+def design_for_plant(plant: Plant, *, seed: int | None = 0) -> tuple[FeedbackDesign, dict]:
+    """Design the robust feedback loop of any plant.
+
+    The built-in ``PiezoStage`` uses its own linear models (:func:`design_for_stage`); any
+    other plant uses models identified from measurements (:func:`identify_design_models`).
+
+    Returns
+    -------
+    design : FeedbackDesign
+        Gains, bandwidth (Hz) and margins.
+    models : dict of str to control.StateSpace
+        The models the design covers.
+    """
+    if hasattr(plant, "design_models") and hasattr(plant, "params"):
+        return design_for_stage(plant), plant.design_models()
+    models, _ = identify_design_models(plant, seed=seed)
+    return design_pid(list(models.values()), plant.fs), models
+
+
+# --------------------------------------------------------------------------------------------
+# design
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FeedbackDesign:
+    """Result of :func:`design_pid`: gains and python-control-verified loop figures.
+
+    Attributes
+    ----------
+    gains : PIDGains
+        Designed controller.
+    structure : str
+        Structure name (one of :data:`STRUCTURES`).
+    bandwidth_hz, gain_margin_db, phase_margin_deg, sensitivity_peak_db, crossover_hz : float
+        Figures on the nominal model (first model) [Hz, dB, deg, dB, Hz].
+    worst_bandwidth_hz, worst_gain_margin_db, worst_phase_margin_deg : float
+        Worst case (minimum) over all models [Hz, dB, deg].
+    worst_sensitivity_peak_db : float
+        Worst case (maximum) |S| peak over all models [dB].
+    stable : bool
+        Closed loop stable on every model.
+    reports : tuple of LoopReport
+        Per-model reports, in the order of the models passed.
+
+    """
+
+    gains: PIDGains
+    structure: str
+    bandwidth_hz: float
+    gain_margin_db: float
+    phase_margin_deg: float
+    sensitivity_peak_db: float
+    crossover_hz: float
+    worst_bandwidth_hz: float
+    worst_gain_margin_db: float
+    worst_phase_margin_deg: float
+    worst_sensitivity_peak_db: float
+    stable: bool
+    reports: tuple[LoopReport, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return a JSON-ready dictionary (plain floats; non-finite numbers become ``None``)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "gains":
+                out[f.name] = value.to_dict()
+            elif f.name == "reports":
+                out[f.name] = [r.to_dict() for r in value]
+            else:
+                out[f.name] = _json_value(value)
+        return out
+
+    def controller(self, *, anti_windup: bool = True) -> DiscretePID:
+        """Return a new :class:`DiscretePID` with the designed gains."""
+        return DiscretePID(self.gains, anti_windup=anti_windup)
+
+
+class _Limits(NamedTuple):
+    ms: float  # max |S| (linear)
+    pm_rad: float  # min phase margin
+    gm: float  # max |L| at phase crossings (linear, < 1)
+
+
+def _gain_limit(l0: np.ndarray, lim: _Limits) -> float:
+    """Largest scale g such that g·l0 meets the Ms, PM and GM limits on the grid.
+
+    ``l0`` is the loop frequency response at unit scale (rows: models, columns: grid points;
+    the last column is the Nyquist point z = −1).
+    """
+    re, im = l0.real, l0.imag
+    mag2 = re * re + im * im
+    # Ms: |1 + g L| >= 1/ms  <=>  g² |L|² + 2 g Re L + 1 − 1/ms² >= 0; first root g1
+    c0 = 1.0 - 1.0 / (lim.ms * lim.ms)
+    disc = re * re - mag2 * c0
+    bad = (disc > 0.0) & (re < 0.0) & (mag2 > 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g1 = np.where(
+            bad, (-re - np.sqrt(np.where(bad, disc, 0.0))) / np.where(bad, mag2, 1.0), np.inf
+        )
+    g_ms = float(np.min(g1))
+    # PM: no gain crossover allowed where the phase is outside [−π + pm, 0]
+    ang = np.angle(l0)
+    bad_pm = (ang > 0.0) | (ang < -np.pi + lim.pm_rad)
+    mag = np.sqrt(mag2)
+    m_bad = np.max(np.where(bad_pm, mag, 0.0))
+    g_pm = 1.0 / m_bad if m_bad > 0.0 else math.inf
+    # GM: |g L| <= lim.gm where L crosses the negative real axis
+    s = np.sign(im)
+    cross = (s[:, :-1] * s[:, 1:] <= 0.0) & (re[:, :-1] < 0.0) & (re[:, 1:] < 0.0)
+    g_gm = math.inf
+    if np.any(cross):
+        i0, i1 = np.nonzero(cross)
+        ma, mb = mag[i0, i1], mag[i0, i1 + 1]
+        ya, yb = np.abs(im[i0, i1]), np.abs(im[i0, i1 + 1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(ya + yb > 0.0, ya / (ya + yb), 0.0)
+        m_cross = float(np.max(ma + t * (mb - ma)))
+        g_gm = lim.gm / m_cross
+    nyq = l0[:, -1]
+    neg = nyq.real < 0.0
+    if np.any(neg):
+        g_gm = min(g_gm, lim.gm / float(np.max(np.abs(nyq[neg]))))
+    return min(g_ms, g_pm, g_gm)
+
+
+def _bandwidth_from_grid(t_mag: np.ndarray, f_hz: np.ndarray) -> float:
+    below = np.nonzero(t_mag < _SQRT_HALF)[0]
+    if below.size == 0:
+        return float(f_hz[-1])
+    j = int(below[0])
+    if j == 0:
+        return float(f_hz[0])
+    # interpolate in log f and dB
+    with np.errstate(divide="ignore"):
+        ya, yb = 20.0 * np.log10(t_mag[j - 1 : j + 1])
+    if not (math.isfinite(ya) and math.isfinite(yb)):
+        return float(f_hz[j])
+    target = 20.0 * math.log10(_SQRT_HALF)
+    t = (ya - target) / (ya - yb) if ya != yb else 0.0
+    return float(10.0 ** (math.log10(f_hz[j - 1]) + t * math.log10(f_hz[j] / f_hz[j - 1])))
+
+
+def _find_resonance_hz(model: Any, omega: np.ndarray) -> float:
+    ts = float(model.dt)
+    mag = np.abs(_freqresp(model, omega))
+    k = int(np.argmax(mag))
+    if k == 0 or k == omega.size - 1 or mag[k] < 1.05 * mag[0]:
+        raise ValueError(
+            "could not locate a resonance peak of |G| in the nominal model; pass notch_hz"
+        )
+    res = scipy.optimize.minimize_scalar(
+        lambda w: -abs(_eval_at(model, w, ts)),
+        bounds=(omega[k - 1], omega[k + 1]),
+        method="bounded",
+        options={"xatol": 1e-8 * omega[k]},
+    )
+    return float(res.x / (2.0 * np.pi))
+
+
+class _Problem:
+    """Vectorised evaluation of candidate controllers on all models."""
+
+    def __init__(
+        self,
+        g_resp: np.ndarray,
+        omega: np.ndarray,
+        fs_hz: float,
+        limits: _Limits,
+        base: dict[str, Any],
+        variables: list[str],
+        pi_zero_min_ratio: float,
+    ) -> None:
+        self.g_resp = g_resp  # (n_models, n_freq + 1), last column at z = −1
+        self.omega = omega
+        self.f_hz = omega / (2.0 * np.pi)
+        self.fs_hz = fs_hz
+        self.zi = np.exp(-1j * np.append(omega, np.pi * fs_hz) / fs_hz)
+        self.limits = limits
+        self.base = base
+        self.variables = variables
+        self.pi_zero_min_ratio = pi_zero_min_ratio
+        self._cache: dict[tuple[float, ...], tuple[float, float]] = {}
+
+    def gains_for(self, theta: Sequence[float], scale: float) -> PIDGains:
+        """Gains from the shape vector theta and the integral-gain scale (ki)."""
+        kw = dict(self.base)
+        for name, val in zip(self.variables, theta, strict=True):
+            kw[name] = val
+        f_i = 10.0 ** kw.pop("log_fi")
+        ki = scale
+        kp = ki / (2.0 * math.pi * f_i)
+        kd = 0.0
+        if "log_fd" in kw:
+            f_d = 10.0 ** kw.pop("log_fd")
+            kd = kp / (2.0 * math.pi * f_d)
+            kw["derivative_filter_hz"] = min(8.0 * f_d, 0.4 * self.fs_hz)
+        if "log_zp" in kw:
+            kw["notch_width"] = 10.0 ** kw.pop("log_zp")
+        if "log_flp" in kw:
+            kw["lowpass_hz"] = 10.0 ** kw.pop("log_flp")
+        return PIDGains(kp=kp, ki=ki, kd=kd, fs_hz=self.fs_hz, **kw)
+
+    def evaluate(self, theta: Sequence[float]) -> tuple[float, float]:
+        """Return (nominal bandwidth [Hz], max scale) for shape theta."""
+        key = tuple(round(float(t), 12) for t in theta)
+        if key in self._cache:
+            return self._cache[key]
+        g_unit = self.gains_for(theta, 1.0)
+        c = _controller_freqresp_zi(g_unit, self.zi)
+        l0 = self.g_resp * c[None, :]
+        scale = _gain_limit(l0, self.limits)
+        if not math.isfinite(scale) or scale <= 0.0:
+            out = (0.0, 0.0)
+        else:
+            l_nom = l0[0, :-1]
+            bw = self._bandwidth(l_nom, scale)
+            f_i = 10.0 ** theta[self.variables.index("log_fi")]
+            if self.pi_zero_min_ratio > 0.0 and bw * self.pi_zero_min_ratio > f_i:
+                # proportional-dominated loop: lower the gain until f_i >= ratio · bandwidth
+                lo, hi = 0.0, scale
+                for _ in range(40):
+                    mid = 0.5 * (lo + hi)
+                    if self._bandwidth(l_nom, mid) * self.pi_zero_min_ratio > f_i:
+                        hi = mid
+                    else:
+                        lo = mid
+                scale = lo
+                bw = self._bandwidth(l_nom, scale) if scale > 0.0 else 0.0
+            out = (bw, scale)
+        self._cache[key] = out
+        return out
+
+    def _bandwidth(self, l_nom: np.ndarray, scale: float) -> float:
+        ln = scale * l_nom
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_mag = np.abs(ln / (1.0 + ln))
+        return _bandwidth_from_grid(t_mag, self.f_hz)
+
+
+def _controller_freqresp_zi(gains: PIDGains, zi: np.ndarray) -> np.ndarray:
+    out = _prefilter_freqresp(gains.sections(), zi)
+    pid = np.full_like(zi, gains.kp)
+    one_minus = 1.0 - zi
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pid = pid + gains.ki * gains.ts_s / one_minus
+    if gains.kd > 0.0:
+        a_d, b_d = gains.derivative_coefficients()
+        pid = pid + b_d * one_minus / (1.0 - a_d * zi)
+    return out * pid
+
+
+def _optimise_shape(
+    prob: _Problem, grids: dict[str, np.ndarray], bounds: dict[str, tuple[float, float]]
+) -> tuple[np.ndarray, float]:
+    """Grid search over the shape variables, then Nelder–Mead from the 3 best grid points."""
+    variables = prob.variables
+    mesh = np.meshgrid(*[grids[v] for v in variables], indexing="ij")
+    candidates = np.stack([m.ravel() for m in mesh], axis=1)
+    scores = np.array([prob.evaluate(th)[0] for th in candidates])
+    order = np.argsort(-scores, kind="stable")
+    lo = np.array([bounds[v][0] for v in variables])
+    hi = np.array([bounds[v][1] for v in variables])
+
+    def objective(th: np.ndarray) -> float:
+        th_c = np.clip(th, lo, hi)
+        penalty = float(np.sum((th - th_c) ** 2))
+        return -prob.evaluate(th_c)[0] + 1e3 * penalty
+
+    best_theta, best_bw = candidates[order[0]], float(scores[order[0]])
+    steps = np.array([0.15 if v.startswith("log") else 5.0 for v in variables])
+    for idx in order[: min(3, order.size)]:
+        if scores[idx] <= 0.0:
+            continue
+        x0 = candidates[idx]
+        simplex = np.vstack([x0] + [x0 + np.eye(len(x0))[i] * steps[i] for i in range(len(x0))])
+        res = scipy.optimize.minimize(
+            objective,
+            x0,
+            method="Nelder-Mead",
+            options={
+                "initial_simplex": simplex,
+                "xatol": 1e-3,
+                "fatol": 1e-3,
+                "maxfev": 120 * len(x0),
+            },
+        )
+        th = np.clip(res.x, lo, hi)
+        bw = prob.evaluate(th)[0]
+        if bw > best_bw:
+            best_theta, best_bw = th, bw
+    return best_theta, best_bw
+
+
+def design_pid(
+    models: Sequence[control.TransferFunction | control.StateSpace]
+    | control.TransferFunction
+    | control.StateSpace,
+    fs_hz: float,
+    *,
+    structure: str = "pi_notch",
+    gm_min_db: float = 6.0,
+    pm_min_deg: float = 45.0,
+    ms_max_db: float = 6.0,
+    notch_hz: float | None = None,
+    notch_width: float | None = None,
+    notch_depth_db: float | None = None,
+    lowpass_hz: float | str | None = None,
+    lowpass_order: int = 1,
+    pi_zero_min_ratio: float = 0.1,
+    min_bandwidth_hz: float = 0.0,
+    u_min_v: float = 0.0,
+    u_max_v: float = 10.0,
+    n_freq: int = 2500,
+    f_min_hz: float = 0.5,
+) -> FeedbackDesign:
+    """Tune a robust PI / PI+notch / PID controller for maximum nominal bandwidth.
+
+    Maximises the −3 dB bandwidth of |T| on the nominal (first) model subject to, on every
+    model: gain margin ≥ ``gm_min_db``, phase margin ≥ ``pm_min_deg``, peak sensitivity
+    ≤ ``ms_max_db`` and closed-loop stability.
+
+    The controller is parametrised by a shape (PI zero ``f_i = ki/(2π kp)``, notch width and
+    depth, derivative zero ``f_d = kp/(2π kd)``) and a scale ``ki``. For a given shape the
+    largest admissible scale follows in closed form from the frequency responses (Ms circle,
+    no gain crossover outside the allowed phase band, |L| at phase crossings). The shape is
+    chosen by a log-grid search followed by a Nelder–Mead refinement (deterministic); the
+    optimiser works with small safety margins (0.02 dB on Ms, 0.2° on PM, 0.05 dB on GM). The
+    tuned notch is bounded to a pole damping ``notch_width`` ∈ [0.01, 2] and a depth ∈ [0, 60]
+    dB; on a robust model set it tends to a wide, deep notch (near inversion of the mode). The
+    final design is verified with python-control (:func:`analyse_loop` on each model; margins
+    on both the dense and python-control's default FRD grid); the scale is backed off by 1 %
+    steps if needed.
+
+    Parameters
+    ----------
+    models : sequence of control.TransferFunction or control.StateSpace
+        Discrete plant models u [V] → y [µm], ``dt = 1/fs_hz``; the first is nominal.
+    fs_hz : float
+        Sample rate [Hz].
+    structure : {'pi_notch', 'pi', 'pid', 'pid_notch'}, optional
+        Controller structure (default ``'pi_notch'``).
+    gm_min_db : float, optional
+        Minimum gain margin [dB] (default 6 dB).
+    pm_min_deg : float, optional
+        Minimum phase margin [deg], in [0, 90) (default 45°).
+    ms_max_db : float, optional
+        Maximum peak sensitivity [dB], > 0 (default 6 dB).
+    notch_hz : float or None, optional
+        Notch frequency [Hz]; default: the peak of |G| of the nominal model.
+    notch_width, notch_depth_db : float or None, optional
+        Fix the notch pole damping [-] / depth [dB]; ``None`` (default) tunes them.
+    lowpass_hz : float or 'auto' or None, optional
+        Low-pass corner [Hz] (fixed), ``'auto'`` to tune it (the design without low-pass is
+        tried as well and the better one kept), or ``None`` (default) for no low-pass.
+    lowpass_order : int, optional
+        Order of that low-pass, 1 or 2.
+    pi_zero_min_ratio : float, optional
+        Require the PI zero ``f_i = ki/(2π kp)`` to be at least this fraction of the nominal
+        bandwidth (default 0.1; 0 disables). Without it the −3 dB criterion is fooled by
+        proportional-dominated loops whose |T| sits on a plateau just above −3 dB (e.g.
+        −2 dB) with a very slow integrator.
+    min_bandwidth_hz : float, optional
+        Fail if the best nominal bandwidth is below this [Hz] (default 0).
+    u_min_v, u_max_v : float, optional
+        Saturation limits stored in the gains [V].
+    n_freq : int, optional
+        Grid size used by the optimiser (default 2500).
+    f_min_hz : float, optional
+        Lowest optimiser grid frequency [Hz] (default 0.5 Hz).
+
+    Returns
+    -------
+    FeedbackDesign
+        Gains and python-control-verified figures.
+
+    Raises
+    ------
+    ValueError
+        Invalid arguments or models.
+    RuntimeError
+        If no gains satisfy the constraints on all models.
+
+    """
+    if isinstance(models, (control.TransferFunction, control.StateSpace)):
+        models = [models]
+    models = list(models)
+    if not models:
+        raise ValueError("models must contain at least one model")
+    fs_hz = float(fs_hz)
+    if not (math.isfinite(fs_hz) and fs_hz > 0.0):
+        raise ValueError(f"fs_hz must be a finite positive sample rate, got {fs_hz!r}")
+    ts = 1.0 / fs_hz
+    for m in models:
+        _check_model(m, ts)
+    if structure not in STRUCTURES:
+        raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
+    for name, val in (
+        ("gm_min_db", gm_min_db),
+        ("pm_min_deg", pm_min_deg),
+        ("ms_max_db", ms_max_db),
+        ("min_bandwidth_hz", min_bandwidth_hz),
+    ):
+        if not math.isfinite(float(val)):
+            raise ValueError(f"{name} must be finite, got {val!r}")
+    if gm_min_db < 0.0:
+        raise ValueError(f"gm_min_db must be >= 0 dB, got {gm_min_db!r}")
+    if not 0.0 <= pm_min_deg < 90.0:
+        raise ValueError(
+            f"pm_min_deg must lie in [0, 90) deg (an integrating loop cannot exceed 90°), "
+            f"got {pm_min_deg!r}"
+        )
+    if ms_max_db <= 0.0:
+        raise ValueError(
+            f"ms_max_db must be > 0 dB (|S| <= 1 everywhere is impossible), got {ms_max_db!r}"
+        )
+
+    omega = _frequency_grid(fs_hz, int(n_freq), float(f_min_hz))
+    with_notch = structure.endswith("notch")
+    with_d = structure.startswith("pid")
+
+    if not (math.isfinite(float(pi_zero_min_ratio)) and pi_zero_min_ratio >= 0.0):
+        raise ValueError(f"pi_zero_min_ratio must be finite and >= 0, got {pi_zero_min_ratio!r}")
+    tune_lowpass = isinstance(lowpass_hz, str)
+    if tune_lowpass and lowpass_hz != "auto":
+        raise ValueError(
+            f"lowpass_hz must be a frequency in Hz, 'auto' or None, got {lowpass_hz!r}"
+        )
+    base: dict[str, Any] = {"u_min_v": float(u_min_v), "u_max_v": float(u_max_v)}
+    if lowpass_hz is not None:
+        base["lowpass_order"] = lowpass_order
+        if not tune_lowpass:
+            base["lowpass_hz"] = lowpass_hz
+    # shape variables and their grids / bounds
+    nyq = 0.5 * fs_hz
+    n_fi = 13 if with_d else 25
+    grids: dict[str, np.ndarray] = {"log_fi": np.linspace(0.0, math.log10(0.45 * nyq), n_fi)}
+    bounds: dict[str, tuple[float, float]] = {"log_fi": (-1.0, math.log10(0.45 * nyq))}
+    if with_notch:
+        if notch_hz is None:
+            notch_hz = _find_resonance_hz(models[0], omega)
+        base["notch_hz"] = float(notch_hz)
+        if notch_width is None:
+            grids["log_zp"] = np.linspace(-1.5, 0.3, 7)
+            bounds["log_zp"] = (-2.0, 0.3)
+        else:
+            base["notch_width"] = float(notch_width)
+        if notch_depth_db is None:
+            grids["notch_depth_db"] = np.array([10.0, 20.0, 35.0, 60.0])
+            bounds["notch_depth_db"] = (0.0, 60.0)
+        else:
+            base["notch_depth_db"] = float(notch_depth_db)
+    if with_d:
+        grids["log_fd"] = np.linspace(1.0, math.log10(0.45 * nyq), 8)
+        bounds["log_fd"] = (0.5, math.log10(0.45 * nyq))
+    # validate the fixed settings early (clear field names)
+    PIDGains(kp=0.0, ki=1.0, fs_hz=fs_hz, **base)
+    if tune_lowpass:
+        grids["log_flp"] = np.linspace(math.log10(50.0), math.log10(0.45 * nyq), 8)
+        bounds["log_flp"] = (1.0, math.log10(0.45 * nyq))
+
+    g_resp = np.stack(
+        [np.append(_freqresp(m, omega), _eval_at(m, math.pi * fs_hz, ts)) for m in models]
+    )
+    if not np.all(np.isfinite(g_resp)):
+        raise ValueError("model frequency response is not finite on the grid (pole on |z| = 1?)")
+    margin_lim = _Limits(
+        ms=10.0 ** ((ms_max_db - 0.02) / 20.0),
+        pm_rad=math.radians(pm_min_deg + 0.2),
+        gm=10.0 ** (-(gm_min_db + 0.05) / 20.0),
+    )
+    variable_sets = [list(grids)]
+    if tune_lowpass:  # also try the design without low-pass
+        variable_sets.append([v for v in grids if v != "log_flp"])
+    best: tuple[float, _Problem | None, np.ndarray | None] = (0.0, None, None)
+    for variables in variable_sets:
+        prob = _Problem(
+            g_resp, omega, fs_hz, margin_lim, dict(base), variables, float(pi_zero_min_ratio)
+        )
+        theta, bw = _optimise_shape(prob, grids, bounds)
+        if bw > best[0]:
+            best = (bw, prob, theta)
+    best_bw, prob_opt, best_theta = best
+    if prob_opt is None or best_theta is None or best_bw <= 0.0:
+        raise RuntimeError(
+            "design_pid: no gains satisfy the constraints on all models "
+            f"(GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB)"
+        )
+    prob = prob_opt
+    _, scale = prob.evaluate(best_theta)
+
+    # verification with python-control; back off the scale if needed
+    for _ in range(40):
+        gains = prob.gains_for(best_theta, scale)
+        reports = tuple(analyse_loop(m, gains) for m in models)
+        ok = all(
+            r.stable
+            and r.gain_margin_db >= gm_min_db
+            and r.phase_margin_deg >= pm_min_deg
+            and r.sensitivity_peak_db <= ms_max_db
+            for r in reports
+        )
+        if ok:
+            break
+        scale *= 0.99
+    else:
+        raise RuntimeError(
+            "design_pid: could not verify a design meeting the constraints on all models "
+            f"(GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB, stable)"
+        )
+    nominal = reports[0]
+    if nominal.bandwidth_hz < min_bandwidth_hz:
+        raise RuntimeError(
+            f"design_pid: constraints infeasible for min_bandwidth_hz={min_bandwidth_hz} Hz: "
+            f"the best design meeting GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg and "
+            f"Ms <= {ms_max_db} dB on all models reaches only {nominal.bandwidth_hz:.3g} Hz"
+        )
+    return FeedbackDesign(
+        gains=gains,
+        structure=structure,
+        bandwidth_hz=nominal.bandwidth_hz,
+        gain_margin_db=nominal.gain_margin_db,
+        phase_margin_deg=nominal.phase_margin_deg,
+        sensitivity_peak_db=nominal.sensitivity_peak_db,
+        crossover_hz=nominal.crossover_hz,
+        worst_bandwidth_hz=min(r.bandwidth_hz for r in reports),
+        worst_gain_margin_db=min(r.gain_margin_db for r in reports),
+        worst_phase_margin_deg=min(r.phase_margin_deg for r in reports),
+        worst_sensitivity_peak_db=max(r.sensitivity_peak_db for r in reports),
+        stable=all(r.stable for r in reports),
+        reports=reports,
+    )
+
+
+def design_for_stage(stage: PiezoStage, **kwargs: Any) -> FeedbackDesign:
+    """Design the robust feedback loop of a piezo stage from its linear models.
+
+    Parameters
+    ----------
+    stage : PiezoStage
+        The stage; its ``design_models()`` (hysteresis-slope range and ±10 % resonance
+        shift) must all meet the margins.
+    **kwargs
+        Passed to :func:`design_pid` (``structure``, margins, notch settings, …).
+
+    Returns
+    -------
+    FeedbackDesign
+        Gains and the python-control bandwidth (Hz) and margins (dB, deg).
+    """
+    key = (stage.params, tuple(sorted(kwargs.items())))
+    try:
+        hash(key)
+    except TypeError:  # unhashable options: design without the cache
+        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+    if key not in _STAGE_DESIGNS:
+        _STAGE_DESIGNS[key] = design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+    return _STAGE_DESIGNS[key]
+
+
+#: Designs already computed in this process, by stage parameters and options (the design is
+#: deterministic and FeedbackDesign is immutable).
+_STAGE_DESIGNS: dict[tuple, FeedbackDesign] = {}

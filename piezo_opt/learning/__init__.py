@@ -1,0 +1,73 @@
+"""Online learning: update law, run-to-run learner and convergence check.
+
+The regularised update law of the paper's eqs. 15–21 (:mod:`~piezo_opt.learning.law`), the
+run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`) and the check of
+whether the learning contracts (:mod:`~piezo_opt.learning.convergence`).
+"""
+
+from piezo_opt.learning.convergence import (
+    MAX_HALVINGS,
+    VERDICTS,
+    ConvergenceCheck,
+    LearningGains,
+    compare_contraction,
+    convergence_check,
+    effective_learning_gain,
+    error_harmonics,
+    harmonic_freqs,
+    learning_gains,
+    learning_samples,
+    measured_contraction,
+    measured_verdict,
+    predict_and_measure,
+    predicted_error_ratio,
+    warm_start,
+)
+from piezo_opt.learning.law import (
+    DEFAULT_OUTPUT_BOUNDS,
+    DEFAULT_WIDTH_BOUNDS,
+    STATUS_NONFINITE_INPUT,
+    STATUS_NONFINITE_RESULT,
+    STATUS_OK,
+    feedforward_function,
+    gradient_function,
+    numpy_update,
+    run_update_law,
+    scaling_vector,
+    update_law,
+)
+from piezo_opt.learning.learner import MODES, LearningCurve, RunRecord, RunToRunLearner
+
+__all__ = [
+    "DEFAULT_OUTPUT_BOUNDS",
+    "DEFAULT_WIDTH_BOUNDS",
+    "MAX_HALVINGS",
+    "MODES",
+    "STATUS_NONFINITE_INPUT",
+    "STATUS_NONFINITE_RESULT",
+    "STATUS_OK",
+    "VERDICTS",
+    "ConvergenceCheck",
+    "LearningCurve",
+    "LearningGains",
+    "RunRecord",
+    "RunToRunLearner",
+    "compare_contraction",
+    "convergence_check",
+    "effective_learning_gain",
+    "error_harmonics",
+    "feedforward_function",
+    "gradient_function",
+    "harmonic_freqs",
+    "learning_gains",
+    "learning_samples",
+    "measured_contraction",
+    "measured_verdict",
+    "numpy_update",
+    "predict_and_measure",
+    "predicted_error_ratio",
+    "run_update_law",
+    "scaling_vector",
+    "update_law",
+    "warm_start",
+]

@@ -1,0 +1,30 @@
+"""Numbers from the paper: its Table III (e_max, e_rms in µm) and the Table III frequencies (Hz)."""
+
+from __future__ import annotations
+
+__all__ = [
+    "PAPER_TABLE3",
+]
+
+
+#: The paper's own Table III (e_max, e_rms in µm) for reference; its stage model differs.
+PAPER_TABLE3: dict[str, dict[str, tuple[float, float]]] = {
+    "IFF": {
+        "1": (1.5648, 0.5973),
+        "10": (2.3229, 0.7118),
+        "50": (3.1484, 1.0548),
+        "100": (4.8841, 1.7496),
+    },
+    "IFF+FB": {
+        "1": (0.1396, 0.0361),
+        "10": (0.5410, 0.2377),
+        "50": (1.6544, 0.8004),
+        "100": (2.3757, 1.3476),
+    },
+    "OfflineRBFNN+FB": {
+        "1": (0.0605, 0.0163),
+        "10": (0.0931, 0.0268),
+        "50": (1.2890, 0.5899),
+        "100": (1.9490, 0.9610),
+    },
+}

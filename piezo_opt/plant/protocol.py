@@ -1,0 +1,209 @@
+"""The Plant protocol and adapters for user-supplied plants.
+
+Everything downstream of the stage talks to a :class:`Plant`, so the built-in stage, a
+user's own simulator or a real stage behind a driver can be controlled and learned from
+alike (the model-free promise)::
+
+    class Plant(Protocol):
+        fs: float                                   # sample rate (Hz)
+        def reset(self, seed: int | None = None) -> None: ...  # relaxed initial state
+        def step(self, u: float) -> float: ...      # apply u (V) one sample; return y (µm)
+
+``step`` returns the measured position *after* the sample; a feedback law uses it at the
+next sample. A plant that can also tell its noise-free position (a simulator) may offer a
+``true_position_um`` property (µm, the position of the current state); the closed-loop
+simulator then reports true-position metrics beside the measured ones.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "FunctionPlant",
+    "OpenLoopPlant",
+    "Plant",
+    "as_plant",
+    "open_loop",
+]
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A sampled plant from control voltage u (V) to measured position y (µm)."""
+
+    fs: float
+
+    def reset(self, seed: int | None = None) -> None:
+        """Return to the relaxed initial state; ``seed`` fixes any randomness."""
+
+    def step(self, u: float) -> float:
+        """Apply ``u`` (V) for one sample and return the measured position (µm)."""
+
+
+def _check_fs(fs: float) -> float:
+    fs = float(fs)
+    if not (math.isfinite(fs) and fs > 0):
+        raise ValueError(f"plant sample rate fs must be a positive number of Hz, got {fs}")
+    return fs
+
+
+class FunctionPlant:
+    """Adapt a per-sample function ``f(u) -> y`` into a Plant.
+
+    Parameters
+    ----------
+    step : callable
+        ``step(u)`` applies ``u`` (V) for one sample and returns the measured position (µm).
+    fs : float
+        Sample rate (Hz).
+    reset : callable, optional
+        ``reset()`` or ``reset(seed)`` bringing the plant back to its initial state.
+
+    """
+
+    def __init__(
+        self,
+        step: Callable[[float], float],
+        fs: float,
+        reset: Callable[..., None] | None = None,
+    ) -> None:
+        if not callable(step):
+            raise TypeError(f"step must be callable, got {type(step).__name__}")
+        self._step = step
+        self._reset = reset
+        self.fs = _check_fs(fs)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Call the user's reset, passing ``seed`` when it accepts one."""
+        if self._reset is None:
+            return
+        try:
+            self._reset(seed)
+        except TypeError:
+            self._reset()
+
+    def step(self, u: float) -> float:
+        """Apply ``u`` (V) for one sample and return the measured position (µm)."""
+        y = float(self._step(float(u)))
+        if not math.isfinite(y):
+            raise ValueError(f"the plant returned a non-finite position {y} for u = {u} V")
+        return y
+
+
+class OpenLoopPlant:
+    """Adapt a whole-run simulator ``simulate(u_array, fs) -> y_array`` (open loop only).
+
+    Such a plant cannot be stepped inside a feedback loop; it serves feedforward-only runs
+    and data collection through :meth:`simulate`.
+
+    Parameters
+    ----------
+    simulate : callable
+        ``simulate(u, fs)`` with ``u`` the control samples (V) returning the measured
+        position after each sample (µm), same length.
+    fs : float
+        Sample rate (Hz).
+
+    """
+
+    def __init__(self, simulate: Callable[[np.ndarray, float], np.ndarray], fs: float):
+        if not callable(simulate):
+            raise TypeError(f"simulate must be callable, got {type(simulate).__name__}")
+        self._simulate = simulate
+        self.fs = _check_fs(fs)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Nothing to reset: every ``simulate`` call starts from rest."""
+
+    def step(self, u: float) -> float:
+        """Refuse: a whole-run simulator cannot be stepped in a loop."""
+        raise TypeError(
+            "this plant wraps a whole-run simulate(u, fs) function and is open loop only: "
+            "it cannot run with feedback. Wrap a per-sample step function (FunctionPlant) "
+            "for closed-loop runs; feedforward-only runs (feedback=None) work as they are."
+        )
+
+    def simulate(self, u: np.ndarray) -> np.ndarray:
+        """Run the user's simulator on ``u`` (V); return the measured positions (µm)."""
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(self._simulate(u, self.fs), dtype=float)
+        if y.shape != u.shape:
+            raise ValueError(
+                f"the plant's simulate returned shape {y.shape} for input shape {u.shape}"
+            )
+        if not np.all(np.isfinite(y)):
+            raise ValueError("the plant's simulate returned non-finite positions")
+        return y
+
+
+def as_plant(obj: object, fs: float | None = None) -> Plant:
+    """Return ``obj`` as a Plant, wrapping plain functions.
+
+    Parameters
+    ----------
+    obj : object
+        A Plant (has ``fs``, ``reset`` and ``step``), or a per-sample callable
+        ``f(u) -> y`` (then ``fs`` is required).
+    fs : float, optional
+        Sample rate (Hz) for a callable.
+
+    Returns
+    -------
+    Plant
+        The object itself or an adapter.
+
+    Raises
+    ------
+    TypeError
+        If ``obj`` is neither, naming the missing attribute.
+
+    """
+    if isinstance(obj, Plant):
+        _check_fs(obj.fs)
+        return obj
+    missing = [name for name in ("fs", "reset", "step") if not hasattr(obj, name)]
+    if hasattr(obj, "step") and missing:
+        raise TypeError(f"{type(obj).__name__} is not a Plant: it lacks {', '.join(missing)}")
+    if callable(obj):
+        if fs is None:
+            raise TypeError("a plain step function needs fs (Hz): as_plant(f, fs=20000)")
+        return FunctionPlant(obj, fs)
+    raise TypeError(
+        f"{type(obj).__name__} is not a Plant: it needs fs (Hz), reset(seed) and step(u) -> y"
+    )
+
+
+def open_loop(plant: Plant, u: np.ndarray, *, seed: int | None = None) -> np.ndarray:
+    """Apply a control signal open loop and return the measured positions.
+
+    Parameters
+    ----------
+    plant : Plant
+        Any Plant; whole-run simulators (the built-in stage, ``OpenLoopPlant``) are run in
+        one call, others sample by sample after ``reset(seed)``.
+    u : numpy.ndarray, shape (N,)
+        Control voltage (V).
+    seed : int, optional
+        Noise seed for ``reset``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+        Measured position after each sample (µm).
+    """
+    u = np.asarray(u, dtype=float)
+    if u.ndim != 1 or not np.all(np.isfinite(u)):
+        raise ValueError("u must be a 1-D array of finite voltages (V)")
+    if isinstance(plant, OpenLoopPlant):
+        return plant.simulate(u)
+    whole_run = getattr(plant, "simulate", None)
+    if whole_run is not None and hasattr(plant, "params"):  # the built-in PiezoStage
+        return whole_run(u, seed=seed).y_um
+    plant = as_plant(plant)
+    plant.reset(seed)
+    return np.array([plant.step(v) for v in u])

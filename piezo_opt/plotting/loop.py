@@ -1,0 +1,118 @@
+"""Bode and sensitivity figures of a designed feedback loop."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import control
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+
+from piezo_opt.control.design import FeedbackDesign, _bandwidth_from_grid
+from piezo_opt.control.loop import _check_model, _freqresp, _frequency_grid
+from piezo_opt.control.pid import PIDGains, controller_tf
+from piezo_opt.io import save_figure
+
+__all__ = [
+    "plot_loop",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# plotting
+# --------------------------------------------------------------------------------------------
+def plot_loop(
+    design_or_gains: FeedbackDesign | PIDGains,
+    models: Sequence[control.TransferFunction | control.StateSpace]
+    | control.TransferFunction
+    | control.StateSpace,
+    path: str | os.PathLike[str] | None = None,
+    *,
+    labels: Sequence[str] | None = None,
+    ms_max_db: float = 6.0,
+    n_freq: int = 2000,
+) -> Figure:
+    """Plot the Bode diagram of ``L = C·G`` and |S|, |T| for each model.
+
+    The |T| axes mark the −3 dB level and each model's −3 dB bandwidth (dotted line and dot,
+    interpolated on the plot grid); the |S| axes mark the ``ms_max_db`` limit. No pyplot state
+    is used (a bare :class:`matplotlib.figure.Figure`), so it is safe with the Agg backend.
+
+    Parameters
+    ----------
+    design_or_gains : FeedbackDesign or PIDGains
+        Controller to plot.
+    models : sequence of LTI
+        Discrete plant models u [V] → y [µm] (``dt = 1/fs_hz``).
+    path : str or os.PathLike or None, optional
+        If given, save the figure there atomically (temporary file + ``os.replace``); the
+        format follows the suffix (default PNG).
+    labels : sequence of str or None, optional
+        Legend labels per model (default ``model 0``, ``model 1``, ...).
+    ms_max_db : float, optional
+        Sensitivity limit drawn on the |S| axes [dB] (default 6 dB).
+    n_freq : int, optional
+        Number of plotted frequencies.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Figure with four axes: |L| [dB], ∠L [deg], |S| [dB], |T| [dB] versus frequency [Hz].
+
+    """
+    if isinstance(design_or_gains, FeedbackDesign):
+        gains = design_or_gains.gains
+    else:
+        gains = design_or_gains
+    if not isinstance(gains, PIDGains):
+        raise TypeError("design_or_gains must be a FeedbackDesign or PIDGains")
+    if isinstance(models, (control.TransferFunction, control.StateSpace)):
+        models = [models]
+    models = list(models)
+    if labels is None:
+        labels = [f"model {i}" for i in range(len(models))]
+    if len(labels) != len(models):
+        raise ValueError("labels must have one entry per model")
+    ts = gains.ts_s
+    omega = _frequency_grid(gains.fs_hz, n_freq, 1.0)
+    f_hz = omega / (2.0 * np.pi)
+    C = controller_tf(gains)
+
+    fig = Figure(figsize=(11.0, 7.5), layout="constrained")
+    ax = fig.subplots(2, 2, sharex=True)
+    (ax_lm, ax_s), (ax_lp, ax_t) = ax
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key().get("color", ["C0"])
+    for i, (model, label) in enumerate(zip(models, labels, strict=True)):
+        _check_model(model, ts)
+        color = colors[i % len(colors)]
+        L = control.series(C, model)
+        lr = _freqresp(L, omega)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_r = 1.0 / (1.0 + lr)
+            t_r = lr / (1.0 + lr)
+            ax_lm.semilogx(f_hz, 20.0 * np.log10(np.abs(lr)), color=color, label=label)
+            ax_lp.semilogx(f_hz, np.degrees(np.unwrap(np.angle(lr))), color=color, label=label)
+            ax_s.semilogx(f_hz, 20.0 * np.log10(np.abs(s_r)), color=color, label=label)
+            ax_t.semilogx(f_hz, 20.0 * np.log10(np.abs(t_r)), color=color, label=label)
+        bw_hz = _bandwidth_from_grid(np.abs(t_r), f_hz)
+        ax_t.axvline(bw_hz, color=color, ls=":", lw=1.0)
+        ax_t.plot([bw_hz], [-3.0], "o", color=color, ms=4)
+    ax_lm.axhline(0.0, color="k", lw=0.8)
+    ax_lp.axhline(-180.0, color="k", lw=0.8)
+    ax_s.axhline(ms_max_db, color="r", ls="--", lw=1.0, label=f"Ms limit {ms_max_db:g} dB")
+    ax_t.axhline(-3.0, color="k", ls="--", lw=1.0, label="−3 dB (bandwidth)")
+    ax_lm.set(ylabel="|L| [dB]", title="Loop gain L = C·G")
+    ax_lp.set(ylabel="∠L [deg]", xlabel="Frequency [Hz]")
+    ax_s.set(ylabel="|S| [dB]", title="Sensitivity S = 1/(1 + L)")
+    ax_t.set(ylabel="|T| [dB]", xlabel="Frequency [Hz]", title="Complementary sensitivity T")
+    ax_s.set_ylim(-60.0, max(ms_max_db + 6.0, 12.0))
+    ax_t.set_ylim(-60.0, 12.0)
+    for a in ax.ravel():
+        a.grid(True, which="both", alpha=0.3)
+        a.legend(fontsize="small")
+        a.set_xlim(f_hz[0], f_hz[-1])
+    if path is not None:
+        save_figure(fig, path)
+    return fig

@@ -1,0 +1,330 @@
+"""The RBF network estimator: hyper-parameters, fit, predict, save and load.
+
+scikit-learn conventions; saved as plain JSON with a schema version (no pickle).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from piezo_opt.io import SCHEMA_VERSION, atomic_write
+from piezo_opt.rbf.core import (
+    FEATURE_NAMES,
+    N_FEATURES,
+    check_features,
+    check_targets,
+    pack_theta,
+    rbf_forward,
+    unpack_theta,
+)
+from piezo_opt.rbf.scaler import FeatureScaler
+
+__all__ = [
+    "NotFittedError",
+    "RBFNetwork",
+]
+
+
+#: Hessian options of the offline fit.
+HESSIANS = ("least-squares", "gauss-newton", "exact", "limited-memory")
+
+
+_MODEL_KIND = "rbf_network"
+
+
+class NotFittedError(RuntimeError):
+    """Raised when a network is used before ``fit`` (or ``load``)."""
+
+
+class RBFNetwork:
+    """Gaussian RBF network mapping trajectory features to feedforward voltage (V).
+
+    scikit-learn conventions: hyper-parameters only here; ``fit`` sets the fitted
+    attributes ``centers_`` (J×4, scaled features), ``widths_`` (J), ``weights_`` (J, V),
+    ``scaler_`` and ``fit_report_``, and returns ``self``.
+
+    Parameters
+    ----------
+    n_hidden : int, default 15
+        Number of hidden nodes J.
+    width_bounds : tuple of float, default (0.05, 2.0)
+        Bounds on every width b_j (scaled-feature units). The paper's lower bound 0 is a
+        singularity of eq. 3, so a small ``b_min > 0`` is used.
+    output_bounds : tuple of float, default (0.0, 10.0)
+        Bounds on the output U_n on the training samples (V).
+    regularization : float or tuple of float, default 1e-6
+        λ of eq. 15, one value or one per group (C, b, w).
+    compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
+        Feature compression (see :class:`FeatureScaler`); 'linear' is the paper's scaling.
+    hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
+        Hessian given to IPOPT. Default 'least-squares': the exact Lagrangian Hessian
+        assembled from the problem's structure (JᵀJ of the residual Jacobian plus the
+        block-diagonal per-node output Hessians), milliseconds per iteration; 'gauss-newton'
+        keeps only JᵀJ (damped); 'exact' lets CasADi differentiate the whole objective
+        (about a second per iteration at N = 20,000); 'limited-memory' is IPOPT's L-BFGS.
+    max_iter : int, default 500
+        IPOPT iteration limit.
+    tol : float, default 1e-8
+        IPOPT convergence tolerance.
+    constraint_samples : int, default 200
+        Largest number of samples carrying an explicit output-bound constraint; larger data
+        sets use a subset (extremes plus an even spread), then every sample is checked and
+        violators are added. Each constrained sample adds a dense row to IPOPT's KKT system
+        (at N = 20,000: 0.42 s per iteration with 2,000 rows).
+    n_starts : int, default 1
+        Number of initialisations tried (different k-means++ seeds); the lowest SSE wins.
+    seed : int, default 0
+        Seed of the initialisation.
+    """
+
+    def __init__(
+        self,
+        n_hidden: int = 15,
+        *,
+        width_bounds: tuple[float, float] = (0.05, 2.0),
+        output_bounds: tuple[float, float] = (0.0, 10.0),
+        regularization: float | tuple[float, float, float] = 1e-6,
+        compress: str = "asinh",
+        hessian: str = "least-squares",
+        max_iter: int = 500,
+        tol: float = 1e-8,
+        constraint_samples: int = 200,
+        n_starts: int = 1,
+        seed: int = 0,
+    ) -> None:
+        self.n_hidden = n_hidden
+        self.width_bounds = width_bounds
+        self.output_bounds = output_bounds
+        self.regularization = regularization
+        self.compress = compress
+        self.hessian = hessian
+        self.max_iter = max_iter
+        self.tol = tol
+        self.constraint_samples = constraint_samples
+        self.n_starts = n_starts
+        self.seed = seed
+
+    # -- hyper-parameter checks -------------------------------------------------------------
+    def _check_hyper(self) -> None:
+        if not (isinstance(self.n_hidden, (int, np.integer)) and self.n_hidden >= 1):
+            raise ValueError(f"n_hidden must be a positive integer, got {self.n_hidden!r}")
+        b_min, b_max = (float(v) for v in self.width_bounds)
+        if not (0 < b_min < b_max and math.isfinite(b_max)):
+            raise ValueError(
+                f"width_bounds must satisfy 0 < b_min < b_max (b = 0 is a singularity of "
+                f"eq. 3), got {self.width_bounds}"
+            )
+        lo, hi = (float(v) for v in self.output_bounds)
+        if not lo < hi:
+            raise ValueError(f"output_bounds must satisfy lo < hi (V), got {self.output_bounds}")
+        lam = np.broadcast_to(np.asarray(self.regularization, dtype=float), (3,))
+        if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+            raise ValueError(f"regularization must be >= 0, got {self.regularization}")
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+
+    @property
+    def lambdas(self) -> np.ndarray:
+        """Regularisation λ per group (C, b, w) as a length-3 array."""
+        return np.broadcast_to(np.asarray(self.regularization, dtype=float), (3,)).copy()
+
+    # -- fitting --------------------------------------------------------------------------
+    def fit(
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        *,
+        init: RBFNetwork | None = None,
+        progress: Any = None,
+    ) -> RBFNetwork:
+        """Fit the network to features ``X`` (N×4, raw units) and targets ``U`` (N, V).
+
+        Solves the bounded NLP of :func:`piezo_opt.training.solve.fit_nlp` with IPOPT.
+        On failure the network keeps its previous parameters and a
+        :class:`~piezo_opt.training.solve.FitError` carrying the report is raised.
+
+        Parameters
+        ----------
+        X : numpy.ndarray, shape (N, 4)
+            Features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
+        U : numpy.ndarray, shape (N,)
+            Target control (V), e.g. u_ff + u_fb of closed-loop runs.
+        init : RBFNetwork, optional
+            A fitted network with the same ``n_hidden`` to start from (warm start): its
+            parameters replace the k-means++ initialisation and its feature scaling is kept,
+            e.g. to refine a model on newly recorded data. Widths outside ``width_bounds``
+            are clipped into them.
+        progress : callable, optional
+            ``progress(iteration, objective)`` called during the solve.
+
+        Returns
+        -------
+        RBFNetwork
+            ``self``.
+        """
+        from piezo_opt.training.solve import fit_nlp
+
+        self._check_hyper()
+        X = check_features(X)
+        U = check_targets(U, X.shape[0])
+        theta0 = None
+        if init is None:
+            scaler = FeatureScaler.from_data(X, self.compress)
+        else:
+            if not isinstance(init, RBFNetwork):
+                raise TypeError(f"init must be a fitted RBFNetwork, got {type(init).__name__}")
+            init._check_fitted()
+            if init.n_hidden != self.n_hidden:
+                raise ValueError(
+                    f"init has {init.n_hidden} hidden nodes, this network {self.n_hidden}"
+                )
+            scaler = init.scaler_
+            b = np.clip(init.widths_, *(float(v) for v in self.width_bounds))
+            theta0 = pack_theta(init.centers_, b, init.weights_)
+        theta, report = fit_nlp(self, scaler.transform(X), U, theta0=theta0, progress=progress)
+        self._set_fitted(scaler, theta, report)
+        return self
+
+    def _set_fitted(self, scaler: FeatureScaler, theta: np.ndarray, report: Any) -> None:
+        c, b, w = unpack_theta(theta, self.n_hidden)
+        self.scaler_ = scaler
+        self.centers_ = c.copy()
+        self.widths_ = b.copy()
+        self.weights_ = w.copy()
+        self.fit_report_ = report
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "weights_"):
+            raise NotFittedError(
+                "this RBFNetwork is not fitted yet: call fit(X, U) or RBFNetwork.load(path)"
+            )
+
+    @property
+    def theta_(self) -> np.ndarray:
+        """Fitted parameter vector θ = [C row-major, b, w]."""
+        self._check_fitted()
+        return pack_theta(self.centers_, self.widths_, self.weights_)
+
+    # -- evaluation -----------------------------------------------------------------------
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Network output U_n (V) for raw features ``X`` (N×4), not saturated."""
+        self._check_fitted()
+        X = check_features(X)
+        return rbf_forward(self.scaler_.transform(X), self.centers_, self.widths_, self.weights_)
+
+    def feedforward(self, trajectory: Any) -> np.ndarray:
+        """Feedforward control for a trajectory, saturated to ``output_bounds`` (V)."""
+        lo, hi = self.output_bounds
+        return np.clip(self.predict(trajectory.features()), lo, hi)
+
+    def to_casadi(self) -> ca.Function:
+        """Symbolic network as a named SX function.
+
+        Returns
+        -------
+        casadi.Function
+            ``rbf_feedforward(X[4], theta[6J]) -> u``: raw features X (µm, µm/s, µm/s²,
+            µm/s³), parameters θ, output U_n (V, not saturated). The fitted scaling is built
+            in; the fitted θ is ``theta_``.
+        """
+        self._check_fitted()
+        x = ca.SX.sym("X", N_FEATURES)
+        theta = ca.SX.sym("theta", 6 * self.n_hidden)
+        c, b, w = unpack_theta(theta, self.n_hidden)
+        u = rbf_forward(self.scaler_.transform(x.T), c, b, w)
+        return ca.Function("rbf_feedforward", [x, theta], [u], ["X", "theta"], ["u"])
+
+    # -- persistence ----------------------------------------------------------------------
+    def get_params(self) -> dict[str, Any]:
+        """Hyper-parameters as a plain dict."""
+        return {
+            "n_hidden": int(self.n_hidden),
+            "width_bounds": [float(v) for v in self.width_bounds],
+            "output_bounds": [float(v) for v in self.output_bounds],
+            "regularization": self.lambdas.tolist(),
+            "compress": self.compress,
+            "hessian": self.hessian,
+            "max_iter": int(self.max_iter),
+            "tol": float(self.tol),
+            "constraint_samples": int(self.constraint_samples),
+            "n_starts": int(self.n_starts),
+            "seed": int(self.seed),
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form of the fitted network (JSON-ready)."""
+        self._check_fitted()
+        report = getattr(self, "fit_report_", None)
+        return {
+            "hyper_parameters": self.get_params(),
+            "feature_names": list(FEATURE_NAMES),
+            "scaler": self.scaler_.to_dict(),
+            "centers": self.centers_.tolist(),
+            "widths": self.widths_.tolist(),
+            "weights_v": self.weights_.tolist(),
+            "fit_report": report.to_dict() if hasattr(report, "to_dict") else None,
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save as JSON with a schema version (atomic write; no pickle)."""
+        data = {"schema_version": SCHEMA_VERSION, "kind": _MODEL_KIND, **self.to_dict()}
+        text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+        return atomic_write(path, lambda fh: fh.write(text.encode()))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RBFNetwork:
+        """Rebuild a fitted network from :meth:`to_dict` output, validating every field."""
+        try:
+            hyper = dict(data["hyper_parameters"])
+            hyper["width_bounds"] = tuple(hyper["width_bounds"])
+            hyper["output_bounds"] = tuple(hyper["output_bounds"])
+            hyper["regularization"] = tuple(hyper["regularization"])
+            n_hidden = hyper.pop("n_hidden")
+            net = cls(n_hidden, **hyper)
+            net._check_hyper()
+            scaler = FeatureScaler.from_dict(data["scaler"])
+            c = np.asarray(data["centers"], dtype=float)
+            b = np.asarray(data["widths"], dtype=float)
+            w = np.asarray(data["weights_v"], dtype=float)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a valid RBF network model: {exc!r}") from None
+        j = net.n_hidden
+        if c.shape != (j, N_FEATURES) or b.shape != (j,) or w.shape != (j,):
+            raise ValueError(
+                f"RBF network model: centers must be ({j}, 4), widths and weights ({j},); "
+                f"got {c.shape}, {b.shape}, {w.shape}"
+            )
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(b)) and np.all(np.isfinite(w))):
+            raise ValueError("RBF network model: parameters contain NaN or inf")
+        if np.any(b <= 0):
+            raise ValueError("RBF network model: widths must be > 0 (b = 0 is a singularity)")
+        net._set_fitted(scaler, pack_theta(c, b, w), None)
+        return net
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> RBFNetwork:
+        """Load a network saved by :meth:`save`; a wrong file gives a clear ``ValueError``."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not a JSON file ({exc})") from None
+        if not isinstance(data, dict) or data.get("kind") != _MODEL_KIND:
+            kind = data.get("kind") if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"{path}: not an RBF network model (kind = {kind!r})")
+        if data.get("schema_version") != SCHEMA_VERSION:
+            raise ValueError(
+                f"{path}: schema_version {data.get('schema_version')!r} is not supported "
+                f"(expected {SCHEMA_VERSION})"
+            )
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None

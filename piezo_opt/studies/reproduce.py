@@ -1,0 +1,508 @@
+"""The paper's design studies on any plant: Table III and Figs. 3–9.
+
+Every controller is a feedforward plus the designed feedback loop, run through
+:func:`piezo_opt.closed_loop.simulate`:
+
+* ``PID`` — the robust PI + notch loop alone;
+* ``IFF`` — inverse Hammerstein feedforward, open loop (identified from data);
+* ``IFF+FB`` — inverse MPI feedforward with the PID (identified from data);
+* ``OfflineRBFNN+FB`` — the RBF network trained once (IPOPT) on PID-only closed-loop runs
+  at all Table III frequencies, with the PID;
+* ``OnlineRBFNN+FB`` — the same network refined run to run (Algorithm 2, 10 runs; 4 in
+  quick mode) on each trajectory, then run once more with the best network, with the PID.
+
+On a user plant the baselines are identified on it, the PID is designed from linear models
+identified on it and the network is trained on its data: nothing uses the built-in stage's
+parameters.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from piezo_opt.baselines.identification import Baselines, identify_baselines
+from piezo_opt.closed_loop import TrackingResult, simulate
+from piezo_opt.control.design import FeedbackDesign, design_for_plant
+from piezo_opt.paper import PAPER_TABLE3
+from piezo_opt.plant.protocol import Plant, as_plant
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.signals import trajectories
+from piezo_opt.training.dataset import dataset_from_runs, training_runs
+
+__all__ = [
+    "StudyContext",
+    "load_plant",
+    "metrics_of",
+    "prepare",
+    "table3",
+]
+
+
+Progress = Callable[[str], None]
+
+
+def load_plant(spec: str) -> Plant:
+    """Import a Plant from ``'module:attr'``.
+
+    ``attr`` may be a Plant instance, or a class or zero-argument factory returning one; the
+    module is imported from the current directory or ``PYTHONPATH``.
+
+    Raises
+    ------
+    ValueError
+        If the spec is malformed, cannot be imported, or does not give a Plant.
+    """
+    if ":" not in spec:
+        raise ValueError(f"--plant must look like 'module:attr', got {spec!r}")
+    mod_name, attr = spec.split(":", 1)
+    if "" not in sys.path and "." not in sys.path:
+        sys.path.insert(0, "")
+    try:
+        module = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise ValueError(f"cannot import plant module {mod_name!r}: {exc}") from None
+    try:
+        obj = getattr(module, attr)
+    except AttributeError:
+        raise ValueError(f"module {mod_name!r} has no attribute {attr!r}") from None
+    if inspect.isclass(obj) or (callable(obj) and not hasattr(obj, "step")):
+        obj = obj()
+    try:
+        return as_plant(obj)
+    except TypeError as exc:
+        raise ValueError(f"{spec}: {exc}") from None
+
+
+@dataclass
+class StudyContext:
+    """Everything the studies share: the plant, its loop, baselines and trained network.
+
+    Attributes
+    ----------
+    plant : Plant
+        The plant under study.
+    design : FeedbackDesign
+        The robust feedback design (bandwidth Hz, margins).
+    baselines : Baselines
+        Identified IFF and IFF+FB controllers.
+    network : RBFNetwork
+        The offline-trained network.
+    training : dict
+        Training report (samples, solver, SSE, wall time).
+    seed : int
+        Seed of every random choice.
+    quick : bool
+        Reduced settings for smoke runs.
+    """
+
+    plant: Plant
+    design: FeedbackDesign
+    baselines: Baselines
+    network: RBFNetwork
+    training: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    quick: bool = False
+
+    def pid(self) -> Any:
+        """Return a fresh instance of the designed feedback controller."""
+        return self.design.controller()
+
+
+def _say(progress: Progress | None, text: str) -> None:
+    if progress is not None:
+        progress(text)
+
+
+def prepare(
+    plant: Plant | None = None,
+    *,
+    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    seed: int = 0,
+    quick: bool = False,
+    progress: Progress | None = None,
+) -> StudyContext:
+    """Design the loop, identify the baselines and train the offline network on a plant.
+
+    Parameters
+    ----------
+    plant : Plant, optional
+        Default the built-in ``PiezoStage``.
+    freqs_hz : sequence of float
+        Training and Table III frequencies (Hz).
+    seed : int
+        Seed of the noise, the identification and the training.
+    quick : bool
+        Fewer samples and iterations.
+    progress : callable, optional
+        Receives one line per step.
+    """
+    plant = PiezoStage(seed=seed) if plant is None else as_plant(plant)
+    _say(progress, "designing the feedback loop")
+    design, _models = design_for_plant(plant, seed=seed)
+    _say(
+        progress,
+        f"  bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "
+        f"PM {design.phase_margin_deg:.1f} deg",
+    )
+    _say(progress, "identifying the model-based baselines (MPI, Hammerstein)")
+    baselines = identify_baselines(
+        plant,
+        seed=seed,
+        feedback=design.controller(),
+        static_duration_s=2.0 if quick else 4.0,
+    )
+    samples = 1000 if quick else 5000
+    _say(progress, f"closed-loop training runs at {', '.join(f'{f:g}' for f in freqs_hz)} Hz")
+    runs = training_runs(
+        plant, design.controller(), freqs_hz=freqs_hz, samples_per_freq=samples, seed=seed
+    )
+    data = dataset_from_runs(runs, samples_per_run=samples)
+    _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples)")
+    net = RBFNetwork(seed=seed, max_iter=40 if quick else 150)
+
+    def report_iter(k: int, obj: float) -> None:
+        if k % 25 == 0:
+            _say(progress, f"  iteration {k}: objective {obj:.4g} V²")
+
+    net.fit(data.X, data.U, progress=report_iter)
+    training = {"n_samples": data.n_samples, "features": data.features, **net.fit_report_.to_dict()}
+    _say(progress, "  " + net.fit_report_.summary())
+    return StudyContext(plant, design, baselines, net, training, seed, quick)
+
+
+def metrics_of(result: TrackingResult) -> dict[str, float]:
+    """``{e_max_um, e_rms_um}`` of a run (true position where the plant knows it)."""
+    return {"e_max_um": result.e_max_um, "e_rms_um": result.e_rms_um}
+
+
+def table3(
+    ctx: StudyContext,
+    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    *,
+    extra: dict[str, Callable[[trajectories.Trajectory], TrackingResult]] | None = None,
+) -> dict[str, dict[str, TrackingResult]]:
+    """Track the Table III sines with every controller.
+
+    Parameters
+    ----------
+    ctx : StudyContext
+        From :func:`prepare`.
+    freqs_hz : sequence of float
+        Sine frequencies (Hz).
+    extra : dict, optional
+        More controllers: name → ``run(trajectory) -> TrackingResult``.
+
+    Returns
+    -------
+    dict
+        ``results[controller][f"{freq:g}"]`` = TrackingResult.
+    """
+    plant = ctx.plant
+    runners: dict[str, Callable[[trajectories.Trajectory], TrackingResult]] = {
+        "PID": lambda tr: simulate(plant, tr, None, ctx.pid(), seed=ctx.seed),
+        "IFF": lambda tr: simulate(
+            plant, tr, ctx.baselines.iff.feedforward(tr), None, seed=ctx.seed
+        ),
+        "IFF+FB": lambda tr: simulate(
+            plant, tr, ctx.baselines.iff_fb.feedforward(tr), ctx.pid(), seed=ctx.seed
+        ),
+        "OfflineRBFNN+FB": lambda tr: simulate(plant, tr, ctx.network, ctx.pid(), seed=ctx.seed),
+        **(extra or {}),
+    }
+    out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
+    for f in freqs_hz:
+        traj = trajectories.sine(f, fs_hz=plant.fs)
+        for name, run in runners.items():
+            out[name][f"{f:g}"] = run(traj)
+    return out
+
+
+def table3_metrics(results: dict[str, dict[str, TrackingResult]]) -> dict[str, Any]:
+    """``table3[controller][freq] = {e_max_um, e_rms_um}`` from :func:`table3` results."""
+    return {c: {f: metrics_of(r) for f, r in runs.items()} for c, runs in results.items()}
+
+
+def markdown_table3(metrics: dict[str, Any]) -> str:
+    """Table III as Markdown: ours beside the paper's (µm)."""
+    freqs = list(next(iter(metrics.values())))
+    lines = [
+        "| f (Hz) | controller | e_max (µm) | e_rms (µm) | paper e_max | paper e_rms |",
+        "|---:|---|---:|---:|---:|---:|",
+    ]
+    for f in freqs:
+        for c, per in metrics.items():
+            m = per[f]
+            paper = PAPER_TABLE3.get(c, {}).get(f)
+            p = f"{paper[0]:.4f} | {paper[1]:.4f}" if paper else "– | –"
+            lines.append(f"| {f} | {c} | {m['e_max_um']:.4f} | {m['e_rms_um']:.4f} | {p} |")
+    return "\n".join(lines)
+
+
+def finite_metrics(data: Any) -> bool:
+    """Return True if every number in a nested metrics structure is finite."""
+    if isinstance(data, dict):
+        return all(finite_metrics(v) for v in data.values())
+    if isinstance(data, (list, tuple)):
+        return all(finite_metrics(v) for v in data)
+    if isinstance(data, (int, float, np.floating)):
+        return bool(np.isfinite(data))
+    return True
+
+
+def default_out_dir() -> Path:
+    """Default output folder of ``piezo-opt reproduce`` (``results/reproduce``)."""
+    return Path("results") / "reproduce"
+
+
+def _figures(out: Path, results: dict[str, dict[str, TrackingResult]]) -> list[str]:
+    from piezo_opt.io import save_figure
+    from piezo_opt.plotting.tracking import plot_errors, plot_tracking_grid
+
+    names = ["fig3_tracking.png"]
+    save_figure(plot_tracking_grid(results), out / names[0])
+    freqs = list(next(iter(results.values())))
+    for i, f in enumerate(freqs):
+        name = f"fig{4 + i}_error_{f}hz.png"
+        per = {c: runs[f] for c, runs in results.items()}
+        save_figure(plot_errors(per, title=f"Tracking error at {f} Hz"), out / name)
+        names.append(name)
+    return names
+
+
+def write_report(
+    out: Path,
+    ctx: StudyContext,
+    metrics: dict[str, Any],
+    figures: list[str],
+    plant_name: str,
+) -> Path:
+    """Write ``report.md``: tables, figures, the paper's Table III, loop and training."""
+    from piezo_opt.io import atomic_write
+
+    d = ctx.design
+    mode = " (quick mode: reduced settings)" if ctx.quick else ""
+    lines = [
+        "# piezo_opt reproduce report",
+        "",
+        f"Plant: {plant_name}. Seed {ctx.seed}{mode}.",
+        "",
+        "## Feedback loop (python-control)",
+        "",
+        f"Structure {d.structure}: bandwidth {d.bandwidth_hz:.1f} Hz, gain margin "
+        f"{d.gain_margin_db:.2f} dB, phase margin {d.phase_margin_deg:.1f} deg, peak "
+        f"sensitivity {d.sensitivity_peak_db:.2f} dB; worst case over the design models: "
+        f"GM {d.worst_gain_margin_db:.2f} dB, PM {d.worst_phase_margin_deg:.1f} deg, "
+        f"Ms {d.worst_sensitivity_peak_db:.2f} dB.",
+        "",
+        "## Offline training",
+        "",
+        f"{ctx.training.get('n_samples')} samples ({ctx.training.get('features')} features), "
+        f"{ctx.network.fit_report_.summary()}.",
+        "",
+        "## Table III (metrics over the last period; true position where the plant knows it)",
+        "",
+        "The paper's numbers come from its own stage model, which differs from this one; they "
+        "are listed for reference, not as a target.",
+        "",
+        markdown_table3(metrics["table3"]),
+        "",
+    ]
+    for key, title in (
+        ("online_100hz", "Online learning at the highest frequency (Fig. 8)"),
+        ("unknown_trajectory", "Unknown trajectory (Fig. 9)"),
+    ):
+        if metrics.get(key):
+            lines += [f"## {title}", "", "| run | e_max (µm) | e_rms (µm) |", "|---:|---:|---:|"]
+            for run, m in metrics[key].items():
+                lines.append(f"| {run} | {m['e_max_um']:.4f} | {m['e_rms_um']:.4f} |")
+            lines.append("")
+    lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
+    text = "\n".join(lines)
+    return atomic_write(out / "report.md", lambda fh: fh.write(text.encode()))
+
+
+def run_reproduce(
+    out_dir: str | Path,
+    *,
+    plant: Plant | None = None,
+    plant_name: str = "built-in PiezoStage",
+    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    seed: int = 0,
+    quick: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Run every study and write ``report.md``, ``metrics.json`` and PNG figures.
+
+    Parameters
+    ----------
+    out_dir : str or pathlib.Path
+        Output folder.
+    plant : Plant, optional
+        Default the built-in stage.
+    plant_name : str
+        How the report names the plant.
+    freqs_hz : sequence of float
+        Table III frequencies (Hz); the online study uses the highest.
+    seed : int
+        Seed of every random choice (same seed, same metrics).
+    quick : bool
+        Reduced settings (fewer samples, iterations and runs).
+    progress : callable, optional
+        Receives one line per step.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json``.
+    """
+    from piezo_opt.io import write_json
+
+    out = Path(out_dir)
+    ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
+    _say(progress, "Table III: every controller at every frequency")
+    n_runs = 4 if quick else 10
+
+    def online_after_runs(traj: trajectories.Trajectory) -> TrackingResult:
+        _, learner = online_learning(ctx, traj, n_runs=n_runs)
+        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
+
+    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": online_after_runs})
+    metrics: dict[str, Any] = {"table3": table3_metrics(results)}
+    online = _online_studies(ctx, max(freqs_hz), progress)
+    metrics.update(online.pop("metrics"))
+    _say(progress, f"writing {out}")
+    figures = _figures(out, results) + online.pop("figures")(out)
+    metrics["feedback"] = ctx.design.to_dict()
+    metrics["training"] = ctx.training
+    metrics["seed"] = seed
+    metrics["quick"] = quick
+    metrics["freqs_hz"] = [float(f) for f in freqs_hz]
+    write_json(out / "metrics.json", metrics, kind="reproduce_metrics")
+    write_report(out, ctx, metrics, figures, plant_name)
+    return metrics
+
+
+def _curve_metrics(curve: Any) -> dict[str, dict[str, float]]:
+    """``{run: {e_max_um, e_rms_um}}`` of a learning curve."""
+    return {str(r.run): {"e_max_um": r.e_max_um, "e_rms_um": r.e_rms_um} for r in curve.runs}
+
+
+def online_learning(
+    ctx: StudyContext,
+    trajectory: trajectories.Trajectory,
+    *,
+    n_runs: int,
+    trigger_um: float | None = None,
+    from_offline: bool = True,
+) -> tuple[Any, Any]:
+    """Run-to-run learning (Algorithm 2) on one trajectory.
+
+    Starts from the offline network (``from_offline``) or, as in the paper's Algorithm 2,
+    from feedback only with a network initialised on the first run's data.
+
+    Returns
+    -------
+    curve : LearningCurve
+        e_max, e_rms (µm) per run.
+    learner : RunToRunLearner
+        The learner (``network_``, ``last_result_``).
+    """
+    from piezo_opt.learning.learner import RunToRunLearner
+
+    learner = RunToRunLearner(
+        network=ctx.network if from_offline else None,
+        n_runs=n_runs,
+        trigger_um=trigger_um,
+        seed=ctx.seed,
+        epochs=100 if ctx.quick else 300,
+    )
+    curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
+    return curve, learner
+
+
+def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> dict:
+    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
+    from piezo_opt.io import save_figure
+    from piezo_opt.plotting.learning import plot_learning_curve
+    from piezo_opt.plotting.tracking import plot_tracking
+
+    plant = ctx.plant
+    n_runs = 4 if ctx.quick else 10
+    n_periods = 3 if ctx.quick else 5
+    _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs)")
+    sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
+    curve_sine, _ = online_learning(ctx, sine, n_runs=n_runs)
+    curve_pid, _ = online_learning(ctx, sine, n_runs=n_runs, from_offline=False)
+
+    _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
+    # twice the sine period keeps the profile's velocity and jerk near the trained range
+    poly = trajectories.polynomial(period_s=2.0 / freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
+    trigger = 2.0 * offline_sine.e_rms_um
+    curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
+
+    metrics = {
+        "online_100hz": _curve_metrics(curve_sine),
+        "unknown_trajectory": _curve_metrics(curve_poly),
+        "online_100hz_from_pid_only": _curve_metrics(curve_pid),
+        "online_settings": {
+            "freq_hz": float(freq_hz),
+            "n_runs": n_runs,
+            "offline_only_sine": metrics_of(offline_sine),
+            "offline_only_polynomial": metrics_of(offline_poly),
+            "unknown_trajectory_trigger_um": trigger,
+            "unknown_trajectory_triggered_at_run": curve_poly.triggered_at_run,
+            "stop_reasons": {
+                "sine": curve_sine.stop_reason,
+                "sine_from_pid_only": curve_pid.stop_reason,
+                "polynomial": curve_poly.stop_reason,
+            },
+        },
+    }
+
+    def figures(out: Path) -> list[str]:
+        names = [
+            "fig8_online_learning.png",
+            "fig9_unknown_trajectory.png",
+            "fig9_unknown_trajectory_tracking.png",
+        ]
+        save_figure(
+            plot_learning_curve(
+                {
+                    "OnlineRBFNN+FB": metrics["online_100hz"].values(),
+                    "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
+                },
+                title=f"Online learning at {freq_hz:g} Hz",
+                reference_levels={"OfflineRBFNN+FB": offline_sine.e_rms_um},
+            ),
+            out / names[0],
+        )
+        save_figure(
+            plot_learning_curve(
+                {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
+                title="Unknown trajectory (4th-order polynomial profile)",
+                reference_levels={"OfflineRBFNN+FB": offline_poly.e_rms_um},
+            ),
+            out / names[1],
+        )
+        final = learner_poly.last_result_
+        save_figure(
+            plot_tracking(
+                [("OfflineRBFNN+FB", offline_poly), ("OnlineRBFNN+FB", final)],
+                title="Unknown trajectory: offline network vs. after online learning",
+            ),
+            out / names[2],
+        )
+        return names
+
+    return {"metrics": metrics, "figures": figures}

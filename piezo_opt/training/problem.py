@@ -1,0 +1,589 @@
+"""The offline NLP's objective terms, as CasADi callbacks for IPOPT.
+
+Compiled per-sample residuals (V), their Jacobian and second-order terms.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.linalg.blas import dsyrk
+
+from piezo_opt.compiled import ChunkedMap, compile_function
+from piezo_opt.rbf.core import N_FEATURES, rbf_forward, unpack_theta
+
+__all__ = [
+    "residual_jacobian_function",
+]
+
+
+_MARQUARDT_DAMPING = 1e-4
+
+
+#: Samples per compiled call of the per-sample terms (data sets with fewer: the small one).
+_CHUNK = 500
+
+
+_SMALL_CHUNK = 50
+
+
+#: Compiled mapped functions of this process, by (name, kind, chunk, reduced outputs).
+_COMPILED: dict[tuple[str, str, int, tuple[int, ...]], ca.Function] = {}
+
+
+_COMPILED_MAPS: dict[tuple[str, str, int, tuple[int, ...]], ChunkedMap] = {}
+
+
+# -- the residual Jacobian (Gauss-Newton and gradient descent) -------------------------------
+def residual_jacobian_function(n_hidden: int) -> ca.Function:
+    """Per-sample residual and its gradient, ``(theta, [x; U]) -> [e, ∂e/∂θ]``.
+
+    ``e = U − U_n(x; θ)`` (V), ``x`` the scaled features; the output has 1 + 6J entries.
+    """
+    theta = ca.SX.sym("theta", 6 * n_hidden)
+    xu = ca.SX.sym("xu", N_FEATURES + 1)
+    c, b, w = unpack_theta(theta, n_hidden)
+    e = xu[N_FEATURES] - rbf_forward(xu[:N_FEATURES].T, c, b, w)
+    return ca.Function(
+        f"rbf_residual_jac_{n_hidden}",
+        [theta, xu],
+        [ca.vertcat(e, ca.jacobian(e, theta).T)],
+        ["theta", "xu"],
+        ["e_jac"],
+    )
+
+
+def _node_terms(
+    theta: ca.SX, x: ca.SX, n_hidden: int, h_in: ca.SX | None = None
+) -> list[dict[str, Any]]:
+    """Per-node pieces of U_n(x; θ) and its gradient, written out by hand (SX).
+
+    For node j with D = x − C_j, d² = ‖D‖², q = d²/b_j², h = exp(−q/2) and t = w_j h / b_j²:
+    U_n = Σ_j w_j h, ∂U_n/∂C_ji = t D_i, ∂U_n/∂b_j = t d² / b_j, ∂U_n/∂w_j = h. Each entry
+    holds the gradient in the order (C_j0..C_j3, b_j, w_j) and the pieces that
+    :func:`_weighted_hessian` reuses. ``h_in`` (J), if given, supplies the node outputs h
+    already computed at the same θ and x (the exponentials are most of the cost).
+    """
+    c, b, w = unpack_theta(theta, n_hidden)
+    nodes = []
+    for j in range(n_hidden):
+        d = [x[i] - c[j, i] for i in range(N_FEATURES)]
+        d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + d[3] * d[3]
+        ib = 1.0 / b[j]
+        ib2 = ib * ib
+        h = ca.exp(-0.5 * d2 * ib2) if h_in is None else h_in[j]
+        wh = w[j] * h
+        t = wh * ib2
+        td2ib = t * d2 * ib
+        nodes.append(
+            {
+                "u": wh,
+                "grad": [t * d[0], t * d[1], t * d[2], t * d[3], td2ib, h],
+                "d": d,
+                "q": d2 * ib2,
+                "ib": ib,
+                "ib2": ib2,
+                "h": h,
+                "t": t,
+            }
+        )
+    return nodes
+
+
+def _weighted_hessian(nodes: list[dict[str, Any]], omega: ca.SX) -> list[ca.SX]:
+    """Nonzeros of ω·∇²U_n in the order of :func:`_hessian_pattern` (SX).
+
+    The nonzero second derivatives of node j (∂²/∂w_j² = 0)::
+
+        ∂²/∂C_ji∂C_jk = t (D_i D_k / b_j² − δ_ik)    ∂²/∂C_ji∂b_j = t D_i (q − 2) / b_j
+        ∂²/∂b_j²      = t q (q − 3)                   ∂²/∂C_ji∂w_j = h D_i / b_j²
+        ∂²/∂b_j∂w_j   = h q / b_j
+
+    with the weight ω folded in first (about 60 operations per node, against about 170
+    for ``ca.hessian`` of the same output).
+    """
+    out = []
+    for nd in nodes:
+        d, q, ib, ib2 = nd["d"], nd["q"], nd["ib"], nd["ib2"]
+        wt = omega * nd["t"]
+        oh = omega * nd["h"]
+        wh2 = oh * ib2
+        p = [wt * ib2 * di for di in d]
+        for i in range(N_FEATURES):
+            for k in range(i, N_FEATURES):
+                out.append(p[i] * d[k] - wt if i == k else p[i] * d[k])
+        wcb = wt * (q - 2.0) * ib
+        out.extend(wcb * di for di in d)
+        out.extend(wh2 * di for di in d)
+        out.append(wt * q * (q - 3.0))
+        out.append(oh * q * ib)
+    return out
+
+
+def _hessian_pattern(n_hidden: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (row ≤ col) in θ = [C row-major, b, w] of :func:`_weighted_hessian`'s output."""
+    j_tot = n_hidden
+    rows, cols = [], []
+    for j in range(j_tot):
+        cj = [4 * j + i for i in range(N_FEATURES)]
+        bj, wj = 4 * j_tot + j, 5 * j_tot + j
+        pairs = [(cj[i], cj[k]) for i in range(N_FEATURES) for k in range(i, N_FEATURES)]
+        pairs += [(ci, bj) for ci in cj] + [(ci, wj) for ci in cj] + [(bj, bj), (bj, wj)]
+        rows.extend(r for r, _ in pairs)
+        cols.extend(c for _, c in pairs)
+    return np.asarray(rows), np.asarray(cols)
+
+
+def _theta_order(n_hidden: int) -> np.ndarray:
+    """Positions in θ = [C row-major, b, w] of the per-node gradient entries of _node_terms."""
+    j = n_hidden
+    order = [
+        idx
+        for n in range(j)
+        for idx in (4 * n, 4 * n + 1, 4 * n + 2, 4 * n + 3, 4 * j + n, 5 * j + n)
+    ]
+    return np.asarray(order)
+
+
+def output_hessian_function(n_hidden: int) -> tuple[ca.Function, np.ndarray, np.ndarray]:
+    """Weighted per-sample Hessian of the network output, ``(theta, [x; ω]) -> ω·∇²U_n``.
+
+    ∇²U_n(x; θ) is block diagonal (node j's C_j, b_j, w_j do not meet other nodes'), so its
+    upper triangle has only 20 J structural nonzeros (∂²U_n/∂w_j² = 0); the function returns
+    them, from the hand-written derivatives of :func:`_node_terms`.
+
+    Returns
+    -------
+    fun : casadi.Function
+        The weighted Hessian nonzeros.
+    rows, cols : numpy.ndarray of int
+        Positions of those nonzeros in the (6J × 6J) upper triangle (row ≤ col).
+    """
+    theta = ca.SX.sym("theta", 6 * n_hidden)
+    xw = ca.SX.sym("xw", N_FEATURES + 1)
+    exprs = _weighted_hessian(_node_terms(theta, xw, n_hidden), xw[N_FEATURES])
+    rows, cols = _hessian_pattern(n_hidden)
+    fun = ca.Function(
+        f"rbf_output_hessian_{n_hidden}",
+        [theta, xw],
+        [ca.vertcat(*exprs)],
+        ["theta", "xw"],
+        ["w_hess_nz"],
+    )
+    return fun, rows, cols
+
+
+def least_squares_terms_function(
+    n_hidden: int, with_hessian: bool = True
+) -> tuple[ca.Function, np.ndarray, np.ndarray]:
+    """Per-sample least-squares terms, ``(theta, [x; U; s], h) -> (e, ∂e/∂θ, s·e·∂e/∂θ, s·e·∇²e)``.
+
+    ``e = U − U_n(x; θ)`` (V); ``∂e/∂θ`` has 6J entries in θ order; summed over the samples,
+    ``s·e·∂e/∂θ`` is the gradient Jᵀe of ½ Σ e²; the last output is the residual-weighted
+    Hessian nonzeros ``s·e·∇²e = −s·e·∇²U_n`` (20 J entries, positions ``rows``, ``cols``),
+    whose sum is the second-order part of the Hessian of ½ Σ e². ``s`` is a sample weight
+    (1 for data, 0 for padding); ``h`` are the J node outputs at (θ, x), from
+    :func:`node_exponent_function` (exponentiated). With ``with_hessian=False`` the last
+    output is left out.
+
+    Returns
+    -------
+    fun : casadi.Function
+        The per-sample terms (SX).
+    rows, cols : numpy.ndarray of int
+        Positions of the Hessian nonzeros in the (6J × 6J) upper triangle.
+    """
+    theta = ca.SX.sym("theta", 6 * n_hidden)
+    xus = ca.SX.sym("xus", N_FEATURES + 2)
+    h = ca.SX.sym("h", n_hidden)
+    nodes = _node_terms(theta, xus, n_hidden, h)
+    un = 0
+    for node in nodes:
+        un = un + node["u"]
+    e = xus[N_FEATURES] - un
+    grad = [None] * (6 * n_hidden)
+    for pos, ex in zip(
+        _theta_order(n_hidden), (g for nd in nodes for g in nd["grad"]), strict=True
+    ):
+        grad[pos] = -ex
+    jac = ca.vertcat(*grad)
+    outs = [e, jac, (xus[N_FEATURES + 1] * e) * jac]
+    names = ["e", "jac", "e_jac"]
+    rows, cols = _hessian_pattern(n_hidden)
+    if with_hessian:
+        # Σ e ∇²e = −Σ e ∇²U_n: weight ω = −s e
+        outs.append(ca.vertcat(*_weighted_hessian(nodes, -xus[N_FEATURES + 1] * e)))
+        names.append("e_hess_e_nz")
+    name = f"rbf_ls_terms_{n_hidden}" if with_hessian else f"rbf_ls_jac_{n_hidden}"
+    fun = ca.Function(name, [theta, xus, h], outs, ["theta", "xus", "h"], names)
+    return fun, rows, cols
+
+
+def node_exponent_function(n_hidden: int) -> ca.Function:
+    """Per-sample exponents of the hidden nodes, ``(theta, [x; U; s]) -> a``.
+
+    ``a_j = −‖x − C_j‖² / (2 b_j²)``, so that h_j = exp(a_j) (eq. 3); ``U`` and ``s`` are
+    unused. The exponentials are taken in numpy, whose vectorised ``exp`` is about ten times
+    faster than the scalar ``exp`` the generated C code calls.
+    """
+    theta = ca.SX.sym("theta", 6 * n_hidden)
+    xus = ca.SX.sym("xus", N_FEATURES + 2)
+    c, b, _ = unpack_theta(theta, n_hidden)
+    a = []
+    for j in range(n_hidden):
+        d = [xus[i] - c[j, i] for i in range(N_FEATURES)]
+        d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + d[3] * d[3]
+        ib = 1.0 / b[j]
+        a.append(-0.5 * d2 * (ib * ib))
+    return ca.Function(
+        f"rbf_node_exponent_{n_hidden}", [theta, xus], [ca.vertcat(*a)], ["theta", "xus"], ["a"]
+    )
+
+
+class _ChunkedOutputs:
+    """A compiled per-sample function mapped over fixed chunks, writing into whole arrays.
+
+    ``fun(theta, a_k, b_k, ...)``: θ is shared, the other inputs are rows of the arrays in
+    ``data`` (C-contiguous, a whole number of chunks). The per-sample outputs of every chunk
+    go straight into row slices of preallocated arrays (``Function.buffer`` re-pointed per
+    chunk, no copies); an output listed in ``reduce`` is summed over the chunk by the
+    compiled map and over the chunks in numpy.
+    """
+
+    def __init__(
+        self,
+        fun: ca.Function,
+        data: list[np.ndarray],
+        chunk: int,
+        reduce: tuple[int, ...],
+        kind: str = "",
+    ):
+        self.chunk = chunk
+        self.n_chunks = data[0].shape[0] // chunk
+        n_out = fun.n_out()
+        # the compiled map is kept per process: code generation and hashing take ~0.1 s
+        key = (fun.name(), kind, chunk, tuple(reduce))
+        if key not in _COMPILED:
+            mapped = fun.map(f"{fun.name()}_x{chunk}", "serial", chunk, [0], list(reduce))
+            _COMPILED[key] = compile_function(mapped)
+        self._fun = _COMPILED[key]
+        self._reduce = reduce
+        self._theta = np.zeros(fun.size1_in(0))
+        self._data = data
+        self.out = [
+            np.zeros((self.n_chunks, fun.size1_out(i)))
+            if i in reduce
+            else np.zeros((data[0].shape[0], fun.size1_out(i)))
+            for i in range(n_out)
+        ]
+        self._buf, self._eval = self._fun.buffer()
+        self._buf.set_arg(0, memoryview(self._theta))
+
+    def __call__(self, theta: np.ndarray) -> list[np.ndarray]:
+        self._theta[:] = theta
+        buf, chunk = self._buf, self.chunk
+        for k in range(self.n_chunks):
+            rows = slice(k * chunk, (k + 1) * chunk)
+            for i, arr in enumerate(self._data, start=1):
+                buf.set_arg(i, memoryview(arr[rows]))
+            for i, arr in enumerate(self.out):
+                buf.set_res(i, memoryview(arr[k] if i in self._reduce else arr[rows]))
+            self._eval()
+        return [arr.sum(axis=0) if i in self._reduce else arr for i, arr in enumerate(self.out)]
+
+
+class _Residuals:
+    """Residuals e (N), Jacobian ∂e/∂θ (N×6J) and Hessian terms of a data set, compiled.
+
+    The data are stored once, padded to a whole number of chunks (padding rows repeat the
+    last sample with weight 0). Each kind of evaluation has its own compiled function and
+    output arrays, created on first use: ``residuals`` (e and the node outputs h),
+    ``__call__`` (e, J) and ``terms`` (e, J, Jᵀe and Σ e ∇²e); the last two reuse h from a
+    ``residuals`` pass at the same θ (IPOPT evaluates f at a trial point, then ∇f and the
+    Hessian there once it is accepted), or run one first.
+    """
+
+    def __init__(
+        self, n_hidden: int, x: np.ndarray, u: np.ndarray, chunk: int | None = None
+    ) -> None:
+        self.n_hidden = int(n_hidden)
+        self.n = int(x.shape[0])
+        # two chunk sizes, so that data sets of any size share the compiled functions
+        chunk = int(chunk or (_CHUNK if self.n >= _CHUNK else _SMALL_CHUNK))
+        n_pad = -(-self.n // chunk) * chunk
+        data = np.empty((n_pad, N_FEATURES + 2))
+        data[: self.n, :N_FEATURES] = x
+        data[: self.n, N_FEATURES] = u
+        data[: self.n, N_FEATURES + 1] = 1.0
+        data[self.n :] = data[self.n - 1]
+        data[self.n :, N_FEATURES + 1] = 0.0
+        self._data = data
+        self._u = np.array(u, dtype=float)
+        self._h = np.zeros((n_pad, self.n_hidden))
+        self._e = np.zeros(self.n)
+        self._chunk = chunk
+        self._evals: dict[str, _ChunkedOutputs] = {}
+        self._h_theta: np.ndarray | None = None
+        self.hess_rows = self.hess_cols = np.zeros(0, dtype=int)
+
+    def _get(self, kind: str) -> _ChunkedOutputs:
+        ev = self._evals.get(kind)
+        if ev is None:
+            if kind == "e":
+                fun, data, reduce = node_exponent_function(self.n_hidden), [self._data], ()
+            else:
+                fun, self.hess_rows, self.hess_cols = least_squares_terms_function(
+                    self.n_hidden, with_hessian=kind == "terms"
+                )
+                reduce = (2, 3) if kind == "terms" else (2,)
+                data = [self._data, self._h]
+            ev = self._evals[kind] = _ChunkedOutputs(fun, data, self._chunk, reduce, kind)
+        return ev
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        """Residuals ``e = U − U_n`` (V) at θ (a view of an internal buffer).
+
+        The node outputs h = exp(a) are kept for the Jacobian and Hessian passes at θ.
+        """
+        np.exp(self._get("e")(theta)[0], out=self._h)
+        np.dot(self._h[: self.n], theta[5 * self.n_hidden :], out=self._e)
+        np.subtract(self._u, self._e, out=self._e)
+        self._h_theta = np.array(theta, dtype=float)
+        return self._e
+
+    def _node_outputs_at(self, theta: np.ndarray) -> None:
+        """Make sure the stored node outputs h are those at θ."""
+        if self._h_theta is None or not np.array_equal(theta, self._h_theta):
+            self.residuals(theta)
+
+    def __call__(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (N) and their Jacobian (N×6J, C-contiguous) at θ (internal buffers)."""
+        ev = self._get("jac")
+        self._node_outputs_at(theta)
+        e, jac, _ = ev(theta)
+        return e[: self.n, 0], jac[: self.n]
+
+    def terms(
+        self, theta: np.ndarray, with_hessian: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Residuals, Jacobian, Jᵀe and (``with_hessian``) the nonzeros of Σ_k e_k ∇²e_k.
+
+        The Hessian nonzeros sit at ``hess_rows``, ``hess_cols``; without them it is None.
+        """
+        ev = self._get("terms" if with_hessian else "jac")
+        self._node_outputs_at(theta)
+        if with_hessian:
+            e, jac, jte, ehe = ev(theta)
+        else:
+            (e, jac, jte), ehe = ev(theta), None
+        return e[: self.n, 0], jac[: self.n], jte, ehe
+
+
+class _LeastSquaresState:
+    """Objective, gradient and Hessian pieces at the last θ, shared by the IPOPT callbacks.
+
+    IPOPT asks for ∇f and the Hessian of the Lagrangian at the same (accepted) iterate; both
+    come from one pass over the data (e, J and Σ e ∇²e), kept until θ changes.
+    """
+
+    def __init__(self, residuals: _Residuals, lam_diag: np.ndarray, with_hessian: bool) -> None:
+        self.res = residuals
+        self.lam = lam_diag
+        self.with_hessian = with_hessian
+        self.theta: np.ndarray | None = None
+        self.e = self.jac = self.jte = np.zeros(0)
+        self.ehe: np.ndarray | None = None
+        self._f_theta: np.ndarray | None = None
+        self._f = math.nan
+
+    def objective(self, theta: np.ndarray) -> float:
+        """Objective ½ Σ e² + ½ Σ λ θ² (V²); IPOPT asks twice at accepted points (cached)."""
+        if self._f_theta is None or not np.array_equal(theta, self._f_theta):
+            e = self.res.residuals(theta)
+            self._f = 0.5 * float(e @ e) + 0.5 * float(theta @ (self.lam * theta))
+            self._f_theta = np.array(theta, dtype=float)
+        return self._f
+
+    def update(self, theta: np.ndarray) -> None:
+        """Evaluate e, J (and Σ e ∇²e) at θ unless they are already there."""
+        if self.theta is not None and np.array_equal(theta, self.theta):
+            return
+        self.e, self.jac, self.jte, self.ehe = self.res.terms(theta, self.with_hessian)
+        self.theta = np.array(theta, dtype=float)
+
+    def gradient(self, theta: np.ndarray) -> np.ndarray:
+        """∇f = Jᵀe + λθ."""
+        self.update(theta)
+        return self.jte + self.lam * theta
+
+
+class _Objective(ca.Callback):
+    """f(θ) = ½ Σ e² + ½ Σ λ θ² for IPOPT, with its gradient as the Jacobian callback."""
+
+    def __init__(self, state: _LeastSquaresState) -> None:
+        ca.Callback.__init__(self)
+        self._state = state
+        self._n = state.lam.size
+        self._grad: _ObjectiveGradient | None = None
+        self.construct("rbf_fit_objective", {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._n, 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, 1)
+
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: Any, res: Any) -> int:
+        theta = np.frombuffer(arg[0], dtype=np.float64)
+        np.frombuffer(res[0], dtype=np.float64)[0] = self._state.objective(theta)
+        return 0
+
+    def has_jacobian(self) -> bool:
+        return True
+
+    def get_jacobian(self, name: str, inames: list[str], onames: list[str], opts: dict) -> Any:
+        self._grad = _ObjectiveGradient(self._state, name, inames, onames, opts)
+        return self._grad
+
+
+class _ObjectiveGradient(ca.Callback):
+    """Jacobian of :class:`_Objective`: ``(θ, f) -> ∇fᵀ`` (1 × 6J)."""
+
+    def __init__(
+        self, state: _LeastSquaresState, name: str, inames: list[str], onames: list[str], opts: dict
+    ) -> None:
+        ca.Callback.__init__(self)
+        self._state = state
+        self._n = state.lam.size
+        self._inames, self._onames = inames, onames
+        self.construct(name, opts)
+
+    def get_n_in(self) -> int:
+        return 2
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return self._inames[i]
+
+    def get_name_out(self, i: int) -> str:
+        return self._onames[i]
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._n, 1) if i == 0 else ca.Sparsity.dense(1, 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, self._n)
+
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: Any, res: Any) -> int:
+        theta = np.frombuffer(arg[0], dtype=np.float64)
+        np.frombuffer(res[0], dtype=np.float64)[:] = self._state.gradient(theta)
+        return 0
+
+
+def _constraint_hessian_map(n_hidden: int) -> ChunkedMap:
+    """Compiled Σ_c ω_c ∇²U_n(x_c) over constraint samples (one per J and process)."""
+    key = ("constraint_hessian", str(n_hidden), _SMALL_CHUNK, (0,))
+    if key not in _COMPILED_MAPS:
+        fun = output_hessian_function(n_hidden)[0]
+        _COMPILED_MAPS[key] = ChunkedMap(fun, chunk=_SMALL_CHUNK, reduce=True)
+    return _COMPILED_MAPS[key]
+
+
+class _LeastSquaresHessian(ca.Callback):
+    """IPOPT Lagrangian Hessian assembled from the least-squares structure (upper triangle).
+
+    ``σ (JᵀJ + Σ_k e_k ∇²e_k + diag(λ)) + Σ_c λ_g,c ∇²U_n(x_c)`` with J the residual
+    Jacobian (N×6J; JᵀJ by one BLAS ``syrk``), ∇²e_k = −∇²U_n(x_k) block diagonal and
+    summed in the same compiled pass that gives e and J (shared with the gradient through
+    :class:`_LeastSquaresState`), and the constraint curvature from a compiled map over the
+    constraint samples. With ``exact=False`` only the Gauss–Newton part is kept, plus a
+    small Marquardt term c·diag(JᵀJ): without it IPOPT's line search takes steps of 1/256
+    along the nearly flat directions of redundant nodes and stalls. The output is written
+    straight into the upper-triangular nonzero buffer (no DM conversions).
+    """
+
+    def __init__(
+        self,
+        state: _LeastSquaresState,
+        x_cons: np.ndarray,
+        n_p: int,
+        exact: bool,
+    ):
+        ca.Callback.__init__(self)
+        self._state = state
+        self._lam = state.lam
+        self._n = state.lam.size
+        self._exact = exact
+        self._xw = np.zeros((x_cons.shape[0], N_FEATURES + 1))
+        self._xw[:, :N_FEATURES] = x_cons
+        n_hidden = self._n // 6
+        if exact:
+            self._rows, self._cols = _hessian_pattern(n_hidden)
+            self._cons = _constraint_hessian_map(n_hidden) if x_cons.shape[0] else None
+        sp = ca.Sparsity.upper(self._n)
+        self._sp = sp
+        tri_r, tri_c = sp.get_triplet()
+        self._tri = (np.asarray(tri_r), np.asarray(tri_c))
+        self._h = np.zeros((self._n, self._n))
+        self._sizes = (self._n, n_p, 1, x_cons.shape[0])
+        self.construct("rbf_least_squares_hessian", {})
+
+    def get_n_in(self) -> int:
+        return 4
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ("x", "p", "lam_f", "lam_g")[i]
+
+    def get_name_out(self, i: int) -> str:
+        return "hess_gamma_x_x"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._sizes[i], 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self._sp
+
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: Any, res: Any) -> int:
+        theta = np.frombuffer(arg[0], dtype=np.float64)
+        sigma = float(np.frombuffer(arg[2], dtype=np.float64)[0])
+        st = self._state
+        st.update(theta)
+        # upper triangle of JᵀJ (Jᵀ is F-contiguous: no copy)
+        h = dsyrk(1.0, st.jac.T, trans=0, lower=0)
+        if self._exact:
+            h[self._rows, self._cols] += st.ehe
+            h[np.diag_indices(self._n)] += self._lam
+            h *= sigma
+            lam_g = np.frombuffer(arg[3], dtype=np.float64)
+            if self._cons is not None and np.any(lam_g):
+                self._xw[:, N_FEATURES] = lam_g
+                h[self._rows, self._cols] += self._cons(theta, self._xw)
+        else:
+            d = np.diag(h).copy()
+            h[np.diag_indices(self._n)] += self._lam + _MARQUARDT_DAMPING * d
+            h *= sigma
+        np.frombuffer(res[0], dtype=np.float64)[:] = h[self._tri]
+        return 0

@@ -1,0 +1,482 @@
+"""Offline training of the RBF network: a bounded NLP solved by IPOPT (paper §II-B).
+
+Problem (scaled features x_k, targets U_k in V, parameters θ = (C, b, w))::
+
+    minimise    ½ Σ_k (U_k − U_n(x_k; θ))²  +  ½ Σ_g λ_g ‖θ_g‖²      (eq. 8, eq. 15's λ)
+    subject to  b_min ≤ b_j ≤ b_max                                    (widths)
+                u_lo ≤ U_n(x_k; θ) ≤ u_hi   for k in a constraint set   (output, V)
+
+Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
+Hessians, IPOPT sees the objective through Python callbacks backed by compiled per-sample
+functions (C, cached on disk, mapped over chunks of 500 samples and written straight into
+numpy arrays): a trial point costs one pass giving the node exponents (exponentiated in
+numpy, whose vectorised ``exp`` is ~10× faster than the scalar one in the generated code)
+and e; an accepted point one more pass giving J = ∂e/∂θ (N×6J), Jᵀe and Σ_k e_k ∇²e_k
+(the block-diagonal second-order term, from hand-written derivatives of eqs. 3 and 7), which
+the gradient and the Hessian callbacks share. The 'least-squares' Hessian is then the exact
+Lagrangian Hessian σ (JᵀJ + Σ e ∇²e + diag λ) + Σ_c λ_g,c ∇²U_n(x_c), JᵀJ by one BLAS
+``syrk``; 'gauss-newton' keeps σ (JᵀJ + diag λ) plus a small Marquardt term. The
+constraints stay a small MX expression of the constraint samples, so building the solver
+takes ~0.05 s and a refinement round simply builds a new one. 'exact' keeps the
+whole-matrix MX objective with the data as parameters and lets CasADi differentiate it
+(about a second per iteration at N = 20,000). The fit runs OpenBLAS (numpy's, scipy's and
+the one under CasADi's MUMPS) single-threaded and restores the thread counts afterwards.
+
+For large N only a subset of samples carries the output constraint (the extremes of every
+feature and of the target, plus an even spread, at most ``constraint_samples``); after the
+solve every sample is checked and violators are added and the problem re-solved, at most
+three times. A round that follows a converged solve is warm started from θ and that solve's
+multipliers (new rows at 0) with a small barrier parameter; after an iteration limit the
+round restarts cold from θ (warm starts from unconverged multipliers left constrained
+samples infeasible, 8e-4 V after four rounds of 40 iterations on a user plant). A cold
+round after a converged one re-centred the iterate and needed hundreds of iterations; on a
+250-sample problem with targets above the bound the cold-only scheme failed after a 1e-14
+relative perturbation of the targets (max violation 3e-4 V after four rounds of 300
+iterations), which this scheme fits (SSE 114.4–115.75 V²).
+
+Measured (2 cores, the default set of ``benchmarks/bench_training.py``: N = 20,000, 15
+nodes, 197 constraint samples, 500 iterations, least-squares Hessian). Before: 37 s on an
+idle machine (74 ms/iteration: Hessian callback 54 ms — residual-Jacobian map 13 ms,
+exact output Hessians 22 ms, JᵀJ 6.5 ms; MX gradient 25 ms and objective 9.5 ms; IPOPT's
+own work ~6 ms; nlpsol build 1 s). With the other core busy the same code took 57–63 s
+for 100 iterations: OpenBLAS's second thread (MUMPS's KKT solves, JᵀJ) busy-waited and
+doubled the CPU time. After: 21.9–22.8 s (load average ≤ 2; 44–46 ms/iteration, one core;
+``solver.stats()`` of a 25 s run: accepted-point pass with gradient 24 ms, trial-point
+objective 7.4 ms per call (1.1 calls per iteration), Hessian callback (``syrk`` and
+assembly) 6.9 ms, IPOPT's search direction 8.5 ms, constraint Jacobian 0.9 ms). The
+iterates are those of the old code up to rounding (SSE after 100 iterations 12.835 V²
+both); after 500 iterations the SSE is 5.97–6.05 V² depending on rounding (old 6.04 V²).
+The SSE still falls ~2 % per 50 iterations at 500, so the iteration limit is kept.
+
+Initialisation: seeded k-means++ centres refined by Lloyd iterations, widths from the
+distances to the nearest centres clipped to the bounds, and weights by bounded linear least
+squares (given C and b the output is linear in w).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from piezo_opt.rbf.core import N_FEATURES, rbf_forward, unpack_theta
+from piezo_opt.training.init import initial_theta
+from piezo_opt.training.problem import (
+    _LeastSquaresHessian,
+    _LeastSquaresState,
+    _Objective,
+    _Residuals,
+)
+
+__all__ = [
+    "FitError",
+    "FitReport",
+    "fit_nlp",
+]
+
+
+_MAX_REFINE_ROUNDS = 3
+
+
+_WARM_REFINEMENT = True
+
+
+_VIOLATION_TOL_V = 1e-6
+
+
+#: IPOPT options of a refinement round started from the previous solve's multipliers.
+_WARM_START_OPTIONS: dict[str, Any] = {
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.mu_init": 1e-4,
+    "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_slack_bound_push": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6,
+}
+
+
+_CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+#: Statuses whose iterate is a usable fit: converged, or stopped by an iteration/time budget.
+_USABLE_STATUS = (*_CONVERGED_STATUS, "Maximum_Iterations_Exceeded", "Maximum_CpuTime_Exceeded")
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """Outcome of an offline fit.
+
+    Attributes
+    ----------
+    solver : str
+        ``'ipopt'`` or ``'gradient-descent'``.
+    status : str
+        Solver return status.
+    success : bool
+        True if the fit is usable: the solver converged (IPOPT ``Solve_Succeeded`` or
+        ``Solved_To_Acceptable_Level``) or stopped at its iteration or time budget, and the
+        output bounds hold on every training sample.
+    converged : bool
+        True if the solver met its convergence tolerance.
+    iterations : int
+        Iterations over all solves.
+    sse : float
+        Sum of squared errors Σ (U − U_n)² on the training samples (V²).
+    rms_v : float
+        RMS training error (V).
+    max_violation_v : float
+        Largest violation of the output bounds over all training samples (V).
+    wall_time_s : float
+        Wall time of the fit (s).
+    n_samples : int
+        Training samples.
+    n_constraint_samples : int
+        Samples carrying an explicit output constraint in the last solve.
+    hessian : str
+        Hessian used.
+    """
+
+    solver: str
+    status: str
+    success: bool
+    converged: bool
+    iterations: int
+    sse: float
+    rms_v: float
+    max_violation_v: float
+    wall_time_s: float
+    n_samples: int
+    n_constraint_samples: int
+    hessian: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (JSON)."""
+        return asdict(self)
+
+    def summary(self) -> str:
+        """One human-readable line."""
+        return (
+            f"{self.solver} ({self.hessian}): {self.status}, {self.iterations} iterations, "
+            f"SSE {self.sse:.6g} V², RMS {self.rms_v:.4g} V, max bound violation "
+            f"{self.max_violation_v:.2g} V, {self.wall_time_s:.2f} s, {self.n_samples} samples"
+        )
+
+
+class FitError(RuntimeError):
+    """The solver failed; ``report`` tells how. The network keeps its previous parameters."""
+
+    def __init__(self, message: str, report: FitReport) -> None:
+        super().__init__(f"{message}: {report.summary()}")
+        self.report = report
+
+
+# -- BLAS threads ----------------------------------------------------------------------------
+_BLAS_THREAD_SYMBOLS = (
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+)
+
+
+def _openblas_libraries() -> list[tuple[Callable[[], int], Callable[[int], None]]]:
+    """(get, set) thread-count functions of every OpenBLAS in the process (Linux; else [])."""
+    paths = {str(p) for p in Path(ca.__file__).parent.glob("libcasadi-tp-openblas.so*")}
+    try:
+        with open("/proc/self/maps") as fh:
+            paths |= {line.split()[-1] for line in fh if "openblas" in line.lower()}
+    except OSError:
+        pass
+    libs = []
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get_name, set_name in _BLAS_THREAD_SYMBOLS:
+            if hasattr(lib, get_name) and hasattr(lib, set_name):
+                libs.append((getattr(lib, get_name), getattr(lib, set_name)))
+                break
+    return libs
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """Run the block with one OpenBLAS thread (numpy, scipy and CasADi's MUMPS), then restore.
+
+    The matrices here are small (a KKT system of a few hundred rows, J of 6J columns):
+    on 2 cores, OpenBLAS's extra thread bought nothing and its busy-waiting doubled the
+    process's CPU time; with the other core loaded a fit took 1.7–2.3× longer.
+    """
+    libs = _openblas_libraries()
+    saved = [get() for get, _ in libs]
+    for _, set_threads in libs:
+        set_threads(1)
+    try:
+        yield
+    finally:
+        for (_, set_threads), n in zip(libs, saved, strict=True):
+            set_threads(int(n))
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback forwarding (iteration, objective) to a Python function."""
+
+    def __init__(self, solver_sizes: dict[str, int], fn: Callable[[int, float], None]):
+        ca.Callback.__init__(self)
+        self._fn = fn
+        self._k = 0
+        self._names = ca.nlpsol_out()
+        self._sizes = solver_sizes
+        self.construct("rbf_fit_progress", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = ca.nlpsol_out(i)
+        size = {"f": 1, "x": "x", "lam_x": "x", "g": "g", "lam_g": "g", "p": "p", "lam_p": "p"}[n]
+        size = size if isinstance(size, int) else self._sizes[size]
+        return ca.Sparsity.dense(size, 1)
+
+    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+        self._fn(self._k, float(arg[1]))
+        self._k += 1
+        return [ca.DM(0)]
+
+
+def _constraint_subset(x: np.ndarray, u: np.ndarray, m: int) -> np.ndarray:
+    """Return at most ``m`` sample indices: feature/target extremes plus an even spread."""
+    n = x.shape[0]
+    if n <= m:
+        return np.arange(n)
+    cols = np.column_stack([x, u])
+    extremes = np.concatenate([np.argmin(cols, axis=0), np.argmax(cols, axis=0)])
+    spread = np.linspace(0, n - 1, max(m - extremes.size, 1)).round().astype(int)
+    return np.unique(np.concatenate([extremes, spread]))
+
+
+def _solve(
+    net: Any,
+    x: np.ndarray,
+    u: np.ndarray,
+    cons_idx: np.ndarray,
+    theta0: np.ndarray,
+    residuals: _Residuals,
+    progress: Callable[[int, float], None] | None,
+    warm: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, str, bool, int, np.ndarray, np.ndarray]:
+    """One IPOPT solve; returns (θ, status, success, iterations, λ_x, λ_g).
+
+    ``warm`` = (λ_x, λ_g) of a previous solve (λ_g per row of ``cons_idx``, 0 for new rows)
+    starts IPOPT from those multipliers with a small barrier parameter: a refinement round
+    then continues from the previous optimum instead of re-centring away from it.
+    """
+    j = net.n_hidden
+    n, m = x.shape[0], cons_idx.size
+    n_th = 6 * j
+    theta = ca.MX.sym("theta", n_th)
+    c, b, w = unpack_theta(theta, j)
+    lam = net.lambdas
+    lam_diag = np.concatenate([np.full(4 * j, lam[0]), np.full(j, lam[1]), np.full(j, lam[2])])
+    keep: list[Any] = []  # callbacks must outlive the solve
+    if net.hessian == "exact":
+        # CasADi differentiates the whole-matrix MX objective (data as parameters)
+        n_p = N_FEATURES * n + n + N_FEATURES * m
+        p = ca.MX.sym("p", n_p)
+        xs = ca.reshape(p[: N_FEATURES * n], n, N_FEATURES)
+        us = p[N_FEATURES * n : N_FEATURES * n + n]
+        e = us - rbf_forward(xs, c, b, w)
+        f = 0.5 * ca.sumsqr(e) + 0.5 * ca.sum1(ca.DM(lam_diag) * theta**2)
+        pv = np.concatenate([x.ravel(order="F"), u, x[cons_idx].ravel(order="F")])
+    else:
+        # objective and gradient from the compiled per-sample terms (Python callbacks); only
+        # the constraint samples are parameters of the NLP
+        n_p = N_FEATURES * m
+        p = ca.MX.sym("p", n_p)
+        state = _LeastSquaresState(residuals, lam_diag, net.hessian == "least-squares")
+        obj = _Objective(state)
+        keep.append(obj)
+        f = obj(theta)
+        pv = x[cons_idx].ravel(order="F")
+    xc = ca.reshape(p[n_p - N_FEATURES * m :], m, N_FEATURES)
+    g = rbf_forward(xc, c, b, w)
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": int(net.max_iter),
+        "ipopt.tol": float(net.tol),
+        "ipopt.acceptable_tol": max(1e-6, 100 * float(net.tol)),
+        # the output bounds must hold to 1e-6 V on every sample, not IPOPT's default 1e-4
+        "ipopt.constr_viol_tol": 1e-8,
+        "ipopt.bound_relax_factor": 0.0,
+    }
+    if warm is not None:
+        opts.update(_WARM_START_OPTIONS)
+    if net.hessian in ("least-squares", "gauss-newton"):
+        exact = net.hessian == "least-squares"
+        hess = _LeastSquaresHessian(state, x[cons_idx], n_p, exact)
+        keep.append(hess)
+        opts["hess_lag"] = hess
+        if not exact:
+            # the watchdog's trial steps jump to objective values 1e4 times larger here
+            opts["ipopt.watchdog_shortened_iter_trigger"] = 0
+    elif net.hessian == "limited-memory":
+        opts["ipopt.hessian_approximation"] = "limited-memory"
+    if progress is not None:
+        cb = _Progress({"x": n_th, "g": m, "p": n_p}, progress)
+        keep.append(cb)
+        opts["iteration_callback"] = cb
+    solver = ca.nlpsol("rbf_fit", "ipopt", {"x": theta, "p": p, "f": f, "g": g}, opts)
+    b_min, b_max = net.width_bounds
+    lbx = np.full(n_th, -np.inf)
+    ubx = np.full(n_th, np.inf)
+    lbx[4 * j : 5 * j], ubx[4 * j : 5 * j] = b_min, b_max
+    lo, hi = net.output_bounds
+    args: dict[str, Any] = {"x0": theta0, "p": pv, "lbx": lbx, "ubx": ubx, "lbg": lo, "ubg": hi}
+    if warm is not None:
+        args["lam_x0"], args["lam_g0"] = warm
+    sol = solver(**args)
+    stats = solver.stats()
+    status = str(stats.get("return_status", "unknown"))
+    success = status in _USABLE_STATUS
+    del keep
+    return (
+        np.asarray(sol["x"]).ravel(),
+        status,
+        success,
+        int(stats.get("iter_count", 0)),
+        np.asarray(sol["lam_x"]).ravel(),
+        np.asarray(sol["lam_g"]).ravel(),
+    )
+
+
+def fit_nlp(
+    net: Any,
+    x: np.ndarray,
+    u: np.ndarray,
+    *,
+    theta0: np.ndarray | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> tuple[np.ndarray, FitReport]:
+    """Fit θ by IPOPT on scaled features ``x`` and targets ``u`` (V).
+
+    Parameters
+    ----------
+    net : RBFNetwork
+        Supplies the hyper-parameters (nodes, bounds, λ, Hessian, tolerances, seed, starts).
+    x : numpy.ndarray, shape (N, 4)
+        Scaled features.
+    u : numpy.ndarray, shape (N,)
+        Targets (V).
+    theta0 : numpy.ndarray, optional
+        Starting θ (warm start, one start); default the seeded initialisation of
+        :func:`initial_theta`, ``net.n_starts`` times.
+    progress : callable, optional
+        ``progress(iteration, objective)`` called every IPOPT iteration.
+
+    Returns
+    -------
+    theta : numpy.ndarray
+        Fitted θ.
+    report : FitReport
+        Solver outcome.
+
+    Raises
+    ------
+    FitError
+        If IPOPT fails or the output bounds are still violated after refinement.
+    """
+    t0 = time.perf_counter()
+    with _single_threaded_blas():
+        return _fit_nlp(net, x, u, theta0, progress, t0)
+
+
+def _fit_nlp(
+    net: Any,
+    x: np.ndarray,
+    u: np.ndarray,
+    theta0: np.ndarray | None,
+    progress: Callable[[int, float], None] | None,
+    t0: float,
+) -> tuple[np.ndarray, FitReport]:
+    """Body of :func:`fit_nlp` (``t0``: its start, ``time.perf_counter`` s)."""
+    residuals = _Residuals(net.n_hidden, x, u)
+    lo, hi = net.output_bounds
+    best: tuple[float, np.ndarray, str, bool, int, int] | None = None
+    total_iter = 0
+    n_starts = 1 if theta0 is not None else max(1, int(net.n_starts))
+    for start in range(n_starts):
+        if theta0 is not None:
+            theta = np.array(theta0, dtype=float)
+            if theta.shape != (6 * net.n_hidden,) or not np.all(np.isfinite(theta)):
+                raise ValueError(f"theta0 must be {6 * net.n_hidden} finite values")
+        else:
+            rng = np.random.default_rng([int(net.seed), start])
+            theta = initial_theta(x, u, net.n_hidden, tuple(net.width_bounds), rng)
+        cons_idx = _constraint_subset(x, u, int(net.constraint_samples))
+        warm = None
+        for _round in range(_MAX_REFINE_ROUNDS + 1):
+            theta, status, success, iters, lam_x, lam_g = _solve(
+                net, x, u, cons_idx, theta, residuals, progress, warm
+            )
+            total_iter += iters
+            if not success:
+                break
+            un = u - residuals.residuals(theta)
+            viol = np.maximum(lo - un, un - hi)
+            bad = np.flatnonzero(viol > _VIOLATION_TOL_V)
+            if bad.size == 0:
+                break
+            worst = bad[np.argsort(viol[bad])[::-1][: max(50, cons_idx.size // 10)]]
+            new_idx = np.union1d(cons_idx, worst)
+            warm = None
+            if _WARM_REFINEMENT and status in _CONVERGED_STATUS:
+                # only from a converged solve: after an iteration limit the multipliers
+                # and a small barrier parameter left constrained samples infeasible
+                lam_g_new = np.zeros(new_idx.size)
+                lam_g_new[np.searchsorted(new_idx, cons_idx)] = lam_g
+                warm = (lam_x, lam_g_new)
+            cons_idx = new_idx
+        e = residuals.residuals(theta)
+        sse = float(e @ e)
+        if best is None or (success and (not best[3] or sse < best[0])):
+            best = (sse, theta, status, success, total_iter, cons_idx.size)
+    sse, theta, status, success, _, n_cons = best
+    un = u - residuals.residuals(theta)
+    max_viol = float(max(0.0, np.max(lo - un), np.max(un - hi)))
+    report = FitReport(
+        solver="ipopt",
+        status=status,
+        success=success and max_viol <= _VIOLATION_TOL_V,
+        converged=status in _CONVERGED_STATUS,
+        iterations=total_iter,
+        sse=sse,
+        rms_v=math.sqrt(sse / x.shape[0]),
+        max_violation_v=max_viol,
+        wall_time_s=time.perf_counter() - t0,
+        n_samples=int(x.shape[0]),
+        n_constraint_samples=int(n_cons),
+        hessian=str(net.hessian),
+    )
+    if not success:
+        raise FitError("IPOPT failed", report)
+    if max_viol > _VIOLATION_TOL_V:
+        raise FitError("output bounds still violated after refinement", report)
+    return theta, report
