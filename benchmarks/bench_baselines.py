@@ -31,10 +31,11 @@ from pathlib import Path
 from piezo_opt.baselines.identification import identify_baselines
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 
-FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
+FREQS_HZ = TABLE3_FREQS_HZ
 
 
 def main() -> None:

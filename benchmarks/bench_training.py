@@ -41,6 +41,7 @@ import numpy as np
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
@@ -48,7 +49,7 @@ from piezo_opt.training.dataset import dataset_from_runs, training_runs
 from piezo_opt.training.gradient_descent import DEFAULT_LEARNING_RATES, fit_gradient_descent
 from piezo_opt.training.solve import FitError
 
-FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
+FREQS_HZ = TABLE3_FREQS_HZ
 
 
 def _ipopt(X: np.ndarray, U: np.ndarray, hessian: str, max_iter: int) -> dict[str, Any]:

@@ -23,6 +23,7 @@ import numpy as np
 
 from piezo_opt.compiled import ChunkedRunner
 from piezo_opt.metrics import e_max, e_rms, window_mask
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import OpenLoopPlant, Plant, as_plant
 from piezo_opt.plant.stage import PiezoStage, check_signal
 from piezo_opt.signals.trajectories import Trajectory
@@ -297,7 +298,7 @@ def simulate(
     seed: int | None = None,
     window: str | tuple[float, float] | np.ndarray = "last_period",
     y_initial_um: float = 0.0,
-    u_limits_v: tuple[float, float] = (0.0, 10.0),
+    u_limits_v: tuple[float, float] = U_RANGE_V,
     path: str = "auto",
 ) -> TrackingResult:
     """Simulate the closed loop tracking a trajectory.

@@ -18,6 +18,8 @@ from typing import IO, Any
 
 import numpy as np
 
+from piezo_opt.paper import U_RANGE_V
+
 __all__ = [
     "RUN_COLUMNS",
     "SCHEMA_VERSION",
@@ -201,7 +203,7 @@ def _unit_mismatch(name: str) -> str | None:
 def read_run_csv(
     path: str | os.PathLike,
     *,
-    u_limits_v: tuple[float, float] = (0.0, 10.0),
+    u_limits_v: tuple[float, float] = U_RANGE_V,
     rtol_dt: float = 1e-3,
 ) -> RecordedRun:
     """Read and validate a recorded run from CSV.

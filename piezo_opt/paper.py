@@ -1,10 +1,21 @@
-"""Numbers from the paper: its Table III (e_max, e_rms in µm) and the Table III frequencies (Hz)."""
+"""Numbers from the paper: Table III frequencies (Hz), input range (V) and its Table III (µm).
+
+The one place for the constants the studies and the defaults share.
+"""
 
 from __future__ import annotations
 
 __all__ = [
     "PAPER_TABLE3",
+    "TABLE3_FREQS_HZ",
+    "U_RANGE_V",
 ]
+
+#: Reference frequencies of the paper's Table III and Figs. 3–7 (Hz).
+TABLE3_FREQS_HZ: tuple[float, ...] = (1.0, 10.0, 50.0, 100.0)
+
+#: Control input range of the paper's stage (V): the default wherever a plant does not say.
+U_RANGE_V: tuple[float, float] = (0.0, 10.0)
 
 
 #: The paper's own Table III (e_max, e_rms in µm) for reference; its stage model differs.

@@ -42,6 +42,7 @@ from scipy import signal
 from scipy.optimize import least_squares
 
 from piezo_opt.baselines.mpi import MPIFit, MPIModel, identify_mpi
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
@@ -295,7 +296,7 @@ class HammersteinFeedforward:
     """
 
     def __init__(
-        self, model: HammersteinModel, *, u_limits_v: tuple[float, float] = (0.0, 10.0)
+        self, model: HammersteinModel, *, u_limits_v: tuple[float, float] = U_RANGE_V
     ) -> None:
         if not isinstance(model, HammersteinModel):
             raise TypeError(f"model must be a HammersteinModel, got {type(model).__name__}")

@@ -43,6 +43,7 @@ from piezo_opt.baselines.mpi import (
     identify_mpi,
 )
 from piezo_opt.closed_loop import Feedback, TrackingResult, simulate
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import Plant, as_plant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals.trajectories import Trajectory
@@ -243,7 +244,7 @@ def identify_baselines(
     feedback: Any = None,
     n_play: int = DEFAULT_N_PLAY,
     n_dz: int = DEFAULT_N_DZ,
-    u_limits_v: tuple[float, float] = (0.0, 10.0),
+    u_limits_v: tuple[float, float] = U_RANGE_V,
     static_duration_s: float = 4.0,
     static_freq_hz: float = 1.0,
 ) -> Baselines:

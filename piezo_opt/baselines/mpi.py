@@ -55,6 +55,7 @@ import numpy as np
 from scipy import signal
 from scipy.optimize import lsq_linear
 
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.hysteresis import deadzone_superposition, play_update
 from piezo_opt.signals.trajectories import Trajectory
 
@@ -954,7 +955,7 @@ class MPIFeedforward:
         model: MPIModel,
         *,
         delay_samples: int = 1,
-        u_limits_v: tuple[float, float] = (0.0, 10.0),
+        u_limits_v: tuple[float, float] = U_RANGE_V,
     ) -> None:
         if not isinstance(model, MPIModel):
             raise TypeError(f"model must be an MPIModel, got {type(model).__name__}")

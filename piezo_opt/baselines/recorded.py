@@ -26,6 +26,7 @@ import numpy as np
 from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
 from piezo_opt.baselines.mpi import MPIModel, identify_mpi, predict_delayed
 from piezo_opt.io import SCHEMA_VERSION, read_run_csv
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.progress import task
 
 __all__ = [
@@ -97,7 +98,7 @@ def _rmse(a: np.ndarray, b: np.ndarray) -> float:
 def _identify(args: argparse.Namespace) -> dict[str, Any]:
     """Run the identification; return the JSON payload."""
     quiet = args.quiet
-    limits = tuple(getattr(args, "u_limits_v", None) or (0.0, 10.0))
+    limits = tuple(getattr(args, "u_limits_v", None) or U_RANGE_V)
     if not limits[0] < limits[1]:
         raise ValueError(f"--u-limits-v must be LOW HIGH with LOW < HIGH, got {limits}")
     with task(f"reading {args.data}", quiet=quiet):

@@ -39,6 +39,7 @@ from piezo_opt.cli.reproduce import _cmd_reproduce
 from piezo_opt.cli.simulate import CONTROLLERS, _cmd_simulate
 from piezo_opt.cli.sweep import register_sweep
 from piezo_opt.cli.train import register_train
+from piezo_opt.paper import TABLE3_FREQS_HZ
 
 __all__ = [
     "main",
@@ -83,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     cha.add_argument(
         "--freqs",
         type=frequency_list,
-        default=[1.0, 10.0, 50.0, 100.0],
+        default=list(TABLE3_FREQS_HZ),
         help="comma-separated frequencies in Hz (default 1,10,50,100)",
     )
     cha.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -108,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--freqs",
         type=frequency_list,
-        default=[1.0, 10.0, 50.0, 100.0],
+        default=list(TABLE3_FREQS_HZ),
         help="Table III frequencies in Hz (default 1,10,50,100)",
     )
     rep.add_argument("--seed", type=int, default=0, help="seed (default 0)")

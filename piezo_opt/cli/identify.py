@@ -9,6 +9,7 @@ from typing import Any
 from piezo_opt.baselines.recorded import MODEL_KINDS, _identify
 from piezo_opt.cli.argtypes import nonnegative_int, positive_float, positive_int
 from piezo_opt.io import write_json
+from piezo_opt.paper import U_RANGE_V
 
 __all__ = [
     "register_identify",
@@ -98,7 +99,7 @@ def register_identify(subparsers: Any) -> argparse.ArgumentParser:
         "--u-limits-v",
         type=float,
         nargs=2,
-        default=(0.0, 10.0),
+        default=U_RANGE_V,
         metavar=("LOW", "HIGH"),
         help="admissible range of u_ff + u_fb in V (default 0 10)",
     )

@@ -17,6 +17,7 @@ import argparse
 from pathlib import Path
 
 from piezo_opt.cli.argtypes import frequency_list, nonnegative_int, positive_int
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.progress import timestamped
 
 __all__ = [
@@ -112,7 +113,7 @@ def register_sweep(sub: argparse._SubParsersAction) -> None:
     rob.add_argument(
         "--freqs",
         type=frequency_list,
-        default=[1.0, 10.0, 50.0, 100.0],
+        default=list(TABLE3_FREQS_HZ),
         help="Table III frequencies in Hz (default 1,10,50,100)",
     )
     rob.add_argument(

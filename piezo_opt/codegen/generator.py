@@ -19,7 +19,7 @@ array). The update law calls only ``exp``; the feedforward also the compression'
 ``asinh`` (or ``pow`` for 'cbrt'); ``fmin``/``fmax`` are emitted as comparisons. In the
 float build ``casadi_real`` is ``float``, numeric literals get an ``f`` suffix and
 ``rbf_float_math.h`` maps the math calls to ``expf``, ``asinhf``, … (without it, C
-evaluates ``exp`` of a float in double precision: slower, DESIGN.md §6). A float build
+evaluates ``exp`` of a float in double precision: slower, docs/design.md §6). A float build
 cannot be loaded with ``casadi.external`` (it would return garbage): test it through a C
 harness.
 

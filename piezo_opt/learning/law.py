@@ -15,7 +15,7 @@ the widths onto [b_min, b_max] (default [0.05, 2]). Where the paper differs:
 * the gradient is CasADi's exact AD gradient, so it includes the factor h_j that eq. 10
   and eq. 16 omit and has the right signs;
 * the step *descends*: eqs. 19–21 add η·Δ while eq. 18's Δ is a gradient of E_l, which
-  would ascend the regulariser (DESIGN.md §5);
+  would ascend the regulariser (docs/design.md §5);
 * b ∈ [0, 2] becomes [b_min, 2] with b_min > 0, since b = 0 is a singularity of eq. 3;
 * U_n (returned for the sample, computed with the parameters *before* the step) is
   saturated to the output bounds [0, 10] V.
@@ -78,6 +78,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.rbf.core import (
     N_FEATURES,
     per_group,
@@ -118,7 +119,7 @@ DEFAULT_WIDTH_BOUNDS = (0.05, 2.0)
 
 
 #: Default output bounds of U_n (V).
-DEFAULT_OUTPUT_BOUNDS = (0.0, 10.0)
+DEFAULT_OUTPUT_BOUNDS = U_RANGE_V
 
 
 def _tree(items: list[Any], op: Any) -> Any:

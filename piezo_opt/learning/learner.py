@@ -287,7 +287,7 @@ class RunToRunLearner:
         sample's ½ e² (per-sample mode).
     features : {'reference', 'output'}, default 'reference'
         Features the network learns from: the reference's (the paper) or the measured
-        output's (direct inverse learning, DESIGN.md §5). The feedforward always uses the
+        output's (direct inverse learning, docs/design.md §5). The feedforward always uses the
         reference's.
     trigger_um : float, optional
         Start learning only after a run with e_rms above this (µm): the paper's unknown-

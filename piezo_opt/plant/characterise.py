@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import Plant, open_loop
 
 __all__ = [
@@ -73,7 +74,7 @@ def hysteresis_loop(
     plant: Plant,
     freq_hz: float,
     *,
-    u_range_v: tuple[float, float] = (0.0, 10.0),
+    u_range_v: tuple[float, float] = U_RANGE_V,
     n_periods: int = 3,
     seed: int | None = 0,
 ) -> LoopCharacteristics:

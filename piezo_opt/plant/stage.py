@@ -1,6 +1,6 @@
 """The default flexure-amplified piezo stage, modelled symbolically in CasADi.
 
-Signal chain for one sample (DESIGN.md §4), control input u in V:
+Signal chain for one sample (docs/design.md §4), control input u in V:
 
 1. saturation of u to ``[u_min_v, u_max_v]`` (the number of saturated samples is reported);
 2. amplifier: gain ``amplifier_gain`` with a first-order lag at ``amplifier_bandwidth_hz``;
@@ -382,7 +382,7 @@ class PiezoStage:
     Parameters
     ----------
     params : StageParams, optional
-        Model parameters; default the built-in stage (DESIGN.md §4).
+        Model parameters; default the built-in stage (docs/design.md §4).
     seed : int, optional
         Seed of the sensor noise; ``reset()`` without a seed reuses it.
     use_compiler : bool, default True

@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 
 from piezo_opt.io import SCHEMA_VERSION, atomic_write
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.rbf.core import (
     FEATURE_NAMES,
     N_FEATURES,
@@ -89,7 +90,7 @@ class RBFNetwork:
         n_hidden: int = 15,
         *,
         width_bounds: tuple[float, float] = (0.05, 2.0),
-        output_bounds: tuple[float, float] = (0.0, 10.0),
+        output_bounds: tuple[float, float] = U_RANGE_V,
         regularization: float | tuple[float, float, float] = 1e-6,
         compress: str = "asinh",
         hessian: str = "least-squares",

@@ -31,7 +31,7 @@ class FeatureScaler:
     (``x = (X − center) / half_range``); the scaled v, a and jerk are then compressed.
     Dividing the derivatives by their maxima over a 1–100 Hz data set leaves the 1 Hz
     features at 1e-2…1e-6, too small for the network to tell a rising from a falling branch
-    (DESIGN.md §5). ``'asinh'`` (default) maps x to ``asinh(x/ε)/asinh(1/ε)`` with ε = 0.01:
+    (docs/design.md §5). ``'asinh'`` (default) maps x to ``asinh(x/ε)/asinh(1/ε)`` with ε = 0.01:
     smooth, odd, 1 → 1, and 0.01 → 0.17; ``'cbrt'`` (signed cube root, 0.01 → 0.22) lifts as
     much but has an infinite slope at 0, so the feedforward jumps when the velocity changes
     sign (measured: 1 Hz e_max 0.23 µm against e_rms 0.006 µm); ``'linear'`` is the paper's

@@ -85,6 +85,7 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.pid import DiscretePID, PIDGains
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plotting.hyper import plot_closed_loop, plot_cv_sse
 from piezo_opt.rbf.network import RBFNetwork
@@ -261,7 +262,7 @@ class HyperSettings:
         For a value out of range.
     """
 
-    freqs_hz: tuple[float, ...] = (1.0, 10.0, 50.0, 100.0)
+    freqs_hz: tuple[float, ...] = TABLE3_FREQS_HZ
     samples_per_freq: int = 2000
     k_folds: int = 3
     shuffle: bool = True

@@ -31,7 +31,7 @@ import numpy as np
 from piezo_opt.baselines.identification import Baselines, identify_baselines
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.design import FeedbackDesign, design_for_plant
-from piezo_opt.paper import PAPER_TABLE3
+from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
 from piezo_opt.plant.protocol import Plant, as_plant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.network import RBFNetwork
@@ -125,7 +125,7 @@ def _say(progress: Progress | None, text: str) -> None:
 def prepare(
     plant: Plant | None = None,
     *,
-    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     seed: int = 0,
     quick: bool = False,
     progress: Progress | None = None,
@@ -186,7 +186,7 @@ def metrics_of(result: TrackingResult) -> dict[str, float]:
 
 def table3(
     ctx: StudyContext,
-    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     *,
     extra: dict[str, Callable[[trajectories.Trajectory], TrackingResult]] | None = None,
 ) -> dict[str, dict[str, TrackingResult]]:
@@ -335,7 +335,7 @@ def run_reproduce(
     *,
     plant: Plant | None = None,
     plant_name: str = "built-in PiezoStage",
-    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     seed: int = 0,
     quick: bool = False,
     progress: Progress | None = None,

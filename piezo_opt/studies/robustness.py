@@ -32,6 +32,7 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
 from piezo_opt.rbf.network import RBFNetwork
@@ -107,7 +108,7 @@ class RobustnessConfig:
 
     n_stages: int = 200
     seed: int = 0
-    freqs_hz: tuple[float, ...] = (1.0, 10.0, 50.0, 100.0)
+    freqs_hz: tuple[float, ...] = TABLE3_FREQS_HZ
     variation: StageVariation = field(default_factory=StageVariation)
     online_runs: int = 5
     online_freqs_hz: tuple[float, ...] = (10.0, 50.0, 100.0)

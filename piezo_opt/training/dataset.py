@@ -3,7 +3,7 @@
 Targets follow the paper: U = u_ff + u_fb, the total control of a closed-loop run, as
 applied (saturated to the voltage range). The
 features come either from the reference (paper: r, v, a, jerk of the trajectory) or from
-the measured output (direct inverse learning, DESIGN.md §5): the measured position after
+the measured output (direct inverse learning, docs/design.md §5): the measured position after
 each sample, low-passed without phase lag and differentiated numerically, paired with the
 control that produced it.
 """
@@ -19,6 +19,7 @@ import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
 from piezo_opt.io import RecordedRun
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.rbf.core import check_features, check_targets
 from piezo_opt.signals import trajectories
 
@@ -210,7 +211,7 @@ def training_runs(
     plant: Any,
     feedback: Any,
     *,
-    freqs_hz: Sequence[float] = (1.0, 10.0, 50.0, 100.0),
+    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     samples_per_freq: int = 5000,
     feedforward: Any = None,
     seed: int | None = 0,

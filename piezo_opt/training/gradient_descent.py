@@ -8,7 +8,7 @@ and one iteration updates every parameter group g ∈ {C, b, w} (eqs. 12–14)::
 
     θ_g ← θ_g − η_g · ∇_g f(θ) / N,        then b ← clip(b, b_min, b_max)
 
-Differences from the paper (DESIGN.md §5), all deliberate:
+Differences from the paper (docs/design.md §5), all deliberate:
 
 * The gradient is exact: ``∇f = Jᵀe + λθ`` with J = ∂e/∂θ the residual Jacobian that
   CasADi differentiates (the same compiled function as IPOPT's Hessian). The paper's eq. 10

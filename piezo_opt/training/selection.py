@@ -1,7 +1,7 @@
 """Hidden-node selection by k-fold cross-validated SSE (paper eq. 2 and §II-B).
 
 The paper bounds the number of hidden nodes by eq. 2 (7–17 in its text; eq. 2 itself gives
-3–17 for 4 inputs and 1 output, DESIGN.md §5) and picks the count with the smallest SSE,
+3–17 for 4 inputs and 1 output, docs/design.md §5) and picks the count with the smallest SSE,
 using cross-validation against overfitting. :func:`select_hidden_nodes` fits one
 :class:`~piezo_opt.rbf.network.RBFNetwork` (IPOPT) per candidate and fold on the training part of
 each fold and scores it on the held-out part.
