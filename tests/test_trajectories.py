@@ -254,6 +254,127 @@ def test_multisine_stroke_uses_sampled_range():
 
 
 # --------------------------------------------------------------------------------------
+# one multisine builder: multisine_samples against the formulas it replaced
+# --------------------------------------------------------------------------------------
+def _old_trajectory_r(freqs, amps, phases, offset, t):
+    """Former signals.multisine: r accumulated from the offset, tone by tone."""
+    r = np.full(t.size, offset)
+    for f, amp, phi in zip(freqs, amps, phases, strict=True):
+        w = 2.0 * math.pi * float(f)
+        r += amp * np.sin(w * t + phi)
+    return r
+
+
+def _old_dynamic_excitation(
+    fs_hz, u_mid_v=5.0, f0_hz=20.0, f_max_hz=4000.0, n_tones=30, amplitude_v=0.05,
+    n_periods=8, seed=0,
+):  # fmt: skip
+    """Former baselines.identification.dynamic_excitation, copied."""
+    period = round(fs_hz / f0_hz)
+    harm = np.unique(np.round(np.logspace(0, math.log10(f_max_hz / f0_hz), n_tones)))
+    harm = harm.astype(int)
+    rng = np.random.default_rng(seed)
+    phases = rng.uniform(0, 2 * np.pi, harm.size)
+    n_ramp = round(0.1 * fs_hz)
+    n_hold = round(0.05 * fs_hz)
+    ramp = u_mid_v * 0.5 * (1 - np.cos(np.pi * np.arange(n_ramp) / n_ramp))
+    hold = np.full(n_hold, float(u_mid_v))
+    t = np.arange(period * (n_periods + 1)) / fs_hz
+    ms = np.zeros(t.size)
+    for k, ph in zip(harm, phases, strict=True):
+        ms += amplitude_v * np.sin(2 * np.pi * f0_hz * k * t + ph)
+    return np.concatenate([ramp, hold, u_mid_v + ms])
+
+
+def _old_frequency_response_input(
+    fs, f_min_hz=100.0, f_max_hz=5000.0, resolution_hz=10.0, u_offset_v=5.0,
+    u_amplitude_v=0.3, n_periods=4, seed=0,
+):  # fmt: skip
+    """Input signal of the former control.identification.frequency_response, copied."""
+    n_per = round(fs / resolution_hz)
+    k = np.arange(int(np.ceil(f_min_hz / resolution_hz)), int(f_max_hz / resolution_hz) + 1)
+    rng = np.random.default_rng(seed)
+    phases = rng.uniform(0, 2 * np.pi, k.size)
+    t = np.arange(n_periods * n_per) / fs
+    ms = np.sin(2 * np.pi * np.outer(t, k * resolution_hz) + phases).sum(axis=1)
+    return u_offset_v + u_amplitude_v * ms / np.abs(ms).max()
+
+
+def test_random_phases_are_the_former_streams():
+    np.testing.assert_array_equal(
+        ex.random_phases(7, 3), np.random.default_rng(3).uniform(0, 2 * np.pi, 7)
+    )
+
+
+@pytest.mark.parametrize(
+    ("freqs", "amps", "seed"),
+    [
+        ([10.0, 20.0, 35.0], [5.0, 4.0, 3.0], 0),
+        ([7.0, 31.0, 90.0, 1234.5], [9.0, 5.0, 2.0, 1.0], 2),
+    ],
+)
+def test_multisine_trajectory_matches_former_loop(freqs, amps, seed):
+    traj = ex.multisine(freqs, amps, seed=seed, duration_s=0.5)
+    old = _old_trajectory_r(freqs, amps, ex.random_phases(len(freqs), seed), 50.0, traj.t)
+    # the offset is now added after the tone sum instead of first: measured 1.4e-14 µm
+    np.testing.assert_allclose(traj.r, old, rtol=0.0, atol=1e-12)
+    raw = ex.multisine_samples(traj.t, freqs, amps, ex.random_phases(len(freqs), seed))
+    np.testing.assert_array_equal(traj.r, 50.0 + raw)
+
+
+def test_dynamic_excitation_matches_former_formula():
+    from piezo_opt.baselines.identification import dynamic_excitation
+
+    # default and test settings: bit-identical (2π·(20·k) == (2π·20)·k for these harmonics)
+    for kw in ({}, {"seed": 4}, {"f0_hz": 40.0}):
+        np.testing.assert_array_equal(
+            dynamic_excitation(20_000.0, **kw)[0], _old_dynamic_excitation(20_000.0, **kw)
+        )
+    # other bases: the tone frequency f0·k is formed before 2π·f instead of (2π·f0)·k;
+    # measured ≤ 4.1e-13 V
+    for kw in ({"f0_hz": 25.0, "seed": 1}, {"f0_hz": 12.5, "u_mid_v": 3.3}):
+        np.testing.assert_allclose(
+            dynamic_excitation(20_000.0, **kw)[0],
+            _old_dynamic_excitation(20_000.0, **kw),
+            rtol=0.0,
+            atol=1e-12,
+        )
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"f_min_hz": 20.0, "f_max_hz": 8000.0, "resolution_hz": 20.0, "u_offset_v": 2.0},
+        {"f_min_hz": 500.0, "f_max_hz": 4000.0, "seed": 3},
+    ],
+)
+def test_frequency_response_input_matches_former_formula(kw):
+    from piezo_opt.control.identification import frequency_response
+    from piezo_opt.plant.protocol import OpenLoopPlant
+
+    seen = []
+
+    def record(u, fs):
+        seen.append(u.copy())
+        return 8.0 * u
+
+    frequency_response(OpenLoopPlant(record, 20_000.0), **kw)
+    # tone by tone with (2π·f)·t instead of numpy's pairwise sum of 2π·(t·f): measured
+    # ≤ 2.2e-13 V
+    np.testing.assert_allclose(
+        seen[0], _old_frequency_response_input(20_000.0, **kw), rtol=0.0, atol=1e-12
+    )
+
+
+def test_multisine_samples_checks_shapes():
+    with pytest.raises(ValueError, match="one length"):
+        ex.multisine_samples(np.arange(4.0), [1.0, 2.0], [1.0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="t_s"):
+        ex.multisine_samples(np.zeros((2, 2)), [1.0], [1.0], [0.0])
+
+
+# --------------------------------------------------------------------------------------
 # chirp
 # --------------------------------------------------------------------------------------
 def _last_cycle_frequency(traj: Trajectory, offset: float) -> tuple[float, float]:

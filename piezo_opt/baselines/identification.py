@@ -46,6 +46,7 @@ from piezo_opt.closed_loop import Feedback, TrackingResult, simulate
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import Plant, as_plant
 from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals.excitation import multisine_samples, random_phases
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
@@ -148,17 +149,16 @@ def dynamic_excitation(
         raise ValueError(f"fs_hz / f0_hz = {fs_hz / f0_hz} must be an integer")
     harm = np.unique(np.round(np.logspace(0, math.log10(f_max_hz / f0_hz), n_tones)))
     harm = harm.astype(int)
-    rng = np.random.default_rng(seed)
-    phases = rng.uniform(0, 2 * np.pi, harm.size)
+    phases = random_phases(harm.size, seed)
     n_ramp = round(0.1 * fs_hz)
     n_hold = round(0.05 * fs_hz)
     ramp = u_mid_v * 0.5 * (1 - np.cos(np.pi * np.arange(n_ramp) / n_ramp))
     hold = np.full(n_hold, float(u_mid_v))
     t = np.arange(period * (n_periods + 1)) / fs_hz
-    ms = np.zeros(t.size)
-    for k, ph in zip(harm, phases, strict=True):
-        ms += amplitude_v * np.sin(2 * np.pi * f0_hz * k * t + ph)
-    u = np.concatenate([ramp, hold, u_mid_v + ms])
+    tones = multisine_samples(
+        t, f0_hz * harm, np.full(harm.size, amplitude_v), phases, offset=u_mid_v
+    )
+    u = np.concatenate([ramp, hold, tones])
     return u, n_ramp + n_hold + period, period
 
 

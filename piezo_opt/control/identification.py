@@ -24,6 +24,7 @@ from scipy.optimize import least_squares
 
 from piezo_opt.plant.characterise import hysteresis_loop
 from piezo_opt.plant.protocol import Plant, open_loop
+from piezo_opt.signals.excitation import multisine_samples, random_phases
 
 __all__ = [
     "LoopModelFit",
@@ -73,10 +74,9 @@ def frequency_response(
     k = np.arange(int(np.ceil(f_min_hz / resolution_hz)), int(f_max_hz / resolution_hz) + 1)
     if k.size == 0 or k[-1] >= n_per // 2:
         raise ValueError("the excited band must lie below the Nyquist frequency")
-    rng = np.random.default_rng(seed)
-    phases = rng.uniform(0, 2 * np.pi, k.size)
+    phases = random_phases(k.size, seed)
     t = np.arange(n_periods * n_per) / plant.fs
-    ms = np.sin(2 * np.pi * np.outer(t, k * resolution_hz) + phases).sum(axis=1)
+    ms = multisine_samples(t, k * resolution_hz, np.ones(k.size), phases)
     u = u_offset_v + u_amplitude_v * ms / np.abs(ms).max()
     y = open_loop(plant, u, seed=seed)
     spectrum_u = np.fft.rfft(u[-n_per:])[k]

@@ -1,4 +1,10 @@
-"""Excitation signals for identification: Schroeder-phased multisines and chirps (V)."""
+"""Excitation signals: multisines (the one builder of tone sums) and chirps.
+
+:func:`multisine_samples` is the sum of sines every multisine of the package is built from:
+the input signals of the identification experiments (V) and, through :func:`multisine`, the
+multisine reference trajectories (µm, with analytic derivatives).  :func:`random_phases`
+draws the tone phases of a random-phase multisine.
+"""
 
 from __future__ import annotations
 
@@ -27,7 +33,94 @@ from piezo_opt.signals.trajectories import (
 __all__ = [
     "chirp",
     "multisine",
+    "multisine_samples",
+    "random_phases",
 ]
+
+
+def random_phases(n_tones: int, seed: int | None) -> NDArray[np.float64]:
+    """Draw ``n_tones`` phases uniformly from [0, 2π) (rad) with ``default_rng(seed)``."""
+    return np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi, size=n_tones)
+
+
+def _tone_sums(
+    t: NDArray[np.float64],
+    freqs_hz: NDArray[np.float64],
+    amplitudes: NDArray[np.float64],
+    phases_rad: NDArray[np.float64],
+    n_derivatives: int,
+) -> list[NDArray[np.float64]]:
+    """Sum ``A_i sin(2π f_i t + φ_i)`` and its first ``n_derivatives`` (<= 3) time derivatives.
+
+    The tones are added one after the other, in the given order, starting from zeros.
+    """
+    sums = [np.zeros(t.size) for _ in range(n_derivatives + 1)]
+    for f, amp, phi in zip(freqs_hz, amplitudes, phases_rad, strict=True):
+        w = 2.0 * math.pi * float(f)
+        theta = w * t + phi
+        s = np.sin(theta)
+        sums[0] += amp * s
+        if n_derivatives == 0:
+            continue
+        c = np.cos(theta)
+        sums[1] += (amp * w) * c
+        if n_derivatives >= 2:
+            sums[2] -= (amp * w**2) * s
+        if n_derivatives >= 3:
+            sums[3] -= (amp * w**3) * c
+    return sums
+
+
+def multisine_samples(
+    t_s: ArrayLike,
+    freqs_hz: ArrayLike,
+    amplitudes: ArrayLike,
+    phases_rad: ArrayLike,
+    *,
+    offset: float = 0.0,
+) -> NDArray[np.float64]:
+    """Sample the multisine ``offset + Σ A_i sin(2π f_i t + φ_i)`` at the times ``t_s``.
+
+    The raw-array form of :func:`multisine` for input signals: no stroke, Nyquist or
+    periodicity checks; the result has the unit of ``amplitudes`` and ``offset`` (V for an
+    excitation input).  The tones are summed in the given order and the offset is added last.
+
+    Parameters
+    ----------
+    t_s : array_like
+        Sample times (s), 1-D.
+    freqs_hz : array_like
+        Tone frequencies (Hz), 1-D.
+    amplitudes : array_like
+        Tone amplitudes (e.g. V), same length as ``freqs_hz``.
+    phases_rad : array_like
+        Tone phases (rad), same length as ``freqs_hz``.
+    offset : float, default 0.0
+        Constant added to the tone sum (same unit as ``amplitudes``).
+
+    Returns
+    -------
+    numpy.ndarray
+        The samples, shape of ``t_s``.
+
+    Raises
+    ------
+    ValueError
+        If ``t_s`` is not 1-D or the tone arrays differ in length.
+
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    if t.ndim != 1:
+        raise ValueError(f"t_s must be 1-D, got shape {t.shape}")
+    freqs = np.array(freqs_hz, dtype=np.float64, ndmin=1)
+    amps = np.array(amplitudes, dtype=np.float64, ndmin=1)
+    phases = np.array(phases_rad, dtype=np.float64, ndmin=1)
+    if not (freqs.ndim == 1 and amps.shape == freqs.shape and phases.shape == freqs.shape):
+        raise ValueError(
+            f"freqs_hz, amplitudes and phases_rad must be 1-D of one length, got shapes "
+            f"{freqs.shape}, {amps.shape} and {phases.shape}"
+        )
+    return offset + _tone_sums(t, freqs, amps, phases, 0)[0]
 
 
 def _schroeder_phases(freqs_hz: NDArray[np.float64], amps: NDArray[np.float64]) -> NDArray:
@@ -83,7 +176,8 @@ def multisine(
 ) -> Trajectory:
     """Build the multisine ``r = offset + Σ A_i sin(2π f_i t + φ_i)`` (µm, s, Hz).
 
-    Derivatives are analytic sums of the tone derivatives.
+    Derivatives are analytic sums of the tone derivatives; r is
+    :func:`multisine_samples` of the same tones.
 
     Phases: ``phases_rad`` if given; otherwise, if ``seed`` is given, phases
     drawn uniformly from [0, 2π) with ``numpy.random.default_rng(seed)``;
@@ -159,7 +253,7 @@ def multisine(
         if not np.all(np.isfinite(phases)):
             raise ValueError("phases_rad must be finite")
     elif seed is not None:
-        phases = np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi, size=freqs.size)
+        phases = random_phases(freqs.size, seed)
     else:
         phases = _schroeder_phases(freqs, amps)
 
@@ -172,19 +266,8 @@ def multisine(
         n = _samples_from_duration(max(_MIN_DEFAULT_DURATION_S, 10.0 / float(freqs.min())), fs)
 
     t = _time_axis(n, fs)
-    r = np.full(n, offset)
-    v = np.zeros(n)
-    a = np.zeros(n)
-    jerk = np.zeros(n)
-    for f, amp, phi in zip(freqs, amps, phases, strict=True):
-        w = 2.0 * math.pi * float(f)
-        theta = w * t + phi
-        s = np.sin(theta)
-        c = np.cos(theta)
-        r += amp * s
-        v += (amp * w) * c
-        a -= (amp * w**2) * s
-        jerk -= (amp * w**3) * c
+    tones, v, a, jerk = _tone_sums(t, freqs, amps, phases, 3)
+    r = offset + tones
     _check_in_stroke("multisine reference", float(r.min()), float(r.max()), stroke)
     return Trajectory(
         t=t,
