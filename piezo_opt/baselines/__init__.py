@@ -6,7 +6,8 @@ plant (noisy, finite data, fewer operators than the truth), never from its param
 * :mod:`piezo_opt.baselines.mpi`: modified Prandtl–Ishlinskii model, analytic inverse,
   identification by bounded linear least squares, inverse feedforward;
 * :mod:`piezo_opt.baselines.hammerstein`: static MPI followed by linear dynamics, their
-  identification and the inverse feedforward;
+  identification (on the frequency response of
+  :func:`piezo_opt.control.identification.estimate_frf`) and the inverse feedforward;
 * :mod:`piezo_opt.baselines.identification`: :func:`identify_baselines`, the whole pipeline on
   any Plant, giving the IFF and IFF+FB controllers;
 * :mod:`piezo_opt.baselines.recorded`: identification from a recorded run and
@@ -19,7 +20,6 @@ from piezo_opt.baselines.hammerstein import (
     HammersteinModel,
     LinearDynamics,
     LinearFit,
-    estimate_frf,
     identify_hammerstein,
     identify_linear_dynamics,
 )
@@ -60,7 +60,6 @@ __all__ = [
     "check_invertible",
     "default_play_thresholds",
     "dynamic_excitation",
-    "estimate_frf",
     "identify_baselines",
     "identify_hammerstein",
     "identify_linear_dynamics",

@@ -11,15 +11,20 @@ is designed from models identified on it:
 3. the large-signal slope comes from a quasi-static full-range loop (the steepest part of
    its branches);
 4. the design set covers the smallest and largest slope and a ±15 % mode shift.
+
+:func:`estimate_frf` estimates a frequency response from any recorded input/output pair
+(period-averaged DFT or Welch H1); the Hammerstein baseline fits its linear part to it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import control
 import numpy as np
+from scipy import signal
 from scipy.optimize import least_squares
 
 from piezo_opt.plant.characterise import hysteresis_loop
@@ -28,6 +33,7 @@ from piezo_opt.signals.excitation import multisine_samples, random_phases
 
 __all__ = [
     "LoopModelFit",
+    "estimate_frf",
     "fit_loop_model",
     "frequency_response",
     "identify_design_models",
@@ -83,6 +89,79 @@ def frequency_response(
     spectrum_y = np.fft.rfft(y[-n_per:])[k]
     # y[j] is measured after sample j: one sample later than u[j]
     return k * resolution_hz, spectrum_y / spectrum_u
+
+
+def estimate_frf(
+    x: Any,
+    y: Any,
+    fs_hz: float,
+    *,
+    period_samples: int | None = None,
+    nperseg: int | None = None,
+    min_coherence: float = 0.9,
+    f_range_hz: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frequency response ``Y/X`` at the well-excited frequencies.
+
+    Parameters
+    ----------
+    x, y : array_like
+        Input and output records (same length), transients already removed.
+    fs_hz : float
+        Sample rate (Hz).
+    period_samples : int, optional
+        Period of a periodic excitation: the DFT is averaged over whole periods (after
+        removing a linear trend) and evaluated at the lines whose input amplitude exceeds
+        1 % of the largest.
+    nperseg : int, optional
+        Segment length of the Welch H1 estimate used otherwise (default ``min(N/8, fs/5)``
+        samples, Hann window); frequencies with coherence ``≥ min_coherence`` and input power
+        above 1e-6 of its peak are kept.
+    min_coherence : float, default 0.9
+        Coherence threshold of the Welch estimate.
+    f_range_hz : tuple of float, optional
+        Keep only frequencies in this range (Hz); default all above 0 Hz.
+
+    Returns
+    -------
+    f_hz : numpy.ndarray
+        Frequencies (Hz).
+    frf : numpy.ndarray
+        Complex response ``Y/X``.
+
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"x and y must be 1-D of equal length, got {x.shape} and {y.shape}")
+    if period_samples is not None:
+        p = int(period_samples)
+        n_per = x.size // p
+        if n_per < 1:
+            raise ValueError(f"the record has {x.size} samples, fewer than one period ({p})")
+        xs = signal.detrend(x[: n_per * p]).reshape(n_per, p)
+        ys = signal.detrend(y[: n_per * p]).reshape(n_per, p)
+        xf = np.fft.rfft(xs, axis=1).mean(axis=0)
+        yf = np.fft.rfft(ys, axis=1).mean(axis=0)
+        f = np.fft.rfftfreq(p, 1.0 / fs_hz)
+        keep = np.abs(xf) >= 0.01 * np.max(np.abs(xf[1:]))
+        keep[0] = False
+        f, frf = f[keep], yf[keep] / xf[keep]
+    else:
+        seg = int(nperseg) if nperseg is not None else int(min(x.size // 8, fs_hz / 5))
+        seg = max(seg, 16)
+        xd = signal.detrend(x, type="linear")
+        yd = signal.detrend(y, type="linear")
+        f, pxy = signal.csd(xd, yd, fs=fs_hz, nperseg=seg)
+        _, pxx = signal.welch(xd, fs=fs_hz, nperseg=seg)
+        _, coh = signal.coherence(xd, yd, fs=fs_hz, nperseg=seg)
+        keep = (f > 0) & (coh >= min_coherence) & (pxx >= 1e-6 * np.max(pxx))
+        f, frf = f[keep], pxy[keep] / pxx[keep]  # scipy's csd(x, y) averages conj(X)·Y
+    if f_range_hz is not None:
+        lo, hi = f_range_hz
+        sel = (f >= lo) & (f <= hi)
+        f, frf = f[sel], frf[sel]
+    return f, frf
 
 
 def resonance_hz(f_hz: np.ndarray, response: np.ndarray) -> float:
