@@ -2,6 +2,7 @@
 
 import argparse
 import json
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -421,3 +422,13 @@ def test_pipeline_runs_on_any_plant_with_a_given_feedback():
     assert b.hammerstein.linear.freq_hz == pytest.approx(FN_HZ, rel=0.02)
     res = b.iff.simulate(plant, trajectories.sine(100.0))
     assert res.e_rms_um < 0.5  # 7 plays and 3 dead zones for 10 and 4: measured 0.26 µm
+
+
+@pytest.mark.parametrize(
+    ("name", "cls"), [("mpi_v0_1.json", MPIModel), ("ham_v0_1.json", HammersteinModel)]
+)
+def test_load_model_reads_files_written_by_0_1(name, cls):
+    path = Path(__file__).parent / "data" / name
+    loaded = load_model(path)
+    assert isinstance(loaded, cls)
+    assert loaded.to_dict() == json.loads(path.read_text())["model"]

@@ -421,3 +421,67 @@ def test_plot_loop_writes_png(design, models, tmp_path):
     # gains alone work as well, without saving
     fig2 = plot_loop(design.gains, models[0])
     assert len(fig2.get_axes()) == 4
+
+
+# --------------------------------------------------------------------------------------------
+# saved designs: save / load / from_dict
+# --------------------------------------------------------------------------------------------
+def test_design_save_load_round_trip(design, tmp_path):
+    path = design.save(tmp_path / "sub" / "feedback.json")
+    payload = json.loads(path.read_text())
+    assert payload["schema_version"] == 1 and payload["kind"] == "feedback_design"
+    loaded = FeedbackDesign.load(path)
+    assert loaded.gains == design.gains
+    assert loaded.to_dict() == design.to_dict()
+    assert not list(path.parent.glob("*.tmp"))  # atomic write leaves no temporary file
+    assert PIDGains.from_dict(design.gains.to_dict()) == design.gains
+
+
+def test_load_design_names_the_problem(design, tmp_path):
+    good = design.to_dict()
+
+    def write(data, name="bad.json", kind="feedback_design", version=1):
+        path = tmp_path / name
+        path.write_text(json.dumps({"schema_version": version, "kind": kind, **data}))
+        return path
+
+    with pytest.raises(ValueError, match=r"holds kind 'mpi_model', not a feedback design"):
+        FeedbackDesign.load(write(good, kind="mpi_model"))
+    with pytest.raises(ValueError, match=r"schema_version 7 is not supported"):
+        FeedbackDesign.load(write(good, version=7))
+    (tmp_path / "text.json").write_text("no json")
+    with pytest.raises(ValueError, match=r"not a JSON file"):
+        FeedbackDesign.load(tmp_path / "text.json")
+    missing = {k: v for k, v in good.items() if k != "crossover_hz"}
+    with pytest.raises(
+        ValueError, match=r"bad.json: FeedbackDesign is missing field.* crossover_hz"
+    ):
+        FeedbackDesign.load(write(missing))
+    with pytest.raises(ValueError, match=r"unknown field.* colour"):
+        FeedbackDesign.load(write(good | {"colour": "red"}))
+    gains_nan = good | {"gains": good["gains"] | {"kp": math.nan}}
+    with pytest.raises(ValueError, match=r"PIDGains.kp must be finite, got nan"):
+        FeedbackDesign.load(write(gains_nan))  # json writes NaN, which json reads back
+    no_ki = good | {"gains": {k: v for k, v in good["gains"].items() if k != "ki"}}
+    with pytest.raises(ValueError, match=r"PIDGains is missing field.* ki"):
+        FeedbackDesign.load(write(no_ki))
+    with pytest.raises(ValueError, match=r"PIDGains.kd must be a number, got '0'"):
+        PIDGains.from_dict(good["gains"] | {"kd": "0"})
+    with pytest.raises(ValueError, match=r"lowpass_order must be 1 or 2, got True"):
+        PIDGains.from_dict(good["gains"] | {"lowpass_order": True})
+    with pytest.raises(ValueError, match=r"FeedbackDesign.bandwidth_hz must be finite"):
+        FeedbackDesign.from_dict(good | {"bandwidth_hz": math.inf})
+    with pytest.raises(ValueError, match=r"FeedbackDesign.structure must be one of"):
+        FeedbackDesign.from_dict(good | {"structure": "lqr"})
+    with pytest.raises(ValueError, match=r"FeedbackDesign.stable must be true or false"):
+        FeedbackDesign.from_dict(good | {"stable": 1})
+    with pytest.raises(ValueError, match=r"reports must be a non-empty list"):
+        FeedbackDesign.from_dict(good | {"reports": []})
+    report = good["reports"][0] | {"stable": "yes"}
+    with pytest.raises(ValueError, match=r"LoopReport.stable must be true or false"):
+        FeedbackDesign.from_dict(good | {"reports": [report]})
+    with pytest.raises(ValueError, match=r"FeedbackDesign must be a JSON object"):
+        FeedbackDesign.from_dict([1, 2])
+    # a figure written as null (not finite when designed) loads as NaN
+    loaded = FeedbackDesign.from_dict(good | {"crossover_hz": None})
+    assert math.isnan(loaded.crossover_hz)

@@ -53,3 +53,20 @@ def test_designed_loop_is_stable_on_the_nonlinear_stage(stage, design):
     late = res.e[res.t > 0.15]
     assert np.max(np.abs(late)) < 10.0
     assert res.n_saturated == 0
+
+
+def test_design_written_by_0_1_loads_and_matches_a_fresh_design(design):
+    """``piezo-opt design-pid`` of 0.1 wrote tests/data/feedback_v0_1.json."""
+    from pathlib import Path
+
+    from piezo_opt.control.design import FeedbackDesign
+
+    loaded = FeedbackDesign.load(Path(__file__).parent / "data" / "feedback_v0_1.json")
+    assert loaded.gains == design.gains
+    assert loaded.structure == design.structure
+    assert loaded.to_dict() == design.to_dict()
+    e = 0.5 * np.sin(2 * np.pi * 50.0 * np.arange(2000) / 20_000.0)
+    u_ff = np.full(e.size, 5.0)
+    np.testing.assert_array_equal(
+        loaded.controller().run(e, u_ff), design.controller().run(e, u_ff)
+    )

@@ -6,7 +6,6 @@ import argparse
 from pathlib import Path
 
 from piezo_opt.control.design import design_for_stage
-from piezo_opt.io import write_json
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.loop import plot_loop
 from piezo_opt.progress import task
@@ -17,7 +16,7 @@ def _cmd_design_pid(args: argparse.Namespace) -> int:
     stage = PiezoStage()
     with task("designing the feedback loop (python-control)", quiet=args.quiet):
         design = design_for_stage(stage)
-    write_json(out / "feedback.json", design.to_dict(), kind="feedback_design")
+    design.save(out / "feedback.json")
     models = stage.design_models()
     plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
     print(

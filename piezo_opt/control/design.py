@@ -6,9 +6,12 @@ plant from identified linear models (V in, µm out).
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import control
@@ -32,17 +35,24 @@ from piezo_opt.control.pid import (
     STRUCTURES,
     DiscretePID,
     PIDGains,
+    _check_fields,
+    _check_number,
     _prefilter_freqresp,
 )
+from piezo_opt.io import SCHEMA_VERSION, write_json
 from piezo_opt.plant.protocol import Plant
 from piezo_opt.plant.stage import PiezoStage
 
 __all__ = [
+    "FEEDBACK_DESIGN_KIND",
     "FeedbackDesign",
     "design_for_plant",
     "design_for_stage",
     "design_pid",
 ]
+
+#: ``kind`` of a saved :class:`FeedbackDesign` file.
+FEEDBACK_DESIGN_KIND = "feedback_design"
 
 
 def design_for_plant(plant: Plant, *, seed: int | None = 0) -> tuple[FeedbackDesign, dict]:
@@ -120,6 +130,83 @@ class FeedbackDesign:
     def controller(self, *, anti_windup: bool = True) -> DiscretePID:
         """Return a new :class:`DiscretePID` with the designed gains."""
         return DiscretePID(self.gains, anti_windup=anti_windup)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FeedbackDesign:
+        """Rebuild a design from :meth:`to_dict` output.
+
+        Every field must be present (and no other): ``gains`` as for
+        :meth:`PIDGains.from_dict`, ``structure`` one of :data:`STRUCTURES`, the figures
+        finite numbers or ``None`` (a non-finite figure, loaded as NaN), ``stable`` a boolean
+        and ``reports`` a non-empty list of :meth:`LoopReport.from_dict` dictionaries.
+
+        Raises
+        ------
+        ValueError
+            Naming the missing, unknown or invalid field.
+
+        """
+        names = [f.name for f in fields(cls)]
+        _check_fields("FeedbackDesign", data, names)
+        values: dict[str, Any] = {"gains": PIDGains.from_dict(data["gains"])}
+        if data["structure"] not in STRUCTURES:
+            raise ValueError(
+                f"FeedbackDesign.structure must be one of {', '.join(STRUCTURES)}, "
+                f"got {data['structure']!r}"
+            )
+        values["structure"] = data["structure"]
+        if not isinstance(data["stable"], bool):
+            raise ValueError(f"FeedbackDesign.stable must be true or false, got {data['stable']!r}")
+        values["stable"] = data["stable"]
+        reports = data["reports"]
+        if not isinstance(reports, list) or not reports:
+            raise ValueError(f"FeedbackDesign.reports must be a non-empty list, got {reports!r}")
+        values["reports"] = tuple(LoopReport.from_dict(r) for r in reports)
+        for name in names:
+            if name not in values:
+                number = _check_number("FeedbackDesign", name, data[name], optional=True)
+                values[name] = math.nan if number is None else number
+        return cls(**values)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the design as JSON (kind ``'feedback_design'``, schema version), atomically."""
+        return write_json(path, self.to_dict(), kind=FEEDBACK_DESIGN_KIND)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> FeedbackDesign:
+        """Read a design written by :meth:`save` (or ``piezo-opt design-pid``).
+
+        Raises
+        ------
+        ValueError
+            If the file is not JSON, has another schema version or kind, or an invalid or
+            missing field; the message names the file and the problem.
+        OSError
+            If the file cannot be read.
+
+        """
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not a JSON file ({exc})") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object, found {type(data).__name__}")
+        version = data.pop("schema_version", None)
+        if version != SCHEMA_VERSION:
+            raise ValueError(
+                f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})"
+            )
+        kind = data.pop("kind", None)
+        if kind != FEEDBACK_DESIGN_KIND:
+            raise ValueError(
+                f"{path}: holds kind {kind!r}, not a feedback design "
+                f"(expected {FEEDBACK_DESIGN_KIND!r})"
+            )
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
 
 class _Limits(NamedTuple):

@@ -15,7 +15,13 @@ import control
 import numpy as np
 import scipy.optimize
 
-from piezo_opt.control.pid import _SQRT_HALF, PIDGains, controller_tf
+from piezo_opt.control.pid import (
+    _SQRT_HALF,
+    PIDGains,
+    _check_fields,
+    _check_number,
+    controller_tf,
+)
 
 __all__ = [
     "LoopReport",
@@ -74,6 +80,33 @@ class LoopReport:
     def to_dict(self) -> dict[str, float | bool | None]:
         """Return a JSON-ready dictionary (non-finite numbers become ``None``)."""
         return {f.name: _json_value(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LoopReport:
+        """Rebuild a report from :meth:`to_dict` output.
+
+        A figure written as ``None`` (it was not finite: no crossover, an infinite margin)
+        loads as NaN; ``stable`` must be a boolean.
+
+        Raises
+        ------
+        ValueError
+            Naming the missing, unknown or invalid field.
+
+        """
+        names = [f.name for f in fields(cls)]
+        _check_fields("LoopReport", data, names)
+        values: dict[str, Any] = {}
+        for name in names:
+            value = data[name]
+            if name == "stable":
+                if not isinstance(value, bool):
+                    raise ValueError(f"LoopReport.stable must be true or false, got {value!r}")
+                values[name] = value
+            else:
+                number = _check_number("LoopReport", name, value, optional=True)
+                values[name] = math.nan if number is None else number
+        return cls(**values)
 
 
 def _to_db(gain: float) -> float:

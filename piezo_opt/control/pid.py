@@ -87,6 +87,29 @@ def _check_finite(name: str, value: Any) -> float:
     return out
 
 
+def _check_fields(owner: str, data: Any, names: Sequence[str]) -> None:
+    """Check that ``data`` is a dict with exactly the keys ``names``; name what is wrong."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{owner} must be a JSON object (dict), got {type(data).__name__}")
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise ValueError(f"{owner} is missing field(s) {', '.join(missing)}")
+    unknown = sorted(k for k in data if k not in names)
+    if unknown:
+        raise ValueError(f"{owner} has unknown field(s) {', '.join(map(str, unknown))}")
+
+
+def _check_number(owner: str, name: str, value: Any, *, optional: bool = False) -> Any:
+    """Return a JSON number field as float (``None`` kept if ``optional``); refuse NaN/inf."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
+    return float(value)
+
+
 class PIDStructure(NamedTuple):
     """Structure of a :class:`DiscretePID` (what its state and parameter vectors contain).
 
@@ -256,6 +279,34 @@ class PIDGains:
     def to_dict(self) -> dict[str, float | int | None]:
         """Return the fields as a plain, JSON-ready dictionary."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PIDGains:
+        """Rebuild gains from :meth:`to_dict` output (e.g. read from a ``feedback.json``).
+
+        Every field must be present (and no other); numbers must be finite JSON numbers,
+        ``derivative_filter_hz``, ``notch_hz`` and ``lowpass_hz`` may be ``None``, and
+        ``lowpass_order`` must be the integer 1 or 2; then the usual checks apply.
+
+        Raises
+        ------
+        ValueError
+            Naming the missing, unknown or invalid field.
+
+        """
+        names = [f.name for f in fields(cls)]
+        _check_fields("PIDGains", data, names)
+        values: dict[str, Any] = {}
+        for name in names:
+            value = data[name]
+            if name == "lowpass_order":
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(f"PIDGains.lowpass_order must be 1 or 2, got {value!r}")
+                values[name] = value
+            else:
+                optional = name in ("derivative_filter_hz", "notch_hz", "lowpass_hz")
+                values[name] = _check_number("PIDGains", name, value, optional=optional)
+        return cls(**values)
 
 
 def _tustin2(
