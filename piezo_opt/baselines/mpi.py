@@ -771,103 +771,24 @@ def identify_mpi(
         input, too few samples, or non-increasing thresholds.
 
     """
-    u = np.asarray(u_v, dtype=float)
-    y = np.asarray(y_um, dtype=float)
-    if u.ndim != 1 or y.shape != u.shape:
-        raise ValueError(f"u and y must be 1-D of equal length, got {u.shape} and {y.shape}")
-    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
-        raise ValueError("u and y must be finite")
-    delay = int(delay_samples)
-    if delay < 0 or delay >= u.size:
-        raise ValueError(f"delay_samples must be in [0, {u.size}), got {delay_samples}")
-    r = (
-        default_play_thresholds(u, n_play)
-        if thresholds_v is None
-        else np.asarray(thresholds_v, dtype=float)
-    )
-    if r[0] != 0.0 or np.any(np.diff(r) <= 0):
-        raise ValueError(f"thresholds_v must start at 0 V and increase strictly, got {r}")
+    u, y, delay = _check_records(u_v, y_um, delay_samples)
+    r = _play_thresholds(u, n_play, thresholds_v)
     # pair u[k] with y[k + delay]
     u_fit = u[: u.size - delay]
     y_fit = y[delay:]
-    start = 0
-    if skip_transient:
-        idx = wiped_out_index(u_fit, float(r[-1]))
-        if idx is not None and u_fit.size - idx >= max(10 * (r.size + 4), u_fit.size // 5):
-            start = idx
-    if np.ptp(u_fit) == 0 or np.ptp(y_fit) == 0:
-        raise ValueError("u or y is constant: no hysteresis can be identified")
-    if np.corrcoef(u_fit, y_fit)[0, 1] <= 0:
-        raise ValueError(
-            "y does not increase with u (negative correlation): an MPI model needs a "
-            "rising input-output map; check the sign of the sensor or of u"
-        )
-    z_all = _play_regressors(u_fit, r)
-    z = z_all[start:]
+    start = _first_fit_sample(u_fit, r, skip_transient)
+    _check_rising(u_fit, y_fit)
+    z = _play_regressors(u_fit, r)[start:]
     yf = y_fit[start:]
     n_par = r.size + n_dz + 1
     if yf.size < 2 * n_par:
         raise ValueError(f"too few samples to fit: {yf.size} for {n_par} parameters")
-    if output_thresholds_um is None:
-        y_lo, y_hi = float(np.min(yf)), float(np.max(yf))
-        if not y_hi > y_lo:
-            raise ValueError("the output y is constant: no hysteresis can be identified")
-        h = y_lo + np.arange(n_dz) * (y_hi - y_lo) / n_dz
-    else:
-        h = np.asarray(output_thresholds_um, dtype=float)
-        if h.ndim != 1 or h.size == 0 or np.any(np.diff(h) <= 0):
-            raise ValueError(f"output_thresholds_um must increase strictly, got {h}")
-    m = h.size
-    n = r.size
-    # model: Σ a_i z_i + c − Σ_{j≥1} β_j φ_j = (y − h_0), φ_j = max(y − h_j, 0)
-    phi = np.maximum(yf[:, None] - h[None, 1:], 0.0)
-    a_mat = np.hstack([z, np.ones((yf.size, 1)), -phi])
-    b = yf - h[0]
-    a_eq, b_eq = a_mat, b
-    if lowpass_hz is not None:
-        if fs_hz is None or not 0 < lowpass_hz < fs_hz / 2:
-            raise ValueError(f"lowpass_hz = {lowpass_hz} needs fs_hz and must lie in (0, fs/2)")
-        sos = signal.butter(4, lowpass_hz, fs=fs_hz, output="sos")
-        a_eq = signal.sosfiltfilt(sos, a_mat, axis=0)
-        b_eq = signal.sosfiltfilt(sos, b)
-    # variables: play partial sums s (n), c, inverse dead-zone partial sums B_1.. (m − 1);
-    # [a, c, β] = T x + t0 with B_0 = 1
-    t_mat = np.zeros((n + 1 + m - 1, n + 1 + m - 1))
-    t0 = np.zeros(n + 1 + m - 1)
-    for i in range(n):
-        t_mat[i, i] = 1.0
-        if i > 0:
-            t_mat[i, i - 1] = -1.0
-    t_mat[n, n] = 1.0
-    for j in range(1, m):
-        col = n + j
-        t_mat[col, col] = 1.0
-        if j > 1:
-            t_mat[col, col - 1] = -1.0
-        else:
-            t0[col] = -1.0
-    a_x = a_eq @ t_mat
-    b_x = b_eq - a_eq @ t0
+    h = _output_thresholds(yf, n_dz, output_thresholds_um)
+    a_mat, b = _fit_equation(z, yf, h)
+    a_eq, b_eq = _lowpass_equation(a_mat, b, lowpass_hz, fs_hz)
     slope = float(np.ptp(yf) / max(np.ptp(u_fit), 1e-12))
-    lower = np.concatenate(
-        [
-            np.full(n, min_partial_sum * slope),
-            [-np.inf],
-            np.full(m - 1, min_partial_sum),
-        ]
-    )
-    scale = np.linalg.norm(a_x, axis=0)
-    scale[scale == 0] = 1.0
-    sol = lsq_linear(
-        a_x / scale,
-        b_x,
-        bounds=(lower * scale, np.full(lower.size, np.inf)),
-        method="bvls",
-        tol=1e-14,
-    )
-    x = sol.x / scale
-    active = int(np.sum(np.isclose(x, lower, rtol=1e-9, atol=0) & np.isfinite(lower)))
-    coef = t_mat @ x + t0
+    coef, active = _solve_partial_sums(a_eq, b_eq, r.size, h.size, slope, min_partial_sum)
+    n = r.size
     a = coef[:n]
     c = float(coef[n])
     beta = np.concatenate([[1.0], coef[n + 1 :]])
@@ -886,6 +807,149 @@ def identify_mpi(
         output_thresholds_um=h,
         active_constraints=active,
     )
+
+
+def _check_records(u_v: Any, y_um: Any, delay_samples: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Return input (V), output (µm) and delay checked: 1-D, equal length, finite."""
+    u = np.asarray(u_v, dtype=float)
+    y = np.asarray(y_um, dtype=float)
+    if u.ndim != 1 or y.shape != u.shape:
+        raise ValueError(f"u and y must be 1-D of equal length, got {u.shape} and {y.shape}")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise ValueError("u and y must be finite")
+    delay = int(delay_samples)
+    if delay < 0 or delay >= u.size:
+        raise ValueError(f"delay_samples must be in [0, {u.size}), got {delay_samples}")
+    return u, y, delay
+
+
+def _play_thresholds(u: np.ndarray, n_play: int, thresholds_v: Any) -> np.ndarray:
+    """Play thresholds (V): given, or :func:`default_play_thresholds` of the input range."""
+    r = (
+        default_play_thresholds(u, n_play)
+        if thresholds_v is None
+        else np.asarray(thresholds_v, dtype=float)
+    )
+    if r[0] != 0.0 or np.any(np.diff(r) <= 0):
+        raise ValueError(f"thresholds_v must start at 0 V and increase strictly, got {r}")
+    return r
+
+
+def _first_fit_sample(u_fit: np.ndarray, r: np.ndarray, skip_transient: bool) -> int:
+    """First fitted sample: after the initial play state is wiped out, if enough remain."""
+    if skip_transient:
+        idx = wiped_out_index(u_fit, float(r[-1]))
+        if idx is not None and u_fit.size - idx >= max(10 * (r.size + 4), u_fit.size // 5):
+            return idx
+    return 0
+
+
+def _check_rising(u_fit: np.ndarray, y_fit: np.ndarray) -> None:
+    """Refuse a constant record or an output falling with the input."""
+    if np.ptp(u_fit) == 0 or np.ptp(y_fit) == 0:
+        raise ValueError("u or y is constant: no hysteresis can be identified")
+    if np.corrcoef(u_fit, y_fit)[0, 1] <= 0:
+        raise ValueError(
+            "y does not increase with u (negative correlation): an MPI model needs a "
+            "rising input-output map; check the sign of the sensor or of u"
+        )
+
+
+def _output_thresholds(yf: np.ndarray, n_dz: int, output_thresholds_um: Any) -> np.ndarray:
+    """Output-side dead-zone thresholds h_j (µm): given, or ``n_dz`` even steps over y."""
+    if output_thresholds_um is None:
+        y_lo, y_hi = float(np.min(yf)), float(np.max(yf))
+        if not y_hi > y_lo:
+            raise ValueError("the output y is constant: no hysteresis can be identified")
+        return y_lo + np.arange(n_dz) * (y_hi - y_lo) / n_dz
+    h = np.asarray(output_thresholds_um, dtype=float)
+    if h.ndim != 1 or h.size == 0 or np.any(np.diff(h) <= 0):
+        raise ValueError(f"output_thresholds_um must increase strictly, got {h}")
+    return h
+
+
+def _fit_equation(z: np.ndarray, yf: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear fit equation ``Σ a_i z_i + c − Σ_{j≥1} β_j φ_j = y − h_0``, φ_j = max(y − h_j, 0).
+
+    Returns the matrix (columns z, 1, −φ) and the right-hand side (µm).
+    """
+    phi = np.maximum(yf[:, None] - h[None, 1:], 0.0)
+    a_mat = np.hstack([z, np.ones((yf.size, 1)), -phi])
+    return a_mat, yf - h[0]
+
+
+def _lowpass_equation(
+    a_mat: np.ndarray, b: np.ndarray, lowpass_hz: float | None, fs_hz: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both sides of the fit equation, zero-phase low-passed at ``lowpass_hz`` if given."""
+    if lowpass_hz is None:
+        return a_mat, b
+    if fs_hz is None or not 0 < lowpass_hz < fs_hz / 2:
+        raise ValueError(f"lowpass_hz = {lowpass_hz} needs fs_hz and must lie in (0, fs/2)")
+    sos = signal.butter(4, lowpass_hz, fs=fs_hz, output="sos")
+    return signal.sosfiltfilt(sos, a_mat, axis=0), signal.sosfiltfilt(sos, b)
+
+
+def _partial_sum_map(n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Linear map ``[a, c, β] = T x + t0`` from the partial-sum variables of the fit.
+
+    x holds the play partial sums s (n), the offset c and the inverse dead-zone partial
+    sums B_1.. (m − 1), with B_0 = 1.
+    """
+    t_mat = np.zeros((n + 1 + m - 1, n + 1 + m - 1))
+    t0 = np.zeros(n + 1 + m - 1)
+    for i in range(n):
+        t_mat[i, i] = 1.0
+        if i > 0:
+            t_mat[i, i - 1] = -1.0
+    t_mat[n, n] = 1.0
+    for j in range(1, m):
+        col = n + j
+        t_mat[col, col] = 1.0
+        if j > 1:
+            t_mat[col, col - 1] = -1.0
+        else:
+            t0[col] = -1.0
+    return t_mat, t0
+
+
+def _solve_partial_sums(
+    a_eq: np.ndarray, b_eq: np.ndarray, n: int, m: int, slope: float, min_partial_sum: float
+) -> tuple[np.ndarray, int]:
+    """Solve the fit for the partial sums under the invertibility bounds (BVLS).
+
+    The play partial sums are bounded below by ``min_partial_sum · slope`` (µm/V), the
+    inverse dead-zone ones by ``min_partial_sum``; columns are scaled to unit norm.
+
+    Returns
+    -------
+    coef : numpy.ndarray
+        ``[a, c, β_1..]``: play weights, offset and inverse dead-zone weights.
+    active : int
+        Number of bounds active at the solution.
+    """
+    t_mat, t0 = _partial_sum_map(n, m)
+    a_x = a_eq @ t_mat
+    b_x = b_eq - a_eq @ t0
+    lower = np.concatenate(
+        [
+            np.full(n, min_partial_sum * slope),
+            [-np.inf],
+            np.full(m - 1, min_partial_sum),
+        ]
+    )
+    scale = np.linalg.norm(a_x, axis=0)
+    scale[scale == 0] = 1.0
+    sol = lsq_linear(
+        a_x / scale,
+        b_x,
+        bounds=(lower * scale, np.full(lower.size, np.inf)),
+        method="bvls",
+        tol=1e-14,
+    )
+    x = sol.x / scale
+    active = int(np.sum(np.isclose(x, lower, rtol=1e-9, atol=0) & np.isfinite(lower)))
+    return t_mat @ x + t0, active
 
 
 def _play_regressors(u: np.ndarray, r: np.ndarray) -> np.ndarray:
