@@ -43,6 +43,7 @@ from piezo_opt.baselines.mpi import (
     identify_mpi,
 )
 from piezo_opt.closed_loop import Feedback, TrackingResult, simulate
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import Plant, as_plant
 from piezo_opt.plant.stage import PiezoStage
@@ -288,20 +289,72 @@ def identify_baselines(
     """
     plant = as_plant(plant)
     fs = float(plant.fs)
-    if feedback is None:
-        if not isinstance(plant, PiezoStage):
-            raise ValueError(
-                "pass feedback= (a Feedback such as DiscretePID, or a FeedbackDesign) for a "
-                "plant other than the built-in PiezoStage"
-            )
-        from piezo_opt.control.design import design_for_stage
+    feedback, fb_design = _feedback_law(plant, feedback)
+    lo, hi = u_limits_v
+    span = hi - lo
+    res_s, res_d, skip, period = _run_experiments(
+        plant, seed, u_limits_v, static_duration_s, static_freq_hz
+    )
+    mpi_fit = identify_mpi(res_s.u, res_s.y, n_play=n_play, n_dz=n_dz, delay_samples=1)
+    ham_fit = identify_hammerstein(
+        res_s.u,
+        res_s.y,
+        fs,
+        u_dynamic_v=res_d.u,
+        y_dynamic_um=res_d.y,
+        skip_samples=skip,
+        period_samples=period,
+        mpi_fit=mpi_fit,
+    )
+    noise = (
+        f"the plant's sensor noise, σ = {1e3 * plant.params.sensor_noise_um:g} nm"
+        if isinstance(plant, PiezoStage)
+        else "the plant's own measurement noise"
+    )
+    mpi_on_dynamic = mpi_fit.predict(res_d.u)
+    report = {
+        "static_experiment": _static_report(
+            res_s, fs, u_limits_v, static_duration_s, static_freq_hz, noise, seed + 1
+        ),
+        "dynamic_experiment": _dynamic_report(
+            res_d, fs, lo + 0.5 * span, skip, period, noise, seed + 2
+        ),
+        "mpi": mpi_fit.report(),
+        "mpi_rmse_on_dynamic_um": float(
+            np.sqrt(np.mean((mpi_on_dynamic[skip:] - res_d.y[skip:]) ** 2))
+        ),
+        "hammerstein": ham_fit.report(),
+        "feedback": fb_design,
+    }
+    return Baselines(
+        mpi=mpi_fit.model,
+        hammerstein=ham_fit.model,
+        iff=BaselineController(
+            "IFF", HammersteinFeedforward(ham_fit.model, u_limits_v=u_limits_v), None
+        ),
+        iff_fb=BaselineController(
+            "IFF+FB",
+            MPIFeedforward(mpi_fit.model, delay_samples=1, u_limits_v=u_limits_v),
+            feedback,
+        ),
+        pid=BaselineController("PID", None, feedback),
+        report=report,
+    )
 
-        feedback = design_for_stage(plant)
-    if hasattr(feedback, "controller") and not hasattr(feedback, "step"):
-        fb_design = feedback.to_dict() if hasattr(feedback, "to_dict") else None
-        feedback = feedback.controller()
-    else:
-        fb_design = feedback.gains.to_dict() if hasattr(feedback, "gains") else None
+
+def _run_experiments(
+    plant: Plant,
+    seed: int,
+    u_limits_v: tuple[float, float],
+    static_duration_s: float,
+    static_freq_hz: float,
+) -> tuple[TrackingResult, TrackingResult, int, int]:
+    """Run the static and dynamic experiments open loop (noise seeds ``seed + 1``, ``+ 2``).
+
+    Returns the two records, the samples before the analysed multisine periods and the
+    samples per period.
+    """
+    fs = float(plant.fs)
     lo, hi = u_limits_v
     span = hi - lo
     u_s = static_excitation(
@@ -318,67 +371,73 @@ def identify_baselines(
     res_d = simulate(
         plant, _signal_trajectory(u_d, fs, "dynamic identification"), u_d, seed=seed + 2
     )
-    mpi_fit = identify_mpi(res_s.u, res_s.y, n_play=n_play, n_dz=n_dz, delay_samples=1)
-    ham_fit = identify_hammerstein(
-        res_s.u,
-        res_s.y,
-        fs,
-        u_dynamic_v=res_d.u,
-        y_dynamic_um=res_d.y,
-        skip_samples=skip,
-        period_samples=period,
-        mpi_fit=mpi_fit,
-    )
-    mpi_on_dynamic = mpi_fit.predict(res_d.u)
-    noise = (
-        f"the plant's sensor noise, σ = {1e3 * plant.params.sensor_noise_um:g} nm"
-        if isinstance(plant, PiezoStage)
-        else "the plant's own measurement noise"
-    )
-    report = {
-        "static_experiment": {
-            "signal": (
-                f"u = {lo + 0.5 * span:g} − A(t) cos(2π·{static_freq_hz:g} Hz·t) V, "
-                f"A = {0.48 * span:g} V for {0.5 * static_duration_s:g} s, then shrinking "
-                f"linearly to {0.16 * span:g} V"
-            ),
-            "duration_s": u_s.size / fs,
-            "n_samples": int(u_s.size),
-            "u_range_v": [float(res_s.u.min()), float(res_s.u.max())],
-            "noise": noise,
-            "noise_seed": seed + 1,
-        },
-        "dynamic_experiment": {
-            "signal": (
-                f"0.1 s ramp to {lo + 0.5 * span:g} V, 50 ms hold, periodic multisine "
-                f"(harmonics of 20 Hz to 4 kHz, 0.05 V per tone), {period} samples per period"
-            ),
-            "duration_s": u_d.size / fs,
-            "n_samples": int(u_d.size),
-            "n_analysed_samples": int(u_d.size - skip),
-            "u_range_v": [float(res_d.u.min()), float(res_d.u.max())],
-            "noise": noise,
-            "noise_seed": seed + 2,
-        },
-        "mpi": mpi_fit.report(),
-        "mpi_rmse_on_dynamic_um": float(
-            np.sqrt(np.mean((mpi_on_dynamic[skip:] - res_d.y[skip:]) ** 2))
+    return res_s, res_d, skip, period
+
+
+def _feedback_law(plant: Plant, feedback: Any) -> tuple[Feedback, dict[str, Any] | None]:
+    """Return the feedback law to run and its design (or gains) as plain data.
+
+    ``None`` means the design of :func:`~piezo_opt.control.design.design_for_stage` (the
+    built-in stage only); a design object (with ``controller()``) gives its controller.
+    """
+    if feedback is None:
+        if not isinstance(plant, PiezoStage):
+            raise ValueError(
+                "pass feedback= (a Feedback such as DiscretePID, or a FeedbackDesign) for a "
+                "plant other than the built-in PiezoStage"
+            )
+        feedback = design_for_stage(plant)
+    if hasattr(feedback, "controller") and not hasattr(feedback, "step"):
+        fb_design = feedback.to_dict() if hasattr(feedback, "to_dict") else None
+        return feedback.controller(), fb_design
+    return feedback, (feedback.gains.to_dict() if hasattr(feedback, "gains") else None)
+
+
+def _static_report(
+    res: TrackingResult,
+    fs: float,
+    u_limits_v: tuple[float, float],
+    duration_s: float,
+    freq_hz: float,
+    noise: str,
+    noise_seed: int,
+) -> dict[str, Any]:
+    """Report of the static experiment: signal, length, input range (V), noise."""
+    lo, hi = u_limits_v
+    span = hi - lo
+    return {
+        "signal": (
+            f"u = {lo + 0.5 * span:g} − A(t) cos(2π·{freq_hz:g} Hz·t) V, "
+            f"A = {0.48 * span:g} V for {0.5 * duration_s:g} s, then shrinking "
+            f"linearly to {0.16 * span:g} V"
         ),
-        "hammerstein": ham_fit.report(),
-        "feedback": fb_design,
+        "duration_s": res.u.size / fs,
+        "n_samples": int(res.u.size),
+        "u_range_v": [float(res.u.min()), float(res.u.max())],
+        "noise": noise,
+        "noise_seed": noise_seed,
     }
-    iff = BaselineController(
-        "IFF", HammersteinFeedforward(ham_fit.model, u_limits_v=u_limits_v), None
-    )
-    iff_fb = BaselineController(
-        "IFF+FB", MPIFeedforward(mpi_fit.model, delay_samples=1, u_limits_v=u_limits_v), feedback
-    )
-    pid = BaselineController("PID", None, feedback)
-    return Baselines(
-        mpi=mpi_fit.model,
-        hammerstein=ham_fit.model,
-        iff=iff,
-        iff_fb=iff_fb,
-        pid=pid,
-        report=report,
-    )
+
+
+def _dynamic_report(
+    res: TrackingResult,
+    fs: float,
+    u_mid_v: float,
+    skip: int,
+    period: int,
+    noise: str,
+    noise_seed: int,
+) -> dict[str, Any]:
+    """Report of the dynamic experiment: signal, length, analysed samples, input range (V)."""
+    return {
+        "signal": (
+            f"0.1 s ramp to {u_mid_v:g} V, 50 ms hold, periodic multisine "
+            f"(harmonics of 20 Hz to 4 kHz, 0.05 V per tone), {period} samples per period"
+        ),
+        "duration_s": res.u.size / fs,
+        "n_samples": int(res.u.size),
+        "n_analysed_samples": int(res.u.size - skip),
+        "u_range_v": [float(res.u.min()), float(res.u.max())],
+        "noise": noise,
+        "noise_seed": noise_seed,
+    }
