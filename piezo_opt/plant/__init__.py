@@ -1,15 +1,33 @@
-"""The plant: the Plant protocol (V in, µm out) and the built-in piezo stage.
+"""The plant: the Plant protocol (V in, µm out), the built-in piezo stage and its characterisation.
 
-The stage models hysteresis, creep and vibration symbolically in CasADi; its parameters live
-in :class:`StageParams` and their spread in :class:`StageVariation`.
+Modules:
+
+* :mod:`~piezo_opt.plant.protocol`: the :class:`Plant` protocol (``fs`` in Hz, ``reset``,
+  ``step(u) -> y``), adapters for plain functions and :func:`open_loop`;
+* :mod:`~piezo_opt.plant.stage`: the built-in stage (:class:`PiezoStage`) with hysteresis,
+  creep and vibration built symbolically in CasADi, its parameters :class:`StageParams`;
+* :mod:`~piezo_opt.plant.variation`: the spread of the parameters (:class:`StageVariation`)
+  and seeded draws of perturbed stages;
+* :mod:`~piezo_opt.plant.characterise`: open-loop experiments on any Plant (stroke in µm,
+  loop width, creep per time decade);
+* :mod:`~piezo_opt.plant.hysteresis` and :mod:`~piezo_opt.plant.dynamics`: the building
+  blocks (play operators and MPI model in V, zero-order-hold lags and modes), imported from
+  their modules.
 """
 
+from piezo_opt.plant.characterise import (
+    LoopCharacteristics,
+    creep_per_decade,
+    hysteresis_loop,
+    loop_width,
+)
 from piezo_opt.plant.protocol import FunctionPlant, OpenLoopPlant, Plant, as_plant, open_loop
 from piezo_opt.plant.stage import PiezoStage, StageParams, StageResponse
 from piezo_opt.plant.variation import StageVariation, draw_stage, draw_stages
 
 __all__ = [
     "FunctionPlant",
+    "LoopCharacteristics",
     "OpenLoopPlant",
     "PiezoStage",
     "Plant",
@@ -17,7 +35,10 @@ __all__ = [
     "StageResponse",
     "StageVariation",
     "as_plant",
+    "creep_per_decade",
     "draw_stage",
     "draw_stages",
+    "hysteresis_loop",
+    "loop_width",
     "open_loop",
 ]

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from piezo_opt.validation import positive_int
+
 __all__ = [
     "DEFAULT_FS_HZ",
     "DEFAULT_STROKE_UM",
@@ -308,10 +310,8 @@ def _periodic_length(
         return _samples_from_duration(duration_s, fs_hz)
     if n_periods is None:
         n_periods = _default_n_periods(period_s)
-    elif isinstance(n_periods, bool) or not isinstance(n_periods, (int, np.integer)):
-        raise ValueError(f"n_periods must be a positive integer, got {n_periods!r}")
-    elif n_periods < 1:
-        raise ValueError(f"n_periods must be a positive integer, got {n_periods!r}")
+    else:
+        positive_int("n_periods", n_periods)
     n = math.floor(int(n_periods) * period_s * fs_hz + 0.5)
     if n < 2:
         raise ValueError(
