@@ -300,8 +300,8 @@ def identify_design_models(
         Offsets of the small-signal experiments (V).
     resonance_shift : float, default 0.15
         Relative mode shift covered (±); wider than the built-in stage's ±10 % to absorb
-        identification error (measured on the built-in stage: with ±10 % the design missed
-        Ms ≤ 6 dB by 1.2 dB on the true model with the mode 10 % low).
+        identification error (on the built-in stage a ±10 % design exceeds Ms = 6 dB by
+        1.2 dB on the true model with the mode 10 % low).
     seed : int, optional
         Noise seed.
 

@@ -1,4 +1,4 @@
-"""Discrete feedback controller design for the piezoelectric positioning stage.
+"""The discrete PI(D) + notch feedback law of the piezo stage (gains, controller, C(z)).
 
 The feedback loop closed around the stage is, at every sample ``k`` (period ``Ts``)::
 
