@@ -11,22 +11,29 @@ is designed from models identified on it:
 3. the large-signal slope comes from a quasi-static full-range loop (the steepest part of
    its branches);
 4. the design set covers the smallest and largest slope and a ±15 % mode shift.
+
+:func:`estimate_frf` estimates a frequency response from any recorded input/output pair
+(period-averaged DFT or Welch H1); the Hammerstein baseline fits its linear part to it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import control
 import numpy as np
+from scipy import signal
 from scipy.optimize import least_squares
 
 from piezo_opt.plant.characterise import hysteresis_loop
 from piezo_opt.plant.protocol import Plant, open_loop
+from piezo_opt.signals.excitation import multisine_samples, random_phases
 
 __all__ = [
     "LoopModelFit",
+    "estimate_frf",
     "fit_loop_model",
     "frequency_response",
     "identify_design_models",
@@ -73,16 +80,88 @@ def frequency_response(
     k = np.arange(int(np.ceil(f_min_hz / resolution_hz)), int(f_max_hz / resolution_hz) + 1)
     if k.size == 0 or k[-1] >= n_per // 2:
         raise ValueError("the excited band must lie below the Nyquist frequency")
-    rng = np.random.default_rng(seed)
-    phases = rng.uniform(0, 2 * np.pi, k.size)
+    phases = random_phases(k.size, seed)
     t = np.arange(n_periods * n_per) / plant.fs
-    ms = np.sin(2 * np.pi * np.outer(t, k * resolution_hz) + phases).sum(axis=1)
+    ms = multisine_samples(t, k * resolution_hz, np.ones(k.size), phases)
     u = u_offset_v + u_amplitude_v * ms / np.abs(ms).max()
     y = open_loop(plant, u, seed=seed)
     spectrum_u = np.fft.rfft(u[-n_per:])[k]
     spectrum_y = np.fft.rfft(y[-n_per:])[k]
     # y[j] is measured after sample j: one sample later than u[j]
     return k * resolution_hz, spectrum_y / spectrum_u
+
+
+def estimate_frf(
+    x: Any,
+    y: Any,
+    fs_hz: float,
+    *,
+    period_samples: int | None = None,
+    nperseg: int | None = None,
+    min_coherence: float = 0.9,
+    f_range_hz: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frequency response ``Y/X`` at the well-excited frequencies.
+
+    Parameters
+    ----------
+    x, y : array_like
+        Input and output records (same length), transients already removed.
+    fs_hz : float
+        Sample rate (Hz).
+    period_samples : int, optional
+        Period of a periodic excitation: the DFT is averaged over whole periods (after
+        removing a linear trend) and evaluated at the lines whose input amplitude exceeds
+        1 % of the largest.
+    nperseg : int, optional
+        Segment length of the Welch H1 estimate used otherwise (default ``min(N/8, fs/5)``
+        samples, Hann window); frequencies with coherence ``≥ min_coherence`` and input power
+        above 1e-6 of its peak are kept.
+    min_coherence : float, default 0.9
+        Coherence threshold of the Welch estimate.
+    f_range_hz : tuple of float, optional
+        Keep only frequencies in this range (Hz); default all above 0 Hz.
+
+    Returns
+    -------
+    f_hz : numpy.ndarray
+        Frequencies (Hz).
+    frf : numpy.ndarray
+        Complex response ``Y/X``.
+
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"x and y must be 1-D of equal length, got {x.shape} and {y.shape}")
+    if period_samples is not None:
+        p = int(period_samples)
+        n_per = x.size // p
+        if n_per < 1:
+            raise ValueError(f"the record has {x.size} samples, fewer than one period ({p})")
+        xs = signal.detrend(x[: n_per * p]).reshape(n_per, p)
+        ys = signal.detrend(y[: n_per * p]).reshape(n_per, p)
+        xf = np.fft.rfft(xs, axis=1).mean(axis=0)
+        yf = np.fft.rfft(ys, axis=1).mean(axis=0)
+        f = np.fft.rfftfreq(p, 1.0 / fs_hz)
+        keep = np.abs(xf) >= 0.01 * np.max(np.abs(xf[1:]))
+        keep[0] = False
+        f, frf = f[keep], yf[keep] / xf[keep]
+    else:
+        seg = int(nperseg) if nperseg is not None else int(min(x.size // 8, fs_hz / 5))
+        seg = max(seg, 16)
+        xd = signal.detrend(x, type="linear")
+        yd = signal.detrend(y, type="linear")
+        f, pxy = signal.csd(xd, yd, fs=fs_hz, nperseg=seg)
+        _, pxx = signal.welch(xd, fs=fs_hz, nperseg=seg)
+        _, coh = signal.coherence(xd, yd, fs=fs_hz, nperseg=seg)
+        keep = (f > 0) & (coh >= min_coherence) & (pxx >= 1e-6 * np.max(pxx))
+        f, frf = f[keep], pxy[keep] / pxx[keep]  # scipy's csd(x, y) averages conj(X)·Y
+    if f_range_hz is not None:
+        lo, hi = f_range_hz
+        sel = (f >= lo) & (f <= hi)
+        f, frf = f[sel], frf[sel]
+    return f, frf
 
 
 def resonance_hz(f_hz: np.ndarray, response: np.ndarray) -> float:
@@ -221,8 +300,8 @@ def identify_design_models(
         Offsets of the small-signal experiments (V).
     resonance_shift : float, default 0.15
         Relative mode shift covered (±); wider than the built-in stage's ±10 % to absorb
-        identification error (measured on the built-in stage: with ±10 % the design missed
-        Ms ≤ 6 dB by 1.2 dB on the true model with the mode 10 % low).
+        identification error (on the built-in stage a ±10 % design exceeds Ms = 6 dB by
+        1.2 dB on the true model with the mode 10 % low).
     seed : int, optional
         Noise seed.
 
