@@ -19,6 +19,7 @@ from typing import IO, Any
 import numpy as np
 
 from piezo_opt.paper import U_RANGE_V
+from piezo_opt.sampling import JITTER_RTOL, SampleClock
 
 __all__ = [
     "RUN_COLUMNS",
@@ -163,9 +164,14 @@ class RecordedRun:
         return self.u_ff_v + self.u_fb_v
 
     @property
+    def clock(self) -> SampleClock:
+        """Sample rate and timestamp jitter of the time column (:mod:`piezo_opt.sampling`)."""
+        return SampleClock.from_times(self.t_s)
+
+    @property
     def fs_hz(self) -> float:
-        """Sample rate (Hz) from the time column."""
-        return (self.t_s.size - 1) / float(self.t_s[-1] - self.t_s[0])
+        """Sample rate (Hz): 1 / the median spacing of the time column."""
+        return self.clock.fs_hz
 
     @classmethod
     def from_result(cls, result: Any, name: str = "simulated") -> RecordedRun:
@@ -204,7 +210,7 @@ def read_run_csv(
     path: str | os.PathLike,
     *,
     u_limits_v: tuple[float, float] = U_RANGE_V,
-    rtol_dt: float = 1e-3,
+    jitter_rtol: float = JITTER_RTOL,
 ) -> RecordedRun:
     """Read and validate a recorded run from CSV.
 
@@ -217,8 +223,10 @@ def read_run_csv(
         CSV file.
     u_limits_v : tuple of float, default (0.0, 10.0)
         Admissible range of the total control ``u_ff + u_fb`` (V).
-    rtol_dt : float, default 1e-3
-        Allowed relative deviation of the sample spacing from its mean.
+    jitter_rtol : float, default 1e-3
+        Largest timestamp jitter accepted, relative to the median sample spacing (see
+        :mod:`piezo_opt.sampling`: the sample rate is 1 / median spacing and the samples are
+        taken as uniformly spaced).
 
     Returns
     -------
@@ -274,13 +282,13 @@ def read_run_csv(
     if np.any(dt <= 0):
         i = int(np.argmax(dt <= 0)) + 2
         raise ValueError(f"{path}: row {i}, column 't_s': time does not increase ({t[i - 1]} s)")
-    mean_dt = float(np.mean(dt))
-    bad = np.flatnonzero(np.abs(dt - mean_dt) > rtol_dt * mean_dt)
-    if bad.size:
-        i = int(bad[0]) + 2
+    clock = SampleClock.from_times(t)
+    if not clock.jitter_max <= jitter_rtol:
+        k = clock.worst_index
         raise ValueError(
-            f"{path}: row {i}, column 't_s': sample spacing {dt[bad[0]]:.6g} s differs from "
-            f"the mean {mean_dt:.6g} s; the data must be uniformly sampled"
+            f"{path}: row {k + 2}, column 't_s': sample spacing {dt[k]:.6g} s differs by "
+            f"{100 * clock.jitter_max:.3g} % from the median {clock.dt_s:.6g} s (at most "
+            f"{100 * jitter_rtol:.3g} % is accepted); the data must be uniformly sampled"
         )
     u = data[:, 2] + data[:, 3]
     lo, hi = u_limits_v

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from piezo_opt.sampling import JITTER_RTOL, SampleClock
+
 __all__ = [
     "DEFAULT_FS_HZ",
     "DEFAULT_STROKE_UM",
@@ -542,7 +544,12 @@ def polynomial(
 
 
 def from_samples(
-    t: ArrayLike, r: ArrayLike, *, fs_hz: float | None = None, name: str = "user"
+    t: ArrayLike,
+    r: ArrayLike,
+    *,
+    fs_hz: float | None = None,
+    name: str = "user",
+    jitter_rtol: float = JITTER_RTOL,
 ) -> Trajectory:
     """Build a trajectory from sampled times (s) and displacements (µm).
 
@@ -556,14 +563,18 @@ def from_samples(
     Parameters
     ----------
     t : array_like
-        Sample times (s), strictly increasing and uniformly spaced.
+        Sample times (s), strictly increasing and uniformly spaced up to a timestamp jitter
+        of ``jitter_rtol`` of the spacing (:mod:`piezo_opt.sampling`); the trajectory's
+        time axis is the uniform grid ``t[0] + k / fs_hz``.
     r : array_like
         Displacement samples (µm), same length as ``t`` (at least 3).
     fs_hz : float, optional
-        Sampling frequency (Hz).  Inferred as ``(N - 1) / (t[-1] - t[0])``
-        if not given; ``t`` must then be uniform at that rate.
+        Sampling frequency (Hz).  Inferred as 1 / the median spacing of ``t`` if not given;
+        given, every spacing must be within ``jitter_rtol`` of ``1 / fs_hz``.
     name : str, optional
         Label of the trajectory.
+    jitter_rtol : float, default 1e-3
+        Largest timestamp jitter accepted, relative to the spacing.
 
     Returns
     -------
@@ -574,7 +585,8 @@ def from_samples(
     ------
     ValueError
         If the arrays are not 1-D, differ in length, have fewer than 3
-        samples, contain NaN/inf, or ``t`` is not uniform at ``fs_hz``.
+        samples, contain NaN/inf, or ``t`` is not uniform at ``fs_hz`` within
+        ``jitter_rtol``.
 
     """
     t_arr = np.array(t, dtype=np.float64)
@@ -591,13 +603,21 @@ def from_samples(
         raise ValueError("t contains NaN or inf")
     if not np.all(np.isfinite(r_arr)):
         raise ValueError("r contains NaN or inf")
+    clock = SampleClock.from_times(t_arr)
     if fs_hz is None:
-        span = float(t_arr[-1] - t_arr[0])
-        if span <= 0.0:
-            raise ValueError("t must be strictly increasing")
-        fs = (t_arr.size - 1) / span
+        fs = clock.check(jitter_rtol).fs_hz
     else:
         fs = _check_fs(fs_hz)
+        dev = np.abs(np.diff(t_arr) * fs - 1.0)
+        if not np.max(dev) <= jitter_rtol:
+            k = int(np.argmax(dev))
+            raise ValueError(
+                f"t is not uniformly spaced at fs_hz = {fs!r}: t[{k + 1}] - t[{k}] deviates by "
+                f"{100 * dev[k]:.3g} % from 1/fs_hz (at most {100 * jitter_rtol:.3g} % is "
+                f"accepted)"
+            )
+    # the samples are taken as uniformly spaced at 1/fs (timestamp jitter is read-out noise)
+    t_arr = t_arr[0] + np.arange(t_arr.size) / fs
     dt = 1.0 / fs
     v = np.gradient(r_arr, dt, edge_order=2)
     a = np.gradient(v, dt, edge_order=2)

@@ -21,6 +21,7 @@ from scipy.signal import butter, sosfiltfilt
 from piezo_opt.io import RecordedRun
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.rbf.core import check_features, check_targets
+from piezo_opt.sampling import SampleClock
 from piezo_opt.signals import trajectories
 
 __all__ = [
@@ -148,7 +149,8 @@ class Dataset:
             The samples.
         """
         t_s = np.asarray(t_s, dtype=float)
-        fs = (t_s.size - 1) / float(t_s[-1] - t_s[0])
+        # one rule for recorded times: fs from the median spacing, jitter up to JITTER_RTOL
+        fs = SampleClock.from_times(t_s).check().fs_hz
         n = t_s.size
         if features == "reference":
             X = (
