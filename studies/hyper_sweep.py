@@ -22,7 +22,7 @@ from pathlib import Path
 from piezo_opt.cli.argtypes import positive_int
 from piezo_opt.progress import timestamped
 from piezo_opt.studies.hyper import format_summary, run_hyper
-from piezo_opt.sweep.runner import ProgressBar
+from piezo_opt.sweep import ProgressBar
 
 
 def main(argv: Sequence[str] | None = None) -> int:

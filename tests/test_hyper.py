@@ -20,7 +20,8 @@ from piezo_opt.studies.hyper import (
     run_hyper,
     summarise,
 )
-from piezo_opt.sweep.runner import read_journal, read_sweep_csv
+from piezo_opt.sweep.journal import read_journal
+from piezo_opt.sweep.results import read_sweep_csv
 
 FREQS = [f"{f:g}Hz" for f in QUICK_SETTINGS.freqs_hz]
 #: Columns that are wall times: they differ between a run and its resumed copy.

@@ -14,7 +14,7 @@ from piezo_opt.studies.robustness import (
     run_robustness,
     stage_cases,
 )
-from piezo_opt.sweep.runner import read_sweep_csv
+from piezo_opt.sweep.results import read_sweep_csv
 
 FREQS = (10.0, 100.0)
 

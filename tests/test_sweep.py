@@ -9,7 +9,9 @@ import sweep_cases
 
 from piezo_opt.plant.stage import StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
-from piezo_opt.sweep.runner import Case, ProgressBar, read_journal, read_sweep_csv, run_sweep
+from piezo_opt.sweep.journal import Case, read_journal
+from piezo_opt.sweep.results import read_sweep_csv
+from piezo_opt.sweep.runner import ProgressBar, run_sweep
 
 CASES = [Case(f"c-{i:03d}", {"seed": 100 + i, "scale": 0.5 * (i + 1)}) for i in range(6)]
 CONFIG = {"study": "toy", "n": 6}
@@ -277,7 +279,7 @@ def test_stage_cases_in_worker_processes(tmp_path):
 
 
 def test_code_fingerprint_is_stable_and_hex():
-    from piezo_opt.sweep.runner import code_fingerprint
+    from piezo_opt.sweep.journal import code_fingerprint
 
     a, b = code_fingerprint(), code_fingerprint()
     assert a == b and len(a) == 16

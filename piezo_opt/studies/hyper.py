@@ -90,8 +90,10 @@ from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plotting.hyper import plot_closed_loop, plot_cv_sse
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
+from piezo_opt.sweep.journal import Case, code_fingerprint
+from piezo_opt.sweep.results import SweepResult
 from piezo_opt.sweep.rows import first_row_per_case, frequency_keys, is_finite_number, ok_rows
-from piezo_opt.sweep.runner import Case, SweepResult, code_fingerprint, run_sweep
+from piezo_opt.sweep.runner import run_sweep
 
 __all__ = [
     "MAX_STEP_FRACTION",
@@ -827,7 +829,7 @@ def run_hyper(
         Continue the sweep of an existing journal (same grid, settings, seed and bundle).
     progress : callable, optional
         Per-case progress ``progress(done, total, case_id, status)``, e.g.
-        :class:`piezo_opt.sweep.runner.ProgressBar`.
+        :class:`piezo_opt.sweep.ProgressBar`.
     say : callable, optional
         Receives one line per step of building the bundle.
 

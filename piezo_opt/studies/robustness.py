@@ -37,7 +37,9 @@ from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
-from piezo_opt.sweep.runner import Case, SweepResult, code_fingerprint, run_sweep
+from piezo_opt.sweep.journal import Case, code_fingerprint
+from piezo_opt.sweep.results import SweepResult
+from piezo_opt.sweep.runner import run_sweep
 
 __all__ = [
     "CONTROLLERS",
@@ -558,7 +560,7 @@ def run_robustness(
     resume : bool, default False
         Continue an interrupted sweep with the same configuration.
     progress : callable, optional
-        Per-case progress, e.g. :class:`piezo_opt.sweep.runner.ProgressBar`.
+        Per-case progress, e.g. :class:`piezo_opt.sweep.ProgressBar`.
     say : callable, optional
         Receives one line per step of the nominal design and training.
 
