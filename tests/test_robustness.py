@@ -128,3 +128,80 @@ def test_two_local_workers_and_a_dask_cluster_give_the_same_table(bundle, monkey
     assert pool.rows == dask.rows
     a = (tmp_path / "pool" / "robustness.csv").read_bytes()
     assert a == (tmp_path / "dask" / "robustness.csv").read_bytes()
+
+
+def test_fingerprint_ignores_the_fit_report(bundle):
+    """The training's fit report (wall time) does not determine results: not fingerprinted."""
+    import dataclasses
+
+    report = dict(bundle.network["fit_report"] or {})
+    report["wall_time_s"] = -1.0
+    other = dataclasses.replace(bundle, network={**bundle.network, "fit_report": report})
+    assert other.fingerprint() == bundle.fingerprint()
+    weights = np.asarray(bundle.network["weights_v"], dtype=float) + 1e-9
+    changed = dataclasses.replace(bundle, network={**bundle.network, "weights_v": weights.tolist()})
+    assert changed.fingerprint() != bundle.fingerprint()
+
+
+def _cli(out, *extra):
+    """Command line of a small quick robustness sweep through the CLI."""
+    import sys
+
+    code = "import sys; from piezo_opt.cli import main; sys.exit(main(sys.argv[1:]))"
+    args = ["sweep", "robustness", "--n", "5", "--workers", "2", "--quick", "--quiet"]
+    args += ["--online-runs", "0", "--freqs", "10,100", "--out", str(out)]
+    return [sys.executable, "-c", code, *args, *extra]
+
+
+def _cli_env():
+    import os
+    from pathlib import Path
+
+    import piezo_opt
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(piezo_opt.__file__).resolve().parents[1])
+    return env
+
+
+def test_killed_sweep_resumes_to_the_same_table(tmp_path):
+    """SIGKILL mid-sweep, tear the journal's last line, ``--resume``: the same CSV bytes."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    env = _cli_env()
+    full = tmp_path / "full"
+    subprocess.run(_cli(full), env=env, check=True, timeout=600, capture_output=True)
+
+    part = tmp_path / "part"
+    journal = part / "robustness_journal.jsonl"
+    proc = subprocess.Popen(
+        _cli(part),
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline and proc.poll() is None:
+            if journal.exists() and journal.read_bytes().count(b"\n") >= 3:  # header + 2 cases
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the sweep finished before it could be killed"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its pool workers
+        proc.wait()
+    data = journal.read_bytes()
+    n_cases = data.count(b"\n") - 1
+    assert 2 <= n_cases < 5
+    journal.write_bytes(data[:-7])  # a write torn by the crash
+    done = subprocess.run(
+        _cli(part, "--resume"), env=env, timeout=600, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    assert (part / "robustness.csv").read_bytes() == (full / "robustness.csv").read_bytes()
+    summary = json.loads((part / "robustness_summary.json").read_text())
+    assert summary["n_resumed"] == n_cases - 1

@@ -185,9 +185,14 @@ class NominalBundle:
     seed: int
 
     def fingerprint(self) -> str:
-        """SHA-256 of the controllers' data: a resumed sweep must use the same controllers."""
+        """SHA-256 of the controllers' data: a resumed sweep must use the same controllers.
+
+        Covers what determines the results (the network's parameters, the loop design, the
+        feedforward signals), not the training's fit report (it holds a wall time).
+        """
         h = hashlib.sha256()
-        h.update(json.dumps(self.network, sort_keys=True).encode())
+        network = {k: v for k, v in self.network.items() if k != "fit_report"}
+        h.update(json.dumps(network, sort_keys=True).encode())
         h.update(json.dumps(self.design.to_dict(), sort_keys=True, default=str).encode())
         for name in sorted(self.feedforward_v):
             for f in sorted(self.feedforward_v[name]):
