@@ -70,3 +70,13 @@ def returns_a_dict(case):
 def returns_an_array_value(case):
     """A malformed case function: a row value that is not a scalar."""
     return [{"x": np.zeros(2)}]
+
+
+def toy_rows_killing(kill_ids, case):
+    """``toy_rows`` that kills its own process (SIGKILL) for the cases in ``kill_ids``."""
+    import os
+    import signal
+
+    if case.case_id in kill_ids:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return toy_rows(case)

@@ -179,6 +179,25 @@ def test_a_failing_case_is_recorded_and_the_others_complete(tmp_path):
     assert read_journal(journal)[1]["c-002"]["status"] == "ok"
 
 
+def test_a_worker_killed_mid_case_costs_only_that_case(tmp_path):
+    """SIGKILL of one pool worker: its case is rerun alone, fails again, is recorded; the
+    innocent case that shared the broken pool is rerun and the sweep finishes."""
+    journal = tmp_path / "journal.jsonl"
+    func = functools.partial(sweep_cases.toy_rows_killing, ("c-002",))
+    result = run_sweep(func, CASES, journal, workers=2)
+    assert (result.n_ok, result.n_failed) == (5, 1)
+    assert list(result.failures) == ["c-002"]
+    assert result.failures["c-002"].startswith("WorkerDied: the worker process running")
+    ok = [r for r in result.rows if r["case_id"] != "c-002"]
+    assert ok == [row for c in CASES if c.case_id != "c-002" for row in expected_rows(c)]
+    _, entries = read_journal(journal)  # valid, every case in it once
+    assert sorted(entries) == [c.case_id for c in CASES]
+    assert journal.read_bytes().count(b"\n") == 1 + len(CASES)
+    # the failure is kept on resume and a fixed function runs it on retry
+    retried = run_sweep(sweep_cases.toy_rows, CASES, journal, resume=True, retry_failed=True)
+    assert retried.rows == [row for c in CASES for row in expected_rows(c)]
+
+
 def test_malformed_rows_fail_their_case(tmp_path):
     for i, func in enumerate((sweep_cases.returns_a_dict, sweep_cases.returns_an_array_value)):
         result = run_sweep(func, CASES[:2], tmp_path / f"j{i}.jsonl", workers=1)

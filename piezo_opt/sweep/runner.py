@@ -14,7 +14,11 @@ row per dictionary returned, written as CSV by :meth:`SweepResult.write_csv`).
   a case runs, provided ``func`` is deterministic per case (seed it from the case's
   params).
 * **Failures.** A case whose function raises gives one row with ``status="failed"`` and
-  ``error="ExcType: message"``; the sweep goes on.
+  ``error="ExcType: message"``; the sweep goes on. A local worker process that dies
+  (killed by a signal, a crash in compiled code) costs at most its case: the cases that
+  were in the broken pool run again, each alone, and the one whose worker dies again is
+  recorded as failed (``error="WorkerDied: ..."``); on dask a case that kills every worker
+  it is given to is recorded as failed (``KilledWorker``).
 * **Journal.** Every finished case (ok or failed) is appended to a JSON-lines journal as
   soon as it finishes (written, flushed and ``fsync``-ed), so a crashed or interrupted sweep
   loses at most the cases that were running. ``resume=True`` reads the journal back, checks
@@ -37,6 +41,7 @@ import sys
 import time
 import traceback
 import uuid
+from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -197,28 +202,50 @@ _Func = Callable[[Case], list[dict[str, Any]]]
 
 
 def _run_local(func: _Func, todo: list[Case], workers: int, on_done: _OnDone) -> None:
-    """Run the cases in this process (``workers == 1``) or in a pool of spawned processes."""
+    """Run the cases in this process (``workers == 1``) or in a pool of spawned processes.
+
+    When a worker process dies (a signal, a crash in compiled code) the pool breaks: the
+    cases that were in it are run again one at a time, each alone in a new one-process
+    pool, so that only the case that kills its worker again is recorded as failed; then a
+    new pool takes the remaining cases.
+    """
     if workers == 1:
         for case in todo:
             on_done(_run_case(func, case))
         return
-    ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    order = {case.case_id: i for i, case in enumerate(todo)}
+    queue = deque(todo)
+    while queue:
+        for case in _run_pool(func, queue, workers, on_done, order):
+            _run_alone(func, case, on_done)
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+
+def _run_pool(
+    func: _Func, queue: deque[Case], workers: int, on_done: _OnDone, order: dict[str, int]
+) -> list[Case]:
+    """Run queued cases in a pool, ``workers`` at a time; return those lost if it breaks."""
+    pool = _new_pool(workers)
+    pending: dict[Any, Case] = {}
+    lost: list[Case] = []
     try:
-        order = {case.case_id: i for i, case in enumerate(todo)}
-        pending = {pool.submit(_run_case, func, case): case for case in todo}
-        while pending:
+        while (queue or pending) and not lost:
+            while queue and len(pending) < workers:
+                case = queue.popleft()
+                pending[pool.submit(_run_case, func, case)] = case
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            if any(isinstance(f.exception(), BrokenProcessPool) for f in finished):
+                finished, _ = wait(pending)  # the others fail or finish at once
             for fut in sorted(finished, key=lambda f: order[pending[f].case_id]):
                 case = pending.pop(fut)
                 try:
                     entry = fut.result()
                 except BrokenProcessPool:
-                    raise RuntimeError(
-                        f"a worker process died (e.g. a crash in compiled code) while cases "
-                        f"such as {case.case_id!r} were running; the finished cases are in the "
-                        "journal: run again with resume=True (--resume) to continue"
-                    ) from None
+                    lost.append(case)
+                    continue
                 except Exception as exc:
                     raise _not_run(case, exc, "a worker process") from exc
                 on_done(entry)
@@ -226,6 +253,35 @@ def _run_local(func: _Func, todo: list[Case], workers: int, on_done: _OnDone) ->
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
+    return lost
+
+
+def _run_alone(func: _Func, case: Case, on_done: _OnDone) -> None:
+    """Run one case alone in a new one-process pool; a dead worker fails the case."""
+    pool = _new_pool(1)
+    try:
+        entry = pool.submit(_run_case, func, case).result()
+    except BrokenProcessPool:
+        entry = _failed_entry(
+            case,
+            "WorkerDied: the worker process running this case died (killed by a signal or "
+            "a crash in compiled code), twice: in the pool and when run alone",
+        )
+    except Exception as exc:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise _not_run(case, exc, "a worker process") from exc
+    pool.shutdown(wait=True)
+    on_done(entry)
+
+
+def _failed_entry(case: Case, error: str) -> _Entry:
+    """Journal entry of a case that failed outside ``func`` (no traceback)."""
+    return {
+        "case_id": case.case_id,
+        "status": "failed",
+        "params": case.params,
+        "rows": [_error_row(case, error)],
+    }
 
 
 def _run_dask(func: _Func, todo: list[Case], scheduler: Any, on_done: _OnDone) -> None:
@@ -256,12 +312,7 @@ def _run_dask(func: _Func, todo: list[Case], scheduler: Any, on_done: _OnDone) -
             try:
                 entry = fut.result()
             except KilledWorker as exc:  # the case crashed every worker it was given to
-                entry = {
-                    "case_id": case.case_id,
-                    "status": "failed",
-                    "params": case.params,
-                    "rows": [_error_row(case, f"{type(exc).__name__}: {exc}")],
-                }
+                entry = _failed_entry(case, f"{type(exc).__name__}: {exc}")
             except Exception as exc:
                 raise _not_run(case, exc, "the dask cluster") from exc
             fut.release()
@@ -337,9 +388,9 @@ def run_sweep(
     ImportError
         If ``scheduler`` is given and dask.distributed is not installed.
     RuntimeError
-        If a local worker process dies, a case cannot be started where it should run (e.g.
-        its module is not importable there), or another sweep is writing the journal. The
-        journal keeps the finished cases.
+        If a case cannot be started where it should run (e.g. its module is not
+        importable there) or another sweep is writing the journal. The journal keeps the
+        finished cases.
 
     Warns
     -----
