@@ -1,4 +1,5 @@
 import json
+import re
 
 import pytest
 
@@ -119,3 +120,41 @@ def test_bad_plant_spec_is_a_clear_error(tmp_path, capsys):
     )
     assert code == 2
     assert "cannot import" in capsys.readouterr().err
+
+
+def test_load_plant_from_a_module_and_from_a_file(tmp_path, monkeypatch):
+    """'module:attr' imports an importable module; 'file.py:attr' loads the file; neither
+    changes sys.path."""
+    import sys
+
+    from piezo_opt.studies.reproduce import load_plant
+
+    (tmp_path / "user_stage_mod.py").write_text(USER_PLANT)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = list(sys.path)
+    plant = load_plant("user_stage_mod:UserStage")
+    assert plant.fs == 20_000.0 and sys.path == before
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    (other / "my_plant.py").write_text(USER_PLANT + "\nINSTANCE = UserStage()\n")
+    plant = load_plant(f"{other / 'my_plant.py'}:INSTANCE")
+    assert plant.fs == 20_000.0 and hasattr(plant, "step")
+    assert sys.path == before
+    assert str(other) not in sys.path
+
+
+def test_load_plant_errors_name_the_problem(tmp_path):
+    from piezo_opt.studies.reproduce import load_plant
+
+    (tmp_path / "plants.py").write_text(USER_PLANT + "\nNOT_A_PLANT = 3\n")
+    file = tmp_path / "plants.py"
+    cases = {
+        "nope": "module:attr",
+        "no_such_module_xyz:Plant": "cannot import plant module 'no_such_module_xyz'",
+        f"{tmp_path / 'missing.py'}:UserStage": "no file",
+        f"{file}:Missing": "has no attribute 'Missing'",
+        f"{file}:NOT_A_PLANT": "'NOT_A_PLANT' is not a Plant",
+    }
+    for spec, message in cases.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            load_plant(spec)

@@ -104,7 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--plant",
         default=None,
-        help="a Plant as module:attr (instance, class or zero-argument factory)",
+        help=(
+            "a Plant as module:attr or path/to/file.py:attr (instance, class or "
+            "zero-argument factory)"
+        ),
     )
     rep.add_argument(
         "--freqs",
