@@ -41,6 +41,8 @@ from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 
 __all__ = [
+    "QUICK",
+    "ReproduceSettings",
     "StudyContext",
     "load_plant",
     "metrics_of",
@@ -115,6 +117,50 @@ def _module_from_file(path: str) -> ModuleType:
     return module
 
 
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """Sizes of the studies: the full run, or :data:`QUICK` for smoke runs and tests.
+
+    Attributes
+    ----------
+    static_duration_s : float
+        Duration (s) of the static identification run of the baselines.
+    samples_per_freq : int
+        Training samples per Table III frequency.
+    max_iter : int
+        IPOPT iterations of the offline training.
+    online_runs : int
+        Runs of each online learning study.
+    online_epochs : int
+        Learning epochs per online run.
+    online_periods : int
+        Periods of the trajectories of Figs. 8 and 9.
+    """
+
+    static_duration_s: float = 4.0
+    samples_per_freq: int = 5000
+    max_iter: int = 150
+    online_runs: int = 10
+    online_epochs: int = 300
+    online_periods: int = 5
+
+    @staticmethod
+    def of(quick: bool) -> ReproduceSettings:
+        """Return the settings of quick mode (:data:`QUICK`) or of the full run."""
+        return QUICK if quick else ReproduceSettings()
+
+
+#: Settings of quick mode.
+QUICK = ReproduceSettings(
+    static_duration_s=2.0,
+    samples_per_freq=1000,
+    max_iter=40,
+    online_runs=4,
+    online_epochs=100,
+    online_periods=3,
+)
+
+
 @dataclass
 class StudyContext:
     """Everything the studies share: the plant, its loop, baselines and trained network.
@@ -149,6 +195,11 @@ class StudyContext:
         """Return a fresh instance of the designed feedback controller."""
         return self.design.controller()
 
+    @property
+    def settings(self) -> ReproduceSettings:
+        """Sizes of the studies (:data:`QUICK` in quick mode)."""
+        return ReproduceSettings.of(self.quick)
+
 
 def _say(progress: Progress | None, text: str) -> None:
     if progress is not None:
@@ -179,6 +230,7 @@ def prepare(
         Receives one line per step.
     """
     plant = PiezoStage(seed=seed) if plant is None else as_plant(plant)
+    settings = ReproduceSettings.of(quick)
     _say(progress, "designing the feedback loop")
     design, _models = design_for_plant(plant, seed=seed)
     _say(
@@ -191,16 +243,16 @@ def prepare(
         plant,
         seed=seed,
         feedback=design.controller(),
-        static_duration_s=2.0 if quick else 4.0,
+        static_duration_s=settings.static_duration_s,
     )
-    samples = 1000 if quick else 5000
+    samples = settings.samples_per_freq
     _say(progress, f"closed-loop training runs at {', '.join(f'{f:g}' for f in freqs_hz)} Hz")
     runs = training_runs(
         plant, design.controller(), freqs_hz=freqs_hz, samples_per_freq=samples, seed=seed
     )
     data = dataset_from_runs(runs, samples_per_run=samples)
     _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples)")
-    net = RBFNetwork(seed=seed, max_iter=40 if quick else 150)
+    net = RBFNetwork(seed=seed, max_iter=settings.max_iter)
 
     def report_iter(k: int, obj: float) -> None:
         if k % 25 == 0:
@@ -402,7 +454,7 @@ def run_reproduce(
     out = Path(out_dir)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
-    n_runs = 4 if quick else 10
+    n_runs = ctx.settings.online_runs
 
     def online_after_runs(traj: trajectories.Trajectory) -> TrackingResult:
         _, learner = online_learning(ctx, traj, n_runs=n_runs)
@@ -456,7 +508,7 @@ def online_learning(
         n_runs=n_runs,
         trigger_um=trigger_um,
         seed=ctx.seed,
-        epochs=100 if ctx.quick else 300,
+        epochs=ctx.settings.online_epochs,
     )
     curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
     return curve, learner
@@ -469,8 +521,8 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
     from piezo_opt.plotting.tracking import plot_tracking
 
     plant = ctx.plant
-    n_runs = 4 if ctx.quick else 10
-    n_periods = 3 if ctx.quick else 5
+    n_runs = ctx.settings.online_runs
+    n_periods = ctx.settings.online_periods
     _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs)")
     sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
