@@ -454,18 +454,12 @@ def run_reproduce(
     out = Path(out_dir)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
-    n_runs = ctx.settings.online_runs
-
-    def online_after_runs(traj: trajectories.Trajectory) -> TrackingResult:
-        _, learner = online_learning(ctx, traj, n_runs=n_runs)
-        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
-
-    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": online_after_runs})
+    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": _online_then_track(ctx)})
     metrics: dict[str, Any] = {"table3": table3_metrics(results)}
     online = _online_studies(ctx, max(freqs_hz), progress)
-    metrics.update(online.pop("metrics"))
+    metrics.update(online.metrics)
     _say(progress, f"writing {out}")
-    figures = _figures(out, results) + online.pop("figures")(out)
+    figures = _figures(out, results) + _online_figures(out, online)
     metrics["feedback"] = ctx.design.to_dict()
     metrics["training"] = ctx.training
     metrics["seed"] = seed
@@ -474,6 +468,16 @@ def run_reproduce(
     write_json(out / "metrics.json", metrics, kind="reproduce_metrics")
     write_report(out, ctx, metrics, figures, plant_name)
     return metrics
+
+
+def _online_then_track(ctx: StudyContext) -> Callable[[trajectories.Trajectory], TrackingResult]:
+    """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network."""
+
+    def run(traj: trajectories.Trajectory) -> TrackingResult:
+        _, learner = online_learning(ctx, traj, n_runs=ctx.settings.online_runs)
+        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
+
+    return run
 
 
 def _curve_metrics(curve: Any) -> dict[str, dict[str, float]]:
@@ -514,12 +518,19 @@ def online_learning(
     return curve, learner
 
 
-def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> dict:
-    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
-    from piezo_opt.io import save_figure
-    from piezo_opt.plotting.learning import plot_learning_curve
-    from piezo_opt.plotting.tracking import plot_tracking
+@dataclass(frozen=True)
+class _OnlineStudies:
+    """Results of Figs. 8 and 9: their metrics and what their figures draw."""
 
+    freq_hz: float
+    metrics: dict[str, Any]
+    offline_sine: TrackingResult
+    offline_poly: TrackingResult
+    final_poly: TrackingResult
+
+
+def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> _OnlineStudies:
+    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
     plant = ctx.plant
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
@@ -554,40 +565,45 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
             },
         },
     }
+    return _OnlineStudies(freq_hz, metrics, offline_sine, offline_poly, learner_poly.last_result_)
 
-    def figures(out: Path) -> list[str]:
-        names = [
-            "fig8_online_learning.png",
-            "fig9_unknown_trajectory.png",
-            "fig9_unknown_trajectory_tracking.png",
-        ]
-        save_figure(
-            plot_learning_curve(
-                {
-                    "OnlineRBFNN+FB": metrics["online_100hz"].values(),
-                    "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
-                },
-                title=f"Online learning at {freq_hz:g} Hz",
-                reference_levels={"OfflineRBFNN+FB": offline_sine.e_rms_um},
-            ),
-            out / names[0],
-        )
-        save_figure(
-            plot_learning_curve(
-                {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
-                title="Unknown trajectory (4th-order polynomial profile)",
-                reference_levels={"OfflineRBFNN+FB": offline_poly.e_rms_um},
-            ),
-            out / names[1],
-        )
-        final = learner_poly.last_result_
-        save_figure(
-            plot_tracking(
-                [("OfflineRBFNN+FB", offline_poly), ("OnlineRBFNN+FB", final)],
-                title="Unknown trajectory: offline network vs. after online learning",
-            ),
-            out / names[2],
-        )
-        return names
 
-    return {"metrics": metrics, "figures": figures}
+def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
+    """Write Figs. 8 and 9; return their file names."""
+    from piezo_opt.io import save_figure
+    from piezo_opt.plotting.learning import plot_learning_curve
+    from piezo_opt.plotting.tracking import plot_tracking
+
+    metrics = online.metrics
+    names = [
+        "fig8_online_learning.png",
+        "fig9_unknown_trajectory.png",
+        "fig9_unknown_trajectory_tracking.png",
+    ]
+    save_figure(
+        plot_learning_curve(
+            {
+                "OnlineRBFNN+FB": metrics["online_100hz"].values(),
+                "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
+            },
+            title=f"Online learning at {online.freq_hz:g} Hz",
+            reference_levels={"OfflineRBFNN+FB": online.offline_sine.e_rms_um},
+        ),
+        out / names[0],
+    )
+    save_figure(
+        plot_learning_curve(
+            {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
+            title="Unknown trajectory (4th-order polynomial profile)",
+            reference_levels={"OfflineRBFNN+FB": online.offline_poly.e_rms_um},
+        ),
+        out / names[1],
+    )
+    save_figure(
+        plot_tracking(
+            [("OfflineRBFNN+FB", online.offline_poly), ("OnlineRBFNN+FB", online.final_poly)],
+            title="Unknown trajectory: offline network vs. after online learning",
+        ),
+        out / names[2],
+    )
+    return names
