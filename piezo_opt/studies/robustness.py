@@ -420,59 +420,67 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
         "controllers": {},
         "online": {},
     }
-    stages = {r["case_id"]: r for r in ok}
-    if stages and "loop_stable" in next(iter(stages.values())):
-        stable = [bool(r["loop_stable"]) for r in stages.values()]
-        gm = np.array([r["loop_gain_margin_db"] for r in stages.values()], dtype=float)
-        pm = np.array([r["loop_phase_margin_deg"] for r in stages.values()], dtype=float)
-        out["loop"] = {
-            "unstable_stages": int(len(stable) - sum(stable)),
-            "gain_margin_db_p5": float(np.nanpercentile(gm, 5)),
-            "phase_margin_deg_p5": float(np.nanpercentile(pm, 5)),
-        }
-    names = [*CONTROLLERS, ONLINE_CONTROLLER]
+    stages = list({r["case_id"]: r for r in ok}.values())
+    if stages and "loop_stable" in stages[0]:
+        out["loop"] = _loop_summary(stages)
     freqs = sorted({float(r["freq_hz"]) for r in ok})
-    for name in names:
+    for name in [*CONTROLLERS, ONLINE_CONTROLLER]:
         for f in freqs:
             sel = [r for r in ok if r["controller"] == name and float(r["freq_hz"]) == f]
             if not sel:
                 continue
-            e_rms = np.array([r["e_rms_um"] for r in sel], dtype=float)
-            e_max = np.array([r["e_max_um"] for r in sel], dtype=float)
-            params = {
-                p: np.array([r[p] for r in sel], dtype=float)
-                for p in _RANKED_PARAMETERS
-                if p in sel[0]
-            }
-            ranks = {p: _spearman(x, e_rms) for p, x in params.items()}
-            # |x - median| catches errors that grow both ways from the nominal (a V shape)
-            ranks_dev = {p: _spearman(np.abs(x - np.median(x)), e_rms) for p, x in params.items()}
-            influence = {
-                p: max(abs(v) for v in (ranks[p], ranks_dev[p]) if v is not None)
-                for p in params
-                if ranks[p] is not None or ranks_dev[p] is not None
-            }
-            top = max(influence, key=influence.get) if influence else None
-            entry = {
-                "n": len(sel),
-                "e_rms_um_median": float(np.median(e_rms)),
-                "e_rms_um_p95": float(np.percentile(e_rms, 95)),
-                "e_rms_um_max": float(np.max(e_rms)),
-                "e_max_um_median": float(np.median(e_max)),
-                "e_max_um_p95": float(np.percentile(e_max, 95)),
-                "most_influential_parameter": top,
-                "spearman_rho": ranks,
-                "spearman_rho_abs_deviation": ranks_dev,
-            }
             key = _fkey(f)
-            if bundle is not None:
-                nominal = "OfflineRBFNN+FB" if name == ONLINE_CONTROLLER else name
-                ref = bundle.nominal_metrics.get(nominal, {}).get(key)
-                entry["nominal_e_rms_um"] = ref["e_rms_um"] if ref else None
-            out["controllers"].setdefault(name, {})[key] = entry
+            out["controllers"].setdefault(name, {})[key] = _error_summary(sel, bundle, name, key)
             if name == ONLINE_CONTROLLER:
                 out["online"][key] = _online_summary(sel, bundle, key)
     return out
+
+
+def _loop_summary(stages: list[dict]) -> dict[str, Any]:
+    """Units on which the nominal loop is unstable; 5th-percentile margins (dB, deg)."""
+    stable = [bool(r["loop_stable"]) for r in stages]
+    gm = np.array([r["loop_gain_margin_db"] for r in stages], dtype=float)
+    pm = np.array([r["loop_phase_margin_deg"] for r in stages], dtype=float)
+    return {
+        "unstable_stages": int(len(stable) - sum(stable)),
+        "gain_margin_db_p5": float(np.nanpercentile(gm, 5)),
+        "phase_margin_deg_p5": float(np.nanpercentile(pm, 5)),
+    }
+
+
+def _error_summary(
+    sel: list[dict], bundle: NominalBundle | None, name: str, key: str
+) -> dict[str, Any]:
+    """Error statistics (µm) of one controller at one frequency, and what drives them."""
+    e_rms = np.array([r["e_rms_um"] for r in sel], dtype=float)
+    e_max = np.array([r["e_max_um"] for r in sel], dtype=float)
+    params = {
+        p: np.array([r[p] for r in sel], dtype=float) for p in _RANKED_PARAMETERS if p in sel[0]
+    }
+    ranks = {p: _spearman(x, e_rms) for p, x in params.items()}
+    # |x - median| catches errors that grow both ways from the nominal (a V shape)
+    ranks_dev = {p: _spearman(np.abs(x - np.median(x)), e_rms) for p, x in params.items()}
+    influence = {
+        p: max(abs(v) for v in (ranks[p], ranks_dev[p]) if v is not None)
+        for p in params
+        if ranks[p] is not None or ranks_dev[p] is not None
+    }
+    entry = {
+        "n": len(sel),
+        "e_rms_um_median": float(np.median(e_rms)),
+        "e_rms_um_p95": float(np.percentile(e_rms, 95)),
+        "e_rms_um_max": float(np.max(e_rms)),
+        "e_max_um_median": float(np.median(e_max)),
+        "e_max_um_p95": float(np.percentile(e_max, 95)),
+        "most_influential_parameter": max(influence, key=influence.get) if influence else None,
+        "spearman_rho": ranks,
+        "spearman_rho_abs_deviation": ranks_dev,
+    }
+    if bundle is not None:
+        nominal = "OfflineRBFNN+FB" if name == ONLINE_CONTROLLER else name
+        ref = bundle.nominal_metrics.get(nominal, {}).get(key)
+        entry["nominal_e_rms_um"] = ref["e_rms_um"] if ref else None
+    return entry
 
 
 def _online_summary(sel: list[dict], bundle: NominalBundle | None, key: str) -> dict:
@@ -576,12 +584,7 @@ def run_robustness(
     summary : dict
         See :func:`summarise`.
     """
-    from piezo_opt.io import save_figure, write_json
-    from piezo_opt.plotting.robustness import (
-        plot_error_distributions,
-        plot_error_vs_parameter,
-        plot_online_recovery,
-    )
+    from piezo_opt.io import write_json
 
     config = RobustnessConfig() if config is None else config
     out = Path(out_dir)
@@ -610,14 +613,23 @@ def run_robustness(
     summary["config"] = config.to_dict()
     summary["nominal"] = bundle.nominal_metrics
     write_json(out / "robustness_summary.json", summary, kind="robustness_summary")
-    rows = [r for r in result.rows if r.get("status") == "ok"]
-    if rows:
-        save_figure(
-            plot_error_distributions(rows, bundle.nominal_metrics), out / "robustness_errors.png"
-        )
-        save_figure(plot_error_vs_parameter(rows, summary), out / "robustness_vs_parameter.png")
-        if any(r["controller"] == ONLINE_CONTROLLER for r in rows):
-            save_figure(
-                plot_online_recovery(rows, bundle.nominal_metrics), out / "robustness_online.png"
-            )
+    _write_figures(out, [r for r in result.rows if r.get("status") == "ok"], summary, bundle)
     return result, summary
+
+
+def _write_figures(out: Path, rows: list[dict], summary: dict, bundle: NominalBundle) -> None:
+    """Write the figures of the ok rows (none when no case finished)."""
+    from piezo_opt.io import save_figure
+    from piezo_opt.plotting.robustness import (
+        plot_error_distributions,
+        plot_error_vs_parameter,
+        plot_online_recovery,
+    )
+
+    if not rows:
+        return
+    nominal = bundle.nominal_metrics
+    save_figure(plot_error_distributions(rows, nominal), out / "robustness_errors.png")
+    save_figure(plot_error_vs_parameter(rows, summary), out / "robustness_vs_parameter.png")
+    if any(r["controller"] == ONLINE_CONTROLLER for r in rows):
+        save_figure(plot_online_recovery(rows, nominal), out / "robustness_online.png")
