@@ -53,16 +53,16 @@ Row columns (besides ``case_id``, ``status``, ``error`` and the params ``n_hidde
     Geometric mean of ``e_rms_um_{f}Hz`` over the frequencies (µm): one scale-free
     closed-loop figure (the 1 Hz and 100 Hz errors differ by orders of magnitude).
 ``online_e_rms_first_um``, ``online_e_max_first_um``
-    Run 1 of the online session (the offline network, µm).
+    Run 1 of the online learning (the offline network, µm).
 ``online_e_rms_final_um``, ``online_e_max_final_um``
     The last run (µm); after a 'diverging' stop it runs the restored best network.
 ``online_e_rms_best_um``, ``online_best_run``
-    The lowest e_rms of the session (µm) and its run.
+    The lowest e_rms of the online learning (µm) and its run.
 ``online_stop_reason``, ``online_stopped_at_run``
     The learner's stop ('converged', 'diverging', 'n_runs'); the run it stopped after
     (0: did not stop).
 ``online_time_s``, ``case_time_s``
-    Wall time of the online session and of the whole case (s).
+    Wall time of the online learning and of the whole case (s).
 
 Wall times include the one-off C compilation of a network size's functions the first
 time a size is met with an empty cache (``~/.cache/piezo_opt``), and depend on the load
@@ -252,7 +252,7 @@ class HyperSettings:
     max_iter : int, default 150
         IPOPT iterations of every fit (the nominal study's 150).
     online_runs : int, default 5
-        Runs of each online session (run 1 included, ≥ 2).
+        Runs of each online learning (run 1 included, ≥ 2).
     online_periods : int, default 5
         Sine periods per online run (≥ 2: the first is left out of the learning data).
     online_epochs : int, default 300
@@ -309,7 +309,7 @@ class HyperSettings:
         return out
 
 
-#: Sizes of ``quick`` mode: a smoke run of every step in well under a minute.
+#: Sizes of ``quick`` mode: a smoke run of every step.
 QUICK_SETTINGS = HyperSettings(
     samples_per_freq=150,
     k_folds=2,
@@ -820,7 +820,7 @@ def run_hyper(
         Seed of the noise, folds and initialisations: the same seed gives the same table
         (wall times aside).
     quick : bool, default False
-        The quick grid and sizes (smoke runs, tests: under a minute on 2 cores).
+        The quick grid and sizes (smoke runs, tests).
     workers : int, optional
         Local worker processes (default all cores).
     scheduler : str or dask.distributed.Client, optional
