@@ -849,36 +849,14 @@ def run_hyper(
     FileExistsError
         If the journal exists and ``resume`` is False.
     """
-    from piezo_opt.io import save_figure, write_json
-
     quick = _check_flag("quick", quick)
     resume = _check_flag("resume", resume)
     if workers is not None and scheduler is not None:
         raise ValueError("give either workers (local processes) or scheduler (dask), not both")
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
-    seed = int(seed)
-    if grid is None:
-        grid = QUICK_GRID if quick else HyperGrid()
-    if settings is None:
-        settings = QUICK_SETTINGS if quick else HyperSettings()
-    if not isinstance(grid, HyperGrid):
-        raise TypeError(f"grid must be a HyperGrid, got {type(grid).__name__}")
-    if not isinstance(settings, HyperSettings):
-        raise TypeError(f"settings must be a HyperSettings, got {type(settings).__name__}")
+    seed, grid, settings = _checked_study(seed, quick, grid, settings)
     out = Path(out_dir)
     bundle = build_bundle(seed=seed, settings=settings, step_fractions=grid.step_fraction, say=say)
-    config = {
-        "study": "hyper",
-        "version": STUDY_VERSION,
-        "seed": seed,
-        "quick": quick,
-        "grid": grid.to_dict(),
-        "settings": settings.to_dict(),
-        "n_samples": int(bundle.U.size),
-        "bundle_sha256": bundle.fingerprint(),
-        "code": code_fingerprint(),
-    }
+    config = _sweep_config(seed, quick, grid, settings, bundle)
     if say is not None:
         say(
             f"{grid.n_cases} cases (n_hidden × λ) × {len(grid.step_fraction)} step fractions "
@@ -894,6 +872,48 @@ def run_hyper(
         config=config,
         progress=progress,
     )
+    _write_outputs(out, result, config, bundle)
+    return result
+
+
+def _checked_study(
+    seed: int, quick: bool, grid: HyperGrid | None, settings: HyperSettings | None
+) -> tuple[int, HyperGrid, HyperSettings]:
+    """Check the seed; default the grid and sizes (quick or full) and check their types."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if grid is None:
+        grid = QUICK_GRID if quick else HyperGrid()
+    if settings is None:
+        settings = QUICK_SETTINGS if quick else HyperSettings()
+    if not isinstance(grid, HyperGrid):
+        raise TypeError(f"grid must be a HyperGrid, got {type(grid).__name__}")
+    if not isinstance(settings, HyperSettings):
+        raise TypeError(f"settings must be a HyperSettings, got {type(settings).__name__}")
+    return int(seed), grid, settings
+
+
+def _sweep_config(
+    seed: int, quick: bool, grid: HyperGrid, settings: HyperSettings, bundle: HyperBundle
+) -> dict[str, Any]:
+    """Return the configuration of the sweep (its journal is checked against it on resume)."""
+    return {
+        "study": "hyper",
+        "version": STUDY_VERSION,
+        "seed": seed,
+        "quick": quick,
+        "grid": grid.to_dict(),
+        "settings": settings.to_dict(),
+        "n_samples": int(bundle.U.size),
+        "bundle_sha256": bundle.fingerprint(),
+        "code": code_fingerprint(),
+    }
+
+
+def _write_outputs(out: Path, result: SweepResult, config: dict, bundle: HyperBundle) -> None:
+    """Write ``hyper.csv``, ``hyper_summary.json`` and the figures."""
+    from piezo_opt.io import save_figure, write_json
+
     result.write_csv(out / "hyper.csv")
     summary = summarise(result.rows)
     summary.update(
@@ -905,4 +925,3 @@ def run_hyper(
     write_json(out / "hyper_summary.json", summary, kind=_SUMMARY_KIND)
     save_figure(plot_cv_sse(result.rows), out / "hyper_cv_sse.png")
     save_figure(plot_closed_loop(result.rows), out / "hyper_closed_loop.png")
-    return result
