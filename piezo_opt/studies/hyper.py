@@ -53,16 +53,16 @@ Row columns (besides ``case_id``, ``status``, ``error`` and the params ``n_hidde
     Geometric mean of ``e_rms_um_{f}Hz`` over the frequencies (µm): one scale-free
     closed-loop figure (the 1 Hz and 100 Hz errors differ by orders of magnitude).
 ``online_e_rms_first_um``, ``online_e_max_first_um``
-    Run 1 of the online session (the offline network, µm).
+    Run 1 of the online learning (the offline network, µm).
 ``online_e_rms_final_um``, ``online_e_max_final_um``
     The last run (µm); after a 'diverging' stop it runs the restored best network.
 ``online_e_rms_best_um``, ``online_best_run``
-    The lowest e_rms of the session (µm) and its run.
+    The lowest e_rms of the online learning (µm) and its run.
 ``online_stop_reason``, ``online_stopped_at_run``
     The learner's stop ('converged', 'diverging', 'n_runs'); the run it stopped after
     (0: did not stop).
 ``online_time_s``, ``case_time_s``
-    Wall time of the online session and of the whole case (s).
+    Wall time of the online learning and of the whole case (s).
 
 Wall times include the one-off C compilation of a network size's functions the first
 time a size is met with an empty cache (``~/.cache/piezo_opt``), and depend on the load
@@ -90,8 +90,10 @@ from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plotting.hyper import plot_closed_loop, plot_cv_sse
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
+from piezo_opt.sweep.journal import Case, code_fingerprint
+from piezo_opt.sweep.results import SweepResult
 from piezo_opt.sweep.rows import first_row_per_case, frequency_keys, is_finite_number, ok_rows
-from piezo_opt.sweep.runner import Case, SweepResult, code_fingerprint, run_sweep
+from piezo_opt.sweep.runner import run_sweep
 
 __all__ = [
     "MAX_STEP_FRACTION",
@@ -250,7 +252,7 @@ class HyperSettings:
     max_iter : int, default 150
         IPOPT iterations of every fit (the nominal study's 150).
     online_runs : int, default 5
-        Runs of each online session (run 1 included, ≥ 2).
+        Runs of each online learning (run 1 included, ≥ 2).
     online_periods : int, default 5
         Sine periods per online run (≥ 2: the first is left out of the learning data).
     online_epochs : int, default 300
@@ -307,7 +309,7 @@ class HyperSettings:
         return out
 
 
-#: Sizes of ``quick`` mode: a smoke run of every step in well under a minute.
+#: Sizes of ``quick`` mode: a smoke run of every step.
 QUICK_SETTINGS = HyperSettings(
     samples_per_freq=150,
     k_folds=2,
@@ -818,7 +820,7 @@ def run_hyper(
         Seed of the noise, folds and initialisations: the same seed gives the same table
         (wall times aside).
     quick : bool, default False
-        The quick grid and sizes (smoke runs, tests: under a minute on 2 cores).
+        The quick grid and sizes (smoke runs, tests).
     workers : int, optional
         Local worker processes (default all cores).
     scheduler : str or dask.distributed.Client, optional
@@ -827,7 +829,7 @@ def run_hyper(
         Continue the sweep of an existing journal (same grid, settings, seed and bundle).
     progress : callable, optional
         Per-case progress ``progress(done, total, case_id, status)``, e.g.
-        :class:`piezo_opt.sweep.runner.ProgressBar`.
+        :class:`piezo_opt.sweep.ProgressBar`.
     say : callable, optional
         Receives one line per step of building the bundle.
 
@@ -847,36 +849,14 @@ def run_hyper(
     FileExistsError
         If the journal exists and ``resume`` is False.
     """
-    from piezo_opt.io import save_figure, write_json
-
     quick = _check_flag("quick", quick)
     resume = _check_flag("resume", resume)
     if workers is not None and scheduler is not None:
         raise ValueError("give either workers (local processes) or scheduler (dask), not both")
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
-    seed = int(seed)
-    if grid is None:
-        grid = QUICK_GRID if quick else HyperGrid()
-    if settings is None:
-        settings = QUICK_SETTINGS if quick else HyperSettings()
-    if not isinstance(grid, HyperGrid):
-        raise TypeError(f"grid must be a HyperGrid, got {type(grid).__name__}")
-    if not isinstance(settings, HyperSettings):
-        raise TypeError(f"settings must be a HyperSettings, got {type(settings).__name__}")
+    seed, grid, settings = _checked_study(seed, quick, grid, settings)
     out = Path(out_dir)
     bundle = build_bundle(seed=seed, settings=settings, step_fractions=grid.step_fraction, say=say)
-    config = {
-        "study": "hyper",
-        "version": STUDY_VERSION,
-        "seed": seed,
-        "quick": quick,
-        "grid": grid.to_dict(),
-        "settings": settings.to_dict(),
-        "n_samples": int(bundle.U.size),
-        "bundle_sha256": bundle.fingerprint(),
-        "code": code_fingerprint(),
-    }
+    config = _sweep_config(seed, quick, grid, settings, bundle)
     if say is not None:
         say(
             f"{grid.n_cases} cases (n_hidden × λ) × {len(grid.step_fraction)} step fractions "
@@ -892,6 +872,48 @@ def run_hyper(
         config=config,
         progress=progress,
     )
+    _write_outputs(out, result, config, bundle)
+    return result
+
+
+def _checked_study(
+    seed: int, quick: bool, grid: HyperGrid | None, settings: HyperSettings | None
+) -> tuple[int, HyperGrid, HyperSettings]:
+    """Check the seed; default the grid and sizes (quick or full) and check their types."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if grid is None:
+        grid = QUICK_GRID if quick else HyperGrid()
+    if settings is None:
+        settings = QUICK_SETTINGS if quick else HyperSettings()
+    if not isinstance(grid, HyperGrid):
+        raise TypeError(f"grid must be a HyperGrid, got {type(grid).__name__}")
+    if not isinstance(settings, HyperSettings):
+        raise TypeError(f"settings must be a HyperSettings, got {type(settings).__name__}")
+    return int(seed), grid, settings
+
+
+def _sweep_config(
+    seed: int, quick: bool, grid: HyperGrid, settings: HyperSettings, bundle: HyperBundle
+) -> dict[str, Any]:
+    """Return the configuration of the sweep (its journal is checked against it on resume)."""
+    return {
+        "study": "hyper",
+        "version": STUDY_VERSION,
+        "seed": seed,
+        "quick": quick,
+        "grid": grid.to_dict(),
+        "settings": settings.to_dict(),
+        "n_samples": int(bundle.U.size),
+        "bundle_sha256": bundle.fingerprint(),
+        "code": code_fingerprint(),
+    }
+
+
+def _write_outputs(out: Path, result: SweepResult, config: dict, bundle: HyperBundle) -> None:
+    """Write ``hyper.csv``, ``hyper_summary.json`` and the figures."""
+    from piezo_opt.io import save_figure, write_json
+
     result.write_csv(out / "hyper.csv")
     summary = summarise(result.rows)
     summary.update(
@@ -903,4 +925,3 @@ def run_hyper(
     write_json(out / "hyper_summary.json", summary, kind=_SUMMARY_KIND)
     save_figure(plot_cv_sse(result.rows), out / "hyper_cv_sse.png")
     save_figure(plot_closed_loop(result.rows), out / "hyper_closed_loop.png")
-    return result

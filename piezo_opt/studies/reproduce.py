@@ -19,11 +19,13 @@ parameters.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -39,6 +41,8 @@ from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 
 __all__ = [
+    "QUICK",
+    "ReproduceSettings",
     "StudyContext",
     "load_plant",
     "metrics_of",
@@ -51,35 +55,110 @@ Progress = Callable[[str], None]
 
 
 def load_plant(spec: str) -> Plant:
-    """Import a Plant from ``'module:attr'``.
+    """Load a Plant from ``'module:attr'`` or ``'path/to/file.py:attr'``.
 
-    ``attr`` may be a Plant instance, or a class or zero-argument factory returning one; the
-    module is imported from the current directory or ``PYTHONPATH``.
+    ``attr`` may be a Plant instance, or a class or zero-argument factory returning one. A
+    module name is imported with :func:`importlib.import_module` (it must be importable: on
+    ``PYTHONPATH`` or installed); a path ending in ``.py`` is loaded from that file.
+    ``sys.path`` is left as it is.
 
     Raises
     ------
     ValueError
-        If the spec is malformed, cannot be imported, or does not give a Plant.
+        If the spec is malformed, the module or file cannot be loaded, it has no ``attr``,
+        or ``attr`` does not give a Plant.
     """
-    if ":" not in spec:
-        raise ValueError(f"--plant must look like 'module:attr', got {spec!r}")
-    mod_name, attr = spec.split(":", 1)
-    if "" not in sys.path and "." not in sys.path:
-        sys.path.insert(0, "")
-    try:
-        module = importlib.import_module(mod_name)
-    except ImportError as exc:
-        raise ValueError(f"cannot import plant module {mod_name!r}: {exc}") from None
+    target, sep, attr = spec.rpartition(":")
+    if not sep or not target or not attr:
+        raise ValueError(
+            f"--plant must look like 'module:attr' or 'path/to/file.py:attr', got {spec!r}"
+        )
+    module = _module_from_file(target) if target.endswith(".py") else _module_named(target)
     try:
         obj = getattr(module, attr)
     except AttributeError:
-        raise ValueError(f"module {mod_name!r} has no attribute {attr!r}") from None
+        raise ValueError(f"plant module {target!r} has no attribute {attr!r}") from None
     if inspect.isclass(obj) or (callable(obj) and not hasattr(obj, "step")):
         obj = obj()
     try:
         return as_plant(obj)
     except TypeError as exc:
-        raise ValueError(f"{spec}: {exc}") from None
+        raise ValueError(f"{spec}: {attr!r} is not a Plant: {exc}") from None
+
+
+def _module_named(name: str) -> ModuleType:
+    """Import an importable module by name, or raise ValueError saying why it failed."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise ValueError(
+            f"cannot import plant module {name!r} ({exc}); put it on PYTHONPATH or give "
+            "the file as 'path/to/file.py:attr'"
+        ) from None
+
+
+def _module_from_file(path: str) -> ModuleType:
+    """Load a Python file as a module (``sys.path`` untouched)."""
+    file = Path(path).expanduser()
+    if not file.is_file():
+        raise ValueError(f"cannot import plant module: no file {str(file)!r}")
+    spec = importlib.util.spec_from_file_location(f"piezo_opt_user_plant_{file.stem}", file)
+    if spec is None or spec.loader is None:
+        raise ValueError(f"cannot import plant module from {str(file)!r}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # as for an import: dataclasses and pickle look it up
+    try:
+        spec.loader.exec_module(module)
+    except Exception as exc:
+        del sys.modules[spec.name]
+        raise ValueError(
+            f"cannot import plant module {str(file)!r}: {type(exc).__name__}: {exc}"
+        ) from exc
+    return module
+
+
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """Sizes of the studies: the full run, or :data:`QUICK` for smoke runs and tests.
+
+    Attributes
+    ----------
+    static_duration_s : float
+        Duration (s) of the static identification run of the baselines.
+    samples_per_freq : int
+        Training samples per Table III frequency.
+    max_iter : int
+        IPOPT iterations of the offline training.
+    online_runs : int
+        Runs of each online learning study.
+    online_epochs : int
+        Learning epochs per online run.
+    online_periods : int
+        Periods of the trajectories of Figs. 8 and 9.
+    """
+
+    static_duration_s: float = 4.0
+    samples_per_freq: int = 5000
+    max_iter: int = 150
+    online_runs: int = 10
+    online_epochs: int = 300
+    online_periods: int = 5
+
+    @staticmethod
+    def of(quick: bool) -> ReproduceSettings:
+        """Return the settings of quick mode (:data:`QUICK`) or of the full run."""
+        return QUICK if quick else ReproduceSettings()
+
+
+#: Settings of quick mode.
+QUICK = ReproduceSettings(
+    static_duration_s=2.0,
+    samples_per_freq=1000,
+    max_iter=40,
+    online_runs=4,
+    online_epochs=100,
+    online_periods=3,
+)
 
 
 @dataclass
@@ -116,6 +195,11 @@ class StudyContext:
         """Return a fresh instance of the designed feedback controller."""
         return self.design.controller()
 
+    @property
+    def settings(self) -> ReproduceSettings:
+        """Sizes of the studies (:data:`QUICK` in quick mode)."""
+        return ReproduceSettings.of(self.quick)
+
 
 def _say(progress: Progress | None, text: str) -> None:
     if progress is not None:
@@ -146,6 +230,7 @@ def prepare(
         Receives one line per step.
     """
     plant = PiezoStage(seed=seed) if plant is None else as_plant(plant)
+    settings = ReproduceSettings.of(quick)
     _say(progress, "designing the feedback loop")
     design, _models = design_for_plant(plant, seed=seed)
     _say(
@@ -158,16 +243,16 @@ def prepare(
         plant,
         seed=seed,
         feedback=design.controller(),
-        static_duration_s=2.0 if quick else 4.0,
+        static_duration_s=settings.static_duration_s,
     )
-    samples = 1000 if quick else 5000
+    samples = settings.samples_per_freq
     _say(progress, f"closed-loop training runs at {', '.join(f'{f:g}' for f in freqs_hz)} Hz")
     runs = training_runs(
         plant, design.controller(), freqs_hz=freqs_hz, samples_per_freq=samples, seed=seed
     )
     data = dataset_from_runs(runs, samples_per_run=samples)
     _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples)")
-    net = RBFNetwork(seed=seed, max_iter=40 if quick else 150)
+    net = RBFNetwork(seed=seed, max_iter=settings.max_iter)
 
     def report_iter(k: int, obj: float) -> None:
         if k % 25 == 0:
@@ -369,18 +454,12 @@ def run_reproduce(
     out = Path(out_dir)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
-    n_runs = 4 if quick else 10
-
-    def online_after_runs(traj: trajectories.Trajectory) -> TrackingResult:
-        _, learner = online_learning(ctx, traj, n_runs=n_runs)
-        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
-
-    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": online_after_runs})
+    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": _online_then_track(ctx)})
     metrics: dict[str, Any] = {"table3": table3_metrics(results)}
     online = _online_studies(ctx, max(freqs_hz), progress)
-    metrics.update(online.pop("metrics"))
+    metrics.update(online.metrics)
     _say(progress, f"writing {out}")
-    figures = _figures(out, results) + online.pop("figures")(out)
+    figures = _figures(out, results) + _online_figures(out, online)
     metrics["feedback"] = ctx.design.to_dict()
     metrics["training"] = ctx.training
     metrics["seed"] = seed
@@ -389,6 +468,16 @@ def run_reproduce(
     write_json(out / "metrics.json", metrics, kind="reproduce_metrics")
     write_report(out, ctx, metrics, figures, plant_name)
     return metrics
+
+
+def _online_then_track(ctx: StudyContext) -> Callable[[trajectories.Trajectory], TrackingResult]:
+    """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network."""
+
+    def run(traj: trajectories.Trajectory) -> TrackingResult:
+        _, learner = online_learning(ctx, traj, n_runs=ctx.settings.online_runs)
+        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
+
+    return run
 
 
 def _curve_metrics(curve: Any) -> dict[str, dict[str, float]]:
@@ -423,21 +512,28 @@ def online_learning(
         n_runs=n_runs,
         trigger_um=trigger_um,
         seed=ctx.seed,
-        epochs=100 if ctx.quick else 300,
+        epochs=ctx.settings.online_epochs,
     )
     curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
     return curve, learner
 
 
-def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> dict:
-    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
-    from piezo_opt.io import save_figure
-    from piezo_opt.plotting.learning import plot_learning_curve
-    from piezo_opt.plotting.tracking import plot_tracking
+@dataclass(frozen=True)
+class _OnlineStudies:
+    """Results of Figs. 8 and 9: their metrics and what their figures draw."""
 
+    freq_hz: float
+    metrics: dict[str, Any]
+    offline_sine: TrackingResult
+    offline_poly: TrackingResult
+    final_poly: TrackingResult
+
+
+def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> _OnlineStudies:
+    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
     plant = ctx.plant
-    n_runs = 4 if ctx.quick else 10
-    n_periods = 3 if ctx.quick else 5
+    n_runs = ctx.settings.online_runs
+    n_periods = ctx.settings.online_periods
     _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs)")
     sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
@@ -469,40 +565,45 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
             },
         },
     }
+    return _OnlineStudies(freq_hz, metrics, offline_sine, offline_poly, learner_poly.last_result_)
 
-    def figures(out: Path) -> list[str]:
-        names = [
-            "fig8_online_learning.png",
-            "fig9_unknown_trajectory.png",
-            "fig9_unknown_trajectory_tracking.png",
-        ]
-        save_figure(
-            plot_learning_curve(
-                {
-                    "OnlineRBFNN+FB": metrics["online_100hz"].values(),
-                    "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
-                },
-                title=f"Online learning at {freq_hz:g} Hz",
-                reference_levels={"OfflineRBFNN+FB": offline_sine.e_rms_um},
-            ),
-            out / names[0],
-        )
-        save_figure(
-            plot_learning_curve(
-                {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
-                title="Unknown trajectory (4th-order polynomial profile)",
-                reference_levels={"OfflineRBFNN+FB": offline_poly.e_rms_um},
-            ),
-            out / names[1],
-        )
-        final = learner_poly.last_result_
-        save_figure(
-            plot_tracking(
-                [("OfflineRBFNN+FB", offline_poly), ("OnlineRBFNN+FB", final)],
-                title="Unknown trajectory: offline network vs. after online learning",
-            ),
-            out / names[2],
-        )
-        return names
 
-    return {"metrics": metrics, "figures": figures}
+def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
+    """Write Figs. 8 and 9; return their file names."""
+    from piezo_opt.io import save_figure
+    from piezo_opt.plotting.learning import plot_learning_curve
+    from piezo_opt.plotting.tracking import plot_tracking
+
+    metrics = online.metrics
+    names = [
+        "fig8_online_learning.png",
+        "fig9_unknown_trajectory.png",
+        "fig9_unknown_trajectory_tracking.png",
+    ]
+    save_figure(
+        plot_learning_curve(
+            {
+                "OnlineRBFNN+FB": metrics["online_100hz"].values(),
+                "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
+            },
+            title=f"Online learning at {online.freq_hz:g} Hz",
+            reference_levels={"OfflineRBFNN+FB": online.offline_sine.e_rms_um},
+        ),
+        out / names[0],
+    )
+    save_figure(
+        plot_learning_curve(
+            {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
+            title="Unknown trajectory (4th-order polynomial profile)",
+            reference_levels={"OfflineRBFNN+FB": online.offline_poly.e_rms_um},
+        ),
+        out / names[1],
+    )
+    save_figure(
+        plot_tracking(
+            [("OfflineRBFNN+FB", online.offline_poly), ("OnlineRBFNN+FB", online.final_poly)],
+            title="Unknown trajectory: offline network vs. after online learning",
+        ),
+        out / names[2],
+    )
+    return names
