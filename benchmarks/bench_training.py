@@ -156,9 +156,8 @@ def main() -> None:
     X, U = data.X, data.U
     print(f"default training set: {data.n_samples} samples ({data_s:.2f} s to simulate)")
 
-    gd_net = RBFNetwork()
-    gd_rep = fit_gradient_descent(gd_net, X, U, max_iter=10**9, time_budget_s=budget)
-    gd_hist = gd_net.fit_history_
+    gd_net = fit_gradient_descent(RBFNetwork(), X, U, max_iter=10**9, time_budget_s=budget)
+    gd_rep, gd_hist = gd_net.fit_report_, gd_net.fit_history_
     target = gd_rep.sse
     print(f"gradient descent: {gd_rep.summary()}")
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 
-from piezo_opt.rbf.core import unpack_theta
 from piezo_opt.rbf.network import RBFNetwork
 
 
@@ -29,14 +28,5 @@ def known_network(j, seed=1, widths=(0.8, 1.5)):
 
 
 def network_from(theta, scaler, n_hidden):
-    """A fitted RBFNetwork with parameters θ and a FeatureScaler, through the JSON form."""
-    c, b, w = unpack_theta(theta, n_hidden)
-    return RBFNetwork.from_dict(
-        {
-            "hyper_parameters": RBFNetwork(n_hidden).get_params(),
-            "scaler": scaler.to_dict(),
-            "centers": c.tolist(),
-            "widths": b.tolist(),
-            "weights_v": w.tolist(),
-        }
-    )
+    """A fitted RBFNetwork with parameters θ and a FeatureScaler."""
+    return RBFNetwork.from_theta(theta, scaler, n_hidden=n_hidden)

@@ -46,8 +46,8 @@ def small():
 def gd_fit(small):
     X, U = small
     net = RBFNetwork(9, width_bounds=(0.3, 0.6), seed=0)
-    report = fit_gradient_descent(net, X, U, max_iter=300)
-    return net, report
+    fitted = fit_gradient_descent(net, X, U, max_iter=300)
+    return fitted, fitted.fit_report_
 
 
 # -- gradient descent --------------------------------------------------------------------
@@ -80,7 +80,7 @@ def test_ipopt_reaches_lower_sse_than_gd_from_the_same_start(gd_fit, small):
     # IPOPT does not move the starting point)
     f0 = []
     gd = RBFNetwork(9, seed=0)
-    fit_gradient_descent(gd, X, U, max_iter=0)
+    gd = fit_gradient_descent(gd, X, U, max_iter=0)
     RBFNetwork(9, seed=0, max_iter=1).fit(X, U, progress=lambda k, f: f0.append(f))
     assert f0[0] == pytest.approx(gd.fit_history_.objective[0], rel=1e-9)
 
@@ -105,10 +105,11 @@ def test_gd_gradient_equals_central_finite_differences(small):
 
 def test_gd_target_sse_and_time_budget(small):
     X, U = small
-    sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).sse
+    sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).fit_report_.sse
     target = 0.6 * sse0
     net = RBFNetwork(9, seed=0)
-    rep = fit_gradient_descent(net, X, U, max_iter=10_000, target_sse=target)
+    net = fit_gradient_descent(net, X, U, max_iter=10_000, target_sse=target)
+    rep = net.fit_report_
     hist = net.fit_history_
     assert rep.status == "target_reached" and rep.converged
     assert hist.sse[0] == sse0 and rep.sse <= target < hist.sse[-2]
@@ -116,7 +117,7 @@ def test_gd_target_sse_and_time_budget(small):
     assert hist.time_to_reach(0.0) is None
     assert hist.sse_at(hist.wall_time_s[-1]) == rep.sse
     assert hist.sse_at(-1.0) == np.inf
-    rep0 = fit_gradient_descent(RBFNetwork(9), X, U, max_iter=10, time_budget_s=0.0)
+    rep0 = fit_gradient_descent(RBFNetwork(9), X, U, max_iter=10, time_budget_s=0.0).fit_report_
     assert rep0.status == "time_budget" and rep0.iterations == 0
 
 
@@ -124,13 +125,14 @@ def test_gd_armijo_decreases_with_steps_that_fixed_step_cannot_take(small):
     X, U = small
     big = tuple(64 * v for v in DEFAULT_LEARNING_RATES)
     net = RBFNetwork(9, seed=0)
-    rep = fit_gradient_descent(net, X, U, learning_rates=big, max_iter=60, step="armijo")
+    net = fit_gradient_descent(net, X, U, learning_rates=big, max_iter=60, step="armijo")
+    rep = net.fit_report_
     assert np.all(np.diff(net.fit_history_.objective) <= 0)
     assert rep.sse < net.fit_history_.sse[0]
     assert rep.hessian == "none, armijo step"
 
 
-def test_gd_divergence_raises_and_leaves_the_network_unfitted(small):
+def test_gd_divergence_raises_and_leaves_the_estimator_unfitted(small):
     X, U = small
     net = RBFNetwork(9, seed=0)
     with pytest.raises(FitError, match="diverged") as info:
@@ -157,12 +159,15 @@ def test_gd_rejects_bad_settings(small, kwargs, match):
 
 def test_gd_seed_changes_the_start_and_is_reproducible(small):
     X, U = small
-    runs = [fit_gradient_descent(RBFNetwork(9), X, U, max_iter=5, seed=s).sse for s in (0, 0, 3)]
+    runs = [
+        fit_gradient_descent(RBFNetwork(9), X, U, max_iter=5, seed=s).fit_report_.sse
+        for s in (0, 0, 3)
+    ]
     assert runs[0] == runs[1] != runs[2]
     x = FeatureScaler.from_data(X).transform(X)
     th = initial_theta(x, U, 9, (0.05, 2.0), np.random.default_rng([0, 0]))
     net = RBFNetwork(9, max_iter=0)
-    fit_gradient_descent(net, X, U, max_iter=0)
+    net = fit_gradient_descent(net, X, U, max_iter=0)
     np.testing.assert_array_equal(net.theta_, th)
 
 
@@ -408,7 +413,7 @@ def test_output_hessian_function_equals_casadi_hessian():
 @pytest.mark.parametrize("hessian", ["least-squares", "gauss-newton", "exact", "limited-memory"])
 def test_every_hessian_option_fits_within_bounds(small, hessian):
     X, U = small
-    sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).sse
+    sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).fit_report_.sse
     net = RBFNetwork(9, seed=0, max_iter=40, hessian=hessian).fit(X, U)
     rep = net.fit_report_
     assert rep.success and rep.hessian == hessian and rep.iterations > 0

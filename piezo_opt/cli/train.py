@@ -23,8 +23,9 @@ from typing import Any, TextIO
 from piezo_opt.cli.argtypes import positive_int
 from piezo_opt.io import read_run_csv
 from piezo_opt.progress import task
-from piezo_opt.rbf.network import HESSIANS, RBFNetwork
+from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.training.dataset import FEATURE_SOURCES, Dataset
+from piezo_opt.training.problem import HESSIANS
 
 __all__ = [
     "register_train",

@@ -585,26 +585,18 @@ class RunToRunLearner:
         return theta
 
     def _make_network(self, theta: np.ndarray, scaler: FeatureScaler) -> RBFNetwork:
-        base = self.network
-        if base is None:
-            base = RBFNetwork(
-                self._n_hidden(),
-                width_bounds=self._width_bounds(),
-                output_bounds=self._output_bounds(),
-                regularization=tuple(np.broadcast_to(np.asarray(self.lam, float), (3,))),
-                compress=scaler.compress,
-                seed=self.seed,
-            )
-        c, b, w = unpack_theta(theta, self._n_hidden())
-        return RBFNetwork.from_dict(
-            {
-                "hyper_parameters": base.get_params(),
-                "scaler": scaler.to_dict(),
-                "centers": c.tolist(),
-                "widths": b.tolist(),
-                "weights_v": w.tolist(),
+        if self.network is not None:
+            params = self.network.get_params()
+        else:
+            params = {
+                "n_hidden": self._n_hidden(),
+                "width_bounds": self._width_bounds(),
+                "output_bounds": self._output_bounds(),
+                "regularization": tuple(np.broadcast_to(np.asarray(self.lam, float), (3,))),
+                "compress": scaler.compress,
+                "seed": self.seed,
             }
-        )
+        return RBFNetwork.from_theta(theta, scaler, **params)
 
     def _rates(self, theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -> np.ndarray:
         """Learning rates per group: given, or α / L_g from the Gauss–Newton blocks."""

@@ -1,8 +1,9 @@
-"""The Gaussian RBF network: core maths, feature scaling and the estimator.
+"""The Gaussian RBF network's maths: forward pass, θ layout, Jacobian and feature scaling.
 
 :mod:`~piezo_opt.rbf.core` holds the forward pass (eqs. 3 and 7), the θ layout and the
-Jacobian; :mod:`~piezo_opt.rbf.scaler` the feature scaling; :mod:`~piezo_opt.rbf.network` the
-:class:`RBFNetwork` estimator.
+Jacobian; :mod:`~piezo_opt.rbf.scaler` the feature scaling. The estimator
+:class:`~piezo_opt.rbf.network.RBFNetwork` sits above :mod:`piezo_opt.training` and is
+imported from :mod:`piezo_opt.rbf.network` (docs/design.md §2).
 """
 
 from piezo_opt.rbf.core import (
@@ -13,14 +14,11 @@ from piezo_opt.rbf.core import (
     rbf_forward,
     unpack_theta,
 )
-from piezo_opt.rbf.network import NotFittedError, RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 
 __all__ = [
     "FEATURE_NAMES",
     "FeatureScaler",
-    "NotFittedError",
-    "RBFNetwork",
     "network_jacobian",
     "pack_theta",
     "per_group",

@@ -5,8 +5,8 @@ scikit-learn conventions; saved as plain JSON with a schema version (no pickle).
 
 from __future__ import annotations
 
+import inspect
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -26,15 +26,13 @@ from piezo_opt.rbf.core import (
     unpack_theta,
 )
 from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.training.problem import FitSettings
+from piezo_opt.training.solve import FitReport, fit_nlp
 
 __all__ = [
     "NotFittedError",
     "RBFNetwork",
 ]
-
-
-#: Hessian options of the offline fit.
-HESSIANS = ("least-squares", "gauss-newton", "exact", "limited-memory")
 
 
 _MODEL_KIND = "rbf_network"
@@ -112,24 +110,66 @@ class RBFNetwork:
         self.n_starts = n_starts
         self.seed = seed
 
-    # -- hyper-parameter checks -------------------------------------------------------------
-    def _check_hyper(self) -> None:
-        if not (isinstance(self.n_hidden, (int, np.integer)) and self.n_hidden >= 1):
-            raise ValueError(f"n_hidden must be a positive integer, got {self.n_hidden!r}")
-        b_min, b_max = (float(v) for v in self.width_bounds)
-        if not (0 < b_min < b_max and math.isfinite(b_max)):
-            raise ValueError(
-                f"width_bounds must satisfy 0 < b_min < b_max (b = 0 is a singularity of "
-                f"eq. 3), got {self.width_bounds}"
-            )
-        lo, hi = (float(v) for v in self.output_bounds)
-        if not lo < hi:
-            raise ValueError(f"output_bounds must satisfy lo < hi (V), got {self.output_bounds}")
-        lam = np.broadcast_to(np.asarray(self.regularization, dtype=float), (3,))
-        if np.any(lam < 0) or not np.all(np.isfinite(lam)):
-            raise ValueError(f"regularization must be >= 0, got {self.regularization}")
-        if self.hessian not in HESSIANS:
-            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+    # -- hyper-parameters ---------------------------------------------------------------
+    @classmethod
+    def _param_names(cls) -> list[str]:
+        return [n for n in inspect.signature(cls.__init__).parameters if n != "self"]
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """Hyper-parameters as plain data; ``RBFNetwork(**net.get_params())`` is a copy.
+
+        Bounds are tuples of float and ``regularization`` the three λ per group (C, b, w).
+        ``deep`` is accepted for scikit-learn compatibility (there are no sub-estimators).
+        """
+        return {
+            "n_hidden": int(self.n_hidden),
+            "width_bounds": tuple(float(v) for v in self.width_bounds),
+            "output_bounds": tuple(float(v) for v in self.output_bounds),
+            "regularization": tuple(self.lambdas.tolist()),
+            "compress": self.compress,
+            "hessian": self.hessian,
+            "max_iter": int(self.max_iter),
+            "tol": float(self.tol),
+            "constraint_samples": int(self.constraint_samples),
+            "n_starts": int(self.n_starts),
+            "seed": int(self.seed),
+        }
+
+    def set_params(self, **params: Any) -> RBFNetwork:
+        """Set hyper-parameters by name (scikit-learn); an unknown name raises ``ValueError``.
+
+        Returns
+        -------
+        RBFNetwork
+            ``self``.
+        """
+        names = self._param_names()
+        unknown = sorted(set(params) - set(names))
+        if unknown:
+            raise ValueError(f"unknown RBFNetwork hyper-parameter(s) {unknown}; valid: {names}")
+        for name, value in params.items():
+            setattr(self, name, value)
+        return self
+
+    def fit_settings(self) -> FitSettings:
+        """The settings of the offline fit (validated), from the hyper-parameters."""
+        return FitSettings(
+            n_hidden=self.n_hidden,
+            width_bounds=tuple(self.width_bounds),
+            output_bounds=tuple(self.output_bounds),
+            lambdas=tuple(self.lambdas),
+            hessian=self.hessian,
+            max_iter=self.max_iter,
+            tol=self.tol,
+            constraint_samples=self.constraint_samples,
+            n_starts=self.n_starts,
+            seed=self.seed,
+        )
+
+    def check_params(self) -> None:
+        """Raise ``ValueError`` naming the first invalid hyper-parameter."""
+        self.fit_settings()
+        FeatureScaler((0.0,) * N_FEATURES, (1.0,) * N_FEATURES, self.compress)
 
     @property
     def lambdas(self) -> np.ndarray:
@@ -170,9 +210,7 @@ class RBFNetwork:
         RBFNetwork
             ``self``.
         """
-        from piezo_opt.training.solve import fit_nlp
-
-        self._check_hyper()
+        settings = self.fit_settings()
         X = check_features(X)
         U = check_targets(U, X.shape[0])
         theta0 = None
@@ -189,7 +227,7 @@ class RBFNetwork:
             scaler = init.scaler_
             b = np.clip(init.widths_, *(float(v) for v in self.width_bounds))
             theta0 = pack_theta(init.centers_, b, init.weights_)
-        theta, report = fit_nlp(self, scaler.transform(X), U, theta0=theta0, progress=progress)
+        theta, report = fit_nlp(settings, scaler.transform(X), U, theta0=theta0, progress=progress)
         self._set_fitted(scaler, theta, report)
         return self
 
@@ -243,28 +281,14 @@ class RBFNetwork:
         return ca.Function("rbf_feedforward", [x, theta], [u], ["X", "theta"], ["u"])
 
     # -- persistence ----------------------------------------------------------------------
-    def get_params(self) -> dict[str, Any]:
-        """Hyper-parameters as a plain dict."""
-        return {
-            "n_hidden": int(self.n_hidden),
-            "width_bounds": [float(v) for v in self.width_bounds],
-            "output_bounds": [float(v) for v in self.output_bounds],
-            "regularization": self.lambdas.tolist(),
-            "compress": self.compress,
-            "hessian": self.hessian,
-            "max_iter": int(self.max_iter),
-            "tol": float(self.tol),
-            "constraint_samples": int(self.constraint_samples),
-            "n_starts": int(self.n_starts),
-            "seed": int(self.seed),
-        }
-
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form of the fitted network (JSON-ready)."""
         self._check_fitted()
         report = getattr(self, "fit_report_", None)
         return {
-            "hyper_parameters": self.get_params(),
+            "hyper_parameters": {
+                k: list(v) if isinstance(v, tuple) else v for k, v in self.get_params().items()
+            },
             "feature_names": list(FEATURE_NAMES),
             "scaler": self.scaler_.to_dict(),
             "centers": self.centers_.tolist(),
@@ -280,34 +304,75 @@ class RBFNetwork:
         return atomic_write(path, lambda fh: fh.write(text.encode()))
 
     @classmethod
+    def from_theta(
+        cls,
+        theta: Any,
+        scaler: FeatureScaler,
+        *,
+        fit_report: FitReport | None = None,
+        **hyper_parameters: Any,
+    ) -> RBFNetwork:
+        """A fitted network with parameters θ and a feature scaling, validated.
+
+        Parameters
+        ----------
+        theta : array_like, shape (6J,)
+            θ = [C (J×4, row-major), b, w] with finite entries and widths b > 0.
+        scaler : FeatureScaler
+            The feature scaling the parameters belong to.
+        fit_report : FitReport, optional
+            Stored as ``fit_report_``.
+        **hyper_parameters
+            Hyper-parameters of :class:`RBFNetwork` (``n_hidden`` sets J).
+
+        Returns
+        -------
+        RBFNetwork
+            The fitted network.
+        """
+        unknown = sorted(set(hyper_parameters) - set(cls._param_names()))
+        if unknown:
+            raise ValueError(f"unknown RBFNetwork hyper-parameter(s) {unknown}")
+        net = cls(**hyper_parameters)
+        net.check_params()
+        if not isinstance(scaler, FeatureScaler):
+            raise TypeError(f"scaler must be a FeatureScaler, got {type(scaler).__name__}")
+        theta = np.asarray(theta, dtype=float)
+        j = int(net.n_hidden)
+        if theta.shape != (6 * j,):
+            raise ValueError(f"theta must have 6·J = {6 * j} entries, got shape {theta.shape}")
+        if not np.all(np.isfinite(theta)):
+            raise ValueError("theta contains NaN or inf")
+        if np.any(unpack_theta(theta, j)[1] <= 0):
+            raise ValueError("the widths in theta must be > 0 (b = 0 is a singularity)")
+        net._set_fitted(scaler, theta, fit_report)
+        return net
+
+    @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RBFNetwork:
         """Rebuild a fitted network from :meth:`to_dict` output, validating every field."""
         try:
-            hyper = dict(data["hyper_parameters"])
-            hyper["width_bounds"] = tuple(hyper["width_bounds"])
-            hyper["output_bounds"] = tuple(hyper["output_bounds"])
-            hyper["regularization"] = tuple(hyper["regularization"])
-            n_hidden = hyper.pop("n_hidden")
-            net = cls(n_hidden, **hyper)
-            net._check_hyper()
+            hyper = {
+                k: tuple(v) if isinstance(v, list) else v
+                for k, v in dict(data["hyper_parameters"]).items()
+            }
+            j = int(hyper["n_hidden"])
+            cls(**hyper).check_params()
             scaler = FeatureScaler.from_dict(data["scaler"])
             c = np.asarray(data["centers"], dtype=float)
             b = np.asarray(data["widths"], dtype=float)
             w = np.asarray(data["weights_v"], dtype=float)
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"not a valid RBF network model: {exc!r}") from None
-        j = net.n_hidden
         if c.shape != (j, N_FEATURES) or b.shape != (j,) or w.shape != (j,):
             raise ValueError(
                 f"RBF network model: centers must be ({j}, 4), widths and weights ({j},); "
                 f"got {c.shape}, {b.shape}, {w.shape}"
             )
-        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(b)) and np.all(np.isfinite(w))):
-            raise ValueError("RBF network model: parameters contain NaN or inf")
-        if np.any(b <= 0):
-            raise ValueError("RBF network model: widths must be > 0 (b = 0 is a singularity)")
-        net._set_fitted(scaler, pack_theta(c, b, w), None)
-        return net
+        try:
+            return cls.from_theta(pack_theta(c, b, w), scaler, **hyper)
+        except ValueError as exc:
+            raise ValueError(f"RBF network model: {exc}") from None
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> RBFNetwork:

@@ -470,7 +470,7 @@ def cross_validate(
         k_folds=settings.k_folds,
         seed=seed,
         shuffle=settings.shuffle,
-        regularization=float(lam),
+        lambdas=float(lam),
         max_iter=settings.max_iter,
     )
     s = sel.scores[0]

@@ -21,7 +21,7 @@ from piezo_opt.training.gradient_descent import (
     gradient_descent,
 )
 from piezo_opt.training.init import initial_theta, kmeans_plus_plus
-from piezo_opt.training.problem import residual_jacobian_function
+from piezo_opt.training.problem import FitProblem, FitSettings, residual_jacobian_function
 from piezo_opt.training.selection import (
     CandidateScore,
     NodeSelection,
@@ -39,7 +39,9 @@ __all__ = [
     "DescentHistory",
     "DescentResult",
     "FitError",
+    "FitProblem",
     "FitReport",
+    "FitSettings",
     "LossGradient",
     "NodeSelection",
     "dataset_from_runs",

@@ -39,10 +39,10 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.rbf.core import check_features, check_targets
+from piezo_opt.rbf.core import check_features, check_targets, per_group
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.init import initial_theta
-from piezo_opt.training.problem import _Residuals
+from piezo_opt.training.problem import FitSettings, _Residuals
 from piezo_opt.training.solve import FitError, FitReport
 
 __all__ = [
@@ -108,12 +108,8 @@ class LossGradient:
     def __init__(self, n_hidden: int, x: np.ndarray, u: np.ndarray, lambdas: Any) -> None:
         self.n_hidden = int(n_hidden)
         self.n_samples = int(x.shape[0])
-        lam = np.broadcast_to(np.asarray(lambdas, dtype=float), (3,))
-        j = self.n_hidden
-        self.lam_diag = np.concatenate(
-            [np.full(4 * j, lam[0]), np.full(j, lam[1]), np.full(j, lam[2])]
-        )
-        self._res = _Residuals(j, x, u)
+        self.lam_diag = per_group(lambdas, self.n_hidden)
+        self._res = _Residuals(self.n_hidden, x, u)
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         """Residuals ``e = U − U_n`` (V) at θ."""
@@ -259,71 +255,118 @@ def gradient_descent(
     if max_iter < 0:
         raise ValueError(f"max_iter must be >= 0, got {max_iter}")
     t0 = time.perf_counter() if t_start is None else t_start
-    eta = _check_rates(learning_rates)
-    j = loss.n_hidden
-    scale = np.concatenate([np.full(4 * j, eta[0]), np.full(j, eta[1]), np.full(j, eta[2])])
-    scale /= loss.n_samples
-    b_min, b_max = (float(v) for v in width_bounds)
-    wsl = slice(4 * j, 5 * j)
-
-    theta = np.array(theta0, dtype=float)
-    theta[wsl] = np.clip(theta[wsl], b_min, b_max)
+    project = _WidthProjection(loss.n_hidden, width_bounds)
+    scale = per_group(_check_rates(learning_rates), loss.n_hidden) / loss.n_samples
+    theta = project(np.array(theta0, dtype=float))
     f, grad, sse = loss(theta)
-    its, sses, objs, times = [0], [sse], [f], [time.perf_counter() - t0]
-    if progress is not None:
-        progress(0, f)
-    status = "max_iter"
+    record = _Record(t0)
+    record.add(0, sse, f, progress)
+    status = "max_iter" if math.isfinite(f) else "diverged"
     alpha = 1.0
     k = 0
-    if not math.isfinite(f):
-        status = "diverged"
     while status == "max_iter":
-        if target_sse is not None and sse <= target_sse:
-            status = "target_reached"
-            break
-        if k >= max_iter:
-            break
-        if time_budget_s is not None and times[-1] >= time_budget_s:
-            status = "time_budget"
+        status = _stop_before_step(sse, k, record.times[-1], target_sse, max_iter, time_budget_s)
+        if status != "max_iter" or k >= max_iter:
             break
         direction = scale * grad
         if step == "fixed":
-            new = theta - direction
-            new[wsl] = np.clip(new[wsl], b_min, b_max)
+            new = project(theta - direction)
             f_new, g_new, sse_new = loss(new)
         else:
             alpha = min(1.0, 2.0 * alpha)
-            for _ in range(_ARMIJO_MAX_HALVINGS):
-                new = theta - alpha * direction
-                new[wsl] = np.clip(new[wsl], b_min, b_max)
-                f_new, g_new, sse_new = loss(new)
-                if math.isfinite(f_new) and f_new <= f + _ARMIJO_C * float(grad @ (new - theta)):
-                    break
-                alpha *= _ARMIJO_SHRINK
-            else:
+            found = _armijo(loss, project, theta, f, grad, direction, alpha)
+            if found is None:
                 status = "diverged"
                 break
+            new, f_new, g_new, sse_new, alpha = found
         k += 1
-        if not (math.isfinite(f_new) and f_new <= _DIVERGENCE_FACTOR * objs[0]):
+        if not (math.isfinite(f_new) and f_new <= _DIVERGENCE_FACTOR * record.objs[0]):
             status = "diverged"
             break
         decrease = f - f_new
         theta, f, grad, sse = new, f_new, g_new, sse_new
-        its.append(k)
-        sses.append(sse)
-        objs.append(f)
-        times.append(time.perf_counter() - t0)
-        if progress is not None:
-            progress(k, f)
+        record.add(k, sse, f, progress)
         if 0 <= decrease <= tol * abs(f_new):
             status = "converged"
-    history = DescentHistory(
-        iteration=np.asarray(its, dtype=int),
-        sse=np.asarray(sses),
-        objective=np.asarray(objs),
-        wall_time_s=np.asarray(times),
-    )
-    return DescentResult(theta=theta, status=status, iterations=k, history=history)
+    return DescentResult(theta=theta, status=status, iterations=k, history=record.history())
+
+
+class _WidthProjection:
+    """Clip the widths of θ = [C, b, w] to [b_min, b_max] (in place; returns θ)."""
+
+    def __init__(self, n_hidden: int, width_bounds: tuple[float, float]) -> None:
+        self.widths = slice(4 * n_hidden, 5 * n_hidden)
+        self.b_min, self.b_max = (float(v) for v in width_bounds)
+
+    def __call__(self, theta: np.ndarray) -> np.ndarray:
+        theta[self.widths] = np.clip(theta[self.widths], self.b_min, self.b_max)
+        return theta
+
+
+class _Record:
+    """Iterations, SSE, objective and wall time of the iterates (``t0``: start, s)."""
+
+    def __init__(self, t0: float) -> None:
+        self.t0 = t0
+        self.its: list[int] = []
+        self.sses: list[float] = []
+        self.objs: list[float] = []
+        self.times: list[float] = []
+
+    def add(
+        self, k: int, sse: float, f: float, progress: Callable[[int, float], None] | None
+    ) -> None:
+        self.its.append(k)
+        self.sses.append(sse)
+        self.objs.append(f)
+        self.times.append(time.perf_counter() - self.t0)
+        if progress is not None:
+            progress(k, f)
+
+    def history(self) -> DescentHistory:
+        return DescentHistory(
+            iteration=np.asarray(self.its, dtype=int),
+            sse=np.asarray(self.sses),
+            objective=np.asarray(self.objs),
+            wall_time_s=np.asarray(self.times),
+        )
+
+
+def _stop_before_step(
+    sse: float,
+    k: int,
+    elapsed_s: float,
+    target_sse: float | None,
+    max_iter: int,
+    time_budget_s: float | None,
+) -> str:
+    """Status that ends the descent before step k+1, or 'max_iter' (also when k hit it)."""
+    if target_sse is not None and sse <= target_sse:
+        return "target_reached"
+    if k >= max_iter:
+        return "max_iter"
+    if time_budget_s is not None and elapsed_s >= time_budget_s:
+        return "time_budget"
+    return "max_iter"
+
+
+def _armijo(
+    loss: LossGradient,
+    project: _WidthProjection,
+    theta: np.ndarray,
+    f: float,
+    grad: np.ndarray,
+    direction: np.ndarray,
+    alpha: float,
+) -> tuple[np.ndarray, float, np.ndarray, float, float] | None:
+    """Projected Armijo backtracking from scale α; (θ, f, ∇f, SSE, α) or None if none found."""
+    for _ in range(_ARMIJO_MAX_HALVINGS):
+        new = project(theta - alpha * direction)
+        f_new, g_new, sse_new = loss(new)
+        if math.isfinite(f_new) and f_new <= f + _ARMIJO_C * float(grad @ (new - theta)):
+            return new, f_new, g_new, sse_new, alpha
+        alpha *= _ARMIJO_SHRINK
+    return None
 
 
 def fit_gradient_descent(
@@ -339,20 +382,19 @@ def fit_gradient_descent(
     step: str = "fixed",
     seed: int | None = None,
     progress: Callable[[int, float], None] | None = None,
-) -> FitReport:
-    """Fit an :class:`~piezo_opt.rbf.network.RBFNetwork` in place by the paper's gradient descent.
+) -> Any:
+    """Fit an :class:`~piezo_opt.rbf.network.RBFNetwork`'s settings by the paper's gradient descent.
 
     The counterpart of ``net.fit(X, U)`` (IPOPT): the same feature scaling, loss (with the
     network's λ), width bounds and initialisation, so the two can be compared from the same
     starting point. The network's ``n_hidden``, ``width_bounds``, ``output_bounds``,
-    ``regularization`` and ``compress`` are used; its IPOPT settings are not.
+    ``regularization`` and ``compress`` are used; its IPOPT settings are not. ``net``
+    itself is left as it is.
 
     Parameters
     ----------
     net : RBFNetwork
-        The network to fit; on success it holds the result (``centers_``, ``widths_``,
-        ``weights_``, ``scaler_``, ``fit_report_``) and ``fit_history_``, a
-        :class:`DescentHistory` with the SSE (V²) and wall time (s) of every iteration.
+        The network whose hyper-parameters are used.
     X : numpy.ndarray, shape (N, 4)
         Features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
     U : numpy.ndarray, shape (N,)
@@ -377,19 +419,21 @@ def fit_gradient_descent(
 
     Returns
     -------
-    FitReport
-        ``solver='gradient-descent'``; ``success`` is True unless the descent diverged or
-        the output bounds are violated on some training sample; ``converged`` is True when
-        the target SSE or the tolerance was reached.
+    RBFNetwork
+        A new fitted network (``net.from_theta`` with ``net``'s hyper-parameters) whose
+        ``fit_report_`` has ``solver='gradient-descent'`` (``success`` True unless the
+        descent diverged or the output bounds are violated on some training sample;
+        ``converged`` True when the target SSE or the tolerance was reached) and whose
+        ``fit_history_`` is a :class:`DescentHistory` with the SSE (V²) and wall time (s)
+        of every iteration.
 
     Raises
     ------
     FitError
-        If the descent diverged (non-finite loss); the network keeps its previous
-        parameters.
+        If the descent diverged (non-finite loss).
     """
     t0 = time.perf_counter()
-    net._check_hyper()
+    settings: FitSettings = net.fit_settings()
     X = check_features(X)
     U = check_targets(U, X.shape[0])
     if max_iter < 0:
@@ -397,14 +441,13 @@ def fit_gradient_descent(
     _check_rates(learning_rates)
     scaler = FeatureScaler.from_data(X, net.compress)
     x = scaler.transform(X)
-    seed = int(net.seed if seed is None else seed)
-    width_bounds = tuple(float(v) for v in net.width_bounds)
-    theta0 = initial_theta(x, U, net.n_hidden, width_bounds, np.random.default_rng([seed, 0]))
-    loss = LossGradient(net.n_hidden, x, U, net.lambdas)
+    rng = np.random.default_rng([int(settings.seed if seed is None else seed), 0])
+    theta0 = initial_theta(x, U, settings.n_hidden, settings.width_bounds, rng)
+    loss = LossGradient(settings.n_hidden, x, U, settings.lambdas)
     res = gradient_descent(
         loss,
         theta0,
-        width_bounds,
+        settings.width_bounds,
         learning_rates=learning_rates,
         max_iter=max_iter,
         time_budget_s=time_budget_s,
@@ -414,27 +457,39 @@ def fit_gradient_descent(
         progress=progress,
         t_start=t0,
     )
+    report = _descent_report(loss, res, U, settings.output_bounds, step, t0)
+    if res.status == "diverged" or not math.isfinite(report.sse):
+        raise FitError("gradient descent diverged (lower the learning rates)", report)
+    fitted = net.from_theta(res.theta, scaler, fit_report=report, **net.get_params())
+    fitted.fit_history_ = res.history
+    return fitted
+
+
+def _descent_report(
+    loss: LossGradient,
+    res: DescentResult,
+    U: np.ndarray,
+    output_bounds: tuple[float, float],
+    step: str,
+    t0: float,
+) -> FitReport:
+    """FitReport of a descent: SSE and bound violation on every training sample."""
     e = loss.residuals(res.theta)
     sse = float(e @ e) if np.all(np.isfinite(e)) else math.inf
     un = U - e
-    lo, hi = net.output_bounds
+    lo, hi = output_bounds
     max_viol = float(max(0.0, np.max(lo - un), np.max(un - hi))) if math.isfinite(sse) else math.inf
-    report = FitReport(
+    return FitReport(
         solver="gradient-descent",
         status=res.status,
         success=res.status != "diverged" and max_viol <= _VIOLATION_TOL_V,
         converged=res.status in ("target_reached", "converged"),
         iterations=res.iterations,
         sse=sse,
-        rms_v=math.sqrt(sse / X.shape[0]),
+        rms_v=math.sqrt(sse / U.size),
         max_violation_v=max_viol,
         wall_time_s=time.perf_counter() - t0,
-        n_samples=int(X.shape[0]),
+        n_samples=int(U.size),
         n_constraint_samples=0,
         hessian=f"none, {step} step",
     )
-    if res.status == "diverged" or not math.isfinite(sse):
-        raise FitError("gradient descent diverged (lower the learning rates)", report)
-    net._set_fitted(scaler, res.theta, report)
-    net.fit_history_ = res.history
-    return report

@@ -3,8 +3,8 @@
 The paper bounds the number of hidden nodes by eq. 2 (7–17 in its text; eq. 2 itself gives
 3–17 for 4 inputs and 1 output, docs/design.md §5) and picks the count with the smallest SSE,
 using cross-validation against overfitting. :func:`select_hidden_nodes` fits one
-:class:`~piezo_opt.rbf.network.RBFNetwork` (IPOPT) per candidate and fold on the training part of
-each fold and scores it on the held-out part.
+network (IPOPT, :func:`~piezo_opt.training.solve.fit_nlp`, with its own feature scaling) per
+candidate and fold on the training part of each fold and scores it on the held-out part.
 
 The SSE is reported *per sample* (the mean squared error, V²) so training and validation
 folds of different sizes compare. Folds are a seeded random partition of the samples
@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.io import atomic_write
-from piezo_opt.rbf.core import check_features, check_targets
-from piezo_opt.rbf.network import RBFNetwork
-from piezo_opt.training.solve import FitError, FitReport
+from piezo_opt.rbf.core import check_features, check_targets, rbf_forward, unpack_theta
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.training.problem import FitSettings
+from piezo_opt.training.solve import FitError, FitReport, fit_nlp
 
 __all__ = [
     "CandidateScore",
@@ -211,13 +212,15 @@ def select_hidden_nodes(
     k_folds: int = 5,
     seed: int = 0,
     shuffle: bool = True,
+    compress: str = "asinh",
     progress: Callable[[int, int, FitReport | None], None] | None = None,
-    **net_kwargs: Any,
+    **fit_settings: Any,
 ) -> NodeSelection:
     """Choose the number of hidden nodes by k-fold cross-validated SSE.
 
-    For every candidate J and fold, an ``RBFNetwork(J, **net_kwargs)`` is fitted (IPOPT) to
-    the other folds, with its own feature scaling, and scored on the held-out fold.
+    For every candidate J and fold, a network with ``FitSettings(J, **fit_settings)`` is
+    fitted (IPOPT) to the other folds, with its own feature scaling, and scored on the
+    held-out fold.
 
     Parameters
     ----------
@@ -230,15 +233,17 @@ def select_hidden_nodes(
     k_folds : int, default 5
         Folds.
     seed : int, default 0
-        Seed of the folds, and of the networks' initialisation unless ``net_kwargs`` sets
-        ``seed``.
+        Seed of the folds, and of the networks' initialisation unless ``fit_settings``
+        sets ``seed``.
     shuffle : bool, default True
         Random folds (True) or contiguous blocks (False), see the module notes.
+    compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
+        Feature compression of each fold's scaling (:class:`FeatureScaler`).
     progress : callable, optional
         ``progress(n_hidden, fold, report)`` after each fit (``report`` None if it failed).
-    **net_kwargs
-        Other :class:`~piezo_opt.rbf.network.RBFNetwork` hyper-parameters (``max_iter``,
-        ``hessian``, ``regularization``, …).
+    **fit_settings
+        Other :class:`~piezo_opt.training.problem.FitSettings` fields (``max_iter``,
+        ``hessian``, ``lambdas``, …).
 
     Returns
     -------
@@ -256,48 +261,72 @@ def select_hidden_nodes(
     cands: Sequence[int] = [int(c) for c in candidates]
     if not cands or any(c < 1 for c in cands):
         raise ValueError(f"candidates must be positive node counts, got {cands}")
-    if "n_hidden" in net_kwargs:
-        raise ValueError("n_hidden is set by the candidates, not by net_kwargs")
-    net_kwargs.setdefault("seed", seed)
+    if "n_hidden" in fit_settings:
+        raise ValueError("n_hidden is set by the candidates, not by fit_settings")
+    fit_settings.setdefault("seed", seed)
     folds = kfold_indices(X.shape[0], k_folds, seed=seed, shuffle=shuffle)
-    all_idx = np.arange(X.shape[0])
     scores = []
     for j in cands:
-        val, train, times = [], [], []
+        settings = FitSettings(j, **fit_settings)
+        fits = []
         for f, val_idx in enumerate(folds):
-            train_idx = np.setdiff1d(all_idx, val_idx, assume_unique=True)
-            net = RBFNetwork(j, **net_kwargs)
-            t_fit = time.perf_counter()
-            try:
-                net.fit(X[train_idx], U[train_idx])
-            except FitError:
-                val.append(math.nan)
-                train.append(math.nan)
-                times.append(time.perf_counter() - t_fit)
-                if progress is not None:
-                    progress(j, f, None)
-                continue
-            times.append(time.perf_counter() - t_fit)
-            e_val = U[val_idx] - net.predict(X[val_idx])
-            val.append(float(e_val @ e_val) / val_idx.size)
-            train.append(net.fit_report_.sse / train_idx.size)
+            fits.append(_fit_fold(X, U, val_idx, settings, compress))
             if progress is not None:
-                progress(j, f, net.fit_report_)
-        ok = np.isfinite(val)
-        v = np.asarray(val)[ok]
-        scores.append(
-            CandidateScore(
-                n_hidden=j,
-                val_sse_per_sample_mean=float(v.mean()) if v.size else math.nan,
-                val_sse_per_sample_std=float(v.std(ddof=1)) if v.size > 1 else math.nan,
-                train_sse_per_sample_mean=float(np.asarray(train)[ok].mean())
-                if v.size
-                else math.nan,
-                fit_time_s=float(np.mean(times)),
-                n_failed=int(np.sum(~ok)),
-                fold_val_sse_per_sample=tuple(float(x) for x in val),
-            )
-        )
+                progress(j, f, fits[-1][2])
+        scores.append(_candidate_score(j, fits))
+    return _selection(scores, folds, seed, shuffle, X.shape[0], t0)
+
+
+def _fit_fold(
+    X: np.ndarray, U: np.ndarray, val_idx: np.ndarray, settings: FitSettings, compress: str
+) -> tuple[float, float, FitReport | None, float]:
+    """Fit on the samples outside ``val_idx``, score on it.
+
+    Returns (validation SSE per sample, training SSE per sample (V²), report, fit time (s));
+    NaN scores and no report if the fit failed.
+    """
+    train_idx = np.setdiff1d(np.arange(X.shape[0]), val_idx, assume_unique=True)
+    t_fit = time.perf_counter()
+    scaler = FeatureScaler.from_data(X[train_idx], compress)
+    try:
+        theta, report = fit_nlp(settings, scaler.transform(X[train_idx]), U[train_idx])
+    except FitError:
+        return math.nan, math.nan, None, time.perf_counter() - t_fit
+    fit_time = time.perf_counter() - t_fit
+    c, b, w = unpack_theta(theta, settings.n_hidden)
+    e_val = U[val_idx] - rbf_forward(scaler.transform(X[val_idx]), c, b, w)
+    return float(e_val @ e_val) / val_idx.size, report.sse / train_idx.size, report, fit_time
+
+
+def _candidate_score(
+    n_hidden: int, fits: list[tuple[float, float, FitReport | None, float]]
+) -> CandidateScore:
+    """Means over the folds that did not fail."""
+    val = [fit[0] for fit in fits]
+    ok = np.isfinite(val)
+    v = np.asarray(val)[ok]
+    return CandidateScore(
+        n_hidden=n_hidden,
+        val_sse_per_sample_mean=float(v.mean()) if v.size else math.nan,
+        val_sse_per_sample_std=float(v.std(ddof=1)) if v.size > 1 else math.nan,
+        train_sse_per_sample_mean=float(np.asarray([fit[1] for fit in fits])[ok].mean())
+        if v.size
+        else math.nan,
+        fit_time_s=float(np.mean([fit[3] for fit in fits])),
+        n_failed=int(np.sum(~ok)),
+        fold_val_sse_per_sample=tuple(float(x) for x in val),
+    )
+
+
+def _selection(
+    scores: list[CandidateScore],
+    folds: list[np.ndarray],
+    seed: int,
+    shuffle: bool,
+    n_samples: int,
+    t0: float,
+) -> NodeSelection:
+    """The best candidate and the one-standard-error choice (``t0``: start, s)."""
     valid = [s for s in scores if math.isfinite(s.val_sse_per_sample_mean)]
     if not valid:
         raise ValueError("every cross-validation fit failed; see the FitError of one fit")
@@ -312,6 +341,6 @@ def select_hidden_nodes(
         k_folds=len(folds),
         seed=int(seed),
         shuffle=bool(shuffle),
-        n_samples=int(X.shape[0]),
+        n_samples=int(n_samples),
         wall_time_s=time.perf_counter() - t0,
     )

@@ -67,13 +67,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.rbf.core import N_FEATURES, rbf_forward, unpack_theta
+from piezo_opt.rbf.core import N_FEATURES
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import (
+    FitProblem,
+    FitSettings,
     _LeastSquaresHessian,
     _LeastSquaresState,
     _Objective,
-    _Residuals,
 )
 
 __all__ = [
@@ -271,104 +272,127 @@ def _constraint_subset(x: np.ndarray, u: np.ndarray, m: int) -> np.ndarray:
     return np.unique(np.concatenate([extremes, spread]))
 
 
+@dataclass
+class _SolveResult:
+    """Outcome of one IPOPT solve: θ, status, iterations and the multipliers λ_x, λ_g."""
+
+    theta: np.ndarray
+    status: str
+    success: bool
+    iterations: int
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+
+
+def _ipopt_options(settings: FitSettings, warm: bool) -> dict[str, Any]:
+    """IPOPT options of a solve (``warm``: started from a previous solve's multipliers)."""
+    opts: dict[str, Any] = {
+        "print_time": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": int(settings.max_iter),
+        "ipopt.tol": float(settings.tol),
+        "ipopt.acceptable_tol": max(1e-6, 100 * float(settings.tol)),
+        # the output bounds must hold to 1e-6 V on every sample, not IPOPT's default 1e-4
+        "ipopt.constr_viol_tol": 1e-8,
+        "ipopt.bound_relax_factor": 0.0,
+    }
+    if warm:
+        opts.update(_WARM_START_OPTIONS)
+    return opts
+
+
+def _nlp(
+    problem: FitProblem, hessian: str, cons_idx: np.ndarray, keep: list[Any]
+) -> tuple[dict[str, Any], np.ndarray, _LeastSquaresState | None]:
+    """The NLP as CasADi expressions, its parameter values and the callbacks' shared state.
+
+    With the 'exact' Hessian the objective is the whole-matrix MX expression (data as
+    parameters, CasADi differentiates it); otherwise it is a callback on the compiled
+    per-sample terms and only the constraint samples are parameters. Callbacks that must
+    outlive the solve are appended to ``keep``.
+    """
+    x, u = problem.x, problem.u
+    n, m = x.shape[0], cons_idx.size
+    theta = ca.MX.sym("theta", problem.n_theta)
+    state = None
+    if hessian == "exact":
+        n_p = N_FEATURES * n + n + N_FEATURES * m
+        p = ca.MX.sym("p", n_p)
+        data = (
+            ca.reshape(p[: N_FEATURES * n], n, N_FEATURES),
+            p[N_FEATURES * n : N_FEATURES * n + n],
+        )
+        pv = np.concatenate([x.ravel(order="F"), u, x[cons_idx].ravel(order="F")])
+    else:
+        n_p = N_FEATURES * m
+        p = ca.MX.sym("p", n_p)
+        data = None
+        pv = x[cons_idx].ravel(order="F")
+    xc = ca.reshape(p[n_p - N_FEATURES * m :], m, N_FEATURES)
+    f, g = problem.symbolic(theta, xc, data)
+    if f is None:
+        state = problem.least_squares_state(hessian == "least-squares")
+        obj = _Objective(state)
+        keep.append(obj)
+        f = obj(theta)
+    return {"x": theta, "p": p, "f": f, "g": g}, pv, state
+
+
 def _solve(
-    net: Any,
-    x: np.ndarray,
-    u: np.ndarray,
+    problem: FitProblem,
+    settings: FitSettings,
     cons_idx: np.ndarray,
     theta0: np.ndarray,
-    residuals: _Residuals,
     progress: Callable[[int, float], None] | None,
     warm: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, str, bool, int, np.ndarray, np.ndarray]:
-    """One IPOPT solve; returns (θ, status, success, iterations, λ_x, λ_g).
+) -> _SolveResult:
+    """One IPOPT solve of ``problem`` with the output constraint on ``cons_idx``.
 
     ``warm`` = (λ_x, λ_g) of a previous solve (λ_g per row of ``cons_idx``, 0 for new rows)
     starts IPOPT from those multipliers with a small barrier parameter: a refinement round
     then continues from the previous optimum instead of re-centring away from it.
     """
-    j = net.n_hidden
-    n, m = x.shape[0], cons_idx.size
-    n_th = 6 * j
-    theta = ca.MX.sym("theta", n_th)
-    c, b, w = unpack_theta(theta, j)
-    lam = net.lambdas
-    lam_diag = np.concatenate([np.full(4 * j, lam[0]), np.full(j, lam[1]), np.full(j, lam[2])])
     keep: list[Any] = []  # callbacks must outlive the solve
-    if net.hessian == "exact":
-        # CasADi differentiates the whole-matrix MX objective (data as parameters)
-        n_p = N_FEATURES * n + n + N_FEATURES * m
-        p = ca.MX.sym("p", n_p)
-        xs = ca.reshape(p[: N_FEATURES * n], n, N_FEATURES)
-        us = p[N_FEATURES * n : N_FEATURES * n + n]
-        e = us - rbf_forward(xs, c, b, w)
-        f = 0.5 * ca.sumsqr(e) + 0.5 * ca.sum1(ca.DM(lam_diag) * theta**2)
-        pv = np.concatenate([x.ravel(order="F"), u, x[cons_idx].ravel(order="F")])
-    else:
-        # objective and gradient from the compiled per-sample terms (Python callbacks); only
-        # the constraint samples are parameters of the NLP
-        n_p = N_FEATURES * m
-        p = ca.MX.sym("p", n_p)
-        state = _LeastSquaresState(residuals, lam_diag, net.hessian == "least-squares")
-        obj = _Objective(state)
-        keep.append(obj)
-        f = obj(theta)
-        pv = x[cons_idx].ravel(order="F")
-    xc = ca.reshape(p[n_p - N_FEATURES * m :], m, N_FEATURES)
-    g = rbf_forward(xc, c, b, w)
-    opts: dict[str, Any] = {
-        "print_time": False,
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
-        "ipopt.max_iter": int(net.max_iter),
-        "ipopt.tol": float(net.tol),
-        "ipopt.acceptable_tol": max(1e-6, 100 * float(net.tol)),
-        # the output bounds must hold to 1e-6 V on every sample, not IPOPT's default 1e-4
-        "ipopt.constr_viol_tol": 1e-8,
-        "ipopt.bound_relax_factor": 0.0,
-    }
-    if warm is not None:
-        opts.update(_WARM_START_OPTIONS)
-    if net.hessian in ("least-squares", "gauss-newton"):
-        exact = net.hessian == "least-squares"
-        hess = _LeastSquaresHessian(state, x[cons_idx], n_p, exact)
+    nlp, pv, state = _nlp(problem, settings.hessian, cons_idx, keep)
+    n_p = pv.size
+    opts = _ipopt_options(settings, warm is not None)
+    if settings.hessian in ("least-squares", "gauss-newton"):
+        exact = settings.hessian == "least-squares"
+        hess = _LeastSquaresHessian(state, problem.x[cons_idx], n_p, exact)
         keep.append(hess)
         opts["hess_lag"] = hess
         if not exact:
             # the watchdog's trial steps jump to objective values 1e4 times larger here
             opts["ipopt.watchdog_shortened_iter_trigger"] = 0
-    elif net.hessian == "limited-memory":
+    elif settings.hessian == "limited-memory":
         opts["ipopt.hessian_approximation"] = "limited-memory"
     if progress is not None:
-        cb = _Progress({"x": n_th, "g": m, "p": n_p}, progress)
+        cb = _Progress({"x": problem.n_theta, "g": cons_idx.size, "p": n_p}, progress)
         keep.append(cb)
         opts["iteration_callback"] = cb
-    solver = ca.nlpsol("rbf_fit", "ipopt", {"x": theta, "p": p, "f": f, "g": g}, opts)
-    b_min, b_max = net.width_bounds
-    lbx = np.full(n_th, -np.inf)
-    ubx = np.full(n_th, np.inf)
-    lbx[4 * j : 5 * j], ubx[4 * j : 5 * j] = b_min, b_max
-    lo, hi = net.output_bounds
+    solver = ca.nlpsol("rbf_fit", "ipopt", nlp, opts)
+    lbx, ubx = problem.theta_bounds()
+    lo, hi = problem.output_bounds
     args: dict[str, Any] = {"x0": theta0, "p": pv, "lbx": lbx, "ubx": ubx, "lbg": lo, "ubg": hi}
     if warm is not None:
         args["lam_x0"], args["lam_g0"] = warm
     sol = solver(**args)
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
-    success = status in _USABLE_STATUS
     del keep
-    return (
-        np.asarray(sol["x"]).ravel(),
-        status,
-        success,
-        int(stats.get("iter_count", 0)),
-        np.asarray(sol["lam_x"]).ravel(),
-        np.asarray(sol["lam_g"]).ravel(),
+    return _SolveResult(
+        theta=np.asarray(sol["x"]).ravel(),
+        status=status,
+        success=status in _USABLE_STATUS,
+        iterations=int(stats.get("iter_count", 0)),
+        lam_x=np.asarray(sol["lam_x"]).ravel(),
+        lam_g=np.asarray(sol["lam_g"]).ravel(),
     )
 
 
 def fit_nlp(
-    net: Any,
+    settings: FitSettings,
     x: np.ndarray,
     u: np.ndarray,
     *,
@@ -379,15 +403,15 @@ def fit_nlp(
 
     Parameters
     ----------
-    net : RBFNetwork
-        Supplies the hyper-parameters (nodes, bounds, λ, Hessian, tolerances, seed, starts).
+    settings : FitSettings
+        Nodes, bounds, λ, Hessian, tolerances, seed and starts.
     x : numpy.ndarray, shape (N, 4)
         Scaled features.
     u : numpy.ndarray, shape (N,)
         Targets (V).
     theta0 : numpy.ndarray, optional
         Starting θ (warm start, one start); default the seeded initialisation of
-        :func:`initial_theta`, ``net.n_starts`` times.
+        :func:`initial_theta`, ``settings.n_starts`` times.
     progress : callable, optional
         ``progress(iteration, objective)`` called every IPOPT iteration.
 
@@ -405,78 +429,91 @@ def fit_nlp(
     """
     t0 = time.perf_counter()
     with _single_threaded_blas():
-        return _fit_nlp(net, x, u, theta0, progress, t0)
+        return _fit_nlp(settings, FitProblem(x, u, settings), theta0, progress, t0)
+
+
+def _start(
+    problem: FitProblem, settings: FitSettings, theta0: np.ndarray | None, start: int
+) -> np.ndarray:
+    """θ of one start: the given warm start, or the seeded initialisation number ``start``."""
+    if theta0 is not None:
+        return problem.check_theta(theta0)
+    rng = np.random.default_rng([int(settings.seed), start])
+    return initial_theta(problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng)
+
+
+def _solve_and_refine(
+    problem: FitProblem,
+    settings: FitSettings,
+    theta: np.ndarray,
+    progress: Callable[[int, float], None] | None,
+) -> tuple[_SolveResult, int, int]:
+    """Solve, add the samples that violate the output bounds, re-solve (a few rounds).
+
+    Returns the last solve, the iterations over all rounds and the constraint samples used.
+    """
+    cons_idx = _constraint_subset(problem.x, problem.u, int(settings.constraint_samples))
+    warm = None
+    iterations = 0
+    for _round in range(_MAX_REFINE_ROUNDS + 1):
+        res = _solve(problem, settings, cons_idx, theta, progress, warm)
+        theta = res.theta
+        iterations += res.iterations
+        if not res.success:
+            break
+        viol = problem.output_violation(theta)
+        bad = np.flatnonzero(viol > _VIOLATION_TOL_V)
+        if bad.size == 0:
+            break
+        worst = bad[np.argsort(viol[bad])[::-1][: max(50, cons_idx.size // 10)]]
+        new_idx = np.union1d(cons_idx, worst)
+        warm = None
+        if _WARM_REFINEMENT and res.status in _CONVERGED_STATUS:
+            # only from a converged solve: after an iteration limit the multipliers
+            # and a small barrier parameter left constrained samples infeasible
+            lam_g_new = np.zeros(new_idx.size)
+            lam_g_new[np.searchsorted(new_idx, cons_idx)] = res.lam_g
+            warm = (res.lam_x, lam_g_new)
+        cons_idx = new_idx
+    return res, iterations, cons_idx.size
 
 
 def _fit_nlp(
-    net: Any,
-    x: np.ndarray,
-    u: np.ndarray,
+    settings: FitSettings,
+    problem: FitProblem,
     theta0: np.ndarray | None,
     progress: Callable[[int, float], None] | None,
     t0: float,
 ) -> tuple[np.ndarray, FitReport]:
-    """Body of :func:`fit_nlp` (``t0``: its start, ``time.perf_counter`` s)."""
-    residuals = _Residuals(net.n_hidden, x, u)
-    lo, hi = net.output_bounds
-    best: tuple[float, np.ndarray, str, bool, int, int] | None = None
+    """Body of :func:`fit_nlp`: the best of the starts (``t0``: its start, s)."""
+    best: tuple[float, _SolveResult, int, int] | None = None
     total_iter = 0
-    n_starts = 1 if theta0 is not None else max(1, int(net.n_starts))
+    n_starts = 1 if theta0 is not None else max(1, int(settings.n_starts))
     for start in range(n_starts):
-        if theta0 is not None:
-            theta = np.array(theta0, dtype=float)
-            if theta.shape != (6 * net.n_hidden,) or not np.all(np.isfinite(theta)):
-                raise ValueError(f"theta0 must be {6 * net.n_hidden} finite values")
-        else:
-            rng = np.random.default_rng([int(net.seed), start])
-            theta = initial_theta(x, u, net.n_hidden, tuple(net.width_bounds), rng)
-        cons_idx = _constraint_subset(x, u, int(net.constraint_samples))
-        warm = None
-        for _round in range(_MAX_REFINE_ROUNDS + 1):
-            theta, status, success, iters, lam_x, lam_g = _solve(
-                net, x, u, cons_idx, theta, residuals, progress, warm
-            )
-            total_iter += iters
-            if not success:
-                break
-            un = u - residuals.residuals(theta)
-            viol = np.maximum(lo - un, un - hi)
-            bad = np.flatnonzero(viol > _VIOLATION_TOL_V)
-            if bad.size == 0:
-                break
-            worst = bad[np.argsort(viol[bad])[::-1][: max(50, cons_idx.size // 10)]]
-            new_idx = np.union1d(cons_idx, worst)
-            warm = None
-            if _WARM_REFINEMENT and status in _CONVERGED_STATUS:
-                # only from a converged solve: after an iteration limit the multipliers
-                # and a small barrier parameter left constrained samples infeasible
-                lam_g_new = np.zeros(new_idx.size)
-                lam_g_new[np.searchsorted(new_idx, cons_idx)] = lam_g
-                warm = (lam_x, lam_g_new)
-            cons_idx = new_idx
-        e = residuals.residuals(theta)
-        sse = float(e @ e)
-        if best is None or (success and (not best[3] or sse < best[0])):
-            best = (sse, theta, status, success, total_iter, cons_idx.size)
-    sse, theta, status, success, _, n_cons = best
-    un = u - residuals.residuals(theta)
-    max_viol = float(max(0.0, np.max(lo - un), np.max(un - hi)))
+        theta = _start(problem, settings, theta0, start)
+        res, iterations, n_cons = _solve_and_refine(problem, settings, theta, progress)
+        total_iter += iterations
+        sse = problem.sse(res.theta)
+        if best is None or (res.success and (not best[1].success or sse < best[0])):
+            best = (sse, res, total_iter, n_cons)
+    sse, res, _, n_cons = best
+    max_viol = problem.max_violation(res.theta)
     report = FitReport(
         solver="ipopt",
-        status=status,
-        success=success and max_viol <= _VIOLATION_TOL_V,
-        converged=status in _CONVERGED_STATUS,
+        status=res.status,
+        success=res.success and max_viol <= _VIOLATION_TOL_V,
+        converged=res.status in _CONVERGED_STATUS,
         iterations=total_iter,
         sse=sse,
-        rms_v=math.sqrt(sse / x.shape[0]),
+        rms_v=math.sqrt(sse / problem.x.shape[0]),
         max_violation_v=max_viol,
         wall_time_s=time.perf_counter() - t0,
-        n_samples=int(x.shape[0]),
+        n_samples=int(problem.x.shape[0]),
         n_constraint_samples=int(n_cons),
-        hessian=str(net.hessian),
+        hessian=str(settings.hessian),
     )
-    if not success:
+    if not res.success:
         raise FitError("IPOPT failed", report)
     if max_viol > _VIOLATION_TOL_V:
         raise FitError("output bounds still violated after refinement", report)
-    return theta, report
+    return res.theta, report
