@@ -152,7 +152,7 @@ class RBFNetwork:
         return self
 
     def fit_settings(self) -> FitSettings:
-        """The settings of the offline fit (validated), from the hyper-parameters."""
+        """Return the settings of the offline fit (validated) from the hyper-parameters."""
         return FitSettings(
             n_hidden=self.n_hidden,
             width_bounds=tuple(self.width_bounds),
@@ -312,7 +312,7 @@ class RBFNetwork:
         fit_report: FitReport | None = None,
         **hyper_parameters: Any,
     ) -> RBFNetwork:
-        """A fitted network with parameters θ and a feature scaling, validated.
+        """Build a fitted network from parameters θ and a feature scaling, validated.
 
         Parameters
         ----------

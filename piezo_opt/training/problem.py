@@ -732,7 +732,7 @@ class FitProblem:
     def symbolic(
         self, theta: ca.MX, x_cons: ca.MX, data: tuple[ca.MX, ca.MX] | None = None
     ) -> tuple[ca.MX | None, ca.MX]:
-        """The NLP as MX expressions of θ: (objective or None, constraints).
+        """Return the NLP as MX expressions of θ: (objective or None, constraints).
 
         The constraints are U_n (V) at the constraint samples ``x_cons`` (m×4). With
         ``data`` = (x (N×4), U (N)) symbolic, the objective is the whole-matrix

@@ -326,7 +326,7 @@ def _selection(
     n_samples: int,
     t0: float,
 ) -> NodeSelection:
-    """The best candidate and the one-standard-error choice (``t0``: start, s)."""
+    """Pick the best candidate and the one-standard-error choice (``t0``: start, s)."""
     valid = [s for s in scores if math.isfinite(s.val_sse_per_sample_mean)]
     if not valid:
         raise ValueError("every cross-validation fit failed; see the FitError of one fit")

@@ -305,7 +305,7 @@ def _ipopt_options(settings: FitSettings, warm: bool) -> dict[str, Any]:
 def _nlp(
     problem: FitProblem, hessian: str, cons_idx: np.ndarray, keep: list[Any]
 ) -> tuple[dict[str, Any], np.ndarray, _LeastSquaresState | None]:
-    """The NLP as CasADi expressions, its parameter values and the callbacks' shared state.
+    """Build the NLP as CasADi expressions, its parameter values and the shared state.
 
     With the 'exact' Hessian the objective is the whole-matrix MX expression (data as
     parameters, CasADi differentiates it); otherwise it is a callback on the compiled
