@@ -218,3 +218,70 @@ def test_warm_start_rejects_bad_init(fitted):
         RBFNetwork(15).fit(X, U, init=RBFNetwork(15))
     with pytest.raises(TypeError, match="fitted RBFNetwork"):
         RBFNetwork(15).fit(X, U, init=net.theta_)
+
+
+# -- building from θ, scikit-learn parameters ------------------------------------------------
+def test_from_theta_builds_the_fitted_network(fitted):
+    net, X, _ = fitted
+    params = net.get_params()
+    back = RBFNetwork.from_theta(net.theta_, net.scaler_, **params)
+    np.testing.assert_array_equal(back.theta_, net.theta_)
+    np.testing.assert_array_equal(back.predict(X), net.predict(X))
+    assert back.get_params() == params and back.scaler_ is net.scaler_
+    assert back.fit_report_ is None
+    with_report = RBFNetwork.from_theta(
+        net.theta_, net.scaler_, fit_report=net.fit_report_, **params
+    )
+    assert with_report.fit_report_ is net.fit_report_
+
+
+def test_from_theta_rejects_bad_input(fitted):
+    net, _, _ = fitted
+    theta, sc = net.theta_, net.scaler_
+    with pytest.raises(ValueError, match="6·J = 90"):
+        RBFNetwork.from_theta(theta[:-1], sc)
+    bad = theta.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        RBFNetwork.from_theta(bad, sc)
+    bad = theta.copy()
+    bad[4 * 15] = 0.0
+    with pytest.raises(ValueError, match="singularity"):
+        RBFNetwork.from_theta(bad, sc)
+    with pytest.raises(TypeError, match="FeatureScaler"):
+        RBFNetwork.from_theta(theta, sc.to_dict())
+    with pytest.raises(ValueError, match="unknown RBFNetwork hyper-parameter"):
+        RBFNetwork.from_theta(theta, sc, n_nodes=15)
+    with pytest.raises(ValueError, match="hessian"):
+        RBFNetwork.from_theta(theta, sc, hessian="newton")
+    with pytest.raises(ValueError, match="singularity"):
+        RBFNetwork.from_theta(theta, sc, width_bounds=(0.0, 2.0))
+
+
+def test_get_params_set_params_round_trip():
+    net = RBFNetwork(9, regularization=(1e-3, 0.0, 1e-5), hessian="exact", compress="cbrt")
+    params = net.get_params()
+    assert RBFNetwork(**params).get_params() == params
+    other = RBFNetwork().set_params(**params)
+    assert other.get_params() == params
+    assert params["regularization"] == (1e-3, 0.0, 1e-5)
+    assert params["width_bounds"] == (0.05, 2.0) and params["n_hidden"] == 9
+    assert RBFNetwork().set_params(max_iter=3) is not None
+    with pytest.raises(ValueError, match="unknown RBFNetwork hyper-parameter"):
+        RBFNetwork().set_params(n_nodes=3)
+
+
+def test_check_params_names_the_bad_hyper_parameter():
+    RBFNetwork().check_params()
+    for kwargs, match in (
+        ({"n_hidden": 0}, "n_hidden"),
+        ({"width_bounds": (0.5, 0.1)}, "width_bounds"),
+        ({"output_bounds": (10.0, 0.0)}, "output_bounds"),
+        ({"regularization": -1.0}, "regularization"),
+        ({"hessian": "newton"}, "hessian"),
+        ({"compress": "log"}, "compress"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            RBFNetwork(**kwargs).check_params()
+    settings = RBFNetwork(7, regularization=1e-4).fit_settings()
+    assert settings.n_hidden == 7 and settings.lambdas == (1e-4, 1e-4, 1e-4)
