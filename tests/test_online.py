@@ -22,7 +22,7 @@ from piezo_opt.learning.law import (
 from piezo_opt.learning.learner import LearningCurve, RunToRunLearner
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.rbf.core import per_group, rbf_forward, unpack_theta
+from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 
@@ -371,3 +371,54 @@ def test_learner_checks_its_settings():
     ):
         with pytest.raises(ValueError, match=match):
             RunToRunLearner(**kwargs).run(plant, traj, _PI())
+
+
+# -- merged helpers against the formulas they replace ---------------------------------------
+def _old_numpy_update(theta, x, u, eta, lam, j, width_bounds, output_bounds):
+    """numpy_update as it was written before it used rbf_jacobian (finite inputs)."""
+    c, b, w = unpack_theta(theta, j)
+    d = x[None, :] - c
+    d2 = np.sum(d * d, axis=1)
+    h = np.exp(-d2 / (2.0 * b * b))
+    u_n = float(h @ w)
+    e = u - u_n
+    wh = w * h
+    g_c = (-e * (wh / (b * b)))[:, None] * d
+    g_b = -e * wh * d2 / (b * b * b)
+    g_w = -e * h
+    grad = np.concatenate([g_c.ravel(), g_b, g_w]) + per_group(lam, j) * theta
+    cand = theta - per_group(eta, j) * grad
+    cand[4 * j : 5 * j] = np.clip(cand[4 * j : 5 * j], *width_bounds)
+    return cand, min(max(u_n, output_bounds[0]), output_bounds[1])
+
+
+def test_numpy_update_matches_the_old_hand_written_gradient():
+    j = 6
+    rng = np.random.default_rng(12)
+    for _ in range(5):
+        theta = pack_theta(
+            rng.uniform(-1, 1, (j, 4)), rng.uniform(0.2, 1.5, j), rng.uniform(-2, 6, j)
+        )
+        x, u = rng.uniform(-1, 1, 4), float(rng.uniform(0, 10))
+        eta, lam = (0.1, 0.05, 0.3), (1e-3, 1e-4, 1e-2)
+        got, u_sat, status = numpy_update(theta, x, u, eta, lam, n_hidden=j)
+        want, u_old = _old_numpy_update(
+            theta, x, u, np.asarray(eta), np.asarray(lam), j, (0.05, 2.0), (0.0, 10.0)
+        )
+        assert status == 0 and u_sat == u_old
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_auto_rates_match_the_old_per_group_loop():
+    from piezo_opt.learning.law import auto_rates
+
+    j = 5
+    jac = np.random.default_rng(3).normal(size=(200, 6 * j))
+    jac[:, 4 * j : 5 * j] = 0.0  # a group with L_g = 0 gets rate 0
+    old = []
+    for sl in (slice(0, 4 * j), slice(4 * j, 5 * j), slice(5 * j, 6 * j)):
+        block = jac[:, sl]
+        lip = float(np.linalg.eigvalsh(block.T @ block / jac.shape[0])[-1])
+        old.append(0.5 / lip if lip > 0 else 0.0)
+    np.testing.assert_allclose(auto_rates(jac, j, 0.5), old, rtol=1e-12, atol=0)
+    assert auto_rates(jac, j, 0.5)[1] == 0.0

@@ -285,3 +285,72 @@ def test_check_params_names_the_bad_hyper_parameter():
             RBFNetwork(**kwargs).check_params()
     settings = RBFNetwork(7, regularization=1e-4).fit_settings()
     assert settings.n_hidden == 7 and settings.lambdas == (1e-4, 1e-4, 1e-4)
+
+
+# -- one θ layout: merged helpers against the formulas they replace ---------------------------
+def test_theta_slices_and_unpack_match_the_old_layout():
+    from piezo_opt.rbf.core import theta_slices
+
+    j = 5
+    theta = np.random.default_rng(4).normal(size=6 * j)
+    sc, sb, sw = theta_slices(j)
+    np.testing.assert_array_equal(theta[sc], theta[: 4 * j])
+    np.testing.assert_array_equal(theta[sb], theta[4 * j : 5 * j])
+    np.testing.assert_array_equal(theta[sw], theta[5 * j : 6 * j])
+    c = unpack_theta(theta, j)[0]
+    np.testing.assert_array_equal(c, theta[: 4 * j].reshape(j, 4))
+    sym = ca.SX.sym("t", 6 * j)
+    cs, bs, ws = unpack_theta(sym, j)
+    f = ca.Function("f", [sym], [ca.vec(cs.T), bs, ws])
+    old = (theta[: 4 * j], theta[4 * j : 5 * j], theta[5 * j :])
+    for got, want in zip(f(theta), old, strict=True):
+        np.testing.assert_array_equal(np.array(got).ravel(), want)
+
+
+def test_node_positions_match_the_old_per_node_orders():
+    from piezo_opt.rbf.core import node_positions
+    from piezo_opt.training.problem import _hessian_pattern
+
+    j = 4
+    old_order = [
+        idx
+        for n in range(j)
+        for idx in (4 * n, 4 * n + 1, 4 * n + 2, 4 * n + 3, 4 * j + n, 5 * j + n)
+    ]
+    np.testing.assert_array_equal(node_positions(j).ravel(), old_order)
+    rows, cols = [], []
+    for n in range(j):
+        cj = [4 * n + i for i in range(4)]
+        bj, wj = 4 * j + n, 5 * j + n
+        pairs = [(cj[i], cj[k]) for i in range(4) for k in range(i, 4)]
+        pairs += [(ci, bj) for ci in cj] + [(ci, wj) for ci in cj] + [(bj, bj), (bj, wj)]
+        rows.extend(r for r, _ in pairs)
+        cols.extend(c for _, c in pairs)
+    got_rows, got_cols = _hessian_pattern(j)
+    np.testing.assert_array_equal(got_rows, rows)
+    np.testing.assert_array_equal(got_cols, cols)
+
+
+def test_per_group_matches_the_old_concatenation():
+    from piezo_opt.rbf.core import per_group
+
+    j, v = 6, (0.3, 1e-4, 7.0)
+    old = np.concatenate([np.full(4 * j, v[0]), np.full(j, v[1]), np.full(j, v[2])])
+    np.testing.assert_array_equal(per_group(v, j), old)
+    lo = per_group((-np.inf, 0.05, -np.inf), j)
+    old_lo = np.full(6 * j, -np.inf)
+    old_lo[4 * j : 5 * j] = 0.05
+    np.testing.assert_array_equal(lo, old_lo)
+
+
+def test_rbf_jacobian_matches_ad_and_the_network_jacobian():
+    from piezo_opt.rbf.core import network_jacobian, rbf_jacobian
+
+    c, b, w = _truth()
+    theta = pack_theta(c, b, w)
+    x = np.random.default_rng(8).uniform(-1, 1, (9, 4))
+    jac = rbf_jacobian(x, c, b, w)
+    np.testing.assert_array_equal(network_jacobian(theta, x), jac)
+    fun = residual_jacobian_function(15)
+    ad = np.array([np.array(fun(theta, np.append(xk, 0.0))).ravel()[1:] for xk in x])
+    np.testing.assert_allclose(-ad, jac, rtol=0, atol=1e-12 * np.abs(jac).max())

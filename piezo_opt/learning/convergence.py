@@ -87,9 +87,11 @@ from typing import Any
 import control
 import numpy as np
 
+from piezo_opt.learning.law import auto_rates
 from piezo_opt.rbf.core import (
     N_FEATURES,
     network_jacobian,
+    per_group,
 )
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive, positive_int
@@ -154,23 +156,11 @@ def _eta_setting(eta: Any) -> str | np.ndarray:
     return rates
 
 
-def _auto_rates(jac: np.ndarray, n_hidden: int, step_fraction: float) -> np.ndarray:
-    """``step_fraction / λ_max(J_gᵀ J_g / N)`` per group, as ``RunToRunLearner._rates``."""
-    j, n = n_hidden, jac.shape[0]
-    rates = []
-    for sl in (slice(0, 4 * j), slice(4 * j, 5 * j), slice(5 * j, 6 * j)):
-        block = jac[:, sl]
-        lip = float(np.linalg.eigvalsh(block.T @ block / n)[-1])
-        rates.append(step_fraction / lip if lip > 0 else 0.0)
-    return np.array(rates)
-
-
 class _Session:
     """One linearised learning session: ``G = I − (I − J H Jᵀ/N)^n`` in eigen form."""
 
     def __init__(self, jac: np.ndarray, rates: np.ndarray, epochs: int) -> None:
-        j = jac.shape[1] // 6
-        h = np.concatenate([np.full(4 * j, rates[0]), np.full(j, rates[1]), np.full(j, rates[2])])
+        h = per_group(rates, jac.shape[1] // 6)
         a = jac * np.sqrt(h) / math.sqrt(jac.shape[0])
         q, s, _ = np.linalg.svd(a, full_matrices=False)
         self.q = q
@@ -221,7 +211,7 @@ def _fit_session(
 ) -> _Fit:
     """Rates (given or 'auto'), halved as the learner's loss check would."""
     j = jac.shape[1] // 6
-    rates = _auto_rates(jac, j, step_fraction) if isinstance(eta, str) else np.asarray(eta)
+    rates = auto_rates(jac, j, step_fraction) if isinstance(eta, str) else np.asarray(eta)
     if not safeguard or residual is None:
         return _Fit(_Session(jac, rates, epochs), rates, 0, True)
     for k in range(MAX_HALVINGS):

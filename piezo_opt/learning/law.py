@@ -83,6 +83,8 @@ from piezo_opt.rbf.core import (
     N_FEATURES,
     per_group,
     rbf_forward,
+    rbf_jacobian,
+    theta_slices,
     unpack_theta,
 )
 from piezo_opt.rbf.scaler import FeatureScaler
@@ -93,6 +95,7 @@ __all__ = [
     "STATUS_NONFINITE_INPUT",
     "STATUS_NONFINITE_RESULT",
     "STATUS_OK",
+    "auto_rates",
     "feedforward_function",
     "gradient_function",
     "numpy_update",
@@ -211,16 +214,31 @@ def _step(
     # sum of two ``if_else`` branches would turn −0.0 into +0.0). When ok = 1 the centres
     # and weights are θ − ηg, exactly ``cand``; the widths are selected twice so that the
     # projected value is returned exactly (inside [b_min, b_max]).
-    wid = slice(4 * j, 5 * j)
+    cen, wid, wei = theta_slices(j)
     widths = _clip(cand[wid], b_min, b_max)
-    c_next = theta[: 4 * j] - ca.if_else(ok, delta[: 4 * j], 0.0)
+    c_next = theta[cen] - ca.if_else(ok, delta[cen], 0.0)
     b_next = ca.if_else(ok, 0.0, theta[wid]) - ca.if_else(ok, -widths, 0.0)
-    w_next = theta[5 * j :] - ca.if_else(ok, delta[5 * j :], 0.0)
+    w_next = theta[wei] - ca.if_else(ok, delta[wei], 0.0)
     theta_next = ca.vertcat(c_next, b_next, w_next)
     status = ca.if_else(
         ok_in, ca.if_else(ok_out, float(STATUS_OK), float(STATUS_NONFINITE_RESULT)), 1.0
     )
     return theta_next, status
+
+
+def auto_rates(jac: np.ndarray, n_hidden: int, step_fraction: float) -> np.ndarray:
+    """Learning rates ``step_fraction / L_g`` per group (C, b, w), the learner's 'auto'.
+
+    L_g is the largest eigenvalue of the group's block of the mean Gauss–Newton matrix
+    ``JᵀJ / N``, J (N×6J) the Jacobian of the residual or of the output in θ (the sign does
+    not matter); a group with L_g = 0 gets rate 0.
+    """
+    rates = []
+    for sl in theta_slices(n_hidden):
+        block = jac[:, sl]
+        lip = float(np.linalg.eigvalsh(block.T @ block / jac.shape[0])[-1])
+        rates.append(step_fraction / lip if lip > 0 else 0.0)
+    return np.array(rates)
 
 
 def _saturate(u_n: ca.SX, output_bounds: Sequence[float]) -> ca.SX:
@@ -490,21 +508,15 @@ def numpy_update(
     lo, hi = output_bounds
     with np.errstate(all="ignore"):
         c, b, w = unpack_theta(theta, j)
-        d = x[None, :] - c
-        d2 = np.sum(d * d, axis=1)
-        h = np.exp(-d2 / (2.0 * b * b))
-        u_n = float(h @ w)
+        jac = rbf_jacobian(x[None, :], c, b, w)[0]
+        u_n = float(jac[theta_slices(j)[2]] @ w)
         u_sat = min(max(u_n, lo), hi) if math.isfinite(u_n) else 0.0
         if not all(np.all(np.isfinite(a)) for a in (x, eta_a, lam_a)) or not math.isfinite(u):
             return theta.copy(), u_sat, STATUS_NONFINITE_INPUT
-        e = u - u_n
-        wh = w * h
-        g_c = (-e * (wh / (b * b)))[:, None] * d
-        g_b = -e * wh * d2 / (b * b * b)
-        g_w = -e * h
-        grad = np.concatenate([g_c.ravel(), g_b, g_w]) + per_group(lam_a, j) * theta
+        grad = -(u - u_n) * jac + per_group(lam_a, j) * theta
         cand = theta - per_group(eta_a, j) * grad
         if not (np.all(np.isfinite(cand)) and math.isfinite(u_n)):
             return theta.copy(), u_sat, STATUS_NONFINITE_RESULT
-        cand[4 * j : 5 * j] = np.clip(cand[4 * j : 5 * j], *width_bounds)
+        wid = theta_slices(j)[1]
+        cand[wid] = np.clip(cand[wid], *width_bounds)
     return cand, u_sat, STATUS_OK

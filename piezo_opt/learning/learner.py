@@ -19,6 +19,7 @@ from piezo_opt.learning.law import (
     STATUS_OK,
     _check_bounds,
     _check_hidden,
+    auto_rates,
     run_update_law,
     update_law,
 )
@@ -26,6 +27,7 @@ from piezo_opt.rbf.core import (
     N_FEATURES,
     per_group,
     rbf_forward,
+    theta_slices,
     unpack_theta,
 )
 from piezo_opt.rbf.network import RBFNetwork
@@ -581,7 +583,7 @@ class RunToRunLearner:
 
         theta = initial_theta(x, u, n_hidden, self._width_bounds(), rng)
         if self.init == "zero":
-            theta[5 * n_hidden :] = 0.0
+            theta[theta_slices(n_hidden)[2]] = 0.0
         return theta
 
     def _make_network(self, theta: np.ndarray, scaler: FeatureScaler) -> RBFNetwork:
@@ -608,13 +610,7 @@ class RunToRunLearner:
         if key not in _CACHE:
             _CACHE[key] = ChunkedMap(residual_jacobian_function(n_hidden), chunk=500)
         jac = _CACHE[key](theta, np.column_stack([x, u]))[:, 1:]
-        j = n_hidden
-        rates = []
-        for sl in (slice(0, 4 * j), slice(4 * j, 5 * j), slice(5 * j, 6 * j)):
-            block = jac[:, sl]
-            lip = float(np.linalg.eigvalsh(block.T @ block / x.shape[0])[-1])
-            rates.append(self.step_fraction / lip if lip > 0 else 0.0)
-        return np.array(rates)
+        return auto_rates(jac, n_hidden, self.step_fraction)
 
     def _learn(
         self, theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int

@@ -25,9 +25,12 @@ from piezo_opt.validation import finite_array, positive_int
 __all__ = [
     "FEATURE_NAMES",
     "network_jacobian",
+    "node_positions",
     "pack_theta",
     "per_group",
     "rbf_forward",
+    "rbf_jacobian",
+    "theta_slices",
     "unpack_theta",
 ]
 
@@ -82,13 +85,26 @@ def pack_theta(centers: np.ndarray, widths: np.ndarray, weights: np.ndarray) -> 
     return np.concatenate([np.asarray(centers).ravel(), np.ravel(widths), np.ravel(weights)])
 
 
+def theta_slices(n_hidden: int) -> tuple[slice, slice, slice]:
+    """Slices of the groups C (4J entries, row-major), b (J) and w (J) in θ."""
+    j = n_hidden
+    return slice(0, 4 * j), slice(4 * j, 5 * j), slice(5 * j, 6 * j)
+
+
+def node_positions(n_hidden: int) -> np.ndarray:
+    """Positions in θ of node j's parameters (C_j0, C_j1, C_j2, C_j3, b_j, w_j), shape (J, 6)."""
+    j = np.arange(n_hidden)[:, None]
+    return np.hstack([4 * j + np.arange(N_FEATURES), 4 * n_hidden + j, 5 * n_hidden + j])
+
+
 def unpack_theta(theta: Any, n_hidden: int) -> tuple[Any, Any, Any]:
     """Split θ into (C (J×4), b (J), w (J)); numpy or CasADi."""
     j = n_hidden
+    sc, sb, sw = theta_slices(j)
     if _is_casadi(theta):
-        return ca.reshape(theta[: 4 * j], 4, j).T, theta[4 * j : 5 * j], theta[5 * j : 6 * j]
+        return ca.reshape(theta[sc], 4, j).T, theta[sb], theta[sw]
     theta = np.asarray(theta, dtype=float)
-    return theta[: 4 * j].reshape(j, 4), theta[4 * j : 5 * j], theta[5 * j : 6 * j]
+    return theta[sc].reshape(j, 4), theta[sb], theta[sw]
 
 
 def check_features(X: Any, name: str = "X") -> np.ndarray:
@@ -175,10 +191,24 @@ def network_jacobian(theta: np.ndarray, x: np.ndarray, n_hidden: int | None = No
     c, b, w = unpack_theta(theta, j)
     if np.any(b <= 0):
         raise ValueError("the widths b in theta must be > 0")
+    return rbf_jacobian(x, c, b, w)
+
+
+def rbf_jacobian(
+    x: np.ndarray, centers: np.ndarray, widths: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
+    """Jacobian ∂U_n/∂θ (N×6J) of the network output at scaled features x, unchecked.
+
+    Columns in θ order [C (row-major), b, w]: ``w_j h_j (x − C_j)/b_j²``,
+    ``w_j h_j ‖x − C_j‖²/b_j³`` and ``h_j`` (eqs. 9–11 with the factor h_j). Non-finite
+    inputs give non-finite entries (numpy's warnings are the caller's to silence);
+    :func:`network_jacobian` is the checked form.
+    """
+    c, b, w = centers, widths, weights
     d = x[:, None, :] - c[None, :, :]
     d2 = np.sum(d * d, axis=2)
     h = np.exp(-d2 / (2.0 * b * b))
     wh = w * h
     jc = (wh / (b * b))[:, :, None] * d
     jb = wh * d2 / (b * b * b)
-    return np.concatenate([jc.reshape(x.shape[0], 4 * j), jb, h], axis=1)
+    return np.concatenate([jc.reshape(x.shape[0], 4 * c.shape[0]), jb, h], axis=1)

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.rbf.core import check_features, check_targets, per_group
+from piezo_opt.rbf.core import check_features, check_targets, per_group, theta_slices
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import FitSettings, _Residuals
@@ -295,7 +295,7 @@ class _WidthProjection:
     """Clip the widths of θ = [C, b, w] to [b_min, b_max] (in place; returns θ)."""
 
     def __init__(self, n_hidden: int, width_bounds: tuple[float, float]) -> None:
-        self.widths = slice(4 * n_hidden, 5 * n_hidden)
+        self.widths = theta_slices(n_hidden)[1]
         self.b_min, self.b_max = (float(v) for v in width_bounds)
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:

@@ -23,7 +23,14 @@ from scipy.linalg.blas import dsyrk
 
 from piezo_opt.compiled import ChunkedMap, compile_function
 from piezo_opt.paper import U_RANGE_V
-from piezo_opt.rbf.core import N_FEATURES, per_group, rbf_forward, unpack_theta
+from piezo_opt.rbf.core import (
+    N_FEATURES,
+    node_positions,
+    per_group,
+    rbf_forward,
+    theta_slices,
+    unpack_theta,
+)
 
 __all__ = [
     "HESSIANS",
@@ -204,11 +211,9 @@ def _weighted_hessian(nodes: list[dict[str, Any]], omega: ca.SX) -> list[ca.SX]:
 
 def _hessian_pattern(n_hidden: int) -> tuple[np.ndarray, np.ndarray]:
     """Positions (row ≤ col) in θ = [C row-major, b, w] of :func:`_weighted_hessian`'s output."""
-    j_tot = n_hidden
     rows, cols = [], []
-    for j in range(j_tot):
-        cj = [4 * j + i for i in range(N_FEATURES)]
-        bj, wj = 4 * j_tot + j, 5 * j_tot + j
+    for pos in node_positions(n_hidden).tolist():
+        cj, bj, wj = pos[:N_FEATURES], pos[N_FEATURES], pos[N_FEATURES + 1]
         pairs = [(cj[i], cj[k]) for i in range(N_FEATURES) for k in range(i, N_FEATURES)]
         pairs += [(ci, bj) for ci in cj] + [(ci, wj) for ci in cj] + [(bj, bj), (bj, wj)]
         rows.extend(r for r, _ in pairs)
@@ -218,13 +223,7 @@ def _hessian_pattern(n_hidden: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _theta_order(n_hidden: int) -> np.ndarray:
     """Positions in θ = [C row-major, b, w] of the per-node gradient entries of _node_terms."""
-    j = n_hidden
-    order = [
-        idx
-        for n in range(j)
-        for idx in (4 * n, 4 * n + 1, 4 * n + 2, 4 * n + 3, 4 * j + n, 5 * j + n)
-    ]
-    return np.asarray(order)
+    return node_positions(n_hidden).ravel()
 
 
 def output_hessian_function(n_hidden: int) -> tuple[ca.Function, np.ndarray, np.ndarray]:
@@ -428,7 +427,7 @@ class _Residuals:
         The node outputs h = exp(a) are kept for the Jacobian and Hessian passes at θ.
         """
         np.exp(self._get("e")(theta)[0], out=self._h)
-        np.dot(self._h[: self.n], theta[5 * self.n_hidden :], out=self._e)
+        np.dot(self._h[: self.n], theta[theta_slices(self.n_hidden)[2]], out=self._e)
         np.subtract(self._u, self._e, out=self._e)
         self._h_theta = np.array(theta, dtype=float)
         return self._e
