@@ -21,7 +21,7 @@ from typing import Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
-from piezo_opt.compiled import ChunkedRunner
+from piezo_opt.compiled import ChunkedRunner, memoize
 from piezo_opt.metrics import e_max, e_rms, window_mask
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import OpenLoopPlant, Plant, as_plant
@@ -217,19 +217,16 @@ def _closed_loop_step(stage: PiezoStage, fb_fun: ca.Function) -> ca.Function:
     )
 
 
-_RUNNERS: dict[str, ChunkedRunner] = {}
-
-
 def _compiled_runner(stage: PiezoStage, fb_fun: ca.Function) -> ChunkedRunner:
     """Build (once per model structure) the compiled closed-loop runner."""
     key = hashlib.sha256((repr(stage.params.structure) + fb_fun.serialize()).encode()).hexdigest()
     if stage.use_compiler:
         key += "-cc"
-    if key not in _RUNNERS:
-        _RUNNERS[key] = ChunkedRunner(
-            _closed_loop_step(stage, fb_fun), use_compiler=stage.use_compiler
-        )
-    return _RUNNERS[key]
+    return memoize(
+        "closed_loop",
+        key,
+        lambda: ChunkedRunner(_closed_loop_step(stage, fb_fun), use_compiler=stage.use_compiler),
+    )
 
 
 def _run_compiled(

@@ -13,6 +13,11 @@ module turns a ``casadi.Function`` of that shape into a fast whole-run evaluator
   of large ``DM`` matrices.
 
 The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``.
+
+Loaded compiled objects are also kept for the life of the process (building one takes code
+generation and hashing even when the shared object is on disk): :func:`memoize` is the one
+process-wide cache, a dict per namespace (``'closed_loop'``, ``'training'``, ``'learning'``)
+filled on first use.
 """
 
 from __future__ import annotations
@@ -23,13 +28,23 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["ChunkedMap", "ChunkedRunner", "StepEvaluator", "cache_dir", "compile_function"]
+__all__ = [
+    "ChunkedMap",
+    "ChunkedRunner",
+    "StepEvaluator",
+    "cache_dir",
+    "compile_function",
+    "memoize",
+    "process_cache",
+]
 
 _CFLAGS = ("-O3", "-fPIC", "-shared")
 
@@ -45,6 +60,40 @@ def cache_dir() -> Path:
     """
     env = os.environ.get("PIEZO_OPT_CACHE_DIR")
     return Path(env) if env else Path.home() / ".cache" / "piezo_opt"
+
+
+_T = TypeVar("_T")
+
+
+_PROCESS_CACHES: dict[str, dict[Hashable, Any]] = {}
+
+
+def process_cache(namespace: str) -> dict[Hashable, Any]:
+    """Return the process-wide cache dict of ``namespace`` (created empty on first use)."""
+    return _PROCESS_CACHES.setdefault(namespace, {})
+
+
+def memoize(namespace: str, key: Hashable, build: Callable[[], _T]) -> _T:
+    """Return the object cached under ``key`` in ``namespace``, calling ``build()`` once.
+
+    Parameters
+    ----------
+    namespace : str
+        Cache of one module (keys of different namespaces never meet).
+    key : hashable
+        What the object depends on (sizes, bounds, a hash of the model structure).
+    build : callable
+        Builds the object when it is not cached yet.
+
+    Returns
+    -------
+    object
+        The cached object (the same one on every call with this key in this process).
+    """
+    cache = process_cache(namespace)
+    if key not in cache:
+        cache[key] = build()
+    return cache[key]
 
 
 def _c_compiler() -> str | None:

@@ -436,3 +436,18 @@ def test_fit_runs_blas_single_threaded_and_restores_the_thread_counts(small):
     )
     assert inside and all(counts == [1] * len(libs) for counts in inside)
     assert [get() for get, _ in libs] == before
+
+
+def test_memoize_builds_once_per_key_and_namespace():
+    from piezo_opt.compiled import memoize, process_cache
+
+    calls = []
+
+    def build():
+        calls.append(1)
+        return object()
+
+    a = memoize("test-memoize", ("k", 1), build)
+    assert memoize("test-memoize", ("k", 1), build) is a and len(calls) == 1
+    assert memoize("test-memoize-other", ("k", 1), build) is not a and len(calls) == 2
+    assert process_cache("test-memoize")[("k", 1)] is a

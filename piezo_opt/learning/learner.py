@@ -12,7 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator
+from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
@@ -63,15 +63,12 @@ def _as_step(law: ca.Function, n_hidden: int, n_samples: int) -> ca.Function:
     )
 
 
-_CACHE: dict[tuple[Any, ...], Any] = {}
-
-
 def _per_run_evaluator(
     n_hidden: int, n_samples: int, width_bounds: Sequence[float], output_bounds: Sequence[float]
 ) -> StepEvaluator:
     """Compiled per-run law for N samples (built once per shape and bounds)."""
-    key = ("run", n_hidden, n_samples, tuple(width_bounds), tuple(output_bounds))
-    if key not in _CACHE:
+
+    def build() -> StepEvaluator:
         law = run_update_law(
             n_hidden,
             n_samples,
@@ -79,16 +76,18 @@ def _per_run_evaluator(
             output_bounds=output_bounds,
             name=f"rbf_run_update_{n_hidden}_{n_samples}",
         )
-        _CACHE[key] = StepEvaluator(_as_step(law, n_hidden, n_samples))
-    return _CACHE[key]
+        return StepEvaluator(_as_step(law, n_hidden, n_samples))
+
+    key = ("run", n_hidden, n_samples, tuple(width_bounds), tuple(output_bounds))
+    return memoize("learning", key, build)
 
 
 def _per_sample_runner(
     n_hidden: int, width_bounds: Sequence[float], output_bounds: Sequence[float]
 ) -> ChunkedRunner:
     """Compiled per-sample law streamed over a run (``mapaccum`` over chunks)."""
-    key = ("sample", n_hidden, tuple(width_bounds), tuple(output_bounds))
-    if key not in _CACHE:
+
+    def build() -> ChunkedRunner:
         law = update_law(
             n_hidden,
             width_bounds=width_bounds,
@@ -106,8 +105,11 @@ def _per_sample_runner(
             ["x", "w", "p"],
             ["x_next", "out"],
         )
-        _CACHE[key] = ChunkedRunner(step, chunk=500)
-    return _CACHE[key]
+        return ChunkedRunner(step, chunk=500)
+
+    return memoize(
+        "learning", ("sample", n_hidden, tuple(width_bounds), tuple(output_bounds)), build
+    )
 
 
 # -- run-to-run learning (Algorithm 2) ---------------------------------------------------------
@@ -606,10 +608,12 @@ class RunToRunLearner:
             return np.asarray(self.eta, dtype=float)
         from piezo_opt.training.problem import residual_jacobian_function
 
-        key = ("jac", n_hidden)
-        if key not in _CACHE:
-            _CACHE[key] = ChunkedMap(residual_jacobian_function(n_hidden), chunk=500)
-        jac = _CACHE[key](theta, np.column_stack([x, u]))[:, 1:]
+        jac_map = memoize(
+            "learning",
+            ("jac", n_hidden),
+            lambda: ChunkedMap(residual_jacobian_function(n_hidden), chunk=500),
+        )
+        jac = jac_map(theta, np.column_stack([x, u]))[:, 1:]
         return auto_rates(jac, n_hidden, self.step_fraction)
 
     def _learn(

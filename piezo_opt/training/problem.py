@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg.blas import dsyrk
 
-from piezo_opt.compiled import ChunkedMap, compile_function
+from piezo_opt.compiled import ChunkedMap, compile_function, memoize
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.rbf.core import (
     N_FEATURES,
@@ -114,13 +114,6 @@ _CHUNK = 500
 
 
 _SMALL_CHUNK = 50
-
-
-#: Compiled mapped functions of this process, by (name, kind, chunk, reduced outputs).
-_COMPILED: dict[tuple[str, str, int, tuple[int, ...]], ca.Function] = {}
-
-
-_COMPILED_MAPS: dict[tuple[str, str, int, tuple[int, ...]], ChunkedMap] = {}
 
 
 # -- the residual Jacobian (Gauss-Newton and gradient descent) -------------------------------
@@ -343,11 +336,13 @@ class _ChunkedOutputs:
         self.n_chunks = data[0].shape[0] // chunk
         n_out = fun.n_out()
         # the compiled map is kept per process: code generation and hashing take ~0.1 s
-        key = (fun.name(), kind, chunk, tuple(reduce))
-        if key not in _COMPILED:
-            mapped = fun.map(f"{fun.name()}_x{chunk}", "serial", chunk, [0], list(reduce))
-            _COMPILED[key] = compile_function(mapped)
-        self._fun = _COMPILED[key]
+        self._fun = memoize(
+            "training",
+            ("map", fun.name(), kind, chunk, tuple(reduce)),
+            lambda: compile_function(
+                fun.map(f"{fun.name()}_x{chunk}", "serial", chunk, [0], list(reduce))
+            ),
+        )
         self._reduce = reduce
         self._theta = np.zeros(fun.size1_in(0))
         self._data = data
@@ -577,11 +572,11 @@ class _ObjectiveGradient(ca.Callback):
 
 def _constraint_hessian_map(n_hidden: int) -> ChunkedMap:
     """Compiled Σ_c ω_c ∇²U_n(x_c) over constraint samples (one per J and process)."""
-    key = ("constraint_hessian", str(n_hidden), _SMALL_CHUNK, (0,))
-    if key not in _COMPILED_MAPS:
-        fun = output_hessian_function(n_hidden)[0]
-        _COMPILED_MAPS[key] = ChunkedMap(fun, chunk=_SMALL_CHUNK, reduce=True)
-    return _COMPILED_MAPS[key]
+    return memoize(
+        "training",
+        ("constraint_hessian", n_hidden, _SMALL_CHUNK),
+        lambda: ChunkedMap(output_hessian_function(n_hidden)[0], chunk=_SMALL_CHUNK, reduce=True),
+    )
 
 
 class _LeastSquaresHessian(ca.Callback):
