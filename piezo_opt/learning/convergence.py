@@ -436,6 +436,54 @@ def learning_samples(trajectory: Any, skip_periods: int = 1, max_samples: int = 
     return idx
 
 
+def _probe_residual(
+    network: RBFNetwork,
+    trajectory: Any,
+    result: Any,
+    idx: np.ndarray,
+    X: np.ndarray,
+    phi: np.ndarray,
+) -> tuple[np.ndarray | None, str]:
+    """Residual the emulated loss check sees (V; None if zero) and where it comes from.
+
+    A run's ``u − U_n`` on the learning samples, or else the probe directions summed.
+    """
+    if result is not None:
+        if np.asarray(result.u).size != trajectory.n_samples:
+            raise ValueError(
+                f"result has {np.asarray(result.u).size} samples, the trajectory "
+                f"{trajectory.n_samples}"
+            )
+        residual: np.ndarray | None = np.asarray(result.u, dtype=float)[idx] - network.predict(X)
+        source = "result"
+    else:
+        residual = phi.real.sum(axis=1)
+        source = "harmonics"
+    return (residual if np.any(residual) else None), source
+
+
+def _session_gains(
+    session: _Session | None, t: np.ndarray, f: np.ndarray, phi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Gains L at the frequencies ``f`` (Hz), coupling matrix on the basis ``phi``, μ_max.
+
+    All zero when the safeguard rejected the session (``session`` None); the coupling is
+    NaN when the learned directions overflowed.
+    """
+    n_basis = phi.shape[1]
+    if session is None:
+        return np.zeros(f.size), np.zeros((n_basis, n_basis), dtype=complex), 0.0
+    probes = np.exp(2j * np.pi * np.outer(t, f))
+    gains = np.array([session.gain(probes[:, i]) for i in range(f.size)])
+    with np.errstate(over="ignore", invalid="ignore"):
+        learned = session.q @ (session.fitted[:, None] * (session.q.T @ phi))
+    if np.all(np.isfinite(learned)):
+        coupling = np.linalg.lstsq(phi, learned, rcond=None)[0]
+    else:
+        coupling = np.full((n_basis, n_basis), np.nan, dtype=complex)
+    return gains, coupling, session.mu_max
+
+
 def learning_gains(
     network: RBFNetwork,
     trajectory: Any,
@@ -493,37 +541,11 @@ def learning_gains(
             f"the {idx.size} learning samples cannot resolve {basis.size} harmonic components: "
             "use fewer frequencies or a longer trajectory"
         )
-    if result is not None:
-        if np.asarray(result.u).size != trajectory.n_samples:
-            raise ValueError(
-                f"result has {np.asarray(result.u).size} samples, the trajectory "
-                f"{trajectory.n_samples}"
-            )
-        residual: np.ndarray | None = np.asarray(result.u, dtype=float)[idx] - network.predict(X)
-        source = "result"
-    else:
-        residual = phi.real.sum(axis=1)
-        source = "harmonics"
-    if not np.any(residual):
-        residual = None
+    residual, source = _probe_residual(network, trajectory, result, idx, X, phi)
     fit = _fit_session(
         jac, settings["eta"], settings["epochs"], settings["step_fraction"], residual, safeguard
     )
-    if fit.session is None:
-        gains = np.zeros(f.size)
-        coupling = np.zeros((basis.size, basis.size), dtype=complex)
-        mu_max = 0.0
-    else:
-        session = fit.session
-        probes = np.exp(2j * np.pi * np.outer(t, f))
-        gains = np.array([session.gain(probes[:, i]) for i in range(f.size)])
-        with np.errstate(over="ignore", invalid="ignore"):
-            learned = session.q @ (session.fitted[:, None] * (session.q.T @ phi))
-        if np.all(np.isfinite(learned)):
-            coupling = np.linalg.lstsq(phi, learned, rcond=None)[0]
-        else:
-            coupling = np.full((basis.size, basis.size), np.nan, dtype=complex)
-        mu_max = session.mu_max
+    gains, coupling, mu_max = _session_gains(fit.session, t, f, phi)
     return LearningGains(
         freqs_hz=f,
         L=gains,

@@ -256,6 +256,24 @@ def _mean_loss(theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -
         return float(0.5 * np.mean(e * e))
 
 
+@dataclass
+class _SessionState:
+    """Mutable state of one learning session (:meth:`RunToRunLearner.run`).
+
+    ``best`` is (lowest e_rms (µm), its run, the θ that run used).
+    """
+
+    scaler: FeatureScaler | None
+    theta: np.ndarray | None
+    rng: np.random.Generator
+    active: bool
+    triggered: int | None
+    best: tuple[float, int, np.ndarray | None]
+    stopped: int | None = None
+    reason: str = "n_runs"
+    last_learned_rms: float | None = None
+
+
 class RunToRunLearner:
     """Run-to-run learning of the RBF feedforward (the paper's Algorithm 2) on any Plant.
 
@@ -491,77 +509,97 @@ class RunToRunLearner:
 
         self._check()
         t_start = time.perf_counter()
-        j = self._n_hidden()
+        state = self._start(trajectory)
+        records: list[RunRecord] = []
+        for k in range(1, self.n_runs + 1):
+            ff = None if state.theta is None else self._make_network(state.theta, state.scaler)
+            res = simulate(plant, trajectory, ff, feedback, seed=seed)
+            records.append(self._after_run(state, res, k))
+            self.last_result_ = res
+        if state.triggered is None:
+            state.reason = "not_triggered"
+        self.network_ = self._final_network(state)
+        self.curve_ = LearningCurve(
+            runs=tuple(records),
+            trajectory=getattr(trajectory, "name", ""),
+            mode=self.mode,
+            features=self.features,
+            triggered_at_run=state.triggered,
+            stopped_at_run=state.stopped,
+            stop_reason=state.reason,
+            best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
+            wall_time_s=time.perf_counter() - t_start,
+            settings=self.get_params(),
+        )
+        return self.curve_
+
+    # -- the session's steps -------------------------------------------------------------------
+    def _start(self, trajectory: Any) -> _SessionState:
+        """State before run 1: the start network's θ and scaling, or none yet."""
         if self.network is not None:
             scaler: FeatureScaler | None = self.network.scaler_
             theta: np.ndarray | None = self.network.theta_.copy()
         else:
             scaler = None if self.features == "output" else self._scaler(trajectory.features())
             theta = None
-        rng = np.random.default_rng(self.seed)
-        records: list[RunRecord] = []
         active = self.trigger_um is None
-        triggered = 1 if active else None
-        stopped: int | None = None
-        reason = "n_runs"
-        best = (math.inf, 0, theta)
-        last_learned_rms: float | None = None
-        for k in range(1, self.n_runs + 1):
-            ff = None if theta is None else self._make_network(theta, scaler)
-            res = simulate(plant, trajectory, ff, feedback, seed=seed)
-            e_rms = res.e_rms_um
-            rec = RunRecord(
-                run=k,
-                e_max_um=res.e_max_um,
-                e_rms_um=e_rms,
-                e_max_measured_um=res.e_max_measured_um,
-                e_rms_measured_um=res.e_rms_measured_um,
-                n_saturated=int(res.n_saturated),
-            )
-            if e_rms < best[0]:
-                best = (e_rms, k, None if theta is None else theta.copy())
-            if stopped is None and not active and e_rms > self.trigger_um:
-                active, triggered = True, k
-            if stopped is None and active:
-                if last_learned_rms is not None and e_rms > (1 + self.rise_tol) * best[0]:
-                    stopped, reason = k, "diverging"
-                    theta = None if best[2] is None else best[2].copy()
-                elif (
-                    last_learned_rms is not None
-                    and abs(e_rms - last_learned_rms) <= self.rtol * last_learned_rms
-                ):
-                    stopped, reason = k, "converged"
-                else:
-                    data = self._dataset(res)
-                    if scaler is None:
-                        scaler = self._scaler(data.X)
-                    x = scaler.transform(data.X)
-                    if theta is None:
-                        theta = self._initial_theta(x, data.U, j, rng)
-                    theta, info = self._learn(theta, x, data.U, j)
-                    rec = dataclasses.replace(rec, learned=True, **info)
-                    last_learned_rms = e_rms
-            records.append(rec)
-            self.last_result_ = res
-        if triggered is None:
-            reason = "not_triggered"
-        self.network_ = None
-        if theta is not None and scaler is not None:
-            final = best[2] if reason == "diverging" and best[2] is not None else theta
-            self.network_ = self._make_network(final, scaler)
-        self.curve_ = LearningCurve(
-            runs=tuple(records),
-            trajectory=getattr(trajectory, "name", ""),
-            mode=self.mode,
-            features=self.features,
-            triggered_at_run=triggered,
-            stopped_at_run=stopped,
-            stop_reason=reason,
-            best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
-            wall_time_s=time.perf_counter() - t_start,
-            settings=self.get_params(),
+        return _SessionState(
+            scaler=scaler,
+            theta=theta,
+            rng=np.random.default_rng(self.seed),
+            active=active,
+            triggered=1 if active else None,
+            best=(math.inf, 0, theta),
         )
-        return self.curve_
+
+    def _after_run(self, state: _SessionState, res: Any, k: int) -> RunRecord:
+        """Record run k, update trigger and stopping rule, learn from it if still learning."""
+        e_rms = res.e_rms_um
+        rec = RunRecord(
+            run=k,
+            e_max_um=res.e_max_um,
+            e_rms_um=e_rms,
+            e_max_measured_um=res.e_max_measured_um,
+            e_rms_measured_um=res.e_rms_measured_um,
+            n_saturated=int(res.n_saturated),
+        )
+        if e_rms < state.best[0]:
+            state.best = (e_rms, k, None if state.theta is None else state.theta.copy())
+        if state.stopped is None and not state.active and e_rms > self.trigger_um:
+            state.active, state.triggered = True, k
+        if state.stopped is not None or not state.active:
+            return rec
+        last = state.last_learned_rms
+        if last is not None and e_rms > (1 + self.rise_tol) * state.best[0]:
+            state.stopped, state.reason = k, "diverging"
+            state.theta = None if state.best[2] is None else state.best[2].copy()
+        elif last is not None and abs(e_rms - last) <= self.rtol * last:
+            state.stopped, state.reason = k, "converged"
+        else:
+            info = self._learn_from_run(state, res)
+            rec = dataclasses.replace(rec, learned=True, **info)
+            state.last_learned_rms = e_rms
+        return rec
+
+    def _learn_from_run(self, state: _SessionState, res: Any) -> dict[str, Any]:
+        """Learn from one run's data (scaling and start θ on first use); record fields."""
+        j = self._n_hidden()
+        data = self._dataset(res)
+        if state.scaler is None:
+            state.scaler = self._scaler(data.X)
+        x = state.scaler.transform(data.X)
+        if state.theta is None:
+            state.theta = self._initial_theta(x, data.U, j, state.rng)
+        state.theta, info = self._learn(state.theta, x, data.U, j)
+        return info
+
+    def _final_network(self, state: _SessionState) -> RBFNetwork | None:
+        """Return the network after the session (the best run's if learning diverged)."""
+        if state.theta is None or state.scaler is None:
+            return None
+        best = state.best[2]
+        final = best if state.reason == "diverging" and best is not None else state.theta
+        return self._make_network(final, state.scaler)
 
     # -- pieces ----------------------------------------------------------------------------
     def _scaler(self, X: np.ndarray) -> FeatureScaler:
