@@ -191,7 +191,7 @@ def test_known_15_node_network_is_recovered_to_sse_1e_8():
     """Data of a known 15-node RBF; IPOPT from the truth perturbed by 5 % (seeded).
 
     Measured: the perturbed start has SSE ≈ 1 V²; the fit ends at ≈ 1e-9 V². From the
-    k-means++ start the same problem stalls near 1e-6 V² (see the issue's closing note).
+    k-means++ start the same problem stalls near 1e-6 V².
     """
     X = random_features(300)
     sc = FeatureScaler.from_data(X)

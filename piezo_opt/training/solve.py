@@ -1,10 +1,7 @@
-"""Offline training of the RBF network: a bounded NLP solved by IPOPT (paper §II-B).
+"""Offline training of the RBF network: the IPOPT solve of the bounded NLP (paper §II-B).
 
-Problem (scaled features x_k, targets U_k in V, parameters θ = (C, b, w))::
-
-    minimise    ½ Σ_k (U_k − U_n(x_k; θ))²  +  ½ Σ_g λ_g ‖θ_g‖²      (eq. 8, eq. 15's λ)
-    subject to  b_min ≤ b_j ≤ b_max                                    (widths)
-                u_lo ≤ U_n(x_k; θ) ≤ u_hi   for k in a constraint set   (output, V)
+The problem (objective, width bounds, output bounds on a constraint set) is described in
+:mod:`piezo_opt.training.problem`; this module solves it.
 
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
 Hessians, IPOPT sees the objective through Python callbacks backed by compiled per-sample
@@ -27,26 +24,9 @@ feature and of the target, plus an even spread, at most ``constraint_samples``);
 solve every sample is checked and violators are added and the problem re-solved, at most
 three times. A round that follows a converged solve is warm started from θ and that solve's
 multipliers (new rows at 0) with a small barrier parameter; after an iteration limit the
-round restarts cold from θ (warm starts from unconverged multipliers left constrained
-samples infeasible, 8e-4 V after four rounds of 40 iterations on a user plant). A cold
-round after a converged one re-centred the iterate and needed hundreds of iterations; on a
-250-sample problem with targets above the bound the cold-only scheme failed after a 1e-14
-relative perturbation of the targets (max violation 3e-4 V after four rounds of 300
-iterations), which this scheme fits (SSE 114.4–115.75 V²).
-
-Measured (2 cores, the default set of ``benchmarks/bench_training.py``: N = 20,000, 15
-nodes, 197 constraint samples, 500 iterations, least-squares Hessian). Before: 37 s on an
-idle machine (74 ms/iteration: Hessian callback 54 ms — residual-Jacobian map 13 ms,
-exact output Hessians 22 ms, JᵀJ 6.5 ms; MX gradient 25 ms and objective 9.5 ms; IPOPT's
-own work ~6 ms; nlpsol build 1 s). With the other core busy the same code took 57–63 s
-for 100 iterations: OpenBLAS's second thread (MUMPS's KKT solves, JᵀJ) busy-waited and
-doubled the CPU time. After: 21.9–22.8 s (load average ≤ 2; 44–46 ms/iteration, one core;
-``solver.stats()`` of a 25 s run: accepted-point pass with gradient 24 ms, trial-point
-objective 7.4 ms per call (1.1 calls per iteration), Hessian callback (``syrk`` and
-assembly) 6.9 ms, IPOPT's search direction 8.5 ms, constraint Jacobian 0.9 ms). The
-iterates are those of the old code up to rounding (SSE after 100 iterations 12.835 V²
-both); after 500 iterations the SSE is 5.97–6.05 V² depending on rounding (old 6.04 V²).
-The SSE still falls ~2 % per 50 iterations at 500, so the iteration limit is kept.
+round restarts cold from θ (warm starts from unconverged multipliers can leave constrained
+samples infeasible). A cold round after a converged one would re-centre the iterate and
+need many more iterations.
 
 Initialisation: seeded k-means++ centres refined by Lloyd iterations, widths from the
 distances to the nearest centres clipped to the bounds, and weights by bounded linear least
