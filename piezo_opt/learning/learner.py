@@ -12,13 +12,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator
+from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
     STATUS_OK,
     _check_bounds,
     _check_hidden,
+    auto_rates,
     run_update_law,
     update_law,
 )
@@ -26,6 +27,7 @@ from piezo_opt.rbf.core import (
     N_FEATURES,
     per_group,
     rbf_forward,
+    theta_slices,
     unpack_theta,
 )
 from piezo_opt.rbf.network import RBFNetwork
@@ -61,15 +63,12 @@ def _as_step(law: ca.Function, n_hidden: int, n_samples: int) -> ca.Function:
     )
 
 
-_CACHE: dict[tuple[Any, ...], Any] = {}
-
-
 def _per_run_evaluator(
     n_hidden: int, n_samples: int, width_bounds: Sequence[float], output_bounds: Sequence[float]
 ) -> StepEvaluator:
     """Compiled per-run law for N samples (built once per shape and bounds)."""
-    key = ("run", n_hidden, n_samples, tuple(width_bounds), tuple(output_bounds))
-    if key not in _CACHE:
+
+    def build() -> StepEvaluator:
         law = run_update_law(
             n_hidden,
             n_samples,
@@ -77,16 +76,18 @@ def _per_run_evaluator(
             output_bounds=output_bounds,
             name=f"rbf_run_update_{n_hidden}_{n_samples}",
         )
-        _CACHE[key] = StepEvaluator(_as_step(law, n_hidden, n_samples))
-    return _CACHE[key]
+        return StepEvaluator(_as_step(law, n_hidden, n_samples))
+
+    key = ("run", n_hidden, n_samples, tuple(width_bounds), tuple(output_bounds))
+    return memoize("learning", key, build)
 
 
 def _per_sample_runner(
     n_hidden: int, width_bounds: Sequence[float], output_bounds: Sequence[float]
 ) -> ChunkedRunner:
     """Compiled per-sample law streamed over a run (``mapaccum`` over chunks)."""
-    key = ("sample", n_hidden, tuple(width_bounds), tuple(output_bounds))
-    if key not in _CACHE:
+
+    def build() -> ChunkedRunner:
         law = update_law(
             n_hidden,
             width_bounds=width_bounds,
@@ -104,8 +105,11 @@ def _per_sample_runner(
             ["x", "w", "p"],
             ["x_next", "out"],
         )
-        _CACHE[key] = ChunkedRunner(step, chunk=500)
-    return _CACHE[key]
+        return ChunkedRunner(step, chunk=500)
+
+    return memoize(
+        "learning", ("sample", n_hidden, tuple(width_bounds), tuple(output_bounds)), build
+    )
 
 
 # -- run-to-run learning (Algorithm 2) ---------------------------------------------------------
@@ -250,6 +254,24 @@ def _mean_loss(theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -
     with np.errstate(all="ignore"):
         e = u - rbf_forward(x, c, b, w)
         return float(0.5 * np.mean(e * e))
+
+
+@dataclass
+class _SessionState:
+    """Mutable state of one learning session (:meth:`RunToRunLearner.run`).
+
+    ``best`` is (lowest e_rms (µm), its run, the θ that run used).
+    """
+
+    scaler: FeatureScaler | None
+    theta: np.ndarray | None
+    rng: np.random.Generator
+    active: bool
+    triggered: int | None
+    best: tuple[float, int, np.ndarray | None]
+    stopped: int | None = None
+    reason: str = "n_runs"
+    last_learned_rms: float | None = None
 
 
 class RunToRunLearner:
@@ -487,77 +509,97 @@ class RunToRunLearner:
 
         self._check()
         t_start = time.perf_counter()
-        j = self._n_hidden()
+        state = self._start(trajectory)
+        records: list[RunRecord] = []
+        for k in range(1, self.n_runs + 1):
+            ff = None if state.theta is None else self._make_network(state.theta, state.scaler)
+            res = simulate(plant, trajectory, ff, feedback, seed=seed)
+            records.append(self._after_run(state, res, k))
+            self.last_result_ = res
+        if state.triggered is None:
+            state.reason = "not_triggered"
+        self.network_ = self._final_network(state)
+        self.curve_ = LearningCurve(
+            runs=tuple(records),
+            trajectory=getattr(trajectory, "name", ""),
+            mode=self.mode,
+            features=self.features,
+            triggered_at_run=state.triggered,
+            stopped_at_run=state.stopped,
+            stop_reason=state.reason,
+            best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
+            wall_time_s=time.perf_counter() - t_start,
+            settings=self.get_params(),
+        )
+        return self.curve_
+
+    # -- the session's steps -------------------------------------------------------------------
+    def _start(self, trajectory: Any) -> _SessionState:
+        """State before run 1: the start network's θ and scaling, or none yet."""
         if self.network is not None:
             scaler: FeatureScaler | None = self.network.scaler_
             theta: np.ndarray | None = self.network.theta_.copy()
         else:
             scaler = None if self.features == "output" else self._scaler(trajectory.features())
             theta = None
-        rng = np.random.default_rng(self.seed)
-        records: list[RunRecord] = []
         active = self.trigger_um is None
-        triggered = 1 if active else None
-        stopped: int | None = None
-        reason = "n_runs"
-        best = (math.inf, 0, theta)
-        last_learned_rms: float | None = None
-        for k in range(1, self.n_runs + 1):
-            ff = None if theta is None else self._make_network(theta, scaler)
-            res = simulate(plant, trajectory, ff, feedback, seed=seed)
-            e_rms = res.e_rms_um
-            rec = RunRecord(
-                run=k,
-                e_max_um=res.e_max_um,
-                e_rms_um=e_rms,
-                e_max_measured_um=res.e_max_measured_um,
-                e_rms_measured_um=res.e_rms_measured_um,
-                n_saturated=int(res.n_saturated),
-            )
-            if e_rms < best[0]:
-                best = (e_rms, k, None if theta is None else theta.copy())
-            if stopped is None and not active and e_rms > self.trigger_um:
-                active, triggered = True, k
-            if stopped is None and active:
-                if last_learned_rms is not None and e_rms > (1 + self.rise_tol) * best[0]:
-                    stopped, reason = k, "diverging"
-                    theta = None if best[2] is None else best[2].copy()
-                elif (
-                    last_learned_rms is not None
-                    and abs(e_rms - last_learned_rms) <= self.rtol * last_learned_rms
-                ):
-                    stopped, reason = k, "converged"
-                else:
-                    data = self._dataset(res)
-                    if scaler is None:
-                        scaler = self._scaler(data.X)
-                    x = scaler.transform(data.X)
-                    if theta is None:
-                        theta = self._initial_theta(x, data.U, j, rng)
-                    theta, info = self._learn(theta, x, data.U, j)
-                    rec = dataclasses.replace(rec, learned=True, **info)
-                    last_learned_rms = e_rms
-            records.append(rec)
-            self.last_result_ = res
-        if triggered is None:
-            reason = "not_triggered"
-        self.network_ = None
-        if theta is not None and scaler is not None:
-            final = best[2] if reason == "diverging" and best[2] is not None else theta
-            self.network_ = self._make_network(final, scaler)
-        self.curve_ = LearningCurve(
-            runs=tuple(records),
-            trajectory=getattr(trajectory, "name", ""),
-            mode=self.mode,
-            features=self.features,
-            triggered_at_run=triggered,
-            stopped_at_run=stopped,
-            stop_reason=reason,
-            best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
-            wall_time_s=time.perf_counter() - t_start,
-            settings=self.get_params(),
+        return _SessionState(
+            scaler=scaler,
+            theta=theta,
+            rng=np.random.default_rng(self.seed),
+            active=active,
+            triggered=1 if active else None,
+            best=(math.inf, 0, theta),
         )
-        return self.curve_
+
+    def _after_run(self, state: _SessionState, res: Any, k: int) -> RunRecord:
+        """Record run k, update trigger and stopping rule, learn from it if still learning."""
+        e_rms = res.e_rms_um
+        rec = RunRecord(
+            run=k,
+            e_max_um=res.e_max_um,
+            e_rms_um=e_rms,
+            e_max_measured_um=res.e_max_measured_um,
+            e_rms_measured_um=res.e_rms_measured_um,
+            n_saturated=int(res.n_saturated),
+        )
+        if e_rms < state.best[0]:
+            state.best = (e_rms, k, None if state.theta is None else state.theta.copy())
+        if state.stopped is None and not state.active and e_rms > self.trigger_um:
+            state.active, state.triggered = True, k
+        if state.stopped is not None or not state.active:
+            return rec
+        last = state.last_learned_rms
+        if last is not None and e_rms > (1 + self.rise_tol) * state.best[0]:
+            state.stopped, state.reason = k, "diverging"
+            state.theta = None if state.best[2] is None else state.best[2].copy()
+        elif last is not None and abs(e_rms - last) <= self.rtol * last:
+            state.stopped, state.reason = k, "converged"
+        else:
+            info = self._learn_from_run(state, res)
+            rec = dataclasses.replace(rec, learned=True, **info)
+            state.last_learned_rms = e_rms
+        return rec
+
+    def _learn_from_run(self, state: _SessionState, res: Any) -> dict[str, Any]:
+        """Learn from one run's data (scaling and start θ on first use); record fields."""
+        j = self._n_hidden()
+        data = self._dataset(res)
+        if state.scaler is None:
+            state.scaler = self._scaler(data.X)
+        x = state.scaler.transform(data.X)
+        if state.theta is None:
+            state.theta = self._initial_theta(x, data.U, j, state.rng)
+        state.theta, info = self._learn(state.theta, x, data.U, j)
+        return info
+
+    def _final_network(self, state: _SessionState) -> RBFNetwork | None:
+        """Return the network after the session (the best run's if learning diverged)."""
+        if state.theta is None or state.scaler is None:
+            return None
+        best = state.best[2]
+        final = best if state.reason == "diverging" and best is not None else state.theta
+        return self._make_network(final, state.scaler)
 
     # -- pieces ----------------------------------------------------------------------------
     def _scaler(self, X: np.ndarray) -> FeatureScaler:
@@ -581,30 +623,22 @@ class RunToRunLearner:
 
         theta = initial_theta(x, u, n_hidden, self._width_bounds(), rng)
         if self.init == "zero":
-            theta[5 * n_hidden :] = 0.0
+            theta[theta_slices(n_hidden)[2]] = 0.0
         return theta
 
     def _make_network(self, theta: np.ndarray, scaler: FeatureScaler) -> RBFNetwork:
-        base = self.network
-        if base is None:
-            base = RBFNetwork(
-                self._n_hidden(),
-                width_bounds=self._width_bounds(),
-                output_bounds=self._output_bounds(),
-                regularization=tuple(np.broadcast_to(np.asarray(self.lam, float), (3,))),
-                compress=scaler.compress,
-                seed=self.seed,
-            )
-        c, b, w = unpack_theta(theta, self._n_hidden())
-        return RBFNetwork.from_dict(
-            {
-                "hyper_parameters": base.get_params(),
-                "scaler": scaler.to_dict(),
-                "centers": c.tolist(),
-                "widths": b.tolist(),
-                "weights_v": w.tolist(),
+        if self.network is not None:
+            params = self.network.get_params()
+        else:
+            params = {
+                "n_hidden": self._n_hidden(),
+                "width_bounds": self._width_bounds(),
+                "output_bounds": self._output_bounds(),
+                "regularization": tuple(np.broadcast_to(np.asarray(self.lam, float), (3,))),
+                "compress": scaler.compress,
+                "seed": self.seed,
             }
-        )
+        return RBFNetwork.from_theta(theta, scaler, **params)
 
     def _rates(self, theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -> np.ndarray:
         """Learning rates per group: given, or α / L_g from the Gauss–Newton blocks."""
@@ -612,17 +646,13 @@ class RunToRunLearner:
             return np.asarray(self.eta, dtype=float)
         from piezo_opt.training.problem import residual_jacobian_function
 
-        key = ("jac", n_hidden)
-        if key not in _CACHE:
-            _CACHE[key] = ChunkedMap(residual_jacobian_function(n_hidden), chunk=500)
-        jac = _CACHE[key](theta, np.column_stack([x, u]))[:, 1:]
-        j = n_hidden
-        rates = []
-        for sl in (slice(0, 4 * j), slice(4 * j, 5 * j), slice(5 * j, 6 * j)):
-            block = jac[:, sl]
-            lip = float(np.linalg.eigvalsh(block.T @ block / x.shape[0])[-1])
-            rates.append(self.step_fraction / lip if lip > 0 else 0.0)
-        return np.array(rates)
+        jac_map = memoize(
+            "learning",
+            ("jac", n_hidden),
+            lambda: ChunkedMap(residual_jacobian_function(n_hidden), chunk=500),
+        )
+        jac = jac_map(theta, np.column_stack([x, u]))[:, 1:]
+        return auto_rates(jac, n_hidden, self.step_fraction)
 
     def _learn(
         self, theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int
