@@ -1,9 +1,13 @@
 import argparse
+import ast
 import json
 import re
 import shutil
 import subprocess
+from importlib import resources
+from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 from rbf_cases import network_from
@@ -24,6 +28,8 @@ pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
 J = 15
 STRICT = ["-O2", "-Wall", "-Wextra", "-Werror"]
+EXPECTED = Path(__file__).parent / "data" / "codegen_demo"
+TEMPLATES = ("Makefile", "CMakeLists.txt", "main_example.c", "README.md")
 
 
 def _model(j=J, compress="asinh"):
@@ -326,3 +332,44 @@ def test_cli_codegen(tmp_path, capsys):
     assert "not an RBF network model" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _parser().parse_args(["codegen", "--out", str(demo), "--hidden", "0"])
+
+
+def test_templates_are_package_files():
+    folder = resources.files("piezo_opt.codegen").joinpath("templates")
+    for name in TEMPLATES:
+        assert folder.joinpath(name).is_file(), name
+        assert folder.joinpath(name).read_text(encoding="utf-8").strip()
+
+
+def test_demo_files_match_the_stored_expected_bytes(tmp_path):
+    codegen.generate(tmp_path)
+    for name in TEMPLATES:
+        got = (tmp_path / name).read_bytes()
+        if name == "README.md":
+            got = got.replace(
+                f"(CasADi {ca.__version__} code".encode(), b"(CasADi <version> code", 1
+            )
+        assert got == (EXPECTED / name).read_bytes(), name
+
+
+def test_float_makefile_and_readme_differ_only_where_the_precision_does(tmp_path):
+    codegen.generate(tmp_path / "d", n_hidden=4)
+    codegen.generate(tmp_path / "f", n_hidden=4, precision="float")
+    mk_d = (tmp_path / "d" / "Makefile").read_text()
+    mk_f = (tmp_path / "f" / "Makefile").read_text()
+    assert mk_f == mk_d.replace("rbf_params.h\n", "rbf_params.h rbf_float_math.h\n", 1)
+    readme = (tmp_path / "f" / "README.md").read_text()
+    assert readme.startswith("# Generated RBF feedforward and online update law (J = 4, float)")
+    assert "This is the **float** build" in readme and "{" not in readme
+
+
+def test_generator_imports_neither_builder_nor_loader():
+    source = Path(codegen.generator.__file__).read_text()
+    imported = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom):
+            imported.add(node.module)
+        elif isinstance(node, ast.Import):
+            imported.update(alias.name for alias in node.names)
+    assert not {"piezo_opt.codegen.builder", "piezo_opt.codegen.loader"} & imported
+    assert not any(m and m.startswith("piezo_opt.codegen") for m in imported)

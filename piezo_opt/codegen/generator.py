@@ -23,7 +23,9 @@ evaluates ``exp`` of a float in double precision: slower, docs/design.md §6). A
 cannot be loaded with ``casadi.external`` (it would return garbage): test it through a C
 harness.
 
-:func:`register_codegen` adds the ``piezo-opt codegen`` subcommand.
+The ``Makefile``, ``CMakeLists.txt``, ``main_example.c`` and ``README.md`` are filled from
+the template files in ``piezo_opt/codegen/templates`` (package data). This module imports
+neither the builder nor the loader.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import json
 import os
 import re
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -366,122 +369,47 @@ def _header_sizes(out_dir: Path, name: str) -> dict[str, int]:
     return sizes
 
 
-_MAIN_EXAMPLE = r"""/* main_example.c: feed samples of a 100 Hz sine to the RBF feedforward and the
- * online update law, print the results. Written by piezo_opt.codegen.
- *
- * Per control sample k:
- *   1. raw features X = [r, v, a, jerk] of the reference (um, um/s, um/s^2, um/s^3);
- *   2. rbf_feedforward(X, scaling, theta)     -> u_ff (V, saturated) and scaled x;
- *   3. the feedback u_fb from the error, U = u_ff + u_fb (here a synthetic target);
- *   4. rbf_update(theta, x, U, eta, lam)     -> theta_next, U_n, status.
- * theta_next must not alias theta: two buffers are swapped after each update.
- * No heap allocation: every array is static or on the stack.
- */
-#include <math.h>
-#include <stdio.h>
-
-#include "rbf_config.h"
-#include "rbf_feedforward.h"
-#include "rbf_params.h"
-#include "rbf_update.h"
-
-#define N_PERIODS 20
-#define SAMPLES_PER_PERIOD 200 /* 100 Hz at 20 kHz */
-
-static rbf_real theta_a[RBF_N_THETA], theta_b[RBF_N_THETA];
-
-int main(void) {
-  const double pi = 3.14159265358979323846;
-  const double fs_hz = 20000.0, f_hz = 100.0, amp_um = 40.0, offset_um = 50.0;
-  const double w = 2.0 * pi * f_hz;
-  const rbf_real eta[3] = {1e-3f, 1e-3f, 2e-2f}; /* learning rates (C, b, w) */
-  const rbf_real lam[3] = {0, 0, 1e-6f};         /* regularisation (C, b, w) */
-  rbf_real *theta = theta_a, *theta_next = theta_b, *tmp;
-  rbf_real X[RBF_N_FEATURES], x[RBF_N_FEATURES], u_ff, u_target, u_n, status;
-  const casadi_real *ff_arg[RBF_FF_SZ_ARG];
-  casadi_real *ff_res[RBF_FF_SZ_RES];
-  const casadi_real *up_arg[RBF_UPDATE_SZ_ARG];
-  casadi_real *up_res[RBF_UPDATE_SZ_RES];
-  int k, i, n_bad = 0, n = N_PERIODS * SAMPLES_PER_PERIOD;
-  double sse = 0.0;
-
-  for (i = 0; i < RBF_N_THETA; ++i) theta[i] = RBF_THETA0[i];
-  printf("RBF code: J = %d, precision %s, params %s\n", RBF_N_HIDDEN, RBF_PRECISION,
-         RBF_PARAMS_TRAINED ? "trained" : "demo");
-  printf("%6s %12s %10s %10s\n", "period", "rms(U-U_n)V", "u_ff_V", "rejected");
-  for (k = 0; k < n; ++k) {
-    double t = k / fs_hz, c = cos(w * t), s = sin(w * t);
-    X[0] = (rbf_real)(offset_um - amp_um * c);
-    X[1] = (rbf_real)(amp_um * w * s);
-    X[2] = (rbf_real)(amp_um * w * w * c);
-    X[3] = (rbf_real)(-amp_um * w * w * w * s);
-
-    ff_arg[0] = X; ff_arg[1] = RBF_SCALING; ff_arg[2] = theta;
-    ff_res[0] = &u_ff; ff_res[1] = x;
-    rbf_feedforward(ff_arg, ff_res, 0, 0, 0);
-
-    /* stand-in for u_ff + u_fb of a real loop: a smooth function of the reference */
-    u_target = (rbf_real)(X[0] / 10.0 + 0.3 * s);
-
-    up_arg[0] = theta; up_arg[1] = x; up_arg[2] = &u_target; up_arg[3] = eta; up_arg[4] = lam;
-    up_res[0] = theta_next; up_res[1] = &u_n; up_res[2] = &status;
-    rbf_update(up_arg, up_res, 0, 0, 0);
-    if (status != RBF_STATUS_OK) ++n_bad;
-    tmp = theta; theta = theta_next; theta_next = tmp;
-
-    sse += ((double)u_target - (double)u_n) * ((double)u_target - (double)u_n);
-    if ((k + 1) % SAMPLES_PER_PERIOD == 0) {
-      printf("%6d %12.6f %10.5f %10d\n", (k + 1) / SAMPLES_PER_PERIOD,
-             sqrt(sse / SAMPLES_PER_PERIOD), (double)u_ff, n_bad);
-      sse = 0.0;
-    }
-  }
-  printf("updates: %d, rejected: %d\n", n, n_bad);
-  return 0;
+#: Paragraph of the README about the floating-point type, per precision.
+_PRECISION_NOTES = {
+    "float": (
+        "This is the **float** build: `casadi_real` is `float`, numeric literals carry an "
+        "`f` suffix and every generated `.c` file includes `rbf_float_math.h`, which maps "
+        "the math calls (`exp`, `asinh`, `pow`, `fabs`, …) to their float versions "
+        "(`expf`, `asinhf`, …); without it C would evaluate them in double. Do not add "
+        "`-ffast-math`: it removes the NaN/inf tests of the update law."
+    ),
+    "double": (
+        "This is the **double** build (`casadi_real` = `double`); "
+        "`piezo_opt.codegen.load(out_dir)` loads `librbf.so` back into Python."
+    ),
 }
-"""
 
 
-_MAKEFILE = """# Makefile for the generated RBF feedforward code (piezo_opt.codegen)
-CC ?= cc
-CFLAGS ?= {cflags}
-LDLIBS = -lm
-SRC = rbf_update.c rbf_feedforward.c
-HDR = rbf_update.h rbf_feedforward.h rbf_config.h rbf_params.h{float_hdr}
-
-all: main_example {library}
-
-main_example: main_example.c $(SRC) $(HDR)
-\t$(CC) $(CFLAGS) -o $@ main_example.c $(SRC) $(LDLIBS)
-
-{library}: $(SRC) $(HDR)
-\t$(CC) $(CFLAGS) -fPIC -shared -o $@ $(SRC) $(LDLIBS)
-
-%.o: %.c $(HDR)
-\t$(CC) $(CFLAGS) -c -o $@ $<
-
-clean:
-\trm -f main_example {library} *.o
-
-.PHONY: all clean
-"""
+#: Sentence of the README about ``rbf_params.h``, with and without a trained model.
+_MODEL_NOTES = {
+    True: "`rbf_params.h` holds the trained model's θ and feature scaling.",
+    False: "`rbf_params.h` holds **demo values** (no model was given): regenerate with "
+    "`--model model.json` for real parameters.",
+}
 
 
-_CMAKE = """# CMakeLists.txt for the generated RBF feedforward code (piezo_opt.codegen)
-cmake_minimum_required(VERSION 3.10)
-project(rbf_feedforward C)
-set(CMAKE_C_STANDARD 99)
-set(RBF_SOURCES rbf_update.c rbf_feedforward.c)
-add_library(rbf STATIC ${{RBF_SOURCES}})
-target_include_directories(rbf PUBLIC ${{CMAKE_CURRENT_SOURCE_DIR}})
-target_compile_options(rbf PRIVATE {cflags})
-find_library(MATH_LIBRARY m)
-if(MATH_LIBRARY)
-  target_link_libraries(rbf PUBLIC ${{MATH_LIBRARY}})
-endif()
-add_executable(main_example main_example.c)
-target_link_libraries(main_example PRIVATE rbf)
-"""
+def _template(name: str) -> str:
+    """Return the text of a template file of ``piezo_opt/codegen/templates``.
+
+    The templates (``Makefile``, ``CMakeLists.txt``, ``main_example.c``, ``README.md``) are
+    :meth:`str.format` strings: ``{name}`` is a field, literal braces are doubled.
+
+    Parameters
+    ----------
+    name : str
+        File name, e.g. ``'Makefile'``.
+
+    Returns
+    -------
+    str
+        The template text.
+    """
+    return resources.files(__package__).joinpath("templates", name).read_text(encoding="utf-8")
 
 
 def _readme(
@@ -493,109 +421,26 @@ def _readme(
     sizes: dict[str, dict[str, int]],
     has_model: bool,
 ) -> str:
-    j = n_hidden
-    u, f = sizes[_UPDATE], sizes[_FEEDFORWARD]
-    float_note = (
-        "This is the **float** build: `casadi_real` is `float`, numeric literals carry an "
-        "`f` suffix and every generated `.c` file includes `rbf_float_math.h`, which maps "
-        "the math calls (`exp`, `asinh`, `pow`, `fabs`, …) to their float versions "
-        "(`expf`, `asinhf`, …); without it C would evaluate them in double. Do not add "
-        "`-ffast-math`: it removes the NaN/inf tests of the update law."
-        if precision == "float"
-        else "This is the **double** build (`casadi_real` = `double`); "
-        "`piezo_opt.codegen.load(out_dir)` loads `librbf.so` back into Python."
+    fields = {
+        f"{key}_{size}": value
+        for key, name in (("update", _UPDATE), ("feedforward", _FEEDFORWARD))
+        for size, value in sizes[name].items()
+    }
+    return _template("README.md").format(
+        n_hidden=n_hidden,
+        n_theta=6 * n_hidden,
+        precision=precision,
+        casadi_version=ca.__version__,
+        precision_note=_PRECISION_NOTES[precision],
+        model_note=_MODEL_NOTES[has_model],
+        compress=compress,
+        b_min=width_bounds[0],
+        b_max=width_bounds[1],
+        u_min_v=output_bounds[0],
+        u_max_v=output_bounds[1],
+        cflags=" ".join(DEFAULT_CFLAGS),
+        **fields,
     )
-    model_note = (
-        "`rbf_params.h` holds the trained model's θ and feature scaling."
-        if has_model
-        else "`rbf_params.h` holds **demo values** (no model was given): regenerate with "
-        "`--model model.json` for real parameters."
-    )
-    return f"""# Generated RBF feedforward and online update law (J = {j}, {precision})
-
-Written by `piezo_opt.codegen.generate` (CasADi {ca.__version__} code generation). Plain C99,
-no heap allocation, no global state, thread-safe (every function is reentrant).
-
-{float_note}
-
-## Files
-
-| file | content |
-|---|---|
-| `rbf_feedforward.c/.h` | `rbf_feedforward`: network evaluation on raw features (eqs. 1, 3, 7) |
-| `rbf_update.c/.h` | `rbf_update`: one step of the online learning law (eqs. 15–21, descent) |
-| `rbf_config.h` | sizes (`RBF_N_THETA` …), bounds, status codes, `rbf_real` |
-| `rbf_params.h` | `RBF_THETA0[{6 * j}]`, `RBF_SCALING[8]` (C initialisers) |
-| `rbf_float_math.h` | float build only: `exp` → `expf` etc. |
-| `main_example.c` | a loop that feeds samples and prints results |
-| `Makefile`, `CMakeLists.txt` | build (`make` gives `main_example` and `librbf.so`) |
-
-## Calling convention
-
-Both functions have CasADi's signature
-
-```c
-int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-```
-
-`arg` and `res` are arrays of pointers to your buffers; `iw`, `w` may be NULL (the static
-work sizes are 0) and `mem` is 0. The return value is 0.
-
-| function | `arg` (inputs) | `res` (outputs) |
-|---|---|---|
-| `rbf_feedforward` | `X[4]` raw, `scaling[8]`, `theta[{6 * j}]` | `u_ff` (V), `x[4]` scaled |
-| `rbf_update` | `theta[{6 * j}]`, `x[4]`, `U`, `eta[3]`, `lam[3]` | `theta_next`, `U_n`, `status` |
-
-`u_ff` is saturated to the output bounds; `x` are the scaled features for `rbf_update`;
-`theta_next` has {6 * j} entries like `theta`;
-`U` is the learning target (V); `eta` and `lam` hold one value per group (C, b, w).
-
-Static sizes (also in `rbf_config.h`): `rbf_update` sz_arg = {u["sz_arg"]}, sz_res =
-{u["sz_res"]}, sz_iw = {u["sz_iw"]}, sz_w = {u["sz_w"]}; `rbf_feedforward` sz_arg =
-{f["sz_arg"]}, sz_res = {f["sz_res"]}, sz_iw = {f["sz_iw"]}, sz_w = {f["sz_w"]}. Declare the
-pointer arrays on the stack, e.g. `const casadi_real* arg[RBF_UPDATE_SZ_ARG]`.
-
-**`theta_next` must not alias `theta`**: the generated code reads inputs while it writes
-outputs. Keep two buffers and swap the pointers after each update (see `main_example.c`).
-
-## Per control sample
-
-1. Raw features X = [r (µm), v (µm/s), a (µm/s²), jerk (µm/s³)] of the reference.
-2. `rbf_feedforward(X, RBF_SCALING, theta)` → `u_ff` and the scaled features `x`. The
-   scaling is x_i = (X_i − center_i) / half_range_i, then for v, a and jerk the model's
-   `{compress}` compression (`asinh`: asinh(x/0.01)/asinh(100); `cbrt`: signed cube root;
-   `linear`: none), which keeps slow and fast motions apart.
-3. Feedback: `u_fb` from the error; the total U = u_ff + u_fb is the learning target.
-4. `rbf_update(theta, x, U, eta, lam)` → `theta_next`, `U_n` (the network output before the
-   step, saturated to [{output_bounds[0]:g}, {output_bounds[1]:g}] V) and `status`.
-
-The update is θ⁺ = P(θ − η ⊙ ∇E_l) with E_l = ½ (U − U_n)² + ½ Σ_g λ_g ‖θ_g‖² (eq. 15),
-the exact gradient, one η and λ per group (C, b, w), and P the projection of the widths onto
-[{width_bounds[0]:g}, {width_bounds[1]:g}]. It descends: the paper's eqs. 19–21 add η·Δ,
-which would ascend the regulariser. If any input or result is NaN or ±inf, `theta_next` is
-an exact copy of `theta` and `status` is 1 (NaN/inf in `x`, `U`, `eta` or `lam`) or 2
-(NaN/inf in `theta`, in the step or in `U_n`); `U_n` is then 0 V if it is not finite itself.
-Do not compile with `-ffast-math` (or `-ffinite-math-only`): it removes these tests.
-
-## Parameter layout
-
-θ = [C (J×4, row-major: c_11 c_12 c_13 c_14 c_21 …), b (J), w (J, V)], {6 * j} values,
-in the network's scaled-feature space; `scaling` = [center (4), half_range (4)].
-
-## Trained parameters
-
-{model_note} To make it from a model saved by `RBFNetwork.save` (JSON, kind
-`rbf_network`): `piezo-opt codegen --out DIR --model model.json`, or in Python
-`piezo_opt.codegen.generate(DIR, model="model.json")`. By hand: θ is
-`centers` (row-major) + `widths` + `weights_v`, scaling is `scaler.center` +
-`scaler.half_range`.
-
-## Build
-
-`make` (flags: `CFLAGS="{" ".join(DEFAULT_CFLAGS)}"` by default; the code also compiles with
-`-Werror`), or `cmake -S . -B build && cmake --build build`. The generated files silence
-`-Wunused-parameter`: CasADi's fixed signature has arguments a function may not use.
-"""
 
 
 # -- the three steps -------------------------------------------------------------------------
@@ -659,13 +504,13 @@ def generate(
     texts = {
         "rbf_config.h": _config_header(n_hidden, precision, compress, wb, ob, sizes),
         "rbf_params.h": params_header(net, n_hidden, precision),
-        "main_example.c": _MAIN_EXAMPLE,
-        "Makefile": _MAKEFILE.format(
+        "main_example.c": _template("main_example.c"),
+        "Makefile": _template("Makefile").format(
             cflags=" ".join(DEFAULT_CFLAGS),
             library=LIBRARY,
             float_hdr=" rbf_float_math.h" if precision == "float" else "",
         ),
-        "CMakeLists.txt": _CMAKE.format(cflags=" ".join(DEFAULT_CFLAGS)),
+        "CMakeLists.txt": _template("CMakeLists.txt").format(cflags=" ".join(DEFAULT_CFLAGS)),
         "README.md": _readme(n_hidden, precision, compress, wb, ob, sizes, net is not None),
     }
     if precision == "float":
