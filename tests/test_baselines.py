@@ -28,7 +28,7 @@ from piezo_opt.baselines.mpi import (
     mpi_forward_step,
 )
 from piezo_opt.baselines.recorded import load_model
-from piezo_opt.cli.identify import register_identify
+from piezo_opt.cli.identify import register as register_identify
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.pid import DiscretePID, PIDGains

@@ -61,3 +61,45 @@ def test_timestamped_progress_prefixes_seconds_and_can_be_quiet():
     quiet = io.StringIO()
     timestamped(stream=quiet, quiet=True)("nothing")
     assert quiet.getvalue() == ""
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out == "piezo-opt 0.2.0\n"
+
+
+def test_python_dash_m_runs_the_command_line():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import piezo_opt
+
+    root = str(Path(piezo_opt.__file__).parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "piezo_opt", "--version"], capture_output=True, text=True, env=env
+    )
+    assert proc.returncode == 0 and proc.stdout == f"piezo-opt {piezo_opt.__version__}\n"
+
+
+def test_every_command_module_registers_its_parser():
+    import argparse
+
+    from piezo_opt.cli import COMMANDS
+
+    for module in COMMANDS:
+        sub = argparse.ArgumentParser().add_subparsers()
+        parser = module.register(sub)
+        assert isinstance(parser, argparse.ArgumentParser), module.__name__
+        assert set(sub.choices) == {parser.prog.split()[-1]}, module.__name__
+
+
+def test_identify_recorded_refuses_an_unknown_model(tmp_path):
+    from piezo_opt.baselines.recorded import identify_recorded
+
+    with pytest.raises(ValueError, match="model must be one of"):
+        identify_recorded(tmp_path / "run.csv", model="arx")

@@ -13,7 +13,7 @@ import pytest
 from rbf_cases import network_from
 
 from piezo_opt import codegen
-from piezo_opt.cli.codegen import register_codegen
+from piezo_opt.cli.codegen import register as register_codegen
 from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
     STATUS_OK,

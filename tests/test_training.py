@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rbf_cases import known_network, random_features
 
-from piezo_opt.cli.train import register_train
+from piezo_opt.cli.train import register as register_train
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import RecordedRun, write_run_csv

@@ -9,15 +9,15 @@ works as well as a simulated one. The model is written as JSON (schema version, 
 with ``fit_rmse_um`` and, with ``--validate``, ``validation_rmse_um``: the model run on the
 other record's input and compared with its measured output.
 
-:func:`register_identify` adds the subcommand to a parser; :func:`load_model` reads a
-written model back.
+:func:`identify_recorded` runs the identification; :func:`load_model` reads a written
+model back.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ from piezo_opt.progress import task
 
 __all__ = [
     "MODEL_KINDS",
+    "identify_recorded",
     "load_model",
 ]
 
@@ -95,37 +96,78 @@ def _rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((a - b) ** 2)))
 
 
-def _identify(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the identification; return the JSON payload."""
-    quiet = args.quiet
-    limits = tuple(getattr(args, "u_limits_v", None) or U_RANGE_V)
+def identify_recorded(
+    data: str | os.PathLike,
+    *,
+    model: str = "mpi",
+    validate: str | os.PathLike | None = None,
+    dynamics_data: str | os.PathLike | None = None,
+    n_play: int = 7,
+    n_dz: int = 3,
+    delay_samples: int = 1,
+    lowpass_hz: float | None = None,
+    u_limits_v: tuple[float, float] = U_RANGE_V,
+    quiet: bool = False,
+) -> dict[str, Any]:
+    """Identify an MPI or Hammerstein model from a recorded run (CSV).
+
+    Parameters
+    ----------
+    data : str or os.PathLike
+        Recorded run (CSV of :func:`piezo_opt.io.read_run_csv`).
+    model : {'mpi', 'hammerstein'}, default 'mpi'
+        Static hysteresis, or hysteresis followed by linear dynamics.
+    validate : str or os.PathLike, optional
+        Another recorded run: the payload gets the model's RMSE on it (µm).
+    dynamics_data : str or os.PathLike, optional
+        Hammerstein only: a broadband record for the linear part (default ``data``).
+    n_play, n_dz : int, default 7, 3
+        Play operators and dead zones.
+    delay_samples : int, default 1
+        Samples between u and its effect in y.
+    lowpass_hz : float, optional
+        Low-pass the static fit equation at this frequency (Hz).
+    u_limits_v : (float, float), default (0, 10)
+        Admissible range of u_ff + u_fb (V).
+    quiet : bool, default False
+        No progress messages on standard error.
+
+    Returns
+    -------
+    dict
+        The JSON payload: ``model_type``, ``data``, ``fit_rmse_um``, ``identification``,
+        ``model`` and, with ``validate``, ``validation_rmse_um`` and ``validation``.
+    """
+    if model not in MODEL_KINDS:
+        raise ValueError(f"model must be one of {tuple(MODEL_KINDS)}, got {model!r}")
+    limits = tuple(u_limits_v or U_RANGE_V)
     if not limits[0] < limits[1]:
         raise ValueError(f"--u-limits-v must be LOW HIGH with LOW < HIGH, got {limits}")
-    with task(f"reading {args.data}", quiet=quiet):
-        run = read_run_csv(args.data, u_limits_v=limits)
+    with task(f"reading {data}", quiet=quiet):
+        run = read_run_csv(data, u_limits_v=limits)
     val = None
-    if args.validate is not None:
-        with task(f"reading {args.validate}", quiet=quiet):
-            val = read_run_csv(args.validate, u_limits_v=limits)
+    if validate is not None:
+        with task(f"reading {validate}", quiet=quiet):
+            val = read_run_csv(validate, u_limits_v=limits)
     dyn = None
-    if getattr(args, "dynamics_data", None) is not None:
-        if args.model != "hammerstein":
+    if dynamics_data is not None:
+        if model != "hammerstein":
             raise ValueError("--dynamics-data is only used with --model hammerstein")
-        with task(f"reading {args.dynamics_data}", quiet=quiet):
-            dyn = read_run_csv(args.dynamics_data, u_limits_v=limits)
+        with task(f"reading {dynamics_data}", quiet=quiet):
+            dyn = read_run_csv(dynamics_data, u_limits_v=limits)
     u, y, fs = run.u_v, run.y_um, run.fs_hz
-    d = args.delay_samples
-    opts: dict[str, Any] = {"n_play": args.n_play, "n_dz": args.n_dz, "delay_samples": d}
-    if getattr(args, "lowpass_hz", None) is not None:
-        opts.update(lowpass_hz=args.lowpass_hz, fs_hz=fs)
+    d = delay_samples
+    opts: dict[str, Any] = {"n_play": n_play, "n_dz": n_dz, "delay_samples": d}
+    if lowpass_hz is not None:
+        opts.update(lowpass_hz=lowpass_hz, fs_hz=fs)
     payload: dict[str, Any] = {
-        "model_type": args.model,
-        "data": {"file": str(args.data), "n_samples": int(u.size), "fs_hz": fs},
+        "model_type": model,
+        "data": {"file": str(data), "n_samples": int(u.size), "fs_hz": fs},
     }
-    if args.model == "mpi":
+    if model == "mpi":
         with task(f"identifying an MPI model from {u.size} samples", quiet=quiet):
             fit = identify_mpi(u, y, **opts)
-        model: MPIModel | HammersteinModel = fit.model
+        fitted: MPIModel | HammersteinModel = fit.model
         payload["fit_rmse_um"] = fit.fit_rmse_um
         payload["identification"] = fit.report()
     else:
@@ -138,20 +180,20 @@ def _identify(args: argparse.Namespace) -> dict[str, Any]:
                 y_dynamic_um=None if dyn is None else dyn.y_um,
                 **opts,
             )
-        model = hfit.model
+        fitted = hfit.model
         first = d
-        payload["fit_rmse_um"] = _rmse(model.predict(u, fs)[first:], y[first:])
+        payload["fit_rmse_um"] = _rmse(fitted.predict(u, fs)[first:], y[first:])
         payload["identification"] = hfit.report()
         if dyn is not None:
-            payload["dynamics_data"] = {"file": str(args.dynamics_data), "n_samples": dyn.t_s.size}
-    payload["model"] = model.to_dict()
+            payload["dynamics_data"] = {"file": str(dynamics_data), "n_samples": dyn.t_s.size}
+    payload["model"] = fitted.to_dict()
     if val is not None:
-        if isinstance(model, MPIModel):
-            pred = predict_delayed(model, val.u_v, d)
+        if isinstance(fitted, MPIModel):
+            pred = predict_delayed(fitted, val.u_v, d)
         else:
-            pred = model.predict(val.u_v, val.fs_hz)
+            pred = fitted.predict(val.u_v, val.fs_hz)
         payload["validation_rmse_um"] = _rmse(pred[d:], val.y_um[d:])
-        payload["validation"] = {"file": str(args.validate), "n_samples": int(val.t_s.size)}
+        payload["validation"] = {"file": str(validate), "n_samples": int(val.t_s.size)}
     for key in ("fit_rmse_um", "validation_rmse_um"):
         if key in payload and not math.isfinite(payload[key]):
             raise ValueError(f"the identified model gives a non-finite {key}")

@@ -11,12 +11,11 @@ from piezo_opt.codegen.builder import build
 from piezo_opt.codegen.generator import PRECISIONS, generate
 
 __all__ = [
-    "register_codegen",
+    "register",
 ]
 
 
-# -- command line ----------------------------------------------------------------------------
-def _cmd_codegen(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace) -> int:
     """Generate (and optionally build) the C code; return the exit code."""
     try:
         gen = generate(args.out, n_hidden=args.hidden, precision=args.precision, model=args.model)
@@ -32,7 +31,7 @@ def _cmd_codegen(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_codegen(subparsers: Any) -> argparse.ArgumentParser:
+def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``codegen`` subcommand to an ``argparse`` subparsers object.
 
     Parameters
@@ -62,5 +61,5 @@ def register_codegen(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=positive_int, default=15, help="hidden nodes J without --model")
     p.add_argument("--model", default=None, metavar="MODEL.json", help="trained RBFNetwork (JSON)")
     p.add_argument("--build", action="store_true", help="also run the build (make or gcc)")
-    p.set_defaults(func=_cmd_codegen)
+    p.set_defaults(func=_run)
     return p

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
@@ -11,8 +12,13 @@ from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.loop import plot_loop
 from piezo_opt.progress import task
 
+__all__ = [
+    "register",
+]
 
-def _cmd_design_pid(args: argparse.Namespace) -> int:
+
+def _run(args: argparse.Namespace) -> int:
+    """Design the loop, write ``feedback.json`` and ``loop.png`` and print the margins."""
     out = Path(args.out)
     stage = PiezoStage()
     with task("designing the feedback loop (python-control)", quiet=args.quiet):
@@ -25,3 +31,23 @@ def _cmd_design_pid(args: argparse.Namespace) -> int:
         f"PM {design.phase_margin_deg:.1f} deg, Ms {design.sensitivity_peak_db:.2f} dB"
     )
     return 0
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``design-pid`` subcommand to an ``argparse`` subparsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        Result of ``parser.add_subparsers()``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The new subparser (``func`` set to the command, which returns the exit code).
+    """
+    p = subparsers.add_parser("design-pid", help="design the feedback loop of the built-in stage")
+    p.add_argument("--out", default="results/design-pid", help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=_run)
+    return p

@@ -6,20 +6,31 @@ import argparse
 import sys
 from typing import Any
 
-from piezo_opt.baselines.recorded import MODEL_KINDS, _identify
+from piezo_opt.baselines.recorded import MODEL_KINDS, identify_recorded
 from piezo_opt.cli.argtypes import nonnegative_int, positive_float, positive_int
 from piezo_opt.io import write_json
 from piezo_opt.paper import U_RANGE_V
 
 __all__ = [
-    "register_identify",
+    "register",
 ]
 
 
-def _cmd_identify(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace) -> int:
     """Identify a model from a recorded run and write it as JSON; return the exit code."""
     try:
-        payload = _identify(args)
+        payload = identify_recorded(
+            args.data,
+            model=args.model,
+            validate=args.validate,
+            dynamics_data=args.dynamics_data,
+            n_play=args.n_play,
+            n_dz=args.n_dz,
+            delay_samples=args.delay_samples,
+            lowpass_hz=args.lowpass_hz,
+            u_limits_v=tuple(args.u_limits_v),
+            quiet=args.quiet,
+        )
         out = write_json(args.out, payload, kind=MODEL_KINDS[args.model])
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"piezo-opt identify: error: {exc}", file=sys.stderr)
@@ -31,7 +42,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_identify(subparsers: Any) -> argparse.ArgumentParser:
+def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``identify`` subcommand to an ``argparse`` subparsers object.
 
     Parameters
@@ -104,5 +115,5 @@ def register_identify(subparsers: Any) -> argparse.ArgumentParser:
         help="admissible range of u_ff + u_fb in V (default 0 10)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress messages")
-    p.set_defaults(func=_cmd_identify)
+    p.set_defaults(func=_run)
     return p

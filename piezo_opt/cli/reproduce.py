@@ -4,13 +4,20 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
+from piezo_opt.cli.argtypes import frequency_list
+from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.progress import timestamped
+from piezo_opt.studies.reproduce import load_plant, run_reproduce
+
+__all__ = [
+    "register",
+]
 
 
-def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from piezo_opt.studies.reproduce import load_plant, run_reproduce
-
+def _run(args: argparse.Namespace) -> int:
+    """Run the studies, write the report and print Table III."""
     plant = load_plant(args.plant) if args.plant else None
     progress = timestamped(quiet=args.quiet)
     metrics = run_reproduce(
@@ -29,3 +36,38 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         print(f"{name:<18}{cells}")
     print(f"(e_max / e_rms in µm) wrote {Path(args.out) / 'report.md'} and metrics.json")
     return 0
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``reproduce`` subcommand to an ``argparse`` subparsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        Result of ``parser.add_subparsers()``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The new subparser (``func`` set to the command, which returns the exit code).
+    """
+    p = subparsers.add_parser("reproduce", help="run the paper's studies (Table III, Figs. 3-9)")
+    p.add_argument(
+        "--quick", action="store_true", help="reduced settings for a smoke run (under a minute)"
+    )
+    p.add_argument("--out", default="results/reproduce", help="output folder")
+    p.add_argument(
+        "--plant",
+        default=None,
+        help="a Plant as module:attr (instance, class or zero-argument factory)",
+    )
+    p.add_argument(
+        "--freqs",
+        type=frequency_list,
+        default=list(TABLE3_FREQS_HZ),
+        help="Table III frequencies in Hz (default 1,10,50,100)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=_run)
+    return p

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
+from piezo_opt.cli.argtypes import positive_float
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import save_figure, write_json
@@ -14,10 +16,17 @@ from piezo_opt.plotting.tracking import plot_tracking
 from piezo_opt.progress import task
 from piezo_opt.signals import trajectories
 
+__all__ = [
+    "CONTROLLERS",
+    "register",
+]
+
+#: Controllers ``--controller`` accepts.
 CONTROLLERS = ("pid",)
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace) -> int:
+    """Design the loop, track the sine, write metrics and figures and print a summary."""
     out = Path(args.out)
     stage = PiezoStage(seed=args.seed)
     traj = trajectories.sine(args.freq, n_periods=args.periods, fs_hz=stage.fs)
@@ -55,3 +64,39 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         f"{res.n_saturated} saturated samples"
     )
     return 0
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``simulate`` subcommand to an ``argparse`` subparsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        Result of ``parser.add_subparsers()``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The new subparser (``func`` set to the command, which returns the exit code).
+    """
+    p = subparsers.add_parser("simulate", help="track a sine on the built-in stage")
+    p.add_argument(
+        "--freq", type=positive_float, default=10.0, help="sine frequency in Hz (default 10)"
+    )
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="pid",
+        help="controller (default pid: feedback only)",
+    )
+    p.add_argument(
+        "--periods",
+        type=int,
+        default=None,
+        help="number of periods (default: at least 2 and 0.1 s)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--out", default="results/simulate", help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=_run)
+    return p

@@ -8,32 +8,33 @@ once on the nominal stage) on N perturbed stages (:mod:`piezo_opt.studies.robust
 ``--workers N`` runs N local processes (default all cores); ``--scheduler tcp://host:port``
 submits the same cases to an existing ``dask.distributed`` cluster instead.
 
-:func:`register_sweep` adds the subcommand to a parser.
+:func:`register` adds the subcommand to a parser.
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from piezo_opt.cli.argtypes import frequency_list, nonnegative_int, positive_int
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.progress import timestamped
+from piezo_opt.studies.hyper import run_hyper
+from piezo_opt.studies.robustness import RobustnessConfig, markdown_summary, run_robustness
+from piezo_opt.sweep.runner import ProgressBar
 
 __all__ = [
-    "register_sweep",
+    "register",
 ]
 
 
-def _progress(args: argparse.Namespace):
-    from piezo_opt.sweep.runner import ProgressBar
-
+def _progress(args: argparse.Namespace) -> ProgressBar | None:
     return None if args.quiet else ProgressBar()
 
 
-def _cmd_robustness(args: argparse.Namespace) -> int:
-    from piezo_opt.studies.robustness import RobustnessConfig, markdown_summary, run_robustness
-
+def _run_robustness(args: argparse.Namespace) -> int:
+    """Run the robustness sweep and print its summary."""
     config = RobustnessConfig(
         n_stages=args.n,
         seed=args.seed,
@@ -60,9 +61,8 @@ def _cmd_robustness(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_hyper(args: argparse.Namespace) -> int:
-    from piezo_opt.studies.hyper import run_hyper
-
+def _run_hyper(args: argparse.Namespace) -> int:
+    """Run the hyper-parameter sweep and print its counts."""
     result = run_hyper(
         args.out,
         seed=args.seed,
@@ -101,9 +101,20 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
-def register_sweep(sub: argparse._SubParsersAction) -> None:
-    """Add ``sweep robustness`` and ``sweep hyper`` to the ``piezo-opt`` subcommands."""
-    sweep = sub.add_parser("sweep", help="design studies at scale (robustness, hyper)")
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``sweep robustness`` and ``sweep hyper`` to an ``argparse`` subparsers object.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        Result of ``parser.add_subparsers()``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The new ``sweep`` subparser (each study's ``func`` returns the exit code).
+    """
+    sweep = subparsers.add_parser("sweep", help="design studies at scale (robustness, hyper)")
     studies = sweep.add_subparsers(dest="study", required=True)
 
     rob = studies.add_parser(
@@ -129,8 +140,9 @@ def register_sweep(sub: argparse._SubParsersAction) -> None:
         help="frequencies of the online learning in Hz (default 10,50,100)",
     )
     _common(rob, "results/robustness")
-    rob.set_defaults(func=_cmd_robustness)
+    rob.set_defaults(func=_run_robustness)
 
     hyp = studies.add_parser("hyper", help="hidden nodes x lambda x eta grid of the RBF network")
     _common(hyp, "results/hyper")
-    hyp.set_defaults(func=_cmd_hyper)
+    hyp.set_defaults(func=_run_hyper)
+    return sweep

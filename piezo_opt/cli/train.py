@@ -1,86 +1,40 @@
 """``piezo-opt train``: fit the RBF feedforward network offline from recorded runs.
 
-Each ``--data`` file is a CSV as read by :func:`piezo_opt.io.read_run_csv` (columns ``t_s,
-r_um, u_ff_v, u_fb_v, y_um``). The targets are the applied control U = u_ff + u_fb (V);
-the features are the reference's [r, v, a, jerk] (the paper) or, with ``--features
-output``, those of the measured position (direct inverse learning), see
-:class:`piezo_opt.training.dataset.Dataset`. The network is fitted by IPOPT
-(:meth:`piezo_opt.rbf.network.RBFNetwork.fit`) with its progress on standard error, and saved
-as JSON
-(:meth:`~piezo_opt.rbf.network.RBFNetwork.save`; read it back with ``RBFNetwork.load``).
-
-:func:`register_train` adds the subcommand to a parser.
+The fit is :func:`piezo_opt.training.recorded.fit_recorded_runs`; the model is saved as
+JSON (:meth:`~piezo_opt.rbf.network.RBFNetwork.save`; read it back with
+``RBFNetwork.load``).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
-from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 from piezo_opt.cli.argtypes import positive_int
-from piezo_opt.io import read_run_csv
-from piezo_opt.progress import task
-from piezo_opt.rbf.network import HESSIANS, RBFNetwork
-from piezo_opt.training.dataset import FEATURE_SOURCES, Dataset
+from piezo_opt.rbf.network import HESSIANS
+from piezo_opt.training.dataset import FEATURE_SOURCES
+from piezo_opt.training.recorded import fit_recorded_runs
 
 __all__ = [
-    "register_train",
+    "register",
 ]
 
 
-#: IPOPT iterations between two progress lines.
-PROGRESS_EVERY = 10
-
-
-def _progress_printer(stream: TextIO, every: int = PROGRESS_EVERY) -> Callable[[int, float], None]:
-    """Return an IPOPT progress callback printing every ``every`` iterations."""
-
-    def show(iteration: int, objective: float) -> None:
-        if iteration % every == 0:
-            print(
-                f"  IPOPT iteration {iteration:4d}: objective ½SSE + ½λ‖θ‖² = {objective:.6g} V²",
-                file=stream,
-                flush=True,
-            )
-
-    return show
-
-
-def _train(args: argparse.Namespace) -> tuple[RBFNetwork, Path]:
-    """Read the data, fit and save the network; return it and the written path."""
-    quiet = args.quiet
-    parts = []
-    for path in args.data:
-        with task(f"reading {path}", quiet=quiet):
-            run = read_run_csv(path)
-            parts.append(Dataset.from_recorded(run, features=args.features))
-    data = Dataset.concatenate(parts)
-    net = RBFNetwork(args.hidden, max_iter=args.max_iter, seed=args.seed, hessian=args.hessian)
-    if not quiet:
-        print(
-            f"fitting {args.hidden} nodes to {data.n_samples} samples from {len(parts)} "
-            f"run(s), {args.features} features (IPOPT, {args.hessian} Hessian, at most "
-            f"{args.max_iter} iterations)",
-            file=sys.stderr,
-            flush=True,
-        )
-    init = None
-    if args.init is not None:
-        with task(f"reading the starting model {args.init}", quiet=quiet):
-            init = RBFNetwork.load(args.init)
-    progress = None if quiet else _progress_printer(sys.stderr)
-    net.fit(data.X, data.U, init=init, progress=progress)
-    out = net.save(args.out)
-    return net, out
-
-
-def _cmd_train(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace) -> int:
     """Train a network from recorded runs and save it; return the exit code."""
     try:
-        net, out = _train(args)
+        net = fit_recorded_runs(
+            args.data,
+            n_hidden=args.hidden,
+            features=args.features,
+            max_iter=args.max_iter,
+            hessian=args.hessian,
+            seed=args.seed,
+            init=args.init,
+            quiet=args.quiet,
+        )
+        out = net.save(args.out)
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"piezo-opt train: error: {exc}", file=sys.stderr)
         return 2
@@ -89,7 +43,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_train(subparsers: Any) -> argparse.ArgumentParser:
+def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``train`` subcommand to an ``argparse`` subparsers object.
 
     Parameters
@@ -147,5 +101,5 @@ def register_train(subparsers: Any) -> argparse.ArgumentParser:
         "e.g. to refine it on newly recorded runs",
     )
     p.add_argument("--quiet", action="store_true", help="no progress messages")
-    p.set_defaults(func=_cmd_train)
+    p.set_defaults(func=_run)
     return p
