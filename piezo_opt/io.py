@@ -1,6 +1,8 @@
-"""Files: atomic writes and plain-data (JSON) results with a schema version.
+"""Files: atomic writes, plain-data (JSON) results with a schema version, recorded runs.
 
-Nothing here unpickles: loading a file never runs code.
+:func:`write_json` and :func:`read_json` write and read a JSON object with ``schema_version``
+and ``kind`` keys; :func:`json_ready` turns results (numpy scalars and arrays, NaN, inf)
+into the plain data JSON holds. Nothing here unpickles: loading a file never runs code.
 """
 
 from __future__ import annotations
@@ -9,9 +11,10 @@ import csv
 import io
 import json
 import math
+import numbers
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -25,6 +28,8 @@ __all__ = [
     "SCHEMA_VERSION",
     "RecordedRun",
     "atomic_write",
+    "json_ready",
+    "read_json",
     "read_run_csv",
     "save_figure",
     "write_json",
@@ -85,6 +90,100 @@ def write_json(path: str | os.PathLike, data: dict[str, Any], *, kind: str) -> P
     payload = {"schema_version": SCHEMA_VERSION, "kind": kind, **data}
     text = json.dumps(payload, indent=2, allow_nan=False) + "\n"
     return atomic_write(path, lambda fh: fh.write(text.encode()))
+
+
+def json_ready(value: Any) -> Any:
+    """Return ``value`` as plain JSON data; NaN and ±inf become None.
+
+    Dicts (keys kept), lists and tuples are converted item by item (tuples become lists),
+    numpy arrays become nested lists, numpy scalars Python ones; a bool stays a bool, an
+    integer an int, a real number a float (None if not finite), a complex number
+    ``[re, im]``. Anything else (str, None, …) is returned unchanged.
+
+    Parameters
+    ----------
+    value : Any
+        Data to convert.
+
+    Returns
+    -------
+    Any
+        The converted data.
+    """
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_ready(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    if isinstance(value, numbers.Complex):
+        return [json_ready(value.real), json_ready(value.imag)]
+    return value
+
+
+def read_json(
+    path: str | os.PathLike,
+    kind: str | Sequence[str],
+    *,
+    what: str | None = None,
+    writer: str | None = None,
+) -> dict[str, Any]:
+    """Read a JSON object written by :func:`write_json` and check its kind and schema version.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        JSON file.
+    kind : str or sequence of str
+        The ``kind`` (or kinds) the file must hold.
+    what : str, optional
+        What the file should be, for messages (e.g. ``'an RBF network model'``); default
+        ``'a <kind> file'``.
+    writer : str, optional
+        What writes such files, for messages (e.g. ``'`piezo-opt identify`'``).
+
+    Returns
+    -------
+    dict
+        The file's content, ``schema_version`` and ``kind`` included.
+
+    Raises
+    ------
+    ValueError
+        Naming the file: not JSON, not a JSON object, another kind, another schema version.
+    OSError
+        If the file cannot be read.
+    """
+    path = Path(path)
+    kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, found {type(data).__name__}")
+    found = data.get("kind")
+    if found not in kinds:
+        expected = " or ".join(repr(k) for k in kinds)
+        if writer is not None:
+            expected += f", as written by {writer}"
+        raise ValueError(
+            f"{path}: holds kind {found!r}, not {what or f'a {kinds[0]} file'} "
+            f"(expected {expected})"
+        )
+    version = data.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})"
+        )
+    return data
 
 
 def save_figure(fig: Any, path: str | os.PathLike, **kwargs: Any) -> Path:

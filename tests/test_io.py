@@ -1,11 +1,20 @@
 import json
+import math
+from typing import Any
 
 import numpy as np
 import pytest
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.pid import DiscretePID, PIDGains
-from piezo_opt.io import RecordedRun, read_run_csv, write_json, write_run_csv
+from piezo_opt.io import (
+    RecordedRun,
+    json_ready,
+    read_json,
+    read_run_csv,
+    write_json,
+    write_run_csv,
+)
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 
@@ -94,3 +103,153 @@ def test_saturated_run_round_trips(tmp_path):
     np.testing.assert_allclose(run.u_v, res.u)
     back = read_run_csv(write_run_csv(tmp_path / "sat.csv", run))
     np.testing.assert_allclose(back.u_v, res.u, atol=1e-12)
+
+
+# -- json_ready against the formulas it replaces (copied from the old code) ------------------
+def _old_hyper_clean(value: Any) -> Any:  # studies/hyper.py _clean
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _old_hyper_clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_old_hyper_clean(v) for v in value]
+    return value
+
+
+def _old_loop_json_value(value: Any) -> Any:  # control/loop.py _json_value
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, (int, float, np.floating, np.integer)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    return value
+
+
+def _old_json_float(v: Any) -> float | None:  # learning/convergence.py _json_float
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _old_json_list(a: Any) -> list[float | None]:  # learning/convergence.py _json_list
+    return [_old_json_float(v) for v in np.asarray(a, dtype=float).ravel()]
+
+
+def _same(new: Any, old: Any) -> None:
+    """Equal as Python data and as the JSON text written."""
+    assert new == old
+    assert json.dumps(new) == json.dumps(old)
+
+
+NASTY_FLOATS = [
+    0.0,
+    -0.0,
+    1.5,
+    1e-300,
+    -1e308,
+    math.nan,
+    math.inf,
+    -math.inf,
+    np.float64(2.5),
+    np.float64(np.nan),
+    np.float64(-np.inf),
+]
+
+
+def test_json_ready_matches_the_old_hyper_clean():
+    # what the hyper summary holds: nested dicts/lists/tuples of floats, ints, str, None, bool
+    data = {
+        "a": NASTY_FLOATS,
+        "b": (1, 2.0, math.nan, "x", None, True),
+        "c": {"d": [[math.inf, 3], {"e": -math.inf}], "f": 7},
+        "g": [],
+        "h": {},
+    }
+    _same(json_ready(data), _old_hyper_clean(data))
+    for v in NASTY_FLOATS:
+        _same(json_ready(v), _old_hyper_clean(v))
+
+
+def test_json_ready_matches_the_old_loop_json_value():
+    # LoopReport / FeedbackDesign fields: floats (Python or numpy, possibly non-finite), bools
+    values = [*NASTY_FLOATS, True, False, np.float32(0.25), np.float32(np.nan), "pi_notch", None]
+    for v in values:
+        _same(json_ready(v), _old_loop_json_value(v))
+    # the one difference: the old helper wrote an integer as a float; the fields are floats
+    assert json_ready(3) == 3 and isinstance(json_ready(3), int)
+    assert isinstance(_old_loop_json_value(3), float)
+
+
+def test_json_ready_matches_the_old_convergence_helpers():
+    for v in [*NASTY_FLOATS, 3, np.int64(-4), np.float32(1e-3)]:
+        _same(json_ready(float(v)), _old_json_float(v))
+    arrays = [
+        np.array([1.0, np.nan, -np.inf, np.inf, 0.5]),
+        np.arange(6).reshape(2, 3),
+        [1, 2.5, float("nan")],
+        np.float64(7.0),
+        np.array([], dtype=float),
+    ]
+    for a in arrays:
+        _same(json_ready(np.asarray(a, dtype=float).ravel()), _old_json_list(a))
+    z = np.array([1 + 2j, np.nan + 1j, complex(np.inf, -np.inf)])
+    old = {"re": _old_json_list(z.real), "im": _old_json_list(z.imag)}
+    _same({"re": json_ready(z.real), "im": json_ready(z.imag)}, old)
+
+
+def test_json_ready_converts_numpy_and_complex_values():
+    data = {
+        "i": np.int64(3),
+        "b": np.bool_(True),
+        "f": np.float32(0.5),
+        "arr": np.array([[1, 2], [3, 4]]),
+        "farr": np.array([np.nan, 1.0]),
+        "z": 1 - 2j,
+        "zn": np.complex128(complex(np.nan, 3.0)),
+        "t": (np.int32(1), (2.0, np.inf)),
+    }
+    out = json_ready(data)
+    assert out == {
+        "i": 3,
+        "b": True,
+        "f": 0.5,
+        "arr": [[1, 2], [3, 4]],
+        "farr": [None, 1.0],
+        "z": [1.0, -2.0],
+        "zn": [None, 3.0],
+        "t": [1, [2.0, None]],
+    }
+    assert type(out["i"]) is int and type(out["b"]) is bool and type(out["f"]) is float
+    json.dumps(out, allow_nan=False)
+
+
+# -- read_json -----------------------------------------------------------------------------
+def test_read_json_returns_the_content_and_checks_kind(tmp_path):
+    p = write_json(tmp_path / "m.json", {"a": [1, 2]}, kind="metrics")
+    assert read_json(p, "metrics") == {"schema_version": 1, "kind": "metrics", "a": [1, 2]}
+    assert read_json(p, ("other", "metrics"))["a"] == [1, 2]
+    with pytest.raises(ValueError, match=r"m.json: holds kind 'metrics', not a report file"):
+        read_json(p, "report")
+    msg = r"holds kind 'metrics', not a model \(expected 'x' or 'y', as written by `fit`\)"
+    with pytest.raises(ValueError, match=msg):
+        read_json(p, ("x", "y"), what="a model", writer="`fit`")
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("{not json", r"bad.json: not a JSON file"),
+        ("[1, 2]", r"bad.json: expected a JSON object, found list"),
+        ('{"kind": "metrics", "schema_version": 99}', r"bad.json: schema_version 99 is not"),
+        ('{"kind": "metrics"}', r"bad.json: schema_version None is not supported"),
+        ('{"schema_version": 1}', r"bad.json: holds kind None"),
+    ],
+)
+def test_read_json_names_the_file_and_the_problem(tmp_path, text, match):
+    p = _write(tmp_path, text, name="bad.json")
+    with pytest.raises(ValueError, match=match):
+        read_json(p, "metrics")
+
+
+def test_read_json_missing_file_is_an_os_error(tmp_path):
+    with pytest.raises(OSError):
+        read_json(tmp_path / "missing.json", "metrics")

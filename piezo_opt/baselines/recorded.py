@@ -15,7 +15,6 @@ model back.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 
 from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
 from piezo_opt.baselines.mpi import MPIModel, identify_mpi, predict_delayed
-from piezo_opt.io import SCHEMA_VERSION, read_run_csv
+from piezo_opt.io import read_json, read_run_csv
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.progress import task
 
@@ -64,24 +63,10 @@ def load_model(path: str | Path) -> MPIModel | HammersteinModel:
 
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not a JSON file ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object, found {type(data).__name__}")
-    version = data.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise ValueError(
-            f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})"
-        )
-    kind = data.get("kind")
-    if kind not in MODEL_KINDS.values():
-        raise ValueError(
-            f"{path}: holds kind {kind!r}, not a baseline model (expected "
-            f"{' or '.join(repr(k) for k in MODEL_KINDS.values())}, as written by "
-            "`piezo-opt identify`)"
-        )
+    data = read_json(
+        path, tuple(MODEL_KINDS.values()), what="a baseline model", writer="`piezo-opt identify`"
+    )
+    kind = data["kind"]
     if "model" not in data:
         raise ValueError(f"{path}: the {kind} file has no 'model' entry")
     try:

@@ -30,7 +30,6 @@ neither the builder nor the loader.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass
@@ -41,7 +40,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.io import SCHEMA_VERSION, atomic_write
+from piezo_opt.io import atomic_write, read_json, write_json
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
@@ -521,8 +520,6 @@ def generate(
         _write_text(out / name, text)
         files.append(name)
     manifest = {
-        "schema_version": SCHEMA_VERSION,
-        "kind": _MANIFEST_KIND,
         "n_hidden": n_hidden,
         "precision": precision,
         "compress": compress,
@@ -533,19 +530,15 @@ def generate(
         "casadi_version": ca.__version__,
         "files": sorted(files),
     }
-    _write_text(out / _MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    write_json(out / _MANIFEST, manifest, kind=_MANIFEST_KIND)
     files.append(_MANIFEST)
     return GeneratedCode(out, tuple(files), n_hidden, precision, sizes, net is not None)
 
 
 def _manifest(out_dir: Path) -> dict[str, Any]:
     path = out_dir / _MANIFEST
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{out_dir}: no {_MANIFEST}; run codegen.generate first") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not a JSON file ({exc})") from None
-    if not isinstance(data, dict) or data.get("kind") != _MANIFEST_KIND:
-        raise ValueError(f"{path}: not a piezo_opt codegen manifest")
-    return data
+    if not path.is_file():
+        raise ValueError(f"{out_dir}: no {_MANIFEST}; run codegen.generate first")
+    return read_json(
+        path, _MANIFEST_KIND, what="a piezo_opt codegen manifest", writer="`codegen.generate`"
+    )

@@ -24,7 +24,6 @@ from piezo_opt.control.loop import (
     _eval_at,
     _freqresp,
     _frequency_grid,
-    _json_value,
     analyse_loop,
 )
 from piezo_opt.control.pid import (
@@ -34,6 +33,7 @@ from piezo_opt.control.pid import (
     PIDGains,
     _prefilter_freqresp,
 )
+from piezo_opt.io import json_ready
 from piezo_opt.plant.protocol import Plant
 from piezo_opt.plant.stage import PiezoStage
 
@@ -114,7 +114,7 @@ class FeedbackDesign:
             elif f.name == "reports":
                 out[f.name] = [r.to_dict() for r in value]
             else:
-                out[f.name] = _json_value(value)
+                out[f.name] = json_ready(value)
         return out
 
     def controller(self, *, anti_windup: bool = True) -> DiscretePID:

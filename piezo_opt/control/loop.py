@@ -16,6 +16,7 @@ import numpy as np
 import scipy.optimize
 
 from piezo_opt.control.pid import _SQRT_HALF, PIDGains, controller_tf
+from piezo_opt.io import json_ready
 
 __all__ = [
     "LoopReport",
@@ -73,7 +74,7 @@ class LoopReport:
 
     def to_dict(self) -> dict[str, float | bool | None]:
         """Return a JSON-ready dictionary (non-finite numbers become ``None``)."""
-        return {f.name: _json_value(getattr(self, f.name)) for f in fields(self)}
+        return {f.name: json_ready(getattr(self, f.name)) for f in fields(self)}
 
 
 def _to_db(gain: float) -> float:
@@ -81,15 +82,6 @@ def _to_db(gain: float) -> float:
     if math.isnan(gain):
         return math.nan
     return 20.0 * math.log10(gain) if gain > 0.0 else -math.inf
-
-
-def _json_value(value: Any) -> Any:
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, (int, float, np.floating, np.integer)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    return value
 
 
 def _check_model(model: Any, ts: float | None = None) -> float:

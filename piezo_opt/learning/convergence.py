@@ -87,6 +87,7 @@ from typing import Any
 import control
 import numpy as np
 
+from piezo_opt.io import json_ready
 from piezo_opt.rbf.core import (
     N_FEATURES,
     network_jacobian,
@@ -379,7 +380,7 @@ class LearningGains:
             "halvings": int(self.halvings),
             "accepted": bool(self.accepted),
             "epochs": int(self.epochs),
-            "mu_max": _json_float(self.mu_max),
+            "mu_max": json_ready(float(self.mu_max)),
             "n_samples": int(self.n_samples),
             "residual_source": self.residual_source,
         }
@@ -579,13 +580,8 @@ def harmonic_freqs(
 
 
 # -- the check -----------------------------------------------------------------------------
-def _json_float(v: Any) -> float | None:
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
 def _json_list(a: Any) -> list[float | None]:
-    return [_json_float(v) for v in np.asarray(a, dtype=float).ravel()]
+    return json_ready(np.asarray(a, dtype=float).ravel())
 
 
 def _json_complex(a: Any) -> dict[str, list[float | None]]:
@@ -675,11 +671,13 @@ class ConvergenceCheck:
         """Plain-data form (JSON-ready; complex values as ``{re, im}``, no NaN)."""
         out: dict[str, Any] = {
             "verdict": self.verdict,
-            "contraction": _json_float(self.contraction),
+            "contraction": json_ready(float(self.contraction)),
             "coupled_contraction": (
-                None if self.coupled_contraction is None else _json_float(self.coupled_contraction)
+                None
+                if self.coupled_contraction is None
+                else json_ready(float(self.coupled_contraction))
             ),
-            "bands_hz": [[_json_float(a), _json_float(b)] for a, b in self.bands_hz],
+            "bands_hz": [[json_ready(float(a)), json_ready(float(b))] for a, b in self.bands_hz],
             "fs_hz": float(self.fs_hz),
             "tol": float(self.tol),
             "gain_source": self.gain_source,
@@ -1212,9 +1210,11 @@ def compare_contraction(
     verdict = measured_verdict(judged, check.tol if tol is None else tol)
     out: dict[str, Any] = {
         "predicted_verdict": check.verdict,
-        "contraction": _json_float(check.contraction),
+        "contraction": json_ready(float(check.contraction)),
         "coupled_contraction": (
-            None if check.coupled_contraction is None else _json_float(check.coupled_contraction)
+            None
+            if check.coupled_contraction is None
+            else json_ready(float(check.coupled_contraction))
         ),
         "predicted_rates": rates,
         "measured_e_rms_um": _json_list(curve.e_rms_um),
@@ -1224,7 +1224,7 @@ def compare_contraction(
         "agree": verdict == check.verdict,
     }
     if result is not None:
-        out["predicted_first_ratio"] = _json_float(predicted_error_ratio(check, result))
+        out["predicted_first_ratio"] = json_ready(float(predicted_error_ratio(check, result)))
     return out
 
 

@@ -14,7 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.io import SCHEMA_VERSION, atomic_write
+from piezo_opt.io import SCHEMA_VERSION, atomic_write, read_json
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.rbf.core import (
     FEATURE_NAMES,
@@ -313,18 +313,7 @@ class RBFNetwork:
     def load(cls, path: str | os.PathLike) -> RBFNetwork:
         """Load a network saved by :meth:`save`; a wrong file gives a clear ``ValueError``."""
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not a JSON file ({exc})") from None
-        if not isinstance(data, dict) or data.get("kind") != _MODEL_KIND:
-            kind = data.get("kind") if isinstance(data, dict) else type(data).__name__
-            raise ValueError(f"{path}: not an RBF network model (kind = {kind!r})")
-        if data.get("schema_version") != SCHEMA_VERSION:
-            raise ValueError(
-                f"{path}: schema_version {data.get('schema_version')!r} is not supported "
-                f"(expected {SCHEMA_VERSION})"
-            )
+        data = read_json(path, _MODEL_KIND, what="an RBF network model", writer="`RBFNetwork.save`")
         try:
             return cls.from_dict(data)
         except ValueError as exc:

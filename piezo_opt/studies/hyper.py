@@ -85,6 +85,7 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.pid import DiscretePID, PIDGains
+from piezo_opt.io import json_ready
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plotting.hyper import plot_closed_loop, plot_cv_sse
@@ -583,17 +584,6 @@ def hyper_case(bundle: HyperBundle, case: Case) -> list[dict[str, Any]]:
 
 
 # -- summary ---------------------------------------------------------------------------------
-def _clean(value: Any) -> Any:
-    """JSON-ready: non-finite floats become None."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    return value
-
-
 def _argmin(rows: list[dict[str, Any]], key: str, keys: Sequence[str]) -> dict[str, Any] | None:
     cand = [r for r in rows if is_finite_number(r.get(key))]
     if not cand:
@@ -683,7 +673,7 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     for r in ok:
         reason = str(r.get("online_stop_reason", ""))
         reasons[reason] = reasons.get(reason, 0) + 1
-    return _clean(
+    return json_ready(
         {
             "n_cases": len(cases),
             "n_ok": len(cases) - len(failed),
@@ -897,7 +887,7 @@ def run_hyper(
     summary.update(
         wall_time_s=result.wall_time_s,
         n_resumed=result.n_skipped,
-        config=_clean(config),
+        config=json_ready(config),
         feedback_gains=bundle.gains.to_dict(),
     )
     write_json(out / "hyper_summary.json", summary, kind=_SUMMARY_KIND)
