@@ -1,16 +1,14 @@
-"""``piezo-opt identify``: identify an MPI or Hammerstein model from a recorded run.
+"""Identification of an MPI or Hammerstein model from a recorded run (``piezo-opt identify``).
 
 The record is a CSV as read by :func:`piezo_opt.io.read_run_csv` (columns ``t_s, r_um,
 u_ff_v, u_fb_v, y_um``); the applied input is ``u = u_ff + u_fb`` (V) and y the measured
 position (µm), with y[k] the position before u[k] acts (the convention of
-:func:`piezo_opt.closed_loop.simulate`; ``--delay-samples`` changes it). Thresholds come
+:func:`piezo_opt.closed_loop.simulate`; ``delay_samples`` changes it). Thresholds come
 from the data range and any output offset is absorbed, so a record from a real actuator
-works as well as a simulated one. The model is written as JSON (schema version, no pickle)
-with ``fit_rmse_um`` and, with ``--validate``, ``validation_rmse_um``: the model run on the
-other record's input and compared with its measured output.
-
-:func:`identify_recorded` runs the identification; :func:`load_model` reads a written
-model back.
+works as well as a simulated one. :func:`identify_recorded` returns the model as JSON data
+(written with a schema version, no pickle) with ``fit_rmse_um`` and, with ``validate``,
+``validation_rmse_um``: the model run on the other record's input and compared with its
+measured output. :func:`load_model` reads a written model back.
 """
 
 from __future__ import annotations
