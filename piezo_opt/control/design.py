@@ -6,7 +6,6 @@ plant from identified linear models (V in, µm out).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Sequence
@@ -27,7 +26,6 @@ from piezo_opt.control.loop import (
     _eval_at,
     _freqresp,
     _frequency_grid,
-    _json_value,
     analyse_loop,
 )
 from piezo_opt.control.pid import (
@@ -39,7 +37,7 @@ from piezo_opt.control.pid import (
     _check_number,
     _prefilter_freqresp,
 )
-from piezo_opt.io import SCHEMA_VERSION, write_json
+from piezo_opt.io import json_ready, read_json, write_json
 from piezo_opt.plant.protocol import Plant
 from piezo_opt.plant.stage import PiezoStage
 
@@ -124,7 +122,7 @@ class FeedbackDesign:
             elif f.name == "reports":
                 out[f.name] = [r.to_dict() for r in value]
             else:
-                out[f.name] = _json_value(value)
+                out[f.name] = json_ready(value)
         return out
 
     def controller(self, *, anti_windup: bool = True) -> DiscretePID:
@@ -186,23 +184,11 @@ class FeedbackDesign:
 
         """
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not a JSON file ({exc})") from None
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a JSON object, found {type(data).__name__}")
-        version = data.pop("schema_version", None)
-        if version != SCHEMA_VERSION:
-            raise ValueError(
-                f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})"
-            )
-        kind = data.pop("kind", None)
-        if kind != FEEDBACK_DESIGN_KIND:
-            raise ValueError(
-                f"{path}: holds kind {kind!r}, not a feedback design "
-                f"(expected {FEEDBACK_DESIGN_KIND!r})"
-            )
+        data = read_json(
+            path, FEEDBACK_DESIGN_KIND, what="a feedback design", writer="`piezo-opt design-pid`"
+        )
+        data.pop("schema_version")
+        data.pop("kind")
         try:
             return cls.from_dict(data)
         except ValueError as exc:
