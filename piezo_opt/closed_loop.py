@@ -23,8 +23,7 @@ import numpy as np
 
 from piezo_opt.compiled import ChunkedRunner, memoize
 from piezo_opt.metrics import e_max, e_rms, window_mask
-from piezo_opt.paper import U_RANGE_V
-from piezo_opt.plant.protocol import OpenLoopPlant, Plant, as_plant
+from piezo_opt.plant.protocol import OpenLoopPlant, Plant, as_plant, input_range_v
 from piezo_opt.plant.stage import PiezoStage, check_signal
 from piezo_opt.signals.trajectories import Trajectory
 
@@ -295,7 +294,7 @@ def simulate(
     seed: int | None = None,
     window: str | tuple[float, float] | np.ndarray = "last_period",
     y_initial_um: float = 0.0,
-    u_limits_v: tuple[float, float] = U_RANGE_V,
+    u_limits_v: tuple[float, float] | None = None,
     path: str = "auto",
 ) -> TrackingResult:
     """Simulate the closed loop tracking a trajectory.
@@ -318,9 +317,11 @@ def simulate(
     y_initial_um : float, default 0.0
         Measurement assumed before the first sample (µm); the relaxed built-in stage is at
         0 µm.
-    u_limits_v : tuple of float, default (0.0, 10.0)
-        Saturation of the total control (V). On the built-in stage its own
-        ``u_min_v``/``u_max_v`` are used.
+    u_limits_v : tuple of float, optional
+        Saturation of the total control (V); default the plant's input range
+        (:func:`~piezo_opt.plant.protocol.input_range_v`: its ``u_range_v``, else 0–10 V).
+        The built-in stage saturates at its own ``u_min_v``/``u_max_v``; another range for
+        it is an error.
     path : {'auto', 'compiled', 'step'}
         Simulator: ``'auto'`` compiles on the built-in stage and steps otherwise.
 
@@ -341,8 +342,14 @@ def simulate(
     fb = _NoFeedback() if feedback is None else feedback
     fb.reset()
     is_stage = isinstance(plant, PiezoStage)
-    if is_stage:
-        u_limits_v = (plant.params.u_min_v, plant.params.u_max_v)
+    own_range = input_range_v(plant)
+    if u_limits_v is None:
+        u_limits_v = own_range
+    elif is_stage and tuple(float(v) for v in u_limits_v) != own_range:
+        raise ValueError(
+            f"u_limits_v = {tuple(u_limits_v)} V differs from the built-in stage's input range "
+            f"{own_range} V; set StageParams.u_min_v / u_max_v instead"
+        )
     compiled_ok = is_stage and hasattr(fb, "casadi_function")
     if path == "compiled" and not compiled_ok:
         raise ValueError(

@@ -128,3 +128,29 @@ def test_open_loop_plant_runs_feedforward_only():
     np.testing.assert_allclose(res.y[1:], traj.r[:-1])
     assert res.y[0] == 0.0
     assert res.n_saturated == 0
+
+
+def test_the_input_range_comes_from_the_plant(stage):
+    """A plant's own u_range_v saturates the control; without one the paper's 0-10 V."""
+    traj = trajectories.sine(10.0)
+
+    class Gain:
+        fs = 20_000.0
+        u_range_v = (0.0, 5.0)
+
+        def reset(self, seed=None):
+            pass
+
+        def step(self, u):
+            return 10.0 * u
+
+    res = simulate(Gain(), traj, feedforward=np.full(traj.n_samples, 8.0))
+    assert np.max(res.u) == 5.0 and res.n_saturated == traj.n_samples
+    plain = FunctionPlant(lambda u: 10.0 * u, fs=20_000.0)
+    res = simulate(plain, traj, feedforward=np.full(traj.n_samples, 12.0))
+    assert np.max(res.u) == 10.0
+    res = simulate(plain, traj, feedforward=np.full(traj.n_samples, 12.0), u_limits_v=(0, 3))
+    assert np.max(res.u) == 3.0
+    # the built-in stage saturates at its own StageParams range: another one is an error
+    with pytest.raises(ValueError, match="differs from the built-in stage's input range"):
+        simulate(stage, traj, u_limits_v=(0.0, 5.0))

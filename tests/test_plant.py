@@ -73,3 +73,21 @@ def test_open_loop_plant_simulates_and_refuses_to_step():
     bad = OpenLoopPlant(lambda u, fs: u[:-1], fs=10.0)
     with pytest.raises(ValueError, match="shape"):
         bad.simulate(np.ones(4))
+
+
+def test_input_range_of_a_plant():
+    from piezo_opt.plant.protocol import input_range_v
+    from piezo_opt.plant.stage import StageParams
+
+    assert input_range_v(PiezoStage()) == (0.0, 10.0)
+    assert input_range_v(PiezoStage(StageParams(u_min_v=-2.0, u_max_v=8.0))) == (-2.0, 8.0)
+    assert input_range_v(FunctionPlant(lambda u: u, fs=1000.0)) == (0.0, 10.0)
+
+    class Odd:
+        u_range_v = (5.0, 1.0)
+
+    with pytest.raises(ValueError, match="u_min < u_max"):
+        input_range_v(Odd())
+    Odd.u_range_v = "x"
+    with pytest.raises(ValueError, match=r"\(u_min, u_max\) in V"):
+        input_range_v(Odd())

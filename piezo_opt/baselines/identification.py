@@ -44,8 +44,7 @@ from piezo_opt.baselines.mpi import (
 )
 from piezo_opt.closed_loop import Feedback, TrackingResult, simulate
 from piezo_opt.control.design import design_for_stage
-from piezo_opt.paper import U_RANGE_V
-from piezo_opt.plant.protocol import Plant, as_plant
+from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals.excitation import multisine_samples, random_phases
 from piezo_opt.signals.trajectories import Trajectory
@@ -245,7 +244,7 @@ def identify_baselines(
     feedback: Any = None,
     n_play: int = DEFAULT_N_PLAY,
     n_dz: int = DEFAULT_N_DZ,
-    u_limits_v: tuple[float, float] = U_RANGE_V,
+    u_limits_v: tuple[float, float] | None = None,
     static_duration_s: float = 4.0,
     static_freq_hz: float = 1.0,
 ) -> Baselines:
@@ -268,9 +267,10 @@ def identify_baselines(
         the design of :func:`piezo_opt.control.design.design_for_stage`; required otherwise.
     n_play, n_dz : int, default 7 and 3
         Play operators and dead zones of the identified MPI.
-    u_limits_v : tuple of float, default (0.0, 10.0)
-        Input range of the plant (V); the static experiment spans 2 %–98 % of it and the
-        feedforward is clipped to it.
+    u_limits_v : tuple of float, optional
+        Input range of the plant (V), default its own
+        (:func:`~piezo_opt.plant.protocol.input_range_v`: ``u_range_v``, else 0–10 V); the
+        static experiment spans 2 %–98 % of it and the feedforward is clipped to it.
     static_duration_s : float, default 4.0
         Length of the static experiment (s).
     static_freq_hz : float, default 1.0
@@ -290,6 +290,8 @@ def identify_baselines(
     plant = as_plant(plant)
     fs = float(plant.fs)
     feedback, fb_design = _feedback_law(plant, feedback)
+    if u_limits_v is None:
+        u_limits_v = input_range_v(plant)
     lo, hi = u_limits_v
     span = hi - lo
     res_s, res_d, skip, period = _run_experiments(

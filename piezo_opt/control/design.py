@@ -17,6 +17,7 @@ import control
 import numpy as np
 import scipy.optimize
 
+from piezo_opt.compiled import memoize
 from piezo_opt.control.identification import (
     identify_design_models,
 )
@@ -668,15 +669,13 @@ def design_for_stage(stage: PiezoStage, **kwargs: Any) -> FeedbackDesign:
         Gains and the python-control bandwidth (Hz) and margins (dB, deg).
     """
     key = (stage.params, tuple(sorted(kwargs.items())))
+
+    def build() -> FeedbackDesign:
+        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+
     try:
         hash(key)
     except TypeError:  # unhashable options: design without the cache
-        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
-    if key not in _STAGE_DESIGNS:
-        _STAGE_DESIGNS[key] = design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
-    return _STAGE_DESIGNS[key]
-
-
-#: Designs already computed in this process, by stage parameters and options (the design is
-#: deterministic and FeedbackDesign is immutable).
-_STAGE_DESIGNS: dict[tuple, FeedbackDesign] = {}
+        return build()
+    # the design is deterministic and FeedbackDesign immutable: one design per process
+    return memoize("control.design_for_stage", key, build)

@@ -21,7 +21,14 @@ from piezo_opt.plant.characterise import (
     hysteresis_loop,
     loop_width,
 )
-from piezo_opt.plant.protocol import FunctionPlant, OpenLoopPlant, Plant, as_plant, open_loop
+from piezo_opt.plant.protocol import (
+    FunctionPlant,
+    OpenLoopPlant,
+    Plant,
+    as_plant,
+    input_range_v,
+    open_loop,
+)
 from piezo_opt.plant.stage import PiezoStage, StageParams, StageResponse
 from piezo_opt.plant.variation import StageVariation, draw_stage, draw_stages
 
@@ -39,6 +46,7 @@ __all__ = [
     "draw_stage",
     "draw_stages",
     "hysteresis_loop",
+    "input_range_v",
     "loop_width",
     "open_loop",
 ]

@@ -10,8 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piezo_opt.paper import U_RANGE_V
-from piezo_opt.plant.protocol import Plant, open_loop
+from piezo_opt.plant.protocol import Plant, input_range_v, open_loop
 
 __all__ = [
     "LoopCharacteristics",
@@ -74,7 +73,7 @@ def hysteresis_loop(
     plant: Plant,
     freq_hz: float,
     *,
-    u_range_v: tuple[float, float] = U_RANGE_V,
+    u_range_v: tuple[float, float] | None = None,
     n_periods: int = 3,
     seed: int | None = 0,
 ) -> LoopCharacteristics:
@@ -86,8 +85,9 @@ def hysteresis_loop(
         The plant.
     freq_hz : float
         Drive frequency (Hz).
-    u_range_v : tuple of float, default (0, 10)
-        Voltage range of the drive (V).
+    u_range_v : tuple of float, optional
+        Voltage range of the drive (V); default the plant's input range
+        (:func:`~piezo_opt.plant.protocol.input_range_v`).
     n_periods : int, default 3
         Periods driven; the last is measured.
     seed : int, optional
@@ -100,7 +100,7 @@ def hysteresis_loop(
     """
     n_per = round(plant.fs / freq_hz)
     t = np.arange(n_periods * n_per) / plant.fs
-    lo, hi = u_range_v
+    lo, hi = input_range_v(plant) if u_range_v is None else u_range_v
     u = lo + (hi - lo) * 0.5 * (1 - np.cos(2 * np.pi * freq_hz * t))
     y = open_loop(plant, u, seed=seed)
     uu, yy = u[-n_per:], y[-n_per:]

@@ -23,18 +23,25 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from piezo_opt.paper import U_RANGE_V
+
 __all__ = [
     "FunctionPlant",
     "OpenLoopPlant",
     "Plant",
     "as_plant",
+    "input_range_v",
     "open_loop",
 ]
 
 
 @runtime_checkable
 class Plant(Protocol):
-    """A sampled plant from control voltage u (V) to measured position y (µm)."""
+    """A sampled plant from control voltage u (V) to measured position y (µm).
+
+    A plant may also say its control input range with an attribute ``u_range_v``
+    ``(u_min, u_max)`` (V); without it the paper's 0–10 V is assumed (:func:`input_range_v`).
+    """
 
     fs: float
 
@@ -139,6 +146,37 @@ class OpenLoopPlant:
         if not np.all(np.isfinite(y)):
             raise ValueError("the plant's simulate returned non-finite positions")
         return y
+
+
+def input_range_v(plant: object) -> tuple[float, float]:
+    """Return the control input range (V) of a plant: its ``u_range_v``, else 0–10 V.
+
+    Parameters
+    ----------
+    plant : object
+        A Plant, optionally with an attribute ``u_range_v = (u_min, u_max)`` in V (the
+        built-in :class:`~piezo_opt.plant.stage.PiezoStage` has one).
+
+    Returns
+    -------
+    tuple of float
+        ``(u_min, u_max)`` (V); :data:`piezo_opt.paper.U_RANGE_V` when the plant does not say.
+
+    Raises
+    ------
+    ValueError
+        If ``u_range_v`` is not two finite numbers with ``u_min < u_max``.
+    """
+    value = getattr(plant, "u_range_v", None)
+    if value is None:
+        return U_RANGE_V
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"u_range_v must be (u_min, u_max) in V, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"u_range_v must be finite with u_min < u_max (V), got {value!r}")
+    return (lo, hi)
 
 
 def as_plant(obj: object, fs: float | None = None) -> Plant:

@@ -414,6 +414,11 @@ class PiezoStage:
         return self.params.fs_hz
 
     @property
+    def u_range_v(self) -> tuple[float, float]:
+        """Control input range (V) at which the stage saturates: ``(u_min_v, u_max_v)``."""
+        return (self.params.u_min_v, self.params.u_max_v)
+
+    @property
     def n_states(self) -> int:
         """Number of model states."""
         return _state_size(self.params.structure)
