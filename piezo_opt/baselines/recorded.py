@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -128,6 +129,9 @@ def identify_recorded(
         raise ValueError(f"--u-limits-v must be LOW HIGH with LOW < HIGH, got {limits}")
     with task(f"reading {data}", quiet=quiet):
         run = read_run_csv(data, u_limits_v=limits)
+    clock = run.clock
+    if not quiet:
+        print(f"  {clock.describe()}", file=sys.stderr, flush=True)
     val = None
     if validate is not None:
         with task(f"reading {validate}", quiet=quiet):
@@ -145,7 +149,13 @@ def identify_recorded(
         opts.update(lowpass_hz=lowpass_hz, fs_hz=fs)
     payload: dict[str, Any] = {
         "model_type": model,
-        "data": {"file": str(data), "n_samples": int(u.size), "fs_hz": fs},
+        "data": {
+            "file": str(data),
+            "n_samples": int(u.size),
+            "fs_hz": fs,
+            "timestamp_jitter_max": clock.jitter_max,
+            "timestamp_jitter_rms": clock.jitter_rms,
+        },
     }
     if model == "mpi":
         with task(f"identifying an MPI model from {u.size} samples", quiet=quiet):

@@ -102,6 +102,8 @@ def fit_recorded_runs(
         with task(f"reading {path}", quiet=quiet):
             run = read_run_csv(path)
             parts.append(Dataset.from_recorded(run, features=features))
+        if not quiet:
+            print(f"  {run.clock.describe()}", file=sys.stderr, flush=True)
     data = Dataset.concatenate(parts)
     net = RBFNetwork(n_hidden, max_iter=max_iter, seed=seed, hessian=hessian)
     if not quiet:
