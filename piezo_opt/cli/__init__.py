@@ -25,7 +25,9 @@ characterise
 
 Each command is a module of this package with ``register(subparsers)``, which adds its
 parser and sets its handler; the handler parses the arguments, calls the library, prints
-and returns the exit code. ``piezo-opt --version`` prints the package version.
+and returns the exit code: 0, or 2 with a message on standard error for bad input (a
+missing file, NaN in the data, a voltage out of range, a failed fit).
+``piezo-opt --version`` prints the package version.
 """
 
 from __future__ import annotations

@@ -49,18 +49,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``characterise`` subcommand to an ``argparse`` subparsers object.
-
-    Parameters
-    ----------
-    subparsers : argparse._SubParsersAction
-        Result of ``parser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code).
-    """
+    """Add the ``characterise`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser("characterise", help="measure the built-in stage and its PID loop")
     p.add_argument(
         "--freqs",

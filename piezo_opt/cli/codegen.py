@@ -32,19 +32,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``codegen`` subcommand to an ``argparse`` subparsers object.
-
-    Parameters
-    ----------
-    subparsers : argparse._SubParsersAction
-        Result of ``parser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code: 0, or
-        2 with a message on standard error).
-    """
+    """Add the ``codegen`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser(
         "codegen",
         help="generate C code for the RBF feedforward and its online update law",

@@ -33,18 +33,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``design-pid`` subcommand to an ``argparse`` subparsers object.
-
-    Parameters
-    ----------
-    subparsers : argparse._SubParsersAction
-        Result of ``parser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code).
-    """
+    """Add the ``design-pid`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser("design-pid", help="design the feedback loop of the built-in stage")
     p.add_argument("--out", default="results/design-pid", help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress messages")

@@ -39,18 +39,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``reproduce`` subcommand to an ``argparse`` subparsers object.
-
-    Parameters
-    ----------
-    subparsers : argparse._SubParsersAction
-        Result of ``parser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code).
-    """
+    """Add the ``reproduce`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser("reproduce", help="run the paper's studies (Table III, Figs. 3-9)")
     p.add_argument("--quick", action="store_true", help="reduced settings for a smoke run")
     p.add_argument("--out", default="results/reproduce", help="output folder")

@@ -67,18 +67,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``simulate`` subcommand to an ``argparse`` subparsers object.
-
-    Parameters
-    ----------
-    subparsers : argparse._SubParsersAction
-        Result of ``parser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code).
-    """
+    """Add the ``simulate`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser("simulate", help="track a sine on the built-in stage")
     p.add_argument(
         "--freq", type=positive_float, default=10.0, help="sine frequency in Hz (default 10)"

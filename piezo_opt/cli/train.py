@@ -44,19 +44,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``train`` subcommand to an ``argparse`` subparsers object.
-
-    Parameters
-    ----------
-    subparsers : argparse._SubParsersAction
-        Result of ``parser.add_subparsers()``.
-
-    Returns
-    -------
-    argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code: 0, or
-        2 with a message on standard error for unreadable or invalid data and failed fits).
-    """
+    """Add the ``train`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser(
         "train",
         help="fit the RBF feedforward network to recorded runs (CSV)",
