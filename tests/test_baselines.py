@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from piezo_opt.baselines.feedforward import HammersteinFeedforward, MPIFeedforward
 from piezo_opt.baselines.hammerstein import (
-    HammersteinFeedforward,
     HammersteinModel,
     LinearDynamics,
     identify_linear_dynamics,
@@ -21,13 +21,8 @@ from piezo_opt.baselines.identification import (
     dynamic_excitation,
     identify_baselines,
 )
-from piezo_opt.baselines.mpi import (
-    MPIFeedforward,
-    MPIModel,
-    check_invertible,
-    identify_mpi,
-    mpi_forward_step,
-)
+from piezo_opt.baselines.mpi import MPIModel, check_invertible, mpi_forward_step
+from piezo_opt.baselines.mpi_fit import identify_mpi
 from piezo_opt.baselines.recorded import load_model
 from piezo_opt.cli.identify import register as register_identify
 from piezo_opt.closed_loop import simulate

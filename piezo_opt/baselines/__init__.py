@@ -3,19 +3,27 @@
 The comparison controllers of the paper's Table III, identified from measurements of a
 plant (noisy, finite data, fewer operators than the truth), never from its parameters:
 
-* :mod:`piezo_opt.baselines.mpi`: modified Prandtl–Ishlinskii model, analytic inverse,
-  identification by bounded linear least squares, inverse feedforward;
-* :mod:`piezo_opt.baselines.hammerstein`: static MPI followed by linear dynamics, their
-  identification (on the frequency response of
-  :func:`piezo_opt.control.identification.estimate_frf`) and the inverse feedforward;
+* :mod:`piezo_opt.baselines.mpi`: modified Prandtl–Ishlinskii model and its analytic
+  inverse;
+* :mod:`piezo_opt.baselines.mpi_fit`: its identification from data by bounded linear least
+  squares;
+* :mod:`piezo_opt.baselines.hammerstein`: static MPI followed by linear dynamics, its inverse
+  and its identification (on the frequency response of
+  :func:`piezo_opt.control.identification.estimate_frf`);
+* :mod:`piezo_opt.baselines.feedforward`: the inverse-MPI and inverse-Hammerstein feedforward
+  controllers;
 * :mod:`piezo_opt.baselines.identification`: :func:`identify_baselines`, the whole pipeline on
   any Plant, giving the IFF and IFF+FB controllers;
 * :mod:`piezo_opt.baselines.recorded`: identification from a recorded run and
   :func:`load_model`.
 """
 
-from piezo_opt.baselines.hammerstein import (
+from piezo_opt.baselines.feedforward import (
     HammersteinFeedforward,
+    MPIFeedforward,
+    preview_reference,
+)
+from piezo_opt.baselines.hammerstein import (
     HammersteinFit,
     HammersteinModel,
     LinearDynamics,
@@ -31,18 +39,14 @@ from piezo_opt.baselines.identification import (
     static_excitation,
 )
 from piezo_opt.baselines.mpi import (
-    MPIFeedforward,
-    MPIFit,
     MPIModel,
     check_invertible,
     default_play_thresholds,
-    identify_mpi,
     mpi_forward_step,
     mpi_inverse_step,
-    predict_delayed,
-    preview_reference,
     wiped_out_index,
 )
+from piezo_opt.baselines.mpi_fit import MPIFit, identify_mpi, predict_delayed
 from piezo_opt.baselines.recorded import MODEL_KINDS, load_model
 
 __all__ = [

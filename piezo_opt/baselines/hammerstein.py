@@ -1,4 +1,4 @@
-"""Hammerstein model (static MPI hysteresis + linear dynamics) and its inverse feedforward.
+"""Hammerstein model (static MPI hysteresis + linear dynamics), its inverse and identification.
 
 Model, with the data convention of :func:`piezo_opt.closed_loop.simulate` (y[k] is the
 position before u[k] acts, so a static map pairs u[k] with y[k + delay_samples])::
@@ -11,7 +11,7 @@ be negative (a lead: with the closed-loop convention the sample-and-hold makes t
 "position after the sample" lead its held input by about half a sample).
 
 Identification (:func:`identify_linear_dynamics`): the static part is identified first
-(:func:`piezo_opt.baselines.mpi.identify_mpi`, slow large-signal data); then x_s is computed
+(:func:`piezo_opt.baselines.mpi_fit.identify_mpi`, slow large-signal data); then x_s is computed
 from a small-signal broadband record (periodic multisine or chirp), the frequency response
 ``Y/X_s`` is estimated (period-averaged DFT at the excited lines, or Welch H1 with a
 coherence test) and the second-order model with dead time is fitted to it by nonlinear least
@@ -19,7 +19,7 @@ squares on log-magnitude and phase. A gain factor K is fitted alongside as a nui
 (mismatch of the small-signal slope of the static model and the high-frequency creep gain)
 and reported, but not used: the static part defines the gain.
 
-Inverse feedforward (:class:`HammersteinFeedforward`): the exact derivative form of the
+Inverse (:meth:`HammersteinModel.inverse`): the exact derivative form of the
 inverse of the linear part, using the trajectory's analytic derivatives,
 ``G⁻¹(s) = e^{sτ} (1 + 2ζ s/ω_n + s²/ω_n²)`` with ``τ = T + delay_samples/fs``, expanded to
 third order::
@@ -28,7 +28,8 @@ third order::
     c_1 = τ + 2ζ/ω_n,  c_2 = τ²/2 + 2ζτ/ω_n + 1/ω_n²,  c_3 = τ³/6 + ζτ²/ω_n + τ/ω_n²
 
 (the neglected fourth-order term is ``(ωτ)⁴/24`` relative, below 1e-6 at 100 Hz), followed by
-the analytic inverse hysteresis and clipping to ``[0, 10]`` V.
+the analytic inverse hysteresis. The feedforward controller
+(:class:`piezo_opt.baselines.feedforward.HammersteinFeedforward`) clips it to ``[0, 10]`` V.
 """
 
 from __future__ import annotations
@@ -41,13 +42,12 @@ import numpy as np
 from scipy import signal
 from scipy.optimize import least_squares
 
-from piezo_opt.baselines.mpi import MPIFit, MPIModel, identify_mpi
+from piezo_opt.baselines.mpi import MPIModel
+from piezo_opt.baselines.mpi_fit import MPIFit, identify_mpi
 from piezo_opt.control.identification import estimate_frf
-from piezo_opt.paper import U_RANGE_V
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
-    "HammersteinFeedforward",
     "HammersteinFit",
     "HammersteinModel",
     "LinearDynamics",
@@ -283,31 +283,6 @@ class HammersteinModel:
         )
 
 
-class HammersteinFeedforward:
-    """Inverse Hammerstein feedforward (IFF): linear inverse, inverse MPI, clipping (V).
-
-    Parameters
-    ----------
-    model : HammersteinModel
-        Identified model.
-    u_limits_v : tuple of float, default (0.0, 10.0)
-        Clipping of the output (V).
-
-    """
-
-    def __init__(
-        self, model: HammersteinModel, *, u_limits_v: tuple[float, float] = U_RANGE_V
-    ) -> None:
-        if not isinstance(model, HammersteinModel):
-            raise TypeError(f"model must be a HammersteinModel, got {type(model).__name__}")
-        self.model = model
-        self.u_limits_v = (float(u_limits_v[0]), float(u_limits_v[1]))
-
-    def feedforward(self, trajectory: Trajectory) -> np.ndarray:
-        """Feedforward control for a trajectory (V), one value per sample."""
-        return np.clip(self.model.inverse(trajectory), *self.u_limits_v)
-
-
 # ------------------------------------------------------------------------------------------
 # identification
 # ------------------------------------------------------------------------------------------
@@ -521,10 +496,10 @@ def identify_hammerstein(
         Broadband record for the linear part. Default: the static record itself; the
         static part is then identified twice, the second time with its fit equation
         low-passed at a fifth of the identified mode frequency (``lowpass_hz`` of
-        :func:`~piezo_opt.baselines.mpi.identify_mpi`), so that the resonance excited by
+        :func:`~piezo_opt.baselines.mpi_fit.identify_mpi`), so that the resonance excited by
         the broadband content does not bias it.
     delay_samples : int, default 1
-        Data convention (see :func:`~piezo_opt.baselines.mpi.identify_mpi`).
+        Data convention (see :func:`~piezo_opt.baselines.mpi_fit.identify_mpi`).
     skip_samples : int, default 0
         Leading samples of the dynamic record left out (transients).
     period_samples : int, optional
@@ -534,7 +509,7 @@ def identify_hammerstein(
     mpi_fit : MPIFit, optional
         An already identified static part (skips its identification).
     **mpi_options
-        Passed to :func:`~piezo_opt.baselines.mpi.identify_mpi` (``n_play``, ``n_dz``, …).
+        Passed to :func:`~piezo_opt.baselines.mpi_fit.identify_mpi` (``n_play``, ``n_dz``, …).
 
     Returns
     -------

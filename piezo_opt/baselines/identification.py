@@ -30,18 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.baselines.hammerstein import (
-    HammersteinFeedforward,
-    HammersteinModel,
-    identify_hammerstein,
-)
-from piezo_opt.baselines.mpi import (
-    DEFAULT_N_DZ,
-    DEFAULT_N_PLAY,
-    MPIFeedforward,
-    MPIModel,
-    identify_mpi,
-)
+from piezo_opt.baselines.feedforward import HammersteinFeedforward, MPIFeedforward
+from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
+from piezo_opt.baselines.mpi import DEFAULT_N_DZ, DEFAULT_N_PLAY, MPIModel
+from piezo_opt.baselines.mpi_fit import identify_mpi
 from piezo_opt.closed_loop import Feedback, TrackingResult, simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
-from piezo_opt.baselines.mpi import MPIModel, identify_mpi, predict_delayed
+from piezo_opt.baselines.mpi import MPIModel
+from piezo_opt.baselines.mpi_fit import identify_mpi, predict_delayed
 from piezo_opt.io import read_json, read_run_csv
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.progress import task
