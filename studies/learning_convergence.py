@@ -1,8 +1,9 @@
 """Learning convergence: predicted against measured run-to-run contraction of the learner.
 
-A thin script over :mod:`piezo_opt.learning.convergence`. On the built-in stage with the
+A thin script over :mod:`piezo_opt.learning.convergence` and
+:mod:`piezo_opt.learning.measured`. On the built-in stage with the
 designed PI + notch it starts the run-to-run learner from the network of its first run
-(:func:`~piezo_opt.learning.convergence.warm_start`) at each sine frequency and, for three
+(:func:`~piezo_opt.learning.measured.warm_start`) at each sine frequency and, for three
 settings of the learning rate, predicts the contraction ``ρ = |1 − L T|`` (and its harmonic-coupled
 form) with :func:`~piezo_opt.learning.convergence.convergence_check`, then measures the
 learning curve with the learner's stops switched off:
@@ -34,8 +35,8 @@ from matplotlib.figure import Figure
 
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import save_figure, write_json
-from piezo_opt.learning.convergence import measured_contraction, predict_and_measure, warm_start
 from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.measured import measured_contraction, predict_and_measure, warm_start
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_convergence
 from piezo_opt.signals import trajectories

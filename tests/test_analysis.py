@@ -7,24 +7,24 @@ import numpy as np
 import pytest
 
 from piezo_opt.control.design import design_for_stage
-from piezo_opt.learning.convergence import (
+from piezo_opt.learning.convergence import ConvergenceCheck, convergence_check, harmonic_freqs
+from piezo_opt.learning.gains import (
     MAX_HALVINGS,
-    ConvergenceCheck,
-    compare_contraction,
-    convergence_check,
     effective_learning_gain,
-    error_harmonics,
-    harmonic_freqs,
     learning_gains,
     learning_samples,
+)
+from piezo_opt.learning.law import run_update_law
+from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.measured import (
+    compare_contraction,
+    error_harmonics,
     measured_contraction,
     measured_verdict,
     predict_and_measure,
     predicted_error_ratio,
     warm_start,
 )
-from piezo_opt.learning.law import run_update_law
-from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plotting.learning import plot_convergence
 from piezo_opt.rbf.core import network_jacobian, rbf_forward, unpack_theta

@@ -1,27 +1,24 @@
 """Online learning: update law, run-to-run learner and convergence check.
 
 The regularised update law of the paper's eqs. 15–21 (:mod:`~piezo_opt.learning.law`), the
-run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`) and the check of
-whether the learning contracts (:mod:`~piezo_opt.learning.convergence`).
+run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`), the effective
+learning gain of one of its sessions (:mod:`~piezo_opt.learning.gains`), the check of
+whether the learning contracts (:mod:`~piezo_opt.learning.convergence`) and its comparison
+with measured learning curves (:mod:`~piezo_opt.learning.measured`).
 """
 
 from piezo_opt.learning.convergence import (
-    MAX_HALVINGS,
     VERDICTS,
     ConvergenceCheck,
-    LearningGains,
-    compare_contraction,
     convergence_check,
-    effective_learning_gain,
-    error_harmonics,
     harmonic_freqs,
+)
+from piezo_opt.learning.gains import (
+    MAX_HALVINGS,
+    LearningGains,
+    effective_learning_gain,
     learning_gains,
     learning_samples,
-    measured_contraction,
-    measured_verdict,
-    predict_and_measure,
-    predicted_error_ratio,
-    warm_start,
 )
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
@@ -38,6 +35,15 @@ from piezo_opt.learning.law import (
     update_law,
 )
 from piezo_opt.learning.learner import MODES, LearningCurve, RunRecord, RunToRunLearner
+from piezo_opt.learning.measured import (
+    compare_contraction,
+    error_harmonics,
+    measured_contraction,
+    measured_verdict,
+    predict_and_measure,
+    predicted_error_ratio,
+    warm_start,
+)
 
 __all__ = [
     "DEFAULT_OUTPUT_BOUNDS",

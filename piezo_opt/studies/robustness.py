@@ -276,7 +276,7 @@ def _tracking_rows(
 
 def _measured_verdict(e_rms_um: np.ndarray, tol: float) -> str:
     """Verdict of a guarded learning curve: its ratios up to the first rise (the guard)."""
-    from piezo_opt.learning.convergence import measured_verdict
+    from piezo_opt.learning.measured import measured_verdict
 
     ratios = e_rms_um[1:] / e_rms_um[:-1]
     rises = np.flatnonzero(ratios > 1.0 + tol)
@@ -301,8 +301,8 @@ def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
 def _online_rows(
     stage: PiezoStage, bundle: NominalBundle, config: RobustnessConfig
 ) -> list[dict[str, Any]]:
-    from piezo_opt.learning.convergence import predict_and_measure
     from piezo_opt.learning.learner import RunToRunLearner
+    from piezo_opt.learning.measured import predict_and_measure
 
     rows = []
     for f in config.online_freqs_hz:
