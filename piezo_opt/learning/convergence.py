@@ -66,8 +66,11 @@ from typing import Any
 import control
 import numpy as np
 
+from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
 from piezo_opt.io import json_ready
 from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, learning_gains
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
@@ -264,7 +267,6 @@ def _check_lti(name: str, sys: Any) -> float:
 
 
 def _plant_model(plant: Any, slope_um_per_v: float | None) -> Any:
-    from piezo_opt.plant.stage import PiezoStage
 
     if isinstance(plant, PiezoStage):
         return plant.linear_model(slope_um_per_v)
@@ -275,8 +277,6 @@ def _plant_model(plant: Any, slope_um_per_v: float | None) -> Any:
 
 
 def _controller_model(controller: Any) -> Any:
-    from piezo_opt.control.design import FeedbackDesign
-    from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
 
     if isinstance(controller, FeedbackDesign):
         controller = controller.gains

@@ -12,6 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
@@ -32,6 +33,9 @@ from piezo_opt.rbf.core import (
 )
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.training.dataset import Dataset
+from piezo_opt.training.init import initial_theta
+from piezo_opt.training.problem import residual_jacobian_function
 
 __all__ = [
     "MODES",
@@ -505,8 +509,6 @@ class RunToRunLearner:
             e_max and e_rms per run (µm); also stored as ``curve_``, the network as
             ``network_``.
         """
-        from piezo_opt.closed_loop import simulate
-
         self._check()
         t_start = time.perf_counter()
         state = self._start(trajectory)
@@ -606,7 +608,6 @@ class RunToRunLearner:
         return FeatureScaler.from_data(X, self.compress)
 
     def _dataset(self, res: Any) -> Any:
-        from piezo_opt.training.dataset import Dataset
 
         return Dataset.from_result(
             res,
@@ -619,7 +620,6 @@ class RunToRunLearner:
     def _initial_theta(
         self, x: np.ndarray, u: np.ndarray, n_hidden: int, rng: np.random.Generator
     ) -> np.ndarray:
-        from piezo_opt.training.init import initial_theta
 
         theta = initial_theta(x, u, n_hidden, self._width_bounds(), rng)
         if self.init == "zero":
@@ -644,7 +644,6 @@ class RunToRunLearner:
         """Learning rates per group: given, or α / L_g from the Gauss–Newton blocks."""
         if not isinstance(self.eta, str):
             return np.asarray(self.eta, dtype=float)
-        from piezo_opt.training.problem import residual_jacobian_function
 
         jac_map = memoize(
             "learning",

@@ -16,9 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from piezo_opt.closed_loop import simulate
 from piezo_opt.io import json_ready
 from piezo_opt.learning.convergence import ConvergenceCheck, convergence_check
 from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, _two_sided
+from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive
 
@@ -278,9 +280,6 @@ def warm_start(
     result : TrackingResult
         A closed-loop run with that network (the next run of the session).
     """
-    from piezo_opt.closed_loop import simulate
-    from piezo_opt.learning.learner import RunToRunLearner
-
     first = RunToRunLearner(n_runs=1, epochs=epochs, seed=seed)
     first.run(plant, trajectory, feedback, seed=seed)
     if first.network_ is None:
@@ -335,8 +334,6 @@ def predict_and_measure(
     comparison : dict
         :func:`compare_contraction` of the two, with the predicted first ratio.
     """
-    from piezo_opt.closed_loop import simulate
-
     network = getattr(learner, "network", None)
     if not isinstance(network, RBFNetwork):
         raise ValueError(

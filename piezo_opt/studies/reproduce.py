@@ -33,9 +33,13 @@ import numpy as np
 from piezo_opt.baselines.identification import Baselines, identify_baselines
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.design import FeedbackDesign, design_for_plant
+from piezo_opt.io import atomic_write, save_figure, write_json
+from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
 from piezo_opt.plant.protocol import Plant, as_plant
 from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plotting.learning import plot_learning_curve
+from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
@@ -349,8 +353,6 @@ def default_out_dir() -> Path:
 
 
 def _figures(out: Path, results: dict[str, dict[str, TrackingResult]]) -> list[str]:
-    from piezo_opt.io import save_figure
-    from piezo_opt.plotting.tracking import plot_errors, plot_tracking_grid
 
     names = ["fig3_tracking.png"]
     save_figure(plot_tracking_grid(results), out / names[0])
@@ -371,8 +373,6 @@ def write_report(
     plant_name: str,
 ) -> Path:
     """Write ``report.md``: tables, figures, the paper's Table III, loop and training."""
-    from piezo_opt.io import atomic_write
-
     d = ctx.design
     mode = " (quick mode: reduced settings)" if ctx.quick else ""
     lines = [
@@ -449,8 +449,6 @@ def run_reproduce(
     dict
         The metrics written to ``metrics.json``.
     """
-    from piezo_opt.io import write_json
-
     out = Path(out_dir)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
@@ -505,8 +503,6 @@ def online_learning(
     learner : RunToRunLearner
         The learner (``network_``, ``last_result_``).
     """
-    from piezo_opt.learning.learner import RunToRunLearner
-
     learner = RunToRunLearner(
         network=ctx.network if from_offline else None,
         n_runs=n_runs,
@@ -570,10 +566,6 @@ def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None
 
 def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
     """Write Figs. 8 and 9; return their file names."""
-    from piezo_opt.io import save_figure
-    from piezo_opt.plotting.learning import plot_learning_curve
-    from piezo_opt.plotting.tracking import plot_tracking
-
     metrics = online.metrics
     names = [
         "fig8_online_learning.png",

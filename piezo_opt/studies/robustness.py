@@ -29,14 +29,25 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.control.loop import analyse_loop
+from piezo_opt.io import save_figure, write_json
+from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.measured import measured_verdict, predict_and_measure
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
+from piezo_opt.plotting.robustness import (
+    plot_error_distributions,
+    plot_error_vs_parameter,
+    plot_online_recovery,
+)
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
+from piezo_opt.studies.reproduce import prepare, table3, table3_metrics
 from piezo_opt.sweep.journal import Case, code_fingerprint
 from piezo_opt.sweep.results import SweepResult
 from piezo_opt.sweep.runner import run_sweep
@@ -222,8 +233,6 @@ def nominal_bundle(
     NominalBundle
         Same seed, same bundle (the fingerprint is compared on resume).
     """
-    from piezo_opt.studies.reproduce import prepare, table3, table3_metrics
-
     ctx = prepare(
         None, freqs_hz=config.freqs_hz, seed=config.seed, quick=config.quick, progress=progress
     )
@@ -276,8 +285,6 @@ def _tracking_rows(
 
 def _measured_verdict(e_rms_um: np.ndarray, tol: float) -> str:
     """Verdict of a guarded learning curve: its ratios up to the first rise (the guard)."""
-    from piezo_opt.learning.measured import measured_verdict
-
     ratios = e_rms_um[1:] / e_rms_um[:-1]
     rises = np.flatnonzero(ratios > 1.0 + tol)
     if rises.size:
@@ -287,8 +294,6 @@ def _measured_verdict(e_rms_um: np.ndarray, tol: float) -> str:
 
 def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
     """Return the nominal PI + notch's stability and margins on this unit's linear model."""
-    from piezo_opt.control.loop import analyse_loop
-
     rep = analyse_loop(stage.linear_model(), bundle.design.gains)
     return {
         "loop_stable": bool(rep.stable),
@@ -301,8 +306,6 @@ def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
 def _online_rows(
     stage: PiezoStage, bundle: NominalBundle, config: RobustnessConfig
 ) -> list[dict[str, Any]]:
-    from piezo_opt.learning.learner import RunToRunLearner
-    from piezo_opt.learning.measured import predict_and_measure
 
     rows = []
     for f in config.online_freqs_hz:
@@ -379,8 +382,6 @@ def evaluate_stage(case: Case, bundle: NominalBundle, config: RobustnessConfig) 
 # -- summary ---------------------------------------------------------------------------------
 def _spearman(x: np.ndarray, y: np.ndarray) -> float | None:
     """Spearman rank correlation, None where it is undefined (< 3 points or a constant)."""
-    from scipy.stats import spearmanr
-
     ok = np.isfinite(x) & np.isfinite(y)
     if ok.sum() < 3 or np.ptp(x[ok]) == 0 or np.ptp(y[ok]) == 0:
         return None
@@ -584,8 +585,6 @@ def run_robustness(
     summary : dict
         See :func:`summarise`.
     """
-    from piezo_opt.io import write_json
-
     config = RobustnessConfig() if config is None else config
     out = Path(out_dir)
     bundle = nominal_bundle(config, progress=say)
@@ -619,13 +618,6 @@ def run_robustness(
 
 def _write_figures(out: Path, rows: list[dict], summary: dict, bundle: NominalBundle) -> None:
     """Write the figures of the ok rows (none when no case finished)."""
-    from piezo_opt.io import save_figure
-    from piezo_opt.plotting.robustness import (
-        plot_error_distributions,
-        plot_error_vs_parameter,
-        plot_online_recovery,
-    )
-
     if not rows:
         return
     nominal = bundle.nominal_metrics

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
+from piezo_opt.closed_loop import simulate
 from piezo_opt.io import RecordedRun
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.rbf.core import check_features, check_targets
@@ -240,8 +241,6 @@ def training_runs(
     list of TrackingResult
         One run per frequency.
     """
-    from piezo_opt.closed_loop import simulate
-
     runs = []
     for f in freqs_hz:
         per = max(1, math.floor(plant.fs / f + 0.5))

@@ -54,12 +54,16 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.closed_loop import simulate
+from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.pid import DiscretePID, PIDGains
+from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.hyper.grid import HyperGrid, HyperSettings, _lam_tag
 from piezo_opt.sweep.journal import Case
+from piezo_opt.training.dataset import dataset_from_runs, training_runs
+from piezo_opt.training.selection import select_hidden_nodes
 
 __all__ = ["HyperBundle", "build_bundle", "cross_validate", "hyper_case", "hyper_cases"]
 
@@ -130,9 +134,6 @@ def build_bundle(
     HyperBundle
         The same seed and settings give the same bundle, bit for bit.
     """
-    from piezo_opt.control.design import design_for_stage
-    from piezo_opt.training.dataset import dataset_from_runs, training_runs
-
     settings = HyperSettings() if settings is None else settings
     stage = PiezoStage(seed=seed)
     if say is not None:
@@ -207,8 +208,6 @@ def cross_validate(
     ValueError
         If every fold's fit failed.
     """
-    from piezo_opt.training.selection import select_hidden_nodes
-
     sel = select_hidden_nodes(
         X,
         U,
@@ -290,8 +289,6 @@ def hyper_case(bundle: HyperBundle, case: Case) -> list[dict[str, Any]]:
         common[f"e_rms_um_{_fkey(f)}"] = res.e_rms_um
         rms.append(res.e_rms_um)
     common["e_rms_geomean_um"] = float(np.exp(np.mean(np.log(rms))))
-
-    from piezo_opt.learning.learner import RunToRunLearner
 
     sine = trajectories.sine(max(s.freqs_hz), n_periods=s.online_periods, fs_hz=stage.fs)
     rows = []

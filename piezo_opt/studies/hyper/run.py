@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from piezo_opt.io import json_ready
+from piezo_opt.io import json_ready, save_figure, write_json
 from piezo_opt.plotting.hyper import plot_closed_loop, plot_cv_sse
 from piezo_opt.studies.hyper.case import HyperBundle, build_bundle, hyper_case, hyper_cases
 from piezo_opt.studies.hyper.grid import QUICK_GRID, QUICK_SETTINGS, HyperGrid, HyperSettings
@@ -156,8 +156,6 @@ def _sweep_config(
 
 def _write_outputs(out: Path, result: SweepResult, config: dict, bundle: HyperBundle) -> None:
     """Write ``hyper.csv``, ``hyper_summary.json`` and the figures."""
-    from piezo_opt.io import save_figure, write_json
-
     result.write_csv(out / "hyper.csv")
     summary = summarise(result.rows)
     summary.update(
