@@ -423,9 +423,9 @@ def test_every_hessian_option_fits_within_bounds(small, hessian):
 
 
 def test_fit_runs_blas_single_threaded_and_restores_the_thread_counts(small):
-    from piezo_opt.training.solve import _openblas_libraries
+    from piezo_opt.blas import openblas_libraries
 
-    libs = _openblas_libraries()
+    libs = openblas_libraries()
     if not libs:
         pytest.skip("no OpenBLAS found in this process")
     before = [get() for get, _ in libs]

@@ -12,7 +12,10 @@ row per dictionary returned, written as CSV by :meth:`SweepResult.write_csv`).
   must be importable where it runs: a top-level function of an installed module (or a
   ``functools.partial`` of one with picklable arguments). The numbers do not depend on where
   a case runs, provided ``func`` is deterministic per case (seed it from the case's
-  params).
+  params): every case runs with one OpenBLAS thread (:func:`piezo_opt.blas.single_threaded_blas`),
+  because the thread count changes the last bits of BLAS/LAPACK results and differs between
+  executors (a dask nanny starts its workers with ``OPENBLAS_NUM_THREADS=1``, a spawned
+  local process with one thread per core).
 * **Failures.** A case whose function raises gives one row with ``status="failed"`` and
   ``error="ExcType: message"``; the sweep goes on. A local worker process that dies
   (killed by a signal, a crash in compiled code) costs at most its case: the cases that
@@ -48,6 +51,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, TextIO
 
+from piezo_opt.blas import single_threaded_blas
 from piezo_opt.sweep.journal import (
     RESERVED_COLUMNS,
     Case,
@@ -92,10 +96,14 @@ def _case_rows(case: Case, rows: Any) -> list[dict[str, Any]]:
 def _run_case(func: Callable[[Case], list[dict[str, Any]]], case: Case) -> dict[str, Any]:
     """Run ``func(case)`` where the sweep runs it; return the journal entry of the case.
 
-    Any exception of ``func`` (or a malformed return value) becomes a failed case.
+    ``func`` runs with one OpenBLAS thread, whatever the process was started with, so that
+    a case gives the same bits on every executor. Any exception of ``func`` (or a malformed
+    return value) becomes a failed case.
     """
     try:
-        rows = _case_rows(case, func(case))
+        with single_threaded_blas():
+            rows = func(case)
+        rows = _case_rows(case, rows)
     except Exception as exc:
         return {
             "case_id": case.case_id,

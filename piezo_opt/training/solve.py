@@ -35,18 +35,16 @@ squares (given C and b the output is linear in w).
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from piezo_opt.blas import single_threaded_blas
 from piezo_opt.rbf.core import N_FEATURES
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import (
@@ -156,54 +154,6 @@ class FitError(RuntimeError):
     def __init__(self, message: str, report: FitReport) -> None:
         super().__init__(f"{message}: {report.summary()}")
         self.report = report
-
-
-# -- BLAS threads ----------------------------------------------------------------------------
-_BLAS_THREAD_SYMBOLS = (
-    ("openblas_get_num_threads", "openblas_set_num_threads"),
-    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-)
-
-
-def _openblas_libraries() -> list[tuple[Callable[[], int], Callable[[int], None]]]:
-    """(get, set) thread-count functions of every OpenBLAS in the process (Linux; else [])."""
-    paths = {str(p) for p in Path(ca.__file__).parent.glob("libcasadi-tp-openblas.so*")}
-    try:
-        with open("/proc/self/maps") as fh:
-            paths |= {line.split()[-1] for line in fh if "openblas" in line.lower()}
-    except OSError:
-        pass
-    libs = []
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get_name, set_name in _BLAS_THREAD_SYMBOLS:
-            if hasattr(lib, get_name) and hasattr(lib, set_name):
-                libs.append((getattr(lib, get_name), getattr(lib, set_name)))
-                break
-    return libs
-
-
-@contextlib.contextmanager
-def _single_threaded_blas() -> Iterator[None]:
-    """Run the block with one OpenBLAS thread (numpy, scipy and CasADi's MUMPS), then restore.
-
-    The matrices here are small (a KKT system of a few hundred rows, J of 6J columns):
-    on 2 cores, OpenBLAS's extra thread bought nothing and its busy-waiting doubled the
-    process's CPU time; with the other core loaded a fit took 1.7–2.3× longer.
-    """
-    libs = _openblas_libraries()
-    saved = [get() for get, _ in libs]
-    for _, set_threads in libs:
-        set_threads(1)
-    try:
-        yield
-    finally:
-        for (_, set_threads), n in zip(libs, saved, strict=True):
-            set_threads(int(n))
 
 
 class _Progress(ca.Callback):
@@ -408,7 +358,7 @@ def fit_nlp(
         If IPOPT fails or the output bounds are still violated after refinement.
     """
     t0 = time.perf_counter()
-    with _single_threaded_blas():
+    with single_threaded_blas():
         return _fit_nlp(settings, FitProblem(x, u, settings), theta0, progress, t0)
 
 
