@@ -80,3 +80,10 @@ def toy_rows_killing(kill_ids, case):
     if case.case_id in kill_ids:
         os.kill(os.getpid(), signal.SIGKILL)
     return toy_rows(case)
+
+
+def blas_threads(case):
+    """One row per OpenBLAS in the process: its thread count while the case runs."""
+    from piezo_opt.blas import openblas_libraries
+
+    return [{"lib": i, "threads": get()} for i, (get, _) in enumerate(openblas_libraries())]

@@ -130,6 +130,90 @@ def test_two_local_workers_and_a_dask_cluster_give_the_same_table(bundle, monkey
     assert a == (tmp_path / "dask" / "robustness.csv").read_bytes()
 
 
+@pytest.fixture
+def separate_cluster(tmp_path):
+    """A hand-started cluster: ``dask scheduler`` and ``dask worker --nworkers 2 --nthreads 1``.
+
+    Separate processes started from the command line, as a user starts them (their nannies
+    give the workers ``OPENBLAS_NUM_THREADS=1``); yields the scheduler address.
+    """
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from distributed import Client
+
+    env = _cli_env()
+    env.pop("OPENBLAS_NUM_THREADS", None)
+    sched_file = tmp_path / "scheduler.json"
+    commands = [  # `dask scheduler …` and `dask worker …` of this Python
+        ["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0"],
+        ["distributed.cli.dask_worker", "--nworkers", "2", "--nthreads", "1"],
+    ]
+    procs = []
+    try:
+        for cmd in commands:
+            cmd = [
+                sys.executable,
+                "-m",
+                *cmd,
+                "--no-dashboard",
+                "--scheduler-file",
+                str(sched_file),
+            ]
+            procs.append(
+                subprocess.Popen(
+                    cmd,
+                    env=env,
+                    cwd=tmp_path,
+                    start_new_session=True,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
+            deadline = time.monotonic() + 60
+            while not sched_file.exists() and time.monotonic() < deadline:
+                time.sleep(0.1)
+        with Client(scheduler_file=str(sched_file), timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+            address = client.scheduler.address
+        yield address
+    finally:
+        for proc in reversed(procs):  # workers first, then the scheduler
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
+
+def test_separate_dask_cluster_and_local_workers_give_the_same_bytes(
+    bundle, monkeypatch, tmp_path, separate_cluster
+):
+    """Online rows (SVD, lstsq, complex matmul) on a hand-started cluster and a 2-process pool.
+
+    The pool's processes start with two OpenBLAS threads, the cluster's workers with one:
+    the sweep runs every case single-threaded, so the CSV bytes agree.
+    """
+    import piezo_opt.studies.robustness as rob
+
+    monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")  # inherited by the spawned pool
+    cfg = RobustnessConfig(
+        n_stages=2, freqs_hz=(100.0,), online_runs=2, online_freqs_hz=(50.0,), quick=True
+    )
+    pool, _ = run_robustness(tmp_path / "pool", cfg, workers=2)
+    dask, _ = run_robustness(tmp_path / "dask", cfg, scheduler=separate_cluster)
+    assert pool.n_ok == dask.n_ok == 2
+    assert sum(r["controller"] == ONLINE_CONTROLLER for r in dask.rows) == 2
+    a = (tmp_path / "pool" / "robustness.csv").read_bytes()
+    assert a == (tmp_path / "dask" / "robustness.csv").read_bytes()
+
+
 def test_fingerprint_ignores_the_fit_report(bundle):
     """The training's fit report (wall time) does not determine results: not fingerprinted."""
     import dataclasses

@@ -198,6 +198,28 @@ def test_a_worker_killed_mid_case_costs_only_that_case(tmp_path):
     assert retried.rows == [row for c in CASES for row in expected_rows(c)]
 
 
+def test_cases_run_with_one_blas_thread_and_the_counts_are_restored(tmp_path):
+    """A case sees one OpenBLAS thread wherever it runs (here: the process set to 2)."""
+    from piezo_opt.blas import openblas_libraries
+
+    libs = openblas_libraries()
+    if not libs:
+        pytest.skip("no OpenBLAS found in this process")
+    before = [get() for get, _ in libs]
+    try:
+        for _, set_threads in libs:
+            set_threads(2)
+        two = [get() for get, _ in libs]
+        case = Case("c-000", {"seed": 1})
+        result = run_sweep(sweep_cases.blas_threads, [case], tmp_path / "j.jsonl", workers=1)
+        assert [get() for get, _ in libs] == two
+    finally:
+        for (_, set_threads), n in zip(libs, before, strict=True):
+            set_threads(int(n))
+    assert result.n_ok == 1 and len(result.rows) >= len(libs)
+    assert {row["threads"] for row in result.rows} == {1}
+
+
 def test_malformed_rows_fail_their_case(tmp_path):
     for i, func in enumerate((sweep_cases.returns_a_dict, sweep_cases.returns_an_array_value)):
         result = run_sweep(func, CASES[:2], tmp_path / f"j{i}.jsonl", workers=1)
