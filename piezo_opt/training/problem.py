@@ -427,6 +427,11 @@ class _Residuals:
         self._h_theta = np.array(theta, dtype=float)
         return self._e
 
+    def node_outputs(self, theta: np.ndarray) -> np.ndarray:
+        """Node outputs h_j(x_k) at θ, a new (N, J) array (U_n = h @ w, V)."""
+        self.residuals(theta)
+        return self._h[: self.n].copy()
+
     def _node_outputs_at(self, theta: np.ndarray) -> None:
         """Make sure the stored node outputs h are those at θ."""
         if self._h_theta is None or not np.array_equal(theta, self._h_theta):
@@ -717,6 +722,10 @@ class FitProblem:
         lo, hi = self.output_bounds
         un = self.u - self.residuals.residuals(theta)
         return float(max(0.0, np.max(lo - un), np.max(un - hi)))
+
+    def node_outputs(self, theta: np.ndarray) -> np.ndarray:
+        """Node outputs h_j(x_k) at θ, an (N, J) array; U_n = h @ w (V) is linear in w."""
+        return self.residuals.node_outputs(theta)
 
     def sse(self, theta: np.ndarray) -> float:
         """Sum of squared residuals Σ e² at θ (V²)."""

@@ -28,6 +28,22 @@ round restarts cold from θ (warm starts from unconverged multipliers can leave 
 samples infeasible). A cold round after a converged one would re-centre the iterate and
 need many more iterations.
 
+Feasibility step. If the bounds are still violated after the last round (or IPOPT failed,
+or the fit was interrupted, from the iterate with the lowest objective seen), the centres and
+widths are kept and the weights re-solved: with C and b fixed the output is linear in w,
+U_n = H w with H the N×J node outputs, so ``min ½‖H w − U‖² + ½ λ_w ‖w‖²  s.t.
+lo ≤ H w ≤ hi`` on every sample is a convex QP of J variables. It is solved exactly (dual
+active set, DAQP) on a growing set of rows: the samples violating the bounds are added, worst
+first, until none is left. It is feasible whenever some w is (always when lo ≤ 0 ≤ hi, by
+w = 0); otherwise the fit raises :class:`FitError` naming the bounds. Fits whose bounds hold
+after refinement do not take this step.
+
+Ctrl-C. While a fit runs (main thread, default SIGINT handler), SIGINT only sets a flag; the
+IPOPT iteration callback then stops the solve (a KeyboardInterrupt raised inside a CasADi
+callback is swallowed and the solve ends as ``User_Requested_Stop``, so it cannot be relied
+on to propagate). The fit then makes the best iterate feasible and raises
+:class:`FitInterrupted` carrying it; a second Ctrl-C interrupts at once.
+
 Initialisation: seeded k-means++ centres refined by Lloyd iterations, widths from the
 distances to the nearest centres clipped to the bounds, and weights by bounded linear least
 squares (given C and b the output is linear in w).
@@ -38,6 +54,8 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -47,7 +65,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.rbf.core import N_FEATURES
+from piezo_opt.rbf.core import N_FEATURES, theta_slices
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import (
     FitProblem,
@@ -59,6 +77,7 @@ from piezo_opt.training.problem import (
 
 __all__ = [
     "FitError",
+    "FitInterrupted",
     "FitReport",
     "fit_nlp",
 ]
@@ -86,6 +105,20 @@ _WARM_START_OPTIONS: dict[str, Any] = {
 _CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
+#: Largest number of violating samples added to the weights QP per round (at least 4 J).
+_QP_ROWS_PER_ROUND = 200
+
+
+_QP_MAX_ROUNDS = 100
+
+
+#: Exact dense QP solvers of the feasibility step, tried in this order.
+_QP_SOLVERS: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("daqp", {"daqp": {"primal_tol": 1e-12, "dual_tol": 1e-12}, "error_on_fail": False}),
+    ("highs", {"highs": {"output_flag": False}, "error_on_fail": False}),
+)
+
+
 #: Statuses whose iterate is a usable fit: converged, or stopped by an iteration/time budget.
 _USABLE_STATUS = (*_CONVERGED_STATUS, "Maximum_Iterations_Exceeded", "Maximum_CpuTime_Exceeded")
 
@@ -99,11 +132,14 @@ class FitReport:
     solver : str
         ``'ipopt'`` or ``'gradient-descent'``.
     status : str
-        Solver return status.
+        Solver return status of the solve the model comes from, or ``'interrupted'``
+        (Ctrl-C; see :class:`FitInterrupted`).
     success : bool
-        True if the fit is usable: the solver converged (IPOPT ``Solve_Succeeded`` or
-        ``Solved_To_Acceptable_Level``) or stopped at its iteration or time budget, and the
-        output bounds hold on every training sample.
+        True if the model is usable: the output bounds hold on every training sample (to
+        1e-6 V, after the feasibility step if one was taken) and the fit was not
+        interrupted. The solver may have converged (IPOPT ``Solve_Succeeded`` or
+        ``Solved_To_Acceptable_Level``), stopped at its iteration or time budget, or failed
+        with a usable iterate (``status`` tells which).
     converged : bool
         True if the solver met its convergence tolerance.
     iterations : int
@@ -122,6 +158,13 @@ class FitReport:
         Samples carrying an explicit output constraint in the last solve.
     hessian : str
         Hessian used.
+    feasibility_step : str or None
+        ``'weights-qp'`` if the weights were re-solved as a QP with the output bounds on
+        every sample (centres and widths fixed), because the bounds were still violated
+        after refinement, IPOPT failed or the fit was interrupted; None if not needed.
+    violation_before_step_v : float or None
+        Largest violation of the output bounds before the feasibility step (V); None
+        without one.
     """
 
     solver: str
@@ -136,6 +179,8 @@ class FitReport:
     n_samples: int
     n_constraint_samples: int
     hessian: str
+    feasibility_step: str | None = None
+    violation_before_step_v: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON)."""
@@ -143,19 +188,54 @@ class FitReport:
 
     def summary(self) -> str:
         """One human-readable line."""
+        step = ""
+        if self.feasibility_step is not None:
+            step = (
+                f", feasibility step {self.feasibility_step} (bound violation "
+                f"{self.violation_before_step_v:.2g} V before)"
+            )
         return (
             f"{self.solver} ({self.hessian}): {self.status}, {self.iterations} iterations, "
             f"SSE {self.sse:.6g} V², RMS {self.rms_v:.4g} V, max bound violation "
-            f"{self.max_violation_v:.2g} V, {self.wall_time_s:.2f} s, {self.n_samples} samples"
+            f"{self.max_violation_v:.2g} V{step}, {self.wall_time_s:.2f} s, "
+            f"{self.n_samples} samples"
         )
 
 
 class FitError(RuntimeError):
-    """The solver failed; ``report`` tells how. The network keeps its previous parameters."""
+    """The fit gave no usable model; ``report`` tells why. The network keeps its parameters.
+
+    Raised when IPOPT failed before any iterate, or no weights satisfy the output bounds on
+    every sample with the fitted centres and widths (possible only if 0 V is outside them).
+    """
 
     def __init__(self, message: str, report: FitReport) -> None:
         super().__init__(f"{message}: {report.summary()}")
         self.report = report
+
+
+class FitInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped the fit; the best iterate so far, made feasible, is kept.
+
+    A :class:`KeyboardInterrupt`, so loops over fits stop as on any Ctrl-C.
+
+    Attributes
+    ----------
+    theta : numpy.ndarray
+        θ of the kept model; its outputs satisfy the output bounds on every training sample
+        (to 1e-6 V).
+    report : FitReport
+        Its report (``status='interrupted'``, ``success=False``).
+    network : RBFNetwork or None
+        The network holding that model (set by :meth:`RBFNetwork.fit`; None from
+        :func:`fit_nlp`).
+    """
+
+    def __init__(self, theta: np.ndarray, report: FitReport) -> None:
+        super().__init__(f"fit interrupted; kept the best iterate: {report.summary()}")
+        self.theta = theta
+        self.report = report
+        self.network: Any = None
 
 
 # -- BLAS threads ----------------------------------------------------------------------------
@@ -206,14 +286,83 @@ def _single_threaded_blas() -> Iterator[None]:
             set_threads(int(n))
 
 
-class _Progress(ca.Callback):
-    """IPOPT iteration callback forwarding (iteration, objective) to a Python function."""
+class _FitMonitor:
+    """What the solves of one fit share: progress, log, best iterate and the interrupt flag.
 
-    def __init__(self, solver_sizes: dict[str, int], fn: Callable[[int, float], None]):
+    ``progress(iteration, objective)`` (objective in V²) is called every IPOPT iteration and
+    ``log(message)`` on every refinement round and feasibility step. A KeyboardInterrupt
+    raised by ``progress``, or SIGINT while :func:`_sigint_sets_flag` is active, sets
+    ``interrupted``; another exception from ``progress`` is kept in ``error``. Either stops
+    the running solve at its next iteration.
+    """
+
+    def __init__(
+        self,
+        progress: Callable[[int, float], None] | None,
+        log: Callable[[str], None] | None,
+    ) -> None:
+        self._progress = progress
+        self._log = log
+        self.best_f = math.inf
+        self.best_theta: np.ndarray | None = None
+        self.interrupted = False
+        self.error: Exception | None = None
+
+    def log(self, message: str) -> None:
+        """Pass one message to ``log``."""
+        if self._log is not None:
+            self._log(message)
+
+    def iteration(self, k: int, theta: np.ndarray, objective: float) -> bool:
+        """Record IPOPT iterate ``k`` (objective in V²); return True to stop the solve."""
+        if objective < self.best_f and np.all(np.isfinite(theta)):
+            self.best_f, self.best_theta = objective, theta.copy()
+        if self._progress is not None and not self.interrupted and self.error is None:
+            try:
+                self._progress(k, objective)
+            except KeyboardInterrupt:
+                self.interrupted = True
+            except Exception as exc:  # re-raised after the solve
+                self.error = exc
+        return self.interrupted or self.error is not None
+
+
+@contextlib.contextmanager
+def _sigint_sets_flag(monitor: _FitMonitor) -> Iterator[None]:
+    """Turn the first SIGINT (Ctrl-C) into ``monitor.interrupted``; a second one raises.
+
+    Only in the main thread and over Python's default handler; elsewhere a no-op.
+    """
+    default = signal.default_int_handler
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not default
+    ):
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        monitor.interrupted = True
+        monitor.log("interrupted (Ctrl-C): stopping IPOPT; Ctrl-C again to abort at once")
+        signal.signal(signal.SIGINT, default)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, default)
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback passing (iteration, θ, objective) to a :class:`_FitMonitor`.
+
+    Returns 1 (IPOPT stops with ``User_Requested_Stop``) once the monitor asks to stop.
+    """
+
+    def __init__(self, solver_sizes: dict[str, int], monitor: _FitMonitor):
         ca.Callback.__init__(self)
-        self._fn = fn
-        self._k = 0
-        self._names = ca.nlpsol_out()
+        self._monitor = monitor
+        self.k = 0
         self._sizes = solver_sizes
         self.construct("rbf_fit_progress", {})
 
@@ -236,9 +385,10 @@ class _Progress(ca.Callback):
         return ca.Sparsity.dense(size, 1)
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        self._fn(self._k, float(arg[1]))
-        self._k += 1
-        return [ca.DM(0)]
+        theta = np.asarray(arg[0], dtype=float).ravel()
+        stop = self._monitor.iteration(self.k, theta, float(arg[1]))
+        self.k += 1
+        return [ca.DM(1 if stop else 0)]
 
 
 def _constraint_subset(x: np.ndarray, u: np.ndarray, m: int) -> np.ndarray:
@@ -324,14 +474,16 @@ def _solve(
     settings: FitSettings,
     cons_idx: np.ndarray,
     theta0: np.ndarray,
-    progress: Callable[[int, float], None] | None,
+    monitor: _FitMonitor,
     warm: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> _SolveResult:
     """One IPOPT solve of ``problem`` with the output constraint on ``cons_idx``.
 
     ``warm`` = (λ_x, λ_g) of a previous solve (λ_g per row of ``cons_idx``, 0 for new rows)
     starts IPOPT from those multipliers with a small barrier parameter: a refinement round
-    then continues from the previous optimum instead of re-centring away from it.
+    then continues from the previous optimum instead of re-centring away from it. Every
+    iterate goes to ``monitor``, which may stop the solve (status ``User_Requested_Stop``);
+    an exception its progress function raised is raised again here.
     """
     keep: list[Any] = []  # callbacks must outlive the solve
     nlp, pv, state = _nlp(problem, settings.hessian, cons_idx, keep)
@@ -347,17 +499,24 @@ def _solve(
             opts["ipopt.watchdog_shortened_iter_trigger"] = 0
     elif settings.hessian == "limited-memory":
         opts["ipopt.hessian_approximation"] = "limited-memory"
-    if progress is not None:
-        cb = _Progress({"x": problem.n_theta, "g": cons_idx.size, "p": n_p}, progress)
-        keep.append(cb)
-        opts["iteration_callback"] = cb
+    cb = _Progress({"x": problem.n_theta, "g": cons_idx.size, "p": n_p}, monitor)
+    keep.append(cb)
+    opts["iteration_callback"] = cb
     solver = ca.nlpsol("rbf_fit", "ipopt", nlp, opts)
     lbx, ubx = problem.theta_bounds()
     lo, hi = problem.output_bounds
     args: dict[str, Any] = {"x0": theta0, "p": pv, "lbx": lbx, "ubx": ubx, "lbg": lo, "ubg": hi}
     if warm is not None:
         args["lam_x0"], args["lam_g0"] = warm
-    sol = solver(**args)
+    try:
+        sol = solver(**args)
+    except KeyboardInterrupt:  # should CasADi pass it on instead of stopping IPOPT
+        monitor.interrupted = True
+        theta = theta0 if monitor.best_theta is None else monitor.best_theta
+        zeros = np.zeros(problem.n_theta), np.zeros(cons_idx.size)
+        return _SolveResult(theta.copy(), "interrupted", False, cb.k, *zeros)
+    if monitor.error is not None:
+        raise monitor.error
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
     del keep
@@ -378,8 +537,18 @@ def fit_nlp(
     *,
     theta0: np.ndarray | None = None,
     progress: Callable[[int, float], None] | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[np.ndarray, FitReport]:
-    """Fit θ by IPOPT on scaled features ``x`` and targets ``u`` (V).
+    """Fit θ by IPOPT on scaled features ``x`` and targets ``u`` (V), within the output bounds.
+
+    The returned model satisfies the output bounds on every training sample (to 1e-6 V):
+    samples that violate them after a solve join the constraint set and the problem is
+    re-solved (at most three rounds); if they are still violated, or IPOPT failed after at
+    least one iterate, the weights are re-solved as a QP with the bounds on every sample,
+    from the iterate with the lowest objective when IPOPT failed (the feasibility step,
+    recorded in the report). On Ctrl-C, or a KeyboardInterrupt raised by ``progress``, IPOPT
+    stops at its next iteration and :class:`FitInterrupted` is raised carrying the best
+    iterate made feasible the same way.
 
     Parameters
     ----------
@@ -393,7 +562,11 @@ def fit_nlp(
         Starting θ (warm start, one start); default the seeded initialisation of
         :func:`initial_theta`, ``settings.n_starts`` times.
     progress : callable, optional
-        ``progress(iteration, objective)`` called every IPOPT iteration.
+        ``progress(iteration, objective)`` called every IPOPT iteration (objective
+        ½ SSE + ½ λ‖θ‖² in V²; the iteration count restarts with each solve).
+    log : callable, optional
+        ``log(message)`` called with one line per refinement round, feasibility step and
+        interrupt.
 
     Returns
     -------
@@ -405,11 +578,15 @@ def fit_nlp(
     Raises
     ------
     FitError
-        If IPOPT fails or the output bounds are still violated after refinement.
+        If IPOPT failed before any iterate, or no weights satisfy the output bounds on every
+        sample with the fitted centres and widths (only possible if 0 V is outside them).
+    FitInterrupted
+        On Ctrl-C (a KeyboardInterrupt), with the kept θ and its report.
     """
     t0 = time.perf_counter()
-    with _single_threaded_blas():
-        return _fit_nlp(settings, FitProblem(x, u, settings), theta0, progress, t0)
+    monitor = _FitMonitor(progress, log)
+    with _single_threaded_blas(), _sigint_sets_flag(monitor):
+        return _fit_nlp(settings, FitProblem(x, u, settings), theta0, monitor, t0)
 
 
 def _start(
@@ -426,7 +603,7 @@ def _solve_and_refine(
     problem: FitProblem,
     settings: FitSettings,
     theta: np.ndarray,
-    progress: Callable[[int, float], None] | None,
+    monitor: _FitMonitor,
 ) -> tuple[_SolveResult, int, int]:
     """Solve, add the samples that violate the output bounds, re-solve (a few rounds).
 
@@ -435,11 +612,11 @@ def _solve_and_refine(
     cons_idx = _constraint_subset(problem.x, problem.u, int(settings.constraint_samples))
     warm = None
     iterations = 0
-    for _round in range(_MAX_REFINE_ROUNDS + 1):
-        res = _solve(problem, settings, cons_idx, theta, progress, warm)
+    for round_ in range(_MAX_REFINE_ROUNDS + 1):
+        res = _solve(problem, settings, cons_idx, theta, monitor, warm)
         theta = res.theta
         iterations += res.iterations
-        if not res.success:
+        if not res.success or monitor.interrupted:
             break
         viol = problem.output_violation(theta)
         bad = np.flatnonzero(viol > _VIOLATION_TOL_V)
@@ -454,15 +631,88 @@ def _solve_and_refine(
             lam_g_new = np.zeros(new_idx.size)
             lam_g_new[np.searchsorted(new_idx, cons_idx)] = res.lam_g
             warm = (res.lam_x, lam_g_new)
+        what = f"{bad.size} of {viol.size} samples violate the output bounds by up to "
+        what += f"{viol[bad].max():.2g} V"
+        if round_ == _MAX_REFINE_ROUNDS:
+            monitor.log(f"after {round_} refinement rounds {what}")
+        else:
+            monitor.log(
+                f"refinement round {round_ + 1}/{_MAX_REFINE_ROUNDS}: {what}; re-solving with "
+                f"{new_idx.size} constrained samples ({'warm' if warm else 'cold'} start)"
+            )
         cons_idx = new_idx
     return res, iterations, cons_idx.size
+
+
+def _weights_qp(
+    q_mat: np.ndarray, g: np.ndarray, a: np.ndarray, lo: float, hi: float
+) -> np.ndarray | None:
+    """Minimise ½ wᵀQw + gᵀw subject to lo ≤ A w ≤ hi (V); None if no solver finds w."""
+    j = q_mat.shape[0]
+    sizes = {"h": ca.Sparsity.dense(j, j), "a": ca.Sparsity.dense(*a.shape)}
+    for plugin, opts in _QP_SOLVERS:
+        solver = ca.conic("rbf_weights_qp", plugin, sizes, opts)
+        sol = solver(h=q_mat, g=g, a=a, lba=lo, uba=hi)
+        if solver.stats()["success"]:
+            return np.asarray(sol["x"]).ravel()
+    return None
+
+
+def _feasible_weights(
+    problem: FitProblem, theta: np.ndarray, monitor: _FitMonitor
+) -> np.ndarray | None:
+    """θ with the weights re-solved so that lo ≤ U_n ≤ hi (V) on every sample, or None.
+
+    With the centres and widths of θ fixed, U_n = H w (H the N×J node outputs), and
+    ``min ½‖H w − U‖² + ½ λ_w ‖w‖²  s.t.  lo ≤ H w ≤ hi`` is a convex QP in w. It is solved
+    exactly (:data:`_QP_SOLVERS`) with the bounds on a growing set of samples: each round
+    adds the worst violators (at most max(200, 4 J)) until no sample violates the bounds
+    by more than 1e-9 V. Returns None if the QP is infeasible (no w satisfies the bounds).
+    """
+    t0 = time.perf_counter()
+    j, w_slice = problem.n_hidden, theta_slices(problem.n_hidden)[2]
+    h = problem.node_outputs(theta)
+    q_mat = h.T @ h
+    # λ_w, plus a ridge at rounding level so that Q is definite when λ_w = 0 (redundant nodes)
+    q_mat[np.diag_indices(j)] += problem.lam_diag[w_slice] + 1e-14 * max(np.trace(q_mat), 1.0)
+    g = -(h.T @ problem.u)
+    lo, hi = problem.output_bounds
+    w = theta[w_slice].copy()
+    rows = np.zeros(0, dtype=int)
+    for round_ in range(_QP_MAX_ROUNDS + 1):
+        out = h @ w
+        viol = np.maximum(lo - out, out - hi)
+        bad = np.flatnonzero(viol > 1e-9)
+        if round_ == 0:
+            monitor.log(
+                f"feasibility step: the output exceeds [{lo:g}, {hi:g}] V by up to "
+                f"{viol.max():.2g} V on {bad.size} of {viol.size} samples; re-solving the "
+                f"{j} weights as a QP with the bounds on every sample (centres and widths "
+                "fixed)"
+            )
+        if bad.size == 0 or round_ == _QP_MAX_ROUNDS:
+            break
+        worst = bad[np.argsort(viol[bad])[::-1][: max(_QP_ROWS_PER_ROUND, 4 * j)]]
+        rows = np.union1d(rows, worst)
+        w = _weights_qp(q_mat, g, h[rows], lo, hi)
+        if w is None:
+            return None
+    new = theta.copy()
+    new[w_slice] = w
+    monitor.log(
+        f"feasibility step: max violation {max(0.0, float(viol.max())):.2g} V after "
+        f"{round_} QP round(s) with {rows.size} constrained samples, "
+        f"SSE {problem.sse(theta):.6g} -> {problem.sse(new):.6g} V² "
+        f"({time.perf_counter() - t0:.2f} s)"
+    )
+    return new
 
 
 def _fit_nlp(
     settings: FitSettings,
     problem: FitProblem,
     theta0: np.ndarray | None,
-    progress: Callable[[int, float], None] | None,
+    monitor: _FitMonitor,
     t0: float,
 ) -> tuple[np.ndarray, FitReport]:
     """Body of :func:`fit_nlp`: the best of the starts (``t0``: its start, s)."""
@@ -470,20 +720,86 @@ def _fit_nlp(
     total_iter = 0
     n_starts = 1 if theta0 is not None else max(1, int(settings.n_starts))
     for start in range(n_starts):
+        if monitor.interrupted:
+            break
         theta = _start(problem, settings, theta0, start)
-        res, iterations, n_cons = _solve_and_refine(problem, settings, theta, progress)
+        res, iterations, n_cons = _solve_and_refine(problem, settings, theta, monitor)
         total_iter += iterations
         sse = problem.sse(res.theta)
         if best is None or (res.success and (not best[1].success or sse < best[0])):
             best = (sse, res, total_iter, n_cons)
     sse, res, _, n_cons = best
-    max_viol = problem.max_violation(res.theta)
-    report = FitReport(
+    theta, status = res.theta, res.status
+    if monitor.interrupted or not res.success:
+        if monitor.interrupted:
+            status = "interrupted"
+        if monitor.best_theta is not None:
+            theta = monitor.best_theta
+            monitor.log(
+                f"IPOPT {'interrupted' if monitor.interrupted else f'failed ({res.status})'}; "
+                f"keeping the iterate with the lowest objective, {monitor.best_f:.6g} V²"
+            )
+    violation = problem.max_violation(theta)
+    step = None
+    usable = monitor.interrupted or res.success or monitor.best_theta is not None
+    if usable and violation > _VIOLATION_TOL_V:
+        theta_qp = _feasible_weights(problem, theta, monitor)
+        if theta_qp is None:
+            lo, hi = problem.output_bounds
+            report = _report(settings, problem, theta, status, total_iter, n_cons, t0)
+            raise FitError(
+                f"no weights keep the output within the bounds [{lo:g}, {hi:g}] V on every "
+                "training sample with the fitted centres and widths (0 V is outside them)",
+                report,
+            )
+        theta, step = theta_qp, "weights-qp"
+    report = _report(
+        settings,
+        problem,
+        theta,
+        status,
+        total_iter,
+        n_cons,
+        t0,
+        converged=res.status in _CONVERGED_STATUS and not monitor.interrupted,
+        usable=usable and not monitor.interrupted,
+        step=step,
+        violation_before=violation if step else None,
+        sse=sse if theta is res.theta else None,
+    )
+    if not usable:
+        raise FitError("IPOPT failed", report)
+    if report.max_violation_v > _VIOLATION_TOL_V:
+        raise FitError("output bounds still violated after the feasibility step", report)
+    if monitor.interrupted:
+        raise FitInterrupted(theta, report)
+    return theta, report
+
+
+def _report(
+    settings: FitSettings,
+    problem: FitProblem,
+    theta: np.ndarray,
+    status: str,
+    iterations: int,
+    n_cons: int,
+    t0: float,
+    *,
+    converged: bool = False,
+    usable: bool = False,
+    step: str | None = None,
+    violation_before: float | None = None,
+    sse: float | None = None,
+) -> FitReport:
+    """Build the :class:`FitReport` of θ (``sse`` in V² if known; ``t0``: fit start, s)."""
+    sse = problem.sse(theta) if sse is None else sse
+    max_viol = problem.max_violation(theta)
+    return FitReport(
         solver="ipopt",
-        status=res.status,
-        success=res.success and max_viol <= _VIOLATION_TOL_V,
-        converged=res.status in _CONVERGED_STATUS,
-        iterations=total_iter,
+        status=status,
+        success=usable and max_viol <= _VIOLATION_TOL_V,
+        converged=converged,
+        iterations=iterations,
         sse=sse,
         rms_v=math.sqrt(sse / problem.x.shape[0]),
         max_violation_v=max_viol,
@@ -491,9 +807,6 @@ def _fit_nlp(
         n_samples=int(problem.x.shape[0]),
         n_constraint_samples=int(n_cons),
         hessian=str(settings.hessian),
+        feasibility_step=step,
+        violation_before_step_v=violation_before,
     )
-    if not res.success:
-        raise FitError("IPOPT failed", report)
-    if max_viol > _VIOLATION_TOL_V:
-        raise FitError("output bounds still violated after refinement", report)
-    return res.theta, report
