@@ -179,10 +179,13 @@ def test_errors_before_fit_and_on_bad_input():
 def test_failed_fit_raises_and_keeps_previous_parameters(fitted):
     net, X, U = fitted
     before = net.theta_.copy()
+    bounds = net.output_bounds
     net.max_iter = 25
-    with pytest.raises(FitError) as exc:
-        net.fit(X, np.full(U.size, 20.0))  # infeasible: all targets above the 10 V bound
+    net.output_bounds = (5.0, 5.001)  # infeasible: no weights keep every output in 1 mV
+    with pytest.raises(FitError, match=r"bounds \[5, 5.001\] V") as exc:
+        net.fit(X, U)
     net.max_iter = 60
+    net.output_bounds = bounds
     assert exc.value.report.success is False
     np.testing.assert_array_equal(net.theta_, before)
 

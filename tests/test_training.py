@@ -24,7 +24,7 @@ from piezo_opt.training.gradient_descent import (
 )
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.selection import kfold_indices, select_hidden_nodes
-from piezo_opt.training.solve import FitError
+from piezo_opt.training.solve import FitError, FitInterrupted
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -451,3 +451,137 @@ def test_memoize_builds_once_per_key_and_namespace():
     assert memoize("test-memoize", ("k", 1), build) is a and len(calls) == 1
     assert memoize("test-memoize-other", ("k", 1), build) is not a and len(calls) == 2
     assert process_cache("test-memoize")[("k", 1)] is a
+
+
+# -- feasibility step, IPOPT failures and Ctrl-C -----------------------------------------
+@pytest.fixture(scope="module")
+def above_bound():
+    """250 samples whose targets rise to 12 V, above the 10 V output bound."""
+    X = random_features(250, seed=4)
+    return X, 1.0 + 11.0 * (X[:, 0] - 10) / 80
+
+
+def _assert_feasible(net, X, U):
+    un = net.predict(X)
+    rep = net.fit_report_
+    assert un.min() >= -1e-6 and un.max() <= 10 + 1e-6
+    assert rep.max_violation_v <= 1e-6
+    assert rep.sse == pytest.approx(np.sum((U - un) ** 2), rel=1e-9)
+
+
+def test_bounds_still_violated_after_refinement_end_in_the_weights_qp(above_bound):
+    # two starts of 60 iterations: each refinement round stops at the iteration limit, and
+    # the fit used to end with "output bounds still violated after refinement"
+    X, U = above_bound
+    messages = []
+    net = RBFNetwork(6, seed=0, max_iter=60, n_starts=2).fit(X, U, log=messages.append)
+    rep = net.fit_report_
+    _assert_feasible(net, X, U)
+    assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and not rep.converged
+    assert rep.feasibility_step == "weights-qp" and rep.violation_before_step_v > 1e-3
+    assert "feasibility step weights-qp" in rep.summary()
+    assert rep.to_dict()["feasibility_step"] == "weights-qp"
+    text = "\n".join(messages)
+    assert "refinement round 1/3" in text and "after 3 refinement rounds" in text
+    assert "re-solving the 6 weights as a QP with the bounds on all 250 samples" in text
+    assert np.all(net.widths_ >= 0.05) and np.all(net.widths_ <= 2.0)
+
+
+def test_a_fit_that_succeeds_takes_no_feasibility_step_and_ignores_the_callbacks(small):
+    X, U = small
+    plain = RBFNetwork(9, seed=0, max_iter=15).fit(X, U)
+    seen = []
+    watched = RBFNetwork(9, seed=0, max_iter=15).fit(
+        X, U, progress=lambda k, f: seen.append(k), log=seen.append
+    )
+    assert plain.fit_report_.feasibility_step is None
+    assert plain.fit_report_.violation_before_step_v is None
+    assert seen == list(range(16))  # iterations 0..15, no log messages
+    np.testing.assert_array_equal(watched.theta_, plain.theta_)
+
+
+def test_ipopt_failure_keeps_the_best_iterate_made_feasible(above_bound, monkeypatch):
+    from piezo_opt.training import solve
+
+    # treat the iteration limit as a failure: the fit must go on from the iterates seen
+    monkeypatch.setattr(solve, "_USABLE_STATUS", ())
+    X, U = above_bound
+    messages = []
+    net = RBFNetwork(6, seed=0, max_iter=30).fit(X, U, log=messages.append)
+    rep = net.fit_report_
+    _assert_feasible(net, X, U)
+    assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and rep.iterations == 30
+    assert any("IPOPT failed (Maximum_Iterations_Exceeded)" in m for m in messages)
+
+
+def test_keyboard_interrupt_in_progress_keeps_a_feasible_model(above_bound):
+    X, U = above_bound
+
+    def stop_at_5(k, f):
+        if k == 5:
+            raise KeyboardInterrupt
+
+    net = RBFNetwork(6, seed=0, max_iter=200)
+    with pytest.raises(KeyboardInterrupt) as info:  # a FitInterrupted
+        net.fit(X, U, progress=stop_at_5)
+    exc = info.value
+    assert isinstance(exc, FitInterrupted) and exc.network is net
+    rep = net.fit_report_
+    assert rep is exc.report and rep.status == "interrupted" and not rep.success
+    assert rep.iterations == 5
+    _assert_feasible(net, X, U)
+    np.testing.assert_array_equal(net.theta_, exc.theta)
+
+
+def test_sigint_during_a_fit_stops_ipopt_and_keeps_a_feasible_model(above_bound):
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        pytest.skip("SIGINT does not have Python's default handler here")
+    X, U = above_bound
+    iterations = []
+
+    def ctrl_c_at_3(k, f):
+        iterations.append(k)
+        if k == 3:
+            signal.raise_signal(signal.SIGINT)  # a real Ctrl-C, delivered in-process
+
+    net = RBFNetwork(6, seed=0, max_iter=200)
+    with pytest.raises(FitInterrupted):
+        net.fit(X, U, progress=ctrl_c_at_3)
+    assert iterations == [0, 1, 2, 3]  # IPOPT stopped at the next iteration
+    assert net.fit_report_.status == "interrupted"
+    _assert_feasible(net, X, U)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_error_in_progress_is_raised_again(small):
+    X, U = small
+
+    def broken(k, f):
+        raise ZeroDivisionError("in the progress callback")
+
+    with pytest.raises(ZeroDivisionError, match="progress callback"):
+        RBFNetwork(9, seed=0, max_iter=5).fit(X, U, progress=broken)
+
+
+def test_cli_train_on_ctrl_c_saves_the_model_and_exits_130(recorded, tmp_path, capsys, monkeypatch):
+    from piezo_opt.training import recorded as recorded_module
+
+    def printer(stream):
+        def show(k, f):
+            if k == 5:
+                raise KeyboardInterrupt
+
+        return show
+
+    monkeypatch.setattr(recorded_module, "ipopt_progress_printer", printer)
+    out = tmp_path / "model.json"
+    rc = _train(["--data", str(recorded[0]), "--out", str(out), "--hidden", "7"])
+    captured = capsys.readouterr()
+    assert rc == 130
+    assert "interrupted; saved the best model so far" in captured.err and str(out) in captured.err
+    assert "interrupted" in captured.out
+    data = json.loads(out.read_text())
+    assert data["fit_report"]["status"] == "interrupted"
+    assert RBFNetwork.load(out).n_hidden == 7

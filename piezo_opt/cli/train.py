@@ -15,6 +15,7 @@ from piezo_opt.cli.argtypes import positive_int
 from piezo_opt.training.dataset import FEATURE_SOURCES
 from piezo_opt.training.problem import HESSIANS
 from piezo_opt.training.recorded import fit_recorded_runs
+from piezo_opt.training.solve import FitInterrupted
 
 __all__ = [
     "register",
@@ -35,6 +36,14 @@ def _run(args: argparse.Namespace) -> int:
             quiet=args.quiet,
         )
         out = net.save(args.out)
+    except FitInterrupted as exc:
+        out = exc.network.save(args.out)
+        print(exc.report.summary())
+        print(
+            f"piezo-opt train: interrupted; saved the best model so far to {out}",
+            file=sys.stderr,
+        )
+        return 130
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"piezo-opt train: error: {exc}", file=sys.stderr)
         return 2
@@ -54,8 +63,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     Returns
     -------
     argparse.ArgumentParser
-        The new subparser (``func`` set to the command, which returns the exit code: 0, or
-        2 with a message on standard error for unreadable or invalid data and failed fits).
+        The new subparser (``func`` set to the command, which returns the exit code: 0; 2
+        with a message on standard error for unreadable or invalid data and failed fits;
+        130 on Ctrl-C, after saving the best model so far).
     """
     p = subparsers.add_parser(
         "train",

@@ -27,7 +27,7 @@ from piezo_opt.rbf.core import (
 )
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.problem import FitSettings
-from piezo_opt.training.solve import FitReport, fit_nlp
+from piezo_opt.training.solve import FitInterrupted, FitReport, fit_nlp
 
 __all__ = [
     "NotFittedError",
@@ -184,12 +184,21 @@ class RBFNetwork:
         *,
         init: RBFNetwork | None = None,
         progress: Any = None,
+        log: Any = None,
     ) -> RBFNetwork:
         """Fit the network to features ``X`` (N×4, raw units) and targets ``U`` (N, V).
 
-        Solves the bounded NLP of :func:`piezo_opt.training.solve.fit_nlp` with IPOPT.
-        On failure the network keeps its previous parameters and a
-        :class:`~piezo_opt.training.solve.FitError` carrying the report is raised.
+        Solves the bounded NLP of :func:`piezo_opt.training.solve.fit_nlp` with IPOPT. The
+        fitted output satisfies ``output_bounds`` on every training sample (to 1e-6 V): if
+        the refinement rounds leave violations, or IPOPT fails after an iterate, the weights
+        are re-solved as a QP with the bounds on every sample (``fit_report_``'s
+        ``feasibility_step`` is then ``'weights-qp'``). If no weights can satisfy the bounds,
+        or IPOPT fails before any iterate, the network keeps its previous parameters and a
+        :class:`~piezo_opt.training.solve.FitError` carrying the report is raised. On
+        Ctrl-C (or a KeyboardInterrupt raised by ``progress``) the network takes the best
+        iterate so far, made feasible the same way, and
+        :class:`~piezo_opt.training.solve.FitInterrupted` is raised with ``network`` set to
+        ``self`` (``fit_report_.status == 'interrupted'``).
 
         Parameters
         ----------
@@ -203,12 +212,23 @@ class RBFNetwork:
             e.g. to refine a model on newly recorded data. Widths outside ``width_bounds``
             are clipped into them.
         progress : callable, optional
-            ``progress(iteration, objective)`` called during the solve.
+            ``progress(iteration, objective)`` called every IPOPT iteration (objective in
+            V²).
+        log : callable, optional
+            ``log(message)`` called with one line per refinement round, feasibility step
+            and interrupt.
 
         Returns
         -------
         RBFNetwork
             ``self``.
+
+        Raises
+        ------
+        piezo_opt.training.solve.FitError
+            No usable model (the network keeps its previous parameters).
+        piezo_opt.training.solve.FitInterrupted
+            Ctrl-C; the network holds the kept model.
         """
         settings = self.fit_settings()
         X = check_features(X)
@@ -227,7 +247,14 @@ class RBFNetwork:
             scaler = init.scaler_
             b = np.clip(init.widths_, *(float(v) for v in self.width_bounds))
             theta0 = pack_theta(init.centers_, b, init.weights_)
-        theta, report = fit_nlp(settings, scaler.transform(X), U, theta0=theta0, progress=progress)
+        try:
+            theta, report = fit_nlp(
+                settings, scaler.transform(X), U, theta0=theta0, progress=progress, log=log
+            )
+        except FitInterrupted as exc:
+            self._set_fitted(scaler, exc.theta, exc.report)
+            exc.network = self
+            raise
         self._set_fitted(scaler, theta, report)
         return self
 

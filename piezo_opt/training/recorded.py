@@ -21,6 +21,7 @@ from piezo_opt.training.dataset import Dataset
 
 __all__ = [
     "PROGRESS_EVERY",
+    "fit_logger",
     "fit_recorded_runs",
     "ipopt_progress_printer",
 ]
@@ -55,6 +56,19 @@ def ipopt_progress_printer(
                 file=stream,
                 flush=True,
             )
+
+    return show
+
+
+def fit_logger(stream: TextIO) -> Callable[[str], None]:
+    """Return a ``log(message)`` callback printing the fit's messages, indented.
+
+    The messages name the refinement rounds, the feasibility step (violations in V, SSE in
+    V²) and interrupts.
+    """
+
+    def show(message: str) -> None:
+        print(f"  {message}", file=stream, flush=True)
 
     return show
 
@@ -95,7 +109,12 @@ def fit_recorded_runs(
     Returns
     -------
     RBFNetwork
-        The fitted network (not saved).
+        The fitted network (not saved); its output is within 0–10 V on every sample.
+
+    Raises
+    ------
+    piezo_opt.training.solve.FitInterrupted
+        On Ctrl-C, carrying the network with the best model so far (feasible).
     """
     parts = []
     for path in paths:
@@ -119,4 +138,5 @@ def fit_recorded_runs(
         with task(f"reading the starting model {init}", quiet=quiet):
             start = RBFNetwork.load(init)
     progress = None if quiet else ipopt_progress_printer(sys.stderr)
-    return net.fit(data.X, data.U, init=start, progress=progress)
+    log = None if quiet else fit_logger(sys.stderr)
+    return net.fit(data.X, data.U, init=start, progress=progress, log=log)

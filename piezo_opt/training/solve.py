@@ -53,12 +53,13 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import math
 import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -300,23 +301,48 @@ class _FitMonitor:
         self,
         progress: Callable[[int, float], None] | None,
         log: Callable[[str], None] | None,
+        output_bounds: tuple[float, float],
     ) -> None:
         self._progress = progress
         self._log = log
-        self.best_f = math.inf
+        self._bounds = output_bounds
+        self.best_f = self._best_feasible_f = math.inf
         self.best_theta: np.ndarray | None = None
+        self._best_feasible: np.ndarray | None = None
+        self._last: np.ndarray | None = None
         self.interrupted = False
         self.error: Exception | None = None
+
+    def candidates(self) -> list[np.ndarray]:
+        """Return the iterates worth keeping: lowest objective, lowest feasible one, last.
+
+        "Feasible": the output bounds hold (to 1e-6 V) on that solve's constraint samples.
+        """
+        out: list[np.ndarray] = []
+        for theta in (self.best_theta, self._best_feasible, self._last):
+            if theta is not None and not any(theta is t for t in out):
+                out.append(theta)
+        return out
 
     def log(self, message: str) -> None:
         """Pass one message to ``log``."""
         if self._log is not None:
             self._log(message)
 
-    def iteration(self, k: int, theta: np.ndarray, objective: float) -> bool:
-        """Record IPOPT iterate ``k`` (objective in V²); return True to stop the solve."""
-        if objective < self.best_f and np.all(np.isfinite(theta)):
-            self.best_f, self.best_theta = objective, theta.copy()
+    def iteration(self, k: int, theta: np.ndarray, objective: float, g: np.ndarray) -> bool:
+        """Record IPOPT iterate ``k``; return True to stop the solve.
+
+        ``objective`` in V², ``g`` the outputs on the constraint samples (V).
+        """
+        if math.isfinite(objective) and np.all(np.isfinite(theta)):
+            self._last = theta
+            if objective < self.best_f:
+                self.best_f, self.best_theta = objective, theta
+            lo, hi = self._bounds
+            tol = _VIOLATION_TOL_V
+            feasible = g.size == 0 or (g.min() >= lo - tol and g.max() <= hi + tol)
+            if feasible and objective < self._best_feasible_f:
+                self._best_feasible_f, self._best_feasible = objective, theta
         if self._progress is not None and not self.interrupted and self.error is None:
             try:
                 self._progress(k, objective)
@@ -385,8 +411,9 @@ class _Progress(ca.Callback):
         return ca.Sparsity.dense(size, 1)
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        theta = np.asarray(arg[0], dtype=float).ravel()
-        stop = self._monitor.iteration(self.k, theta, float(arg[1]))
+        theta = np.array(arg[0], dtype=float).ravel()
+        g = np.asarray(arg[2], dtype=float).ravel()
+        stop = self._monitor.iteration(self.k, theta, float(arg[1]), g)
         self.k += 1
         return [ca.DM(1 if stop else 0)]
 
@@ -584,7 +611,7 @@ def fit_nlp(
         On Ctrl-C (a KeyboardInterrupt), with the kept θ and its report.
     """
     t0 = time.perf_counter()
-    monitor = _FitMonitor(progress, log)
+    monitor = _FitMonitor(progress, log, settings.output_bounds)
     with _single_threaded_blas(), _sigint_sets_flag(monitor):
         return _fit_nlp(settings, FitProblem(x, u, settings), theta0, monitor, t0)
 
@@ -658,9 +685,7 @@ def _weights_qp(
     return None
 
 
-def _feasible_weights(
-    problem: FitProblem, theta: np.ndarray, monitor: _FitMonitor
-) -> np.ndarray | None:
+def _feasible_weights(problem: FitProblem, theta: np.ndarray) -> np.ndarray | None:
     """θ with the weights re-solved so that lo ≤ U_n ≤ hi (V) on every sample, or None.
 
     With the centres and widths of θ fixed, U_n = H w (H the N×J node outputs), and
@@ -669,7 +694,6 @@ def _feasible_weights(
     adds the worst violators (at most max(200, 4 J)) until no sample violates the bounds
     by more than 1e-9 V. Returns None if the QP is infeasible (no w satisfies the bounds).
     """
-    t0 = time.perf_counter()
     j, w_slice = problem.n_hidden, theta_slices(problem.n_hidden)[2]
     h = problem.node_outputs(theta)
     q_mat = h.T @ h
@@ -679,18 +703,11 @@ def _feasible_weights(
     lo, hi = problem.output_bounds
     w = theta[w_slice].copy()
     rows = np.zeros(0, dtype=int)
-    for round_ in range(_QP_MAX_ROUNDS + 1):
+    for _ in range(_QP_MAX_ROUNDS):
         out = h @ w
         viol = np.maximum(lo - out, out - hi)
         bad = np.flatnonzero(viol > 1e-9)
-        if round_ == 0:
-            monitor.log(
-                f"feasibility step: the output exceeds [{lo:g}, {hi:g}] V by up to "
-                f"{viol.max():.2g} V on {bad.size} of {viol.size} samples; re-solving the "
-                f"{j} weights as a QP with the bounds on every sample (centres and widths "
-                "fixed)"
-            )
-        if bad.size == 0 or round_ == _QP_MAX_ROUNDS:
+        if bad.size == 0:
             break
         worst = bad[np.argsort(viol[bad])[::-1][: max(_QP_ROWS_PER_ROUND, 4 * j)]]
         rows = np.union1d(rows, worst)
@@ -699,13 +716,42 @@ def _feasible_weights(
             return None
     new = theta.copy()
     new[w_slice] = w
-    monitor.log(
-        f"feasibility step: max violation {max(0.0, float(viol.max())):.2g} V after "
-        f"{round_} QP round(s) with {rows.size} constrained samples, "
-        f"SSE {problem.sse(theta):.6g} -> {problem.sse(new):.6g} V² "
-        f"({time.perf_counter() - t0:.2f} s)"
-    )
     return new
+
+
+def _feasibility_step(
+    problem: FitProblem, candidates: list[np.ndarray], monitor: _FitMonitor
+) -> tuple[np.ndarray, float, bool] | None:
+    """Make each candidate θ feasible (weights QP if needed); keep the lowest objective.
+
+    Returns (θ, its violation before the step in V, whether the QP was used), or None if
+    no candidate can be made feasible.
+    """
+    lo, hi = problem.output_bounds
+    best: tuple[float, np.ndarray, float, bool] | None = None
+    for theta in candidates:
+        before = problem.max_violation(theta)
+        used = before > _VIOLATION_TOL_V
+        if used:
+            monitor.log(
+                f"feasibility step: the output exceeds [{lo:g}, {hi:g}] V by up to "
+                f"{before:.2g} V (SSE {problem.sse(theta):.6g} V²); re-solving the "
+                f"{problem.n_hidden} weights as a QP with the bounds on all "
+                f"{problem.x.shape[0]} samples (centres and widths fixed)"
+            )
+            t0 = time.perf_counter()
+            theta = _feasible_weights(problem, theta)
+            if theta is None:
+                monitor.log("feasibility step: no weights satisfy the bounds")
+                continue
+            monitor.log(
+                f"feasibility step: max violation {problem.max_violation(theta):.2g} V, "
+                f"SSE {problem.sse(theta):.6g} V² ({time.perf_counter() - t0:.2f} s)"
+            )
+        f = 0.5 * problem.sse(theta) + 0.5 * float(theta @ (problem.lam_diag * theta))
+        if best is None or f < best[0]:
+            best = (f, theta, before, used)
+    return None if best is None else best[1:]
 
 
 def _fit_nlp(
@@ -729,75 +775,68 @@ def _fit_nlp(
         if best is None or (res.success and (not best[1].success or sse < best[0])):
             best = (sse, res, total_iter, n_cons)
     sse, res, _, n_cons = best
-    theta, status = res.theta, res.status
-    if monitor.interrupted or not res.success:
-        if monitor.interrupted:
-            status = "interrupted"
-        if monitor.best_theta is not None:
-            theta = monitor.best_theta
-            monitor.log(
-                f"IPOPT {'interrupted' if monitor.interrupted else f'failed ({res.status})'}; "
-                f"keeping the iterate with the lowest objective, {monitor.best_f:.6g} V²"
-            )
-    violation = problem.max_violation(theta)
-    step = None
-    usable = monitor.interrupted or res.success or monitor.best_theta is not None
-    if usable and violation > _VIOLATION_TOL_V:
-        theta_qp = _feasible_weights(problem, theta, monitor)
-        if theta_qp is None:
-            lo, hi = problem.output_bounds
-            report = _report(settings, problem, theta, status, total_iter, n_cons, t0)
-            raise FitError(
-                f"no weights keep the output within the bounds [{lo:g}, {hi:g}] V on every "
-                "training sample with the fitted centres and widths (0 V is outside them)",
-                report,
-            )
-        theta, step = theta_qp, "weights-qp"
-    report = _report(
-        settings,
-        problem,
+    interrupted = monitor.interrupted
+    status = "interrupted" if interrupted else res.status
+    report = functools.partial(_report, settings, problem, status, total_iter, n_cons, t0)
+    if res.success and not interrupted:
+        if problem.max_violation(res.theta) <= _VIOLATION_TOL_V:
+            return res.theta, report(res.theta, converged=res.status in _CONVERGED_STATUS, sse=sse)
+        candidates = [res.theta]
+    else:
+        candidates = monitor.candidates()
+        if not candidates:
+            raise FitError("IPOPT failed", report(res.theta))
+        what = "interrupted" if interrupted else f"failed ({res.status})"
+        monitor.log(
+            f"IPOPT {what}; keeping the best of {len(candidates)} iterates (lowest objective, "
+            "lowest feasible objective, last) after the feasibility step"
+        )
+    kept = _feasibility_step(problem, candidates, monitor)
+    if kept is None:
+        lo, hi = problem.output_bounds
+        raise FitError(
+            f"no weights keep the output within the bounds [{lo:g}, {hi:g}] V on every "
+            "training sample with the fitted centres and widths (0 V is outside them)",
+            report(candidates[0]),
+        )
+    theta, before, used = kept
+    rep = report(
         theta,
-        status,
-        total_iter,
-        n_cons,
-        t0,
-        converged=res.status in _CONVERGED_STATUS and not monitor.interrupted,
-        usable=usable and not monitor.interrupted,
-        step=step,
-        violation_before=violation if step else None,
-        sse=sse if theta is res.theta else None,
+        converged=res.status in _CONVERGED_STATUS and not interrupted,
+        step="weights-qp" if used else None,
+        violation_before=before if used else None,
     )
-    if not usable:
-        raise FitError("IPOPT failed", report)
-    if report.max_violation_v > _VIOLATION_TOL_V:
-        raise FitError("output bounds still violated after the feasibility step", report)
-    if monitor.interrupted:
-        raise FitInterrupted(theta, report)
-    return theta, report
+    if rep.max_violation_v > _VIOLATION_TOL_V:
+        raise FitError("output bounds still violated after the feasibility step", rep)
+    if interrupted:
+        raise FitInterrupted(theta, replace(rep, success=False))
+    return theta, rep
 
 
 def _report(
     settings: FitSettings,
     problem: FitProblem,
-    theta: np.ndarray,
     status: str,
     iterations: int,
     n_cons: int,
     t0: float,
+    theta: np.ndarray,
     *,
     converged: bool = False,
-    usable: bool = False,
     step: str | None = None,
     violation_before: float | None = None,
     sse: float | None = None,
 ) -> FitReport:
-    """Build the :class:`FitReport` of θ (``sse`` in V² if known; ``t0``: fit start, s)."""
+    """Build the :class:`FitReport` of θ (``sse`` in V² if known; ``t0``: fit start, s).
+
+    ``success`` is True if the output bounds hold on every sample (to 1e-6 V).
+    """
     sse = problem.sse(theta) if sse is None else sse
     max_viol = problem.max_violation(theta)
     return FitReport(
         solver="ipopt",
         status=status,
-        success=usable and max_viol <= _VIOLATION_TOL_V,
+        success=max_viol <= _VIOLATION_TOL_V,
         converged=converged,
         iterations=iterations,
         sse=sse,
