@@ -29,10 +29,12 @@ samples infeasible). A cold round after a converged one would re-centre the iter
 need many more iterations.
 
 Feasibility step. If the bounds are still violated after the last round (or IPOPT failed,
-or the fit was interrupted, from the iterate with the lowest objective seen), the centres and
-widths are kept and the weights re-solved: with C and b fixed the output is linear in w,
-U_n = H w with H the N×J node outputs, so ``min ½‖H w − U‖² + ½ λ_w ‖w‖²  s.t.
-lo ≤ H w ≤ hi`` on every sample is a convex QP of J variables. It is solved exactly (dual
+or the fit was interrupted: then from each of the iterates with the lowest objective, the
+lowest objective feasible on the constraint samples, and the last, keeping the lowest final
+objective), the centres and widths are kept and the weights re-solved: with C and b fixed
+the output is linear in w, U_n = H w with H the N×J node outputs, so
+``min ½‖H w − U‖² + ½ λ_w ‖w‖²  s.t.  lo ≤ H w ≤ hi`` (V) on every sample is a convex QP
+of J variables. It is solved exactly (dual
 active set, DAQP) on a growing set of rows: the samples violating the bounds are added, worst
 first, until none is left. It is feasible whenever some w is (always when lo ≤ 0 ≤ hi, by
 w = 0); otherwise the fit raises :class:`FitError` naming the bounds. Fits whose bounds hold
@@ -571,11 +573,11 @@ def fit_nlp(
     The returned model satisfies the output bounds on every training sample (to 1e-6 V):
     samples that violate them after a solve join the constraint set and the problem is
     re-solved (at most three rounds); if they are still violated, or IPOPT failed after at
-    least one iterate, the weights are re-solved as a QP with the bounds on every sample,
-    from the iterate with the lowest objective when IPOPT failed (the feasibility step,
-    recorded in the report). On Ctrl-C, or a KeyboardInterrupt raised by ``progress``, IPOPT
-    stops at its next iteration and :class:`FitInterrupted` is raised carrying the best
-    iterate made feasible the same way.
+    least one iterate, the weights are re-solved as a QP with the bounds on every sample
+    (the feasibility step, recorded in the report; after a failure from the best of the
+    iterates seen, see the module notes). On Ctrl-C, or a KeyboardInterrupt raised by
+    ``progress``, IPOPT stops at its next iteration and :class:`FitInterrupted` is raised
+    carrying the best iterate made feasible the same way.
 
     Parameters
     ----------
