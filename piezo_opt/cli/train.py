@@ -15,6 +15,7 @@ from piezo_opt.cli.argtypes import positive_int
 from piezo_opt.training.dataset import FEATURE_SOURCES
 from piezo_opt.training.problem import HESSIANS
 from piezo_opt.training.recorded import fit_recorded_runs
+from piezo_opt.training.solve import FitInterrupted
 
 __all__ = [
     "register",
@@ -35,6 +36,14 @@ def _run(args: argparse.Namespace) -> int:
             quiet=args.quiet,
         )
         out = net.save(args.out)
+    except FitInterrupted as exc:
+        out = exc.network.save(args.out)
+        print(exc.report.summary())
+        print(
+            f"piezo-opt train: interrupted; saved the best model so far to {out}",
+            file=sys.stderr,
+        )
+        return 130
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"piezo-opt train: error: {exc}", file=sys.stderr)
         return 2
@@ -44,7 +53,10 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``train`` subcommand to ``parser.add_subparsers()`` and return its parser."""
+    """Add the ``train`` subcommand to ``parser.add_subparsers()`` and return its parser.
+
+    Its handler also returns 130 on Ctrl-C, after saving the best model so far.
+    """
     p = subparsers.add_parser(
         "train",
         help="fit the RBF feedforward network to recorded runs (CSV)",
