@@ -325,3 +325,26 @@ def test_code_fingerprint_is_stable_and_hex():
     a, b = code_fingerprint(), code_fingerprint()
     assert a == b and len(a) == 16
     int(a, 16)
+
+
+def test_a_pool_that_breaks_between_two_submissions_keeps_the_case_queued():
+    """The race behind a killed worker: the pool breaks after the last wait, so submit raises."""
+    from collections import deque
+    from concurrent.futures.process import BrokenProcessPool
+
+    from piezo_opt.sweep.runner import _submit
+
+    class BreaksOnSecondSubmit:
+        def __init__(self):
+            self.n = 0
+
+        def submit(self, fn, *args):
+            self.n += 1
+            if self.n == 2:
+                raise BrokenProcessPool("a child process terminated abruptly")
+            return object()
+
+    queue, pending = deque(CASES[:3]), {}
+    assert _submit(BreaksOnSecondSubmit(), sweep_cases.toy_rows, queue, pending, 2) is True
+    assert list(pending.values()) == [CASES[0]]
+    assert list(queue) == list(CASES[1:3])  # the case not submitted is first again

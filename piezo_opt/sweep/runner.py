@@ -241,11 +241,11 @@ def _run_pool(
     lost: list[Case] = []
     try:
         while (queue or pending) and not lost:
-            while queue and len(pending) < workers:
-                case = queue.popleft()
-                pending[pool.submit(_run_case, func, case)] = case
+            broken = _submit(pool, func, queue, pending, workers)
+            if broken and not pending:
+                raise RuntimeError("the process pool broke before any case ran in it")
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            if any(isinstance(f.exception(), BrokenProcessPool) for f in finished):
+            if broken or any(isinstance(f.exception(), BrokenProcessPool) for f in finished):
                 finished, _ = wait(pending)  # the others fail or finish at once
             for fut in sorted(finished, key=lambda f: order[pending[f].case_id]):
                 case = pending.pop(fut)
@@ -262,6 +262,28 @@ def _run_pool(
         raise
     pool.shutdown(wait=True)
     return lost
+
+
+def _submit(
+    pool: ProcessPoolExecutor,
+    func: _Func,
+    queue: deque[Case],
+    pending: dict[Any, Case],
+    workers: int,
+) -> bool:
+    """Submit queued cases until ``workers`` are in flight; return True if the pool broke.
+
+    The pool can break between two submissions (a worker died after the last wait): the
+    case that could not be submitted goes back to the front of the queue.
+    """
+    while queue and len(pending) < workers:
+        case = queue.popleft()
+        try:
+            pending[pool.submit(_run_case, func, case)] = case
+        except BrokenProcessPool:
+            queue.appendleft(case)
+            return True
+    return False
 
 
 def _run_alone(func: _Func, case: Case, on_done: _OnDone) -> None:
