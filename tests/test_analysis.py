@@ -156,8 +156,13 @@ def test_effective_gain_equals_the_update_laws_fitted_fraction():
 # -- (b) the check against the real learner on the built-in stage ----------------------------
 @pytest.fixture(scope="module")
 def stage_loop():
+    """The stage with the near-inversion PI + notch (``robust=False``), whose |T| keeps its
+    phase within ±90° up to ≈ 500 Hz: the loop the measured curves below were taken on. With
+    the default PI + notch + low-pass the check predicts divergence at the default η (ρ ≈ 1.1
+    at 300–400 Hz, where ∠T passes −90°) although the measured four-run curve contracts
+    (e_rms 4.29, 1.67, 0.75, 0.49 µm): the check is a sufficient condition."""
     stage = PiezoStage(seed=0)
-    return stage, design_for_stage(stage)
+    return stage, design_for_stage(stage, robust=False)
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import control
 import numpy as np
@@ -30,23 +30,35 @@ from piezo_opt.control.loop import (
     analyse_loop,
 )
 from piezo_opt.control.pid import (
-    _SQRT_HALF,
     STRUCTURES,
     DiscretePID,
     PIDGains,
     _check_fields,
     _check_number,
-    _prefilter_freqresp,
+    controller_tf,
 )
+from piezo_opt.control.robust import analysis_grid, loop_figures, ss_freqresp, variation_model_set
+from piezo_opt.control.shaping import (
+    _bandwidth_from_grid,
+    _controller_freqresp_zi,
+    _gain_limit,
+    _Limits,
+    _optimise_shape,
+)
+from piezo_opt.control.structures import design_robust
 from piezo_opt.io import json_ready, read_json, write_json
 from piezo_opt.plant.protocol import Plant
-from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.variation import StageVariation
 
 __all__ = [
     "FEEDBACK_DESIGN_KIND",
+    "STAGE_STRUCTURE",
+    "VARIATION_STRUCTURES",
     "FeedbackDesign",
     "design_for_plant",
     "design_for_stage",
+    "design_over_variation",
     "design_pid",
 ]
 
@@ -78,14 +90,17 @@ def design_for_plant(plant: Plant, *, seed: int | None = 0) -> tuple[FeedbackDes
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class FeedbackDesign:
-    """Result of :func:`design_pid`: gains and python-control-verified loop figures.
+    """Result of :func:`design_pid` or :func:`design_over_variation`: gains and figures.
+
+    The figures are python-control's (:func:`analyse_loop`).
 
     Attributes
     ----------
     gains : PIDGains
         Designed controller.
     structure : str
-        Structure name (one of :data:`STRUCTURES`).
+        Structure name (one of :data:`STRUCTURES` for :func:`design_pid`, of
+        :data:`VARIATION_STRUCTURES` for :func:`design_over_variation`).
     bandwidth_hz, gain_margin_db, phase_margin_deg, sensitivity_peak_db, crossover_hz : float
         Figures on the nominal model (first model) [Hz, dB, deg, dB, Hz].
     worst_bandwidth_hz, worst_gain_margin_db, worst_phase_margin_deg : float
@@ -95,7 +110,8 @@ class FeedbackDesign:
     stable : bool
         Closed loop stable on every model.
     reports : tuple of LoopReport
-        Per-model reports, in the order of the models passed.
+        Per-model reports: for :func:`design_pid` in the order of the models passed, for
+        :func:`design_over_variation` the nominal model and the set's binding models.
 
     """
 
@@ -135,7 +151,8 @@ class FeedbackDesign:
         """Rebuild a design from :meth:`to_dict` output.
 
         Every field must be present (and no other): ``gains`` as for
-        :meth:`PIDGains.from_dict`, ``structure`` one of :data:`STRUCTURES`, the figures
+        :meth:`PIDGains.from_dict`, ``structure`` one of :data:`STRUCTURES` or
+        :data:`VARIATION_STRUCTURES`, the figures
         finite numbers or ``None`` (a non-finite figure, loaded as NaN), ``stable`` a boolean
         and ``reports`` a non-empty list of :meth:`LoopReport.from_dict` dictionaries.
 
@@ -148,9 +165,10 @@ class FeedbackDesign:
         names = [f.name for f in fields(cls)]
         _check_fields("FeedbackDesign", data, names)
         values: dict[str, Any] = {"gains": PIDGains.from_dict(data["gains"])}
-        if data["structure"] not in STRUCTURES:
+        known = dict.fromkeys(STRUCTURES + VARIATION_STRUCTURES)
+        if data["structure"] not in known:
             raise ValueError(
-                f"FeedbackDesign.structure must be one of {', '.join(STRUCTURES)}, "
+                f"FeedbackDesign.structure must be one of {', '.join(known)}, "
                 f"got {data['structure']!r}"
             )
         values["structure"] = data["structure"]
@@ -194,71 +212,6 @@ class FeedbackDesign:
             return cls.from_dict(data)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
-
-
-class _Limits(NamedTuple):
-    ms: float  # max |S| (linear)
-    pm_rad: float  # min phase margin
-    gm: float  # max |L| at phase crossings (linear, < 1)
-
-
-def _gain_limit(l0: np.ndarray, lim: _Limits) -> float:
-    """Largest scale g such that g·l0 meets the Ms, PM and GM limits on the grid.
-
-    ``l0`` is the loop frequency response at unit scale (rows: models, columns: grid points;
-    the last column is the Nyquist point z = −1).
-    """
-    re, im = l0.real, l0.imag
-    mag2 = re * re + im * im
-    # Ms: |1 + g L| >= 1/ms  <=>  g² |L|² + 2 g Re L + 1 − 1/ms² >= 0; first root g1
-    c0 = 1.0 - 1.0 / (lim.ms * lim.ms)
-    disc = re * re - mag2 * c0
-    bad = (disc > 0.0) & (re < 0.0) & (mag2 > 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g1 = np.where(
-            bad, (-re - np.sqrt(np.where(bad, disc, 0.0))) / np.where(bad, mag2, 1.0), np.inf
-        )
-    g_ms = float(np.min(g1))
-    # PM: no gain crossover allowed where the phase is outside [−π + pm, 0]
-    ang = np.angle(l0)
-    bad_pm = (ang > 0.0) | (ang < -np.pi + lim.pm_rad)
-    mag = np.sqrt(mag2)
-    m_bad = np.max(np.where(bad_pm, mag, 0.0))
-    g_pm = 1.0 / m_bad if m_bad > 0.0 else math.inf
-    # GM: |g L| <= lim.gm where L crosses the negative real axis
-    s = np.sign(im)
-    cross = (s[:, :-1] * s[:, 1:] <= 0.0) & (re[:, :-1] < 0.0) & (re[:, 1:] < 0.0)
-    g_gm = math.inf
-    if np.any(cross):
-        i0, i1 = np.nonzero(cross)
-        ma, mb = mag[i0, i1], mag[i0, i1 + 1]
-        ya, yb = np.abs(im[i0, i1]), np.abs(im[i0, i1 + 1])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(ya + yb > 0.0, ya / (ya + yb), 0.0)
-        m_cross = float(np.max(ma + t * (mb - ma)))
-        g_gm = lim.gm / m_cross
-    nyq = l0[:, -1]
-    neg = nyq.real < 0.0
-    if np.any(neg):
-        g_gm = min(g_gm, lim.gm / float(np.max(np.abs(nyq[neg]))))
-    return min(g_ms, g_pm, g_gm)
-
-
-def _bandwidth_from_grid(t_mag: np.ndarray, f_hz: np.ndarray) -> float:
-    below = np.nonzero(t_mag < _SQRT_HALF)[0]
-    if below.size == 0:
-        return float(f_hz[-1])
-    j = int(below[0])
-    if j == 0:
-        return float(f_hz[0])
-    # interpolate in log f and dB
-    with np.errstate(divide="ignore"):
-        ya, yb = 20.0 * np.log10(t_mag[j - 1 : j + 1])
-    if not (math.isfinite(ya) and math.isfinite(yb)):
-        return float(f_hz[j])
-    target = 20.0 * math.log10(_SQRT_HALF)
-    t = (ya - target) / (ya - yb) if ya != yb else 0.0
-    return float(10.0 ** (math.log10(f_hz[j - 1]) + t * math.log10(f_hz[j] / f_hz[j - 1])))
 
 
 def _find_resonance_hz(model: Any, omega: np.ndarray) -> float:
@@ -356,60 +309,6 @@ class _Problem:
         with np.errstate(divide="ignore", invalid="ignore"):
             t_mag = np.abs(ln / (1.0 + ln))
         return _bandwidth_from_grid(t_mag, self.f_hz)
-
-
-def _controller_freqresp_zi(gains: PIDGains, zi: np.ndarray) -> np.ndarray:
-    out = _prefilter_freqresp(gains.sections(), zi)
-    pid = np.full_like(zi, gains.kp)
-    one_minus = 1.0 - zi
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pid = pid + gains.ki * gains.ts_s / one_minus
-    if gains.kd > 0.0:
-        a_d, b_d = gains.derivative_coefficients()
-        pid = pid + b_d * one_minus / (1.0 - a_d * zi)
-    return out * pid
-
-
-def _optimise_shape(
-    prob: _Problem, grids: dict[str, np.ndarray], bounds: dict[str, tuple[float, float]]
-) -> tuple[np.ndarray, float]:
-    """Grid search over the shape variables, then Nelder–Mead from the 3 best grid points."""
-    variables = prob.variables
-    mesh = np.meshgrid(*[grids[v] for v in variables], indexing="ij")
-    candidates = np.stack([m.ravel() for m in mesh], axis=1)
-    scores = np.array([prob.evaluate(th)[0] for th in candidates])
-    order = np.argsort(-scores, kind="stable")
-    lo = np.array([bounds[v][0] for v in variables])
-    hi = np.array([bounds[v][1] for v in variables])
-
-    def objective(th: np.ndarray) -> float:
-        th_c = np.clip(th, lo, hi)
-        penalty = float(np.sum((th - th_c) ** 2))
-        return -prob.evaluate(th_c)[0] + 1e3 * penalty
-
-    best_theta, best_bw = candidates[order[0]], float(scores[order[0]])
-    steps = np.array([0.15 if v.startswith("log") else 5.0 for v in variables])
-    for idx in order[: min(3, order.size)]:
-        if scores[idx] <= 0.0:
-            continue
-        x0 = candidates[idx]
-        simplex = np.vstack([x0] + [x0 + np.eye(len(x0))[i] * steps[i] for i in range(len(x0))])
-        res = scipy.optimize.minimize(
-            objective,
-            x0,
-            method="Nelder-Mead",
-            options={
-                "initial_simplex": simplex,
-                "xatol": 1e-3,
-                "fatol": 1e-3,
-                "maxfev": 120 * len(x0),
-            },
-        )
-        th = np.clip(res.x, lo, hi)
-        bw = prob.evaluate(th)[0]
-        if bw > best_bw:
-            best_theta, best_bw = th, bw
-    return best_theta, best_bw
 
 
 def design_pid(
@@ -635,6 +534,191 @@ def design_pid(
             f"the best design meeting GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg and "
             f"Ms <= {ms_max_db} dB on all models reaches only {nominal.bandwidth_hz:.3g} Hz"
         )
+    return _feedback_design(gains, structure, reports)
+
+
+def design_for_stage(stage: PiezoStage, *, robust: bool = True, **kwargs: Any) -> FeedbackDesign:
+    """Design the feedback loop of a piezo stage from its linear models.
+
+    Parameters
+    ----------
+    stage : PiezoStage
+        The stage.
+    robust : bool, default True
+        ``True``: the design over the unit-to-unit variation of the stage
+        (:func:`design_over_variation`, default structure :data:`STAGE_STRUCTURE`).
+        ``False``: the near-inversion PI + notch of :func:`design_pid` over the stage's own
+        ``design_models()`` (hysteresis-slope range and ±10 % resonance shift).
+    **kwargs
+        Passed to :func:`design_over_variation` (``structure``, margins) or, with
+        ``robust=False``, to :func:`design_pid` (``structure``, margins, notch settings, …).
+
+    Returns
+    -------
+    FeedbackDesign
+        Gains and the python-control bandwidth (Hz) and margins (dB, deg).
+    """
+    key = (stage.params, bool(robust), tuple(sorted(kwargs.items())))
+
+    def build() -> FeedbackDesign:
+        if robust:
+            return design_over_variation(stage.params, **kwargs)
+        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+
+    try:
+        hash(key)
+    except TypeError:  # unhashable options: design without the cache
+        return build()
+    # the design is deterministic and FeedbackDesign immutable: one design per process
+    return memoize("control.design_for_stage", key, build)
+
+
+#: Default structure of :func:`design_over_variation` (PI + moderate notch + 2nd-order
+#: low-pass, see :mod:`piezo_opt.control.structures`).
+STAGE_STRUCTURE = "pi_notch_lowpass"
+
+#: Structures :func:`design_over_variation` accepts (those without a parallel damping loop).
+VARIATION_STRUCTURES: tuple[str, ...] = ("i", "pi", "pi_lowpass", "pi_notch", "pi_notch_lowpass")
+
+# Start points of the shape search of the default design (one notch shape; the refinement
+# moves it): the full grids of design_robust reach the same loop within 1 % in bandwidth
+# at three times the cost.
+_VARIATION_GRIDS: dict[str, dict[str, list[float]]] = {
+    "pi_notch_lowpass": {
+        "log_fi": [1.5, 2.0, 2.5, 3.0, 3.5],
+        "log_fn": [math.log10(1600.0)],
+        "log_zp": [math.log10(0.3)],
+        "notch_depth_db": [12.0],
+        "log_flp": [2.2, 2.45, 2.7, 2.95, 3.2],
+    },
+}
+
+#: Size of the log grid (0.5 Hz to Nyquist) of the design and of the check on every model;
+#: the grid of :func:`~piezo_opt.control.robust.evaluate_units`.
+_VARIATION_N_FREQ = 3000
+
+
+def _binding_labels(labels: Sequence[str]) -> list[str]:
+    """Labels of the models the variation design is tuned on: nominal, max-slope corners.
+
+    The smallest slope has the smallest loop gain: on the corners at the smallest slope
+    and on the drawn units the margins are larger than on the max-slope corners; those
+    models are checked after the design (see :func:`design_over_variation`).
+    """
+    return [
+        label
+        for label in labels
+        if label == "nominal" or (label.startswith("corner") and label.endswith("max slope"))
+    ]
+
+
+def design_over_variation(
+    params: StageParams | None = None,
+    variation: StageVariation | None = None,
+    *,
+    structure: str = STAGE_STRUCTURE,
+    gm_min_db: float = 6.0,
+    pm_min_deg: float = 30.0,
+    ms_max_db: float = 6.0,
+) -> FeedbackDesign:
+    """Design a loop of the built-in stage over the unit-to-unit variation model set.
+
+    The models are :func:`~piezo_opt.control.robust.variation_model_set` (each unit's
+    discrete model with the zero-order hold, amplifier lag and one sample of delay, at its
+    smallest and largest hysteresis slope). The structure is tuned with
+    :func:`~piezo_opt.control.structures.design_robust` for maximum nominal bandwidth on
+    the nominal model and the corners at the largest slope (the ones whose margins bind),
+    then checked on every model of the set with
+    :func:`~piezo_opt.control.robust.loop_figures` (stable, margins and |S| peak on the
+    same 3000-point grid); the scale is backed off by 1 % steps if a model misses a limit.
+    python-control (:func:`analyse_loop`) verifies the nominal model and the models with
+    the smallest gain margin, phase margin and bandwidth and the largest |S| peak
+    (``reports``, in that order, duplicates dropped); the worst-case figures are over
+    those models, i.e. over the set.
+
+    Parameters
+    ----------
+    params : StageParams, optional
+        Nominal stage; default ``StageParams()``.
+    variation : StageVariation, optional
+        Variation ranges; default ``StageVariation()``.
+    structure : str, default :data:`STAGE_STRUCTURE`
+        One of :data:`VARIATION_STRUCTURES`.
+    gm_min_db, pm_min_deg, ms_max_db : float
+        Limits on every model of the set: gain margin [dB], phase margin [deg], peak |S|
+        [dB] (defaults 6 dB, 30°, 6 dB).
+
+    Returns
+    -------
+    FeedbackDesign
+        Gains (saturation limits of ``params``) and python-control-verified figures.
+
+    Raises
+    ------
+    ValueError
+        For a structure outside :data:`VARIATION_STRUCTURES`.
+    RuntimeError
+        If no gains meet the limits on every model of the set.
+
+    """
+    if structure not in VARIATION_STRUCTURES:
+        raise ValueError(f"structure must be one of {VARIATION_STRUCTURES}, got {structure!r}")
+    params = StageParams() if params is None else params
+    models = variation_model_set(variation, params)
+    fs = params.fs_hz
+    tuned = design_robust(
+        structure,
+        [models[label] for label in _binding_labels(list(models))],
+        fs,
+        gm_min_db=gm_min_db,
+        pm_min_deg=pm_min_deg,
+        ms_max_db=ms_max_db,
+        n_freq=_VARIATION_N_FREQ,
+        grids=_VARIATION_GRIDS.get(structure),
+    )
+    gains = replace(tuned.gains, u_min_v=params.u_min_v, u_max_v=params.u_max_v)
+    omega = analysis_grid(fs, _VARIATION_N_FREQ)
+
+    def meets(gm: float, pm: float, ms: float, stable: bool) -> bool:
+        return stable and gm >= gm_min_db and pm >= pm_min_deg and ms <= ms_max_db
+
+    for _ in range(40):
+        ctrl = control.ss(controller_tf(gains))
+        c_resp = ss_freqresp(ctrl, omega)
+        figs = {k: loop_figures(m, ctrl, omega, c_resp=c_resp) for k, m in models.items()}
+        ok = all(
+            meets(f.gain_margin_db, f.phase_margin_deg, f.sensitivity_peak_db, f.stable)
+            for f in figs.values()
+        )
+        if ok:
+            picks = ["nominal"]
+            for name, sign in (
+                ("gain_margin_db", 1.0),
+                ("phase_margin_deg", 1.0),
+                ("bandwidth_hz", 1.0),
+                ("sensitivity_peak_db", -1.0),
+            ):
+                label = min(figs, key=lambda k, n=name, s=sign: s * getattr(figs[k], n))
+                if label not in picks:
+                    picks.append(label)
+            reports = tuple(analyse_loop(models[k], gains) for k in picks)
+            if all(
+                meets(r.gain_margin_db, r.phase_margin_deg, r.sensitivity_peak_db, r.stable)
+                for r in reports
+            ):
+                return _feedback_design(gains, structure, reports)
+        gains = replace(gains, kp=0.99 * gains.kp, ki=0.99 * gains.ki)
+    raise RuntimeError(
+        f"design_over_variation: no {structure!r} gains meet GM >= {gm_min_db} dB, "
+        f"PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB on every model of the set"
+    )
+
+
+def _feedback_design(
+    gains: PIDGains, structure: str, reports: tuple[LoopReport, ...]
+) -> FeedbackDesign:
+    """Assemble a :class:`FeedbackDesign` from its verified reports (nominal first)."""
+    nominal = reports[0]
     return FeedbackDesign(
         gains=gains,
         structure=structure,
@@ -650,32 +734,3 @@ def design_pid(
         stable=all(r.stable for r in reports),
         reports=reports,
     )
-
-
-def design_for_stage(stage: PiezoStage, **kwargs: Any) -> FeedbackDesign:
-    """Design the robust feedback loop of a piezo stage from its linear models.
-
-    Parameters
-    ----------
-    stage : PiezoStage
-        The stage; its ``design_models()`` (hysteresis-slope range and ±10 % resonance
-        shift) must all meet the margins.
-    **kwargs
-        Passed to :func:`design_pid` (``structure``, margins, notch settings, …).
-
-    Returns
-    -------
-    FeedbackDesign
-        Gains and the python-control bandwidth (Hz) and margins (dB, deg).
-    """
-    key = (stage.params, tuple(sorted(kwargs.items())))
-
-    def build() -> FeedbackDesign:
-        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
-
-    try:
-        hash(key)
-    except TypeError:  # unhashable options: design without the cache
-        return build()
-    # the design is deterministic and FeedbackDesign immutable: one design per process
-    return memoize("control.design_for_stage", key, build)

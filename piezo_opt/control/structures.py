@@ -2,7 +2,8 @@
 
 Each structure is a few shape parameters plus a scale (the integral gain ``ki``); for a
 shape, the largest scale meeting the Ms, PM and GM limits on every model follows in closed
-form from the frequency responses (as in :func:`~piezo_opt.control.design.design_pid`), and
+form from the frequency responses (:mod:`~piezo_opt.control.shaping`, shared with
+:func:`~piezo_opt.control.design.design_pid`), and
 the shape maximising the nominal −3 dB bandwidth is found by a grid search and a
 Nelder–Mead refinement. Structures (:data:`ROBUST_STRUCTURES`):
 
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,15 +33,15 @@ import control
 import numpy as np
 
 from piezo_opt.control.damping import DampedPID
-from piezo_opt.control.design import (
+from piezo_opt.control.pid import DiscretePID, PIDGains, _tustin1, _tustin2, controller_tf
+from piezo_opt.control.robust import analysis_grid, ss_freqresp
+from piezo_opt.control.shaping import (
     _bandwidth_from_grid,
     _controller_freqresp_zi,
     _gain_limit,
     _Limits,
     _optimise_shape,
 )
-from piezo_opt.control.pid import DiscretePID, PIDGains, _tustin1, _tustin2, controller_tf
-from piezo_opt.control.robust import analysis_grid, ss_freqresp
 
 __all__ = ["ROBUST_STRUCTURES", "RobustDesign", "design_robust"]
 
@@ -255,6 +256,7 @@ def design_robust(
     pm_min_deg: float = 30.0,
     ms_max_db: float = 6.0,
     n_freq: int = 1500,
+    grids: Mapping[str, Sequence[float]] | None = None,
 ) -> RobustDesign:
     """Design one candidate structure for maximum nominal bandwidth over a model set.
 
@@ -271,6 +273,11 @@ def design_robust(
         Limits on every model: gain margin [dB], phase margin [deg], peak |S| [dB].
     n_freq : int, default 1500
         Design grid size (log, 0.5 Hz to Nyquist).
+    grids : mapping of str to sequence of float, optional
+        Replace some of the structure's search grids (the starting points of the
+        Nelder–Mead refinement), e.g. ``{"notch_depth_db": [12.0]}``; keys as in the shape
+        vector (``log_fi``, ``log_fn``, ``log_zp``, ``log_flp``: log10 of Hz or of the notch
+        pole damping; ``notch_depth_db`` in dB).
 
     Returns
     -------
@@ -300,7 +307,12 @@ def design_robust(
         pm_rad=math.radians(pm_min_deg + 0.2),
         gm=10.0 ** (-(gm_min_db + 0.05) / 20.0),
     )
+    override = dict(grids or {})
     grids, bounds = _search_space(structure, fs_hz)
+    for name, values in override.items():
+        if name not in bounds:
+            raise ValueError(f"{structure!r} has no shape variable {name!r}")
+        grids[name] = np.asarray(values, dtype=float)
     signs = (1.0, -1.0) if structure == "pi_irc" else (1.0,)
     best: tuple[float, Any, Any] = (0.0, None, None)
     for sign in signs:

@@ -34,6 +34,7 @@ from scipy.stats import spearmanr
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.loop import analyse_loop
+from piezo_opt.control.robust import slope_extreme_models
 from piezo_opt.io import save_figure, write_json
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.learning.measured import measured_verdict, predict_and_measure
@@ -293,13 +294,19 @@ def _measured_verdict(e_rms_um: np.ndarray, tol: float) -> str:
 
 
 def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
-    """Return the nominal PI + notch's stability and margins on this unit's linear model."""
-    rep = analyse_loop(stage.linear_model(), bundle.design.gains)
+    """Return the nominal loop's stability and margins on this unit, worse slope extreme.
+
+    The unit's discrete linear models at its smallest and largest hysteresis slope
+    (:func:`~piezo_opt.control.robust.slope_extreme_models`) are analysed with
+    :func:`analyse_loop`; stable means stable at both, the margins are the smaller and the
+    |S| peak the larger of the two.
+    """
+    reps = [analyse_loop(m, bundle.design.gains) for m in slope_extreme_models(stage.params)]
     return {
-        "loop_stable": bool(rep.stable),
-        "loop_gain_margin_db": float(rep.gain_margin_db),
-        "loop_phase_margin_deg": float(rep.phase_margin_deg),
-        "loop_sensitivity_peak_db": float(rep.sensitivity_peak_db),
+        "loop_stable": all(r.stable for r in reps),
+        "loop_gain_margin_db": float(min(r.gain_margin_db for r in reps)),
+        "loop_phase_margin_deg": float(min(r.phase_margin_deg for r in reps)),
+        "loop_sensitivity_peak_db": float(max(r.sensitivity_peak_db for r in reps)),
     }
 
 
