@@ -12,7 +12,7 @@ Controllers, all identified from simulated measurements by
 
 * IFF: inverse Hammerstein feedforward (MPI with 7 plays and 3 dead zones + 2nd-order mode
   with dead time), open loop;
-* IFF+FB: inverse MPI feedforward plus the PI + notch of ``design_for_stage``;
+* IFF+FB: inverse MPI feedforward plus the loop of ``design_for_stage``;
 * PID: that feedback alone.
 
 Identification data: a 4 s, 1 Hz full-range cosine with a shrinking amplitude (80 000

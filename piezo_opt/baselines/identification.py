@@ -18,7 +18,7 @@ The two controllers of the paper's Table III are then
 
 * **IFF**: inverse Hammerstein feedforward, open loop (:class:`HammersteinFeedforward`);
 * **IFF+FB**: inverse MPI feedforward (:class:`MPIFeedforward`) plus the feedback loop
-  (by default the PI + notch that :func:`piezo_opt.control.design.design_for_stage` designs for the
+  (by default the loop that :func:`piezo_opt.control.design.design_for_stage` designs for the
   built-in stage), and **PID** (that feedback alone) for comparison.
 """
 

@@ -3,7 +3,7 @@
 Every controller is a feedforward plus the designed feedback loop, run through
 :func:`piezo_opt.closed_loop.simulate`:
 
-* ``PID`` — the robust PI + notch loop alone;
+* ``PID`` — the robust feedback loop alone (PI + notch + low-pass over the unit variation);
 * ``IFF`` — inverse Hammerstein feedforward, open loop (identified from data);
 * ``IFF+FB`` — inverse MPI feedforward with the PID (identified from data);
 * ``OfflineRBFNN+FB`` — the RBF network trained once (IPOPT) on PID-only closed-loop runs

@@ -2,7 +2,7 @@
 
 A lab builds many stages and each differs (resonance, damping, hysteresis, creep, amplifier
 lag, load). This study designs and trains every Table III controller **once on the nominal
-stage** (:func:`nominal_bundle`: the PI + notch loop, the identified IFF and IFF+FB
+stage** (:func:`nominal_bundle`: the designed loop, the identified IFF and IFF+FB
 feedforwards, the offline RBF network) and evaluates them unchanged on N stages drawn by
 :func:`piezo_opt.plant.variation.draw_stage`. Optionally each unit also runs its own
 run-to-run online learning from the nominal network (:class:`RunToRunLearner`, divergence
@@ -174,7 +174,7 @@ class NominalBundle:
     nominal : StageParams
         The nominal stage.
     design : FeedbackDesign
-        The PI + notch loop designed on the nominal stage.
+        The loop designed on the nominal stage (:func:`~piezo_opt.control.design.design_for_stage`).
     freqs_hz : tuple of float
         Frequencies of the precomputed feedforwards (Hz).
     feedforward_v : dict

@@ -80,7 +80,7 @@ class HyperBundle:
     U : numpy.ndarray, shape (N,)
         Training targets: total control u_ff + u_fb of the PID-only runs (V).
     gains : PIDGains
-        The PI + notch loop designed for the nominal stage.
+        The loop designed for the nominal stage.
     stage_params : StageParams
         The nominal stage.
     step_fractions : tuple of float
