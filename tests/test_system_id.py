@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from piezo_opt.control.design import design_for_plant
+from piezo_opt.control.loop_design import design_for_plant
 from piezo_opt.control.identification import fit_loop_model, frequency_response
 from piezo_opt.control.loop import analyse_loop
 from piezo_opt.plant.protocol import FunctionPlant

@@ -1,7 +1,7 @@
 """Feedback loop design under margin constraints.
 
-The PI(D) + notch optimiser, the design for the built-in stage and the design for a black-box
-plant from identified linear models (V in, µm out).
+The PI(D) + notch optimiser and the design for the built-in stage (V in, µm out); the design
+for a black-box plant is :mod:`piezo_opt.control.loop_design`.
 """
 
 from __future__ import annotations
@@ -18,9 +18,6 @@ import numpy as np
 import scipy.optimize
 
 from piezo_opt.compiled import memoize
-from piezo_opt.control.identification import (
-    identify_design_models,
-)
 from piezo_opt.control.loop import (
     LoopReport,
     _check_model,
@@ -39,38 +36,17 @@ from piezo_opt.control.pid import (
     _prefilter_freqresp,
 )
 from piezo_opt.io import json_ready, read_json, write_json
-from piezo_opt.plant.protocol import Plant
 from piezo_opt.plant.stage import PiezoStage
 
 __all__ = [
     "FEEDBACK_DESIGN_KIND",
     "FeedbackDesign",
-    "design_for_plant",
     "design_for_stage",
     "design_pid",
 ]
 
 #: ``kind`` of a saved :class:`FeedbackDesign` file.
 FEEDBACK_DESIGN_KIND = "feedback_design"
-
-
-def design_for_plant(plant: Plant, *, seed: int | None = 0) -> tuple[FeedbackDesign, dict]:
-    """Design the robust feedback loop of any plant.
-
-    The built-in ``PiezoStage`` uses its own linear models (:func:`design_for_stage`); any
-    other plant uses models identified from measurements (:func:`identify_design_models`).
-
-    Returns
-    -------
-    design : FeedbackDesign
-        Gains, bandwidth (Hz) and margins.
-    models : dict of str to control.StateSpace
-        The models the design covers.
-    """
-    if hasattr(plant, "design_models") and hasattr(plant, "params"):
-        return design_for_stage(plant), plant.design_models()
-    models, _ = identify_design_models(plant, seed=seed)
-    return design_pid(list(models.values()), plant.fs), models
 
 
 # --------------------------------------------------------------------------------------------

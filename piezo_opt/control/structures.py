@@ -213,11 +213,15 @@ class _ShapeProblem:
         return out
 
 
-def _search_space(structure: str, fs_hz: float) -> tuple[dict, dict]:
+def _search_space(
+    structure: str, fs_hz: float, mode_hz: float | None = None, band_hz: float | None = None
+) -> tuple[dict, dict]:
     nyq = 0.5 * fs_hz
     top = math.log10(0.45 * nyq)
     grids: dict[str, np.ndarray] = {}
     bounds: dict[str, tuple[float, float]] = {}
+    if band_hz is not None or mode_hz is not None:
+        return _scaled_search_space(structure, fs_hz, mode_hz, band_hz)
     if structure != "i":
         grids["log_fi"] = np.linspace(1.0, 3.5, 6)
         bounds["log_fi"] = (-1.0, 3.5)
@@ -246,6 +250,33 @@ def _search_space(structure: str, fs_hz: float) -> tuple[dict, dict]:
     return grids, bounds
 
 
+def _scaled_search_space(
+    structure: str, fs_hz: float, mode_hz: float | None, band_hz: float | None
+) -> tuple[dict, dict]:
+    """Search space placed around a plant's mode and expected loop band (Hz)."""
+    top = math.log10(0.45 * 0.5 * fs_hz)
+    band = math.log10(band_hz if band_hz is not None else 0.3 * mode_hz)  # type: ignore[operator]
+    grids: dict[str, np.ndarray] = {}
+    bounds: dict[str, tuple[float, float]] = {}
+    if structure != "i":
+        grids["log_fi"] = np.linspace(band - 2.0, min(band + 0.5, top), 7)
+        bounds["log_fi"] = (band - 3.0, top)
+    if "notch" in structure:
+        if mode_hz is None:
+            raise ValueError(f"structure {structure!r} needs the mode frequency mode_hz")
+        fn = math.log10(mode_hz)
+        grids["log_fn"] = np.array([fn - 0.03, fn, fn + 0.03])
+        bounds["log_fn"] = (fn - 0.15, min(fn + 0.15, top))
+        grids["log_zp"] = np.log10([0.05, 0.2, 0.5])
+        bounds["log_zp"] = (-2.5, math.log10(0.7))
+        grids["notch_depth_db"] = np.array([15.0, 30.0])
+        bounds["notch_depth_db"] = (0.0, 45.0)
+    if "lowpass" in structure:
+        grids["log_flp"] = np.linspace(band, top, 6)
+        bounds["log_flp"] = (band - 1.0, top)
+    return grids, bounds
+
+
 def design_robust(
     structure: str,
     models: Sequence[control.StateSpace | control.TransferFunction],
@@ -255,6 +286,9 @@ def design_robust(
     pm_min_deg: float = 30.0,
     ms_max_db: float = 6.0,
     n_freq: int = 1500,
+    mode_hz: float | None = None,
+    band_hz: float | None = None,
+    f_min_hz: float = 0.5,
 ) -> RobustDesign:
     """Design one candidate structure for maximum nominal bandwidth over a model set.
 
@@ -270,7 +304,13 @@ def design_robust(
     gm_min_db, pm_min_deg, ms_max_db : float
         Limits on every model: gain margin [dB], phase margin [deg], peak |S| [dB].
     n_freq : int, default 1500
-        Design grid size (log, 0.5 Hz to Nyquist).
+        Design grid size (log, ``f_min_hz`` to Nyquist).
+    mode_hz, band_hz : float, optional
+        Place the search around this mode frequency (the notch) and this expected loop
+        bandwidth (the PI zero and low-pass grids) [Hz], for plants other than the built-in
+        stage; default the built-in stage's search space.
+    f_min_hz : float, default 0.5
+        Lowest design grid frequency [Hz].
 
     Returns
     -------
@@ -288,7 +328,7 @@ def design_robust(
     if structure not in ROBUST_STRUCTURES:
         raise ValueError(f"structure must be one of {ROBUST_STRUCTURES}, got {structure!r}")
     t0 = time.perf_counter()
-    omega = analysis_grid(fs_hz, n_freq)
+    omega = analysis_grid(fs_hz, n_freq, f_min_hz)
     g_resp = np.stack(
         [
             np.append(ss_freqresp(m, omega), ss_freqresp(m, np.array([math.pi * fs_hz])))
@@ -300,7 +340,7 @@ def design_robust(
         pm_rad=math.radians(pm_min_deg + 0.2),
         gm=10.0 ** (-(gm_min_db + 0.05) / 20.0),
     )
-    grids, bounds = _search_space(structure, fs_hz)
+    grids, bounds = _search_space(structure, fs_hz, mode_hz, band_hz)
     signs = (1.0, -1.0) if structure == "pi_irc" else (1.0,)
     best: tuple[float, Any, Any] = (0.0, None, None)
     for sign in signs:

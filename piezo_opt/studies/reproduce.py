@@ -32,7 +32,8 @@ import numpy as np
 
 from piezo_opt.baselines.identification import Baselines, identify_baselines
 from piezo_opt.closed_loop import TrackingResult, simulate
-from piezo_opt.control.design import FeedbackDesign, design_for_plant
+from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.control.loop_design import design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
