@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from piezo_opt.control.loop_design import design_for_plant
 from piezo_opt.control.identification import fit_loop_model, frequency_response
 from piezo_opt.control.loop import analyse_loop
+from piezo_opt.control.loop_design import design_for_plant
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from piezo_opt.cli.argtypes import frequency_list
-from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.progress import timestamped
 from piezo_opt.studies.reproduce import load_plant, run_reproduce
 
@@ -54,8 +53,11 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--freqs",
         type=frequency_list,
-        default=list(TABLE3_FREQS_HZ),
-        help="Table III frequencies in Hz (default 1,10,50,100)",
+        default=None,
+        help=(
+            "Table III frequencies in Hz (default: the plant's reference_freqs_hz if it "
+            "declares them, else 1,10,50,100)"
+        ),
     )
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress messages")

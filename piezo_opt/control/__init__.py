@@ -18,14 +18,14 @@ from piezo_opt.control.identification import (
     identify_loop,
     resonance_hz,
 )
-from piezo_opt.control.loop_design import BlackBoxDesign, design_black_box, design_for_plant
 from piezo_opt.control.loop import LoopReport, analyse_loop
+from piezo_opt.control.loop_design import BlackBoxDesign, design_black_box, design_for_plant
 from piezo_opt.control.pid import STRUCTURES, DiscretePID, PIDGains, PIDStructure, controller_tf
 
 __all__ = [
     "STRUCTURES",
-    "DiscretePID",
     "BlackBoxDesign",
+    "DiscretePID",
     "FeedbackDesign",
     "LoopIdentification",
     "LoopModelFit",

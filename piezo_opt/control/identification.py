@@ -614,11 +614,17 @@ class StepEstimate:
 
 
 def _step_estimate(
-    plant: Plant, u_lo: float, u0: float, du: float, seed: int | None, clock: _Clock
+    plant: Plant,
+    u_lo: float,
+    u0: float,
+    du: float,
+    seed: int | None,
+    clock: _Clock,
+    max_hold_samples: int,
 ) -> StepEstimate:
     fs = plant.fs
     hold = max(0.05, 200.0 / fs)
-    for _ in range(10):
+    for _ in range(16):
         n = round(hold * fs)
         u = np.concatenate([_ramp(u_lo, u0, n // 2), np.full(n, u0), np.full(n, u0 + du)])
         y = clock.run(plant, u, seed)
@@ -633,7 +639,7 @@ def _step_estimate(
         band = max(0.05 * abs(final), 3.0 * noise)
         out = np.nonzero(np.abs(resp - final) > band)[0]
         settle = 0 if out.size == 0 else int(out[-1]) + 1
-        if settle < 0.5 * n or hold >= 20.0:
+        if settle < 0.5 * n or 2 * n > max_hold_samples:
             break
         hold *= 2.0
     ring = None
@@ -810,7 +816,8 @@ def identify_loop(
     *,
     seed: int | None = 0,
     n_avg: int = 3,
-    max_period_samples: int = 2**16,
+    max_period_samples: int = 2**15,
+    min_mode_shift: float = 0.1,
 ) -> LoopIdentification:
     """Identify the loop models of a black-box plant, adapting the experiments to it.
 
@@ -826,6 +833,8 @@ def identify_loop(
        spread gives each line's uncertainty.
     4. Each response is fitted by :func:`fit_loop_model` (the order is chosen at the middle
        point and kept at the others); a slow full-range loop gives the branch slopes.
+    5. The model set (:meth:`LoopIdentification.models`) spans the smallest and largest
+       slope (small-signal gains and branch slopes) and the mode shift below.
 
     Parameters
     ----------
@@ -835,13 +844,24 @@ def identify_loop(
         Seed of the noise and the multisine phases.
     n_avg : int, default 3
         Analysed periods per response (>= 2).
-    max_period_samples : int, default 65536
-        Longest multisine period (samples).
+    max_period_samples : int, default 32768
+        Longest multisine period and step hold (samples).
+
+    min_mode_shift : float, default 0.1
+        Smallest relative mode shift the model set covers (±): a mode moves with load,
+        temperature and operating point by more than a clean measurement's uncertainty; the
+        shift is three standard deviations of the fitted mode frequency or the spread over
+        the operating points when larger (at most 0.3).
 
     Returns
     -------
     LoopIdentification
         Measurements, fits and the model set (:meth:`LoopIdentification.models`).
+
+    Raises
+    ------
+    RuntimeError
+        If the slope along the slow loop changes sign (no fixed-sign linear model).
     """
     t_start = time.perf_counter()
     clock = _Clock()
@@ -849,7 +869,7 @@ def identify_loop(
     span = hi - lo
     fs = plant.fs
     mid = lo + 0.5 * span
-    step = _step_estimate(plant, lo, mid, 0.05 * span, seed, clock)
+    step = _step_estimate(plant, lo, mid, 0.05 * span, seed, clock, max_period_samples)
     n_per = int(np.clip(round(4.0 * step.settling_s * fs), max(256, round(0.05 * fs)),
                         max_period_samples))  # fmt: skip
     k = _lines(n_per, fs, step.ring_hz)
@@ -869,13 +889,19 @@ def identify_loop(
         fits.append(fit_loop_model(r.f_hz, r.response, fs, sigma=r.sigma, orders=[nominal.order]))
     f_qs = min(1.0, 0.05 / step.settling_s, 0.02 * fs)
     s_lo, s_hi, mean_slope = _branch_slopes(plant, (lo, hi), f_qs, seed, clock)
+    if s_lo <= 0.0:
+        raise RuntimeError(
+            f"no linear model explains this plant: its slope dy/du along a slow full-range "
+            f"loop ranges from {s_lo:.3g} to {s_hi:.3g} µm/V (it changes sign); a loop "
+            "designed for a fixed gain would not be robust"
+        )
     gains = [f.gain_um_per_v for f in fits]
     k_range = (min(min(gains), s_lo), max(max(gains), s_hi))
     shift = 0.0
     if nominal.modes:
         f0 = nominal.modes[0][0]
         spread = max(abs(f.modes[0][0] / f0 - 1.0) for f in fits)
-        shift = float(np.clip(max(3.0 * max(nominal.mode_rel_std), spread), 0.03, 0.3))
+        shift = float(np.clip(max(3.0 * max(nominal.mode_rel_std), spread), min_mode_shift, 0.3))
     total = time.perf_counter() - t_start
     return LoopIdentification(
         step=step,

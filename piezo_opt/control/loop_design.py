@@ -108,7 +108,7 @@ class BlackBoxDesign:
 
 
 def _band_guess_hz(model: control.StateSpace, fs: float) -> float:
-    """A third of the frequency where the model's phase passes −90° (Hz)."""
+    """Return a third of the frequency where the model's phase passes −90° (Hz)."""
     f = np.geomspace(0.01, 0.45 * fs, 600)
     ph = np.unwrap(np.angle(ss_freqresp(model, 2 * np.pi * f)))
     below = np.nonzero(ph < -0.5 * np.pi)[0]
@@ -141,10 +141,12 @@ def _feedback_design(
     omega = analysis_grid(fs, 3000, 0.05)
     g_resp = [ss_freqresp(m, omega) for m in models]
     gains = robust.gains
-    for _ in range(60):
+    n_checked = 0
+    for _ in range(80):
         ctrl = control.ss(controller_tf(gains))
         figs = [loop_figures(m, ctrl, omega, g_resp=g) for m, g in zip(models, g_resp, strict=True)]
-        if _meets(figs, limits):
+        if _meets(figs, limits) and n_checked < 4:
+            n_checked += 1
             reports = tuple(analyse_loop(m, gains, n_freq=1500) for m in models)
             if _meets(reports, limits):
                 break
@@ -242,6 +244,7 @@ def design_black_box(
     ms_max_db: float = 6.0,
     structures: Sequence[str] | None = None,
     bandwidth_tolerance: float = 0.2,
+    min_mode_shift: float = 0.1,
 ) -> BlackBoxDesign:
     """Identify a black-box plant, choose and design its loop, and check it on the plant.
 
@@ -260,6 +263,9 @@ def design_black_box(
         Candidates (default ``i``, ``pi``, ``pi_lowpass``, plus ``pi_notch`` with a mode).
     bandwidth_tolerance : float, default 0.2
         Largest relative difference of the measured and designed bandwidth.
+    min_mode_shift : float, default 0.1
+        Smallest relative mode shift covered (see
+        :func:`~piezo_opt.control.identification.identify_loop`).
 
     Returns
     -------
@@ -274,7 +280,7 @@ def design_black_box(
         the closed-loop measurement.
     """
     t0 = time.perf_counter()
-    idf = identify_loop(plant, seed=seed)
+    idf = identify_loop(plant, seed=seed, min_mode_shift=min_mode_shift)
     fs = plant.fs
     lo, hi = input_range_v(plant)
     models = idf.models()

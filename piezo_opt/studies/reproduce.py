@@ -33,11 +33,11 @@ import numpy as np
 from piezo_opt.baselines.identification import Baselines, identify_baselines
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.design import FeedbackDesign
-from piezo_opt.control.loop_design import design_for_plant
+from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
-from piezo_opt.plant.protocol import Plant, as_plant
+from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
@@ -186,6 +186,10 @@ class StudyContext:
         Seed of every random choice.
     quick : bool
         Reduced settings for smoke runs.
+    loop : dict
+        How a black-box plant's loop was identified and chosen (empty for the built-in stage).
+    warnings : list of str
+        Problems the studies may show (a reference outside the plant's stroke).
     """
 
     plant: Plant
@@ -195,6 +199,8 @@ class StudyContext:
     training: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     quick: bool = False
+    loop: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     def pid(self) -> Any:
         """Return a fresh instance of the designed feedback controller."""
@@ -237,12 +243,24 @@ def prepare(
     plant = PiezoStage(seed=seed) if plant is None else as_plant(plant)
     settings = ReproduceSettings.of(quick)
     _say(progress, "designing the feedback loop")
-    design, _models = design_for_plant(plant, seed=seed)
+    loop: dict[str, Any] = {}
+    warnings: list[str] = []
+    if isinstance(plant, PiezoStage):
+        design, _models = design_for_plant(plant, seed=seed)
+    else:
+        bb = design_black_box(plant, seed=seed, reference_freqs_hz=freqs_hz)
+        design, loop = bb.design, bb.to_dict()
+        _say(progress, f"  identified {bb.identification.nominal.describe()}")
+        _say(progress, f"  {bb.reason}; measured in closed loop {bb.measured_bandwidth_hz:.3g} Hz")
+        lo, hi = input_range_v(plant)
+        warnings += _stroke_warnings(bb.identification.mean_slope_um_per_v * (hi - lo))
     _say(
         progress,
         f"  bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "
         f"PM {design.phase_margin_deg:.1f} deg",
     )
+    for text in warnings:
+        _say(progress, f"  warning: {text}")
     _say(progress, "identifying the model-based baselines (MPI, Hammerstein)")
     baselines = identify_baselines(
         plant,
@@ -266,7 +284,25 @@ def prepare(
     net.fit(data.X, data.U, progress=report_iter)
     training = {"n_samples": data.n_samples, "features": data.features, **net.fit_report_.to_dict()}
     _say(progress, "  " + net.fit_report_.summary())
-    return StudyContext(plant, design, baselines, net, training, seed, quick)
+    return StudyContext(plant, design, baselines, net, training, seed, quick, loop, warnings)
+
+
+def _stroke_warnings(stroke_um: float) -> list[str]:
+    """Warn when the references (Table III sine, polynomial) do not fit the plant's stroke."""
+    sine = trajectories.sine(1.0)
+    r_lo, r_hi = float(sine.r.min()), float(sine.r.max())
+    if r_hi > 0.95 * stroke_um:
+        return [
+            f"the references span {r_lo:.3g}–{r_hi:.3g} µm but the plant's measured stroke is "
+            f"{stroke_um:.3g} µm: the control saturates and the errors show the stroke, not "
+            "the controllers (see saturated_fraction)"
+        ]
+    if r_hi - r_lo < 0.05 * stroke_um:
+        return [
+            f"the references span {r_lo:.3g}–{r_hi:.3g} µm, under 5 % of the plant's measured "
+            f"stroke {stroke_um:.3g} µm: the hysteresis seen is a small part of the plant's"
+        ]
+    return []
 
 
 def metrics_of(result: TrackingResult) -> dict[str, float]:
@@ -389,6 +425,16 @@ def write_report(
         f"GM {d.worst_gain_margin_db:.2f} dB, PM {d.worst_phase_margin_deg:.1f} deg, "
         f"Ms {d.worst_sensitivity_peak_db:.2f} dB.",
         "",
+    ]
+    if ctx.loop:
+        lines += [
+            f"Chosen {ctx.loop['reason']}. Bandwidth measured in closed loop on the plant: "
+            f"{ctx.loop['measured_bandwidth_hz']:.3g} Hz.",
+            "",
+        ]
+    if ctx.warnings:
+        lines += ["## Warnings", ""] + [f"- {w}" for w in ctx.warnings] + [""]
+    lines += [
         "## Offline training",
         "",
         f"{ctx.training.get('n_samples')} samples ({ctx.training.get('features')} features), "
@@ -421,7 +467,7 @@ def run_reproduce(
     *,
     plant: Plant | None = None,
     plant_name: str = "built-in PiezoStage",
-    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
+    freqs_hz: Sequence[float] | None = None,
     seed: int = 0,
     quick: bool = False,
     progress: Progress | None = None,
@@ -436,8 +482,10 @@ def run_reproduce(
         Default the built-in stage.
     plant_name : str
         How the report names the plant.
-    freqs_hz : sequence of float
-        Table III frequencies (Hz); the online study uses the highest.
+    freqs_hz : sequence of float, optional
+        Table III frequencies (Hz); the online study uses the highest. Default the plant's
+        ``reference_freqs_hz`` if it declares the frequencies it is valid for, else
+        :data:`~piezo_opt.paper.TABLE3_FREQS_HZ`.
     seed : int
         Seed of every random choice (same seed, same metrics).
     quick : bool
@@ -451,15 +499,23 @@ def run_reproduce(
         The metrics written to ``metrics.json``.
     """
     out = Path(out_dir)
+    if freqs_hz is None:
+        freqs_hz = tuple(getattr(plant, "reference_freqs_hz", None) or TABLE3_FREQS_HZ)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
     results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": _online_then_track(ctx)})
     metrics: dict[str, Any] = {"table3": table3_metrics(results)}
+    metrics["saturated_fraction"] = {
+        c: {f: r.n_saturated / r.u.size for f, r in runs.items()} for c, runs in results.items()
+    }
     online = _online_studies(ctx, max(freqs_hz), progress)
     metrics.update(online.metrics)
     _say(progress, f"writing {out}")
     figures = _figures(out, results) + _online_figures(out, online)
     metrics["feedback"] = ctx.design.to_dict()
+    if ctx.loop:
+        metrics["loop_design"] = ctx.loop
+    metrics["warnings"] = list(ctx.warnings)
     metrics["training"] = ctx.training
     metrics["seed"] = seed
     metrics["quick"] = quick
