@@ -115,7 +115,7 @@ class FeedthroughPlant(_Base):
     ) -> None:
         self.creep = creep
         self.a = math.exp(-1.0 / (fs * tau_s))
-        super().__init__(fs, 80.0 / (1.0 + creep), noise_um)
+        super().__init__(fs, 120.0 / (1.0 + creep), noise_um)
 
     def _reset_dynamics(self) -> None:
         self.c = 0.0
@@ -127,14 +127,14 @@ class FeedthroughPlant(_Base):
 
 
 class ModePlant(_Base):
-    """Hysteresis followed by a lightly damped mode (36 Hz, ζ = 1 %). 1 kHz, 100 µm."""
+    """Hysteresis followed by a lightly damped mode (36 Hz, ζ = 1 %). 1 kHz, 120 µm."""
 
     def __init__(
         self,
         fs: float = 1_000.0,
         mode_hz: float = 36.0,
         damping: float = 0.01,
-        stroke_um: float = 100.0,
+        stroke_um: float = 120.0,
         noise_um: float = 0.002,
     ) -> None:
         w = 2.0 * math.pi * mode_hz
@@ -173,7 +173,7 @@ class SwitchingGainPlant(LagPlant):
     """A lag plant whose gain jumps at random between 0.3× and 1.7× every ~20 ms."""
 
     def __init__(self) -> None:
-        super().__init__(fs=10_000.0, tau_s=5e-4, stroke_um=100.0, noise_um=0.002)
+        super().__init__(fs=2_000.0, tau_s=2e-3, stroke_um=100.0, noise_um=0.002)
 
     def _reset_dynamics(self) -> None:
         super()._reset_dynamics()

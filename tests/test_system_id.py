@@ -11,8 +11,8 @@ from piezo_opt.plant.stage import PiezoStage
 def test_fit_recovers_a_known_loop_model():
     from piezo_opt.control.identification import LoopModelFit
 
-    true = LoopModelFit(8.0, 3000.0, 1500.0, 0.03, 0.0, 1)
-    model = true.model(20_000.0)
+    true = LoopModelFit("lag+mode", 8.0, 3000.0, ((1500.0, 0.03),), 0.0, 1, 20_000.0)
+    model = true.model()
     state = {"x": np.zeros(model.nstates)}
     a, b, c, d = (np.asarray(m) for m in (model.A, model.B, model.C, model.D))
 
@@ -25,10 +25,14 @@ def test_fit_recovers_a_known_loop_model():
         plant, f_min_hz=50, f_max_hz=6000, resolution_hz=50, u_offset_v=0.0, u_amplitude_v=1.0
     )
     fit = fit_loop_model(f, h, 20_000.0)
+    assert fit.order == "lag+mode"
+    assert fit.delay_samples == 1
     assert fit.gain_um_per_v == pytest.approx(8.0, rel=1e-3)
-    assert fit.mode_hz == pytest.approx(1500.0, rel=1e-3)
-    assert fit.damping == pytest.approx(0.03, rel=1e-2)
-    assert fit.rms_error < 1e-3
+    assert fit.lag_hz == pytest.approx(3000.0, rel=1e-3)
+    assert fit.modes[0][0] == pytest.approx(1500.0, rel=1e-3)
+    assert fit.modes[0][1] == pytest.approx(0.03, rel=1e-2)
+    assert fit.fit_error < 1e-3
+    assert fit.at_bounds == ()
 
 
 def test_black_box_design_meets_margins_on_the_true_stage():
@@ -36,7 +40,9 @@ def test_black_box_design_meets_margins_on_the_true_stage():
     stage = PiezoStage(seed=0)
     black_box = FunctionPlant(stage.step, fs=stage.fs, reset=stage.reset)
     design, models = design_for_plant(black_box)
-    assert len(models) == 5
+    # nominal, two more operating points, the slope extremes, the modes shifted ±10 % (also
+    # at the largest slope)
+    assert len(models) == 9
     for label, g in stage.design_models().items():
         rep = analyse_loop(g, design.gains)
         assert rep.stable, label
