@@ -297,10 +297,10 @@ def _stroke_warnings(stroke_um: float) -> list[str]:
             f"{stroke_um:.3g} µm: the control saturates and the errors show the stroke, not "
             "the controllers (see saturated_fraction)"
         ]
-    if r_hi - r_lo < 0.05 * stroke_um:
+    if r_hi - r_lo < 0.25 * stroke_um:
         return [
-            f"the references span {r_lo:.3g}–{r_hi:.3g} µm, under 5 % of the plant's measured "
-            f"stroke {stroke_um:.3g} µm: the hysteresis seen is a small part of the plant's"
+            f"the references span {r_lo:.3g}–{r_hi:.3g} µm, under a quarter of the plant's "
+            f"measured stroke {stroke_um:.3g} µm: the studies see a small part of its hysteresis"
         ]
     return []
 
