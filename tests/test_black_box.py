@@ -135,7 +135,7 @@ def test_reproduce_quick_on_the_lag_plant(tmp_path):
         ("ModePlant", False),
         ("SmallStrokeLagPlant", True),
         ("LongStrokeModePlant", True),
-    ],  # fmt: skip
+    ],
 )
 def test_reproduce_quick_on_every_plant_class(tmp_path, name, warned):
     plant = getattr(plants, name)()

@@ -1,6 +1,6 @@
 """The feedback loop of a black-box plant: identify, choose a structure, check on the plant.
 
-:func:`design_black_box` runs the whole chain (docs/design.md §4):
+:func:`design_black_box` runs the whole chain for any Plant (docs/design.md §3):
 
 1. :func:`~piezo_opt.control.identification.identify_loop` measures the plant with
    experiments sized from a first step and fits the loop model order the data ask for;
