@@ -142,3 +142,28 @@ def test_reproduce_quick_on_every_plant_class(tmp_path, name, warned):
     m = _reproduce(tmp_path, f"tests/plants.py:{name}")
     _check_reproduce(m, tuple(getattr(plant, "reference_freqs_hz", (1.0, 10.0, 50.0, 100.0))))
     assert bool(m["warnings"]) == warned
+
+
+def test_a_second_mode_is_fitted_only_when_the_data_ask_for_it():
+    from piezo_opt.control.identification import LoopModelFit, fit_loop_model
+
+    f = np.geomspace(20.0, 4000.0, 120)
+    two = LoopModelFit("lag+2 modes", 5.0, 2000.0, ((300.0, 0.02), (900.0, 0.03)), 0.0, 1, 1e4)
+    fit = fit_loop_model(f, two.response(f), 1e4)
+    assert fit.order == "lag+2 modes"
+    assert [m[0] for m in fit.modes] == pytest.approx([300.0, 900.0], rel=1e-3)
+    one = LoopModelFit("lag+mode", 5.0, 2000.0, ((300.0, 0.02),), 0.0, 1, 1e4)
+    assert fit_loop_model(f, one.response(f), 1e4).order == "lag+mode"
+
+
+def test_a_loop_slower_than_the_lowest_reference_is_an_error():
+    with pytest.raises(RuntimeError, match="slower than the lowest reference frequency 20 Hz"):
+        design_black_box(plants.ModePlant(), reference_freqs_hz=(20.0, 40.0))
+
+
+def test_a_bandwidth_the_plant_does_not_confirm_is_an_error(monkeypatch):
+    from piezo_opt.control import loop_design
+
+    monkeypatch.setattr(loop_design, "_closed_loop_bandwidth", lambda _p, _g, _i, bw, _s: 1.5 * bw)
+    with pytest.raises(RuntimeError, match="differs from the designed"):
+        design_black_box(plants.LagPlant())
