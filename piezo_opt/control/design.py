@@ -118,6 +118,32 @@ class FeedbackDesign:
                 out[f.name] = json_ready(value)
         return out
 
+    @classmethod
+    def from_reports(
+        cls, gains: PIDGains, structure: str, reports: tuple[LoopReport, ...]
+    ) -> FeedbackDesign:
+        """Assemble a design from its python-control reports (nominal model first).
+
+        The figures are the nominal report's; the ``worst_*`` figures are the minimum (the
+        |S| peak: the maximum) over all reports; ``stable`` says whether every loop is.
+        """
+        nominal = reports[0]
+        return cls(
+            gains=gains,
+            structure=structure,
+            bandwidth_hz=nominal.bandwidth_hz,
+            gain_margin_db=nominal.gain_margin_db,
+            phase_margin_deg=nominal.phase_margin_deg,
+            sensitivity_peak_db=nominal.sensitivity_peak_db,
+            crossover_hz=nominal.crossover_hz,
+            worst_bandwidth_hz=min(r.bandwidth_hz for r in reports),
+            worst_gain_margin_db=min(r.gain_margin_db for r in reports),
+            worst_phase_margin_deg=min(r.phase_margin_deg for r in reports),
+            worst_sensitivity_peak_db=max(r.sensitivity_peak_db for r in reports),
+            stable=all(r.stable for r in reports),
+            reports=reports,
+        )
+
     def controller(self, *, anti_windup: bool = True) -> DiscretePID:
         """Return a new :class:`DiscretePID` with the designed gains."""
         return DiscretePID(self.gains, anti_windup=anti_windup)
@@ -510,7 +536,7 @@ def design_pid(
             f"the best design meeting GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg and "
             f"Ms <= {ms_max_db} dB on all models reaches only {nominal.bandwidth_hz:.3g} Hz"
         )
-    return _feedback_design(gains, structure, reports)
+    return FeedbackDesign.from_reports(gains, structure, reports)
 
 
 def design_for_stage(stage: PiezoStage, *, robust: bool = True, **kwargs: Any) -> FeedbackDesign:
@@ -682,31 +708,9 @@ def design_over_variation(
                 meets(r.gain_margin_db, r.phase_margin_deg, r.sensitivity_peak_db, r.stable)
                 for r in reports
             ):
-                return _feedback_design(gains, structure, reports)
+                return FeedbackDesign.from_reports(gains, structure, reports)
         gains = replace(gains, kp=0.99 * gains.kp, ki=0.99 * gains.ki)
     raise RuntimeError(
         f"design_over_variation: no {structure!r} gains meet GM >= {gm_min_db} dB, "
         f"PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB on every model of the set"
-    )
-
-
-def _feedback_design(
-    gains: PIDGains, structure: str, reports: tuple[LoopReport, ...]
-) -> FeedbackDesign:
-    """Assemble a :class:`FeedbackDesign` from its verified reports (nominal first)."""
-    nominal = reports[0]
-    return FeedbackDesign(
-        gains=gains,
-        structure=structure,
-        bandwidth_hz=nominal.bandwidth_hz,
-        gain_margin_db=nominal.gain_margin_db,
-        phase_margin_deg=nominal.phase_margin_deg,
-        sensitivity_peak_db=nominal.sensitivity_peak_db,
-        crossover_hz=nominal.crossover_hz,
-        worst_bandwidth_hz=min(r.bandwidth_hz for r in reports),
-        worst_gain_margin_db=min(r.gain_margin_db for r in reports),
-        worst_phase_margin_deg=min(r.phase_margin_deg for r in reports),
-        worst_sensitivity_peak_db=max(r.sensitivity_peak_db for r in reports),
-        stable=all(r.stable for r in reports),
-        reports=reports,
     )

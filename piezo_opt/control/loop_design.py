@@ -153,22 +153,7 @@ def _feedback_design(
             f"could not verify the {robust.structure} design on the identified models "
             f"(GM >= {gm_min} dB, PM >= {pm_min} deg, Ms <= {ms_max} dB)"
         )
-    nom = reports[0]
-    return FeedbackDesign(
-        gains=gains,
-        structure=robust.structure,
-        bandwidth_hz=nom.bandwidth_hz,
-        gain_margin_db=nom.gain_margin_db,
-        phase_margin_deg=nom.phase_margin_deg,
-        sensitivity_peak_db=nom.sensitivity_peak_db,
-        crossover_hz=nom.crossover_hz,
-        worst_bandwidth_hz=min(r.bandwidth_hz for r in reports),
-        worst_gain_margin_db=min(r.gain_margin_db for r in reports),
-        worst_phase_margin_deg=min(r.phase_margin_deg for r in reports),
-        worst_sensitivity_peak_db=max(r.sensitivity_peak_db for r in reports),
-        stable=all(r.stable for r in reports),
-        reports=reports,
-    )
+    return FeedbackDesign.from_reports(gains, robust.structure, reports)
 
 
 def _model_check(idf: LoopIdentification, gains: PIDGains) -> tuple[float, float]:
