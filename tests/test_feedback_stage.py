@@ -214,3 +214,28 @@ def test_default_design_saves_and_loads(design, tmp_path):
     np.testing.assert_array_equal(
         loaded.controller().run(e, u_ff), design.controller().run(e, u_ff)
     )
+
+
+def test_stage_model_set_is_what_each_design_covers():
+    from piezo_opt.control.design import stage_model_set
+    from piezo_opt.control.robust import variation_model_set
+    from piezo_opt.plant.stage import PiezoStage as Stage
+
+    stage = Stage()
+    robust = stage_model_set(stage)
+    assert list(robust) == list(variation_model_set(nominal=stage.params))
+    assert next(iter(robust)) == "nominal" and len(robust) == 49
+    assert list(stage_model_set(stage, robust=False)) == list(stage.design_models())
+
+
+def test_plot_loop_draws_a_large_set_as_one_family():
+    from piezo_opt.control.design import design_for_stage, stage_model_set
+    from piezo_opt.plant.stage import PiezoStage as Stage
+    from piezo_opt.plotting.loop import plot_loop
+
+    stage = Stage()
+    models = stage_model_set(stage)
+    fig = plot_loop(design_for_stage(stage), list(models.values()), labels=list(models))
+    texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert texts == ["nominal", f"{len(models) - 1} other models of the set"]
+    assert len(fig.axes[0].get_lines()) >= len(models)  # every model is drawn

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from piezo_opt.control.design import design_for_stage
+from piezo_opt.control.design import design_for_stage, stage_model_set
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.loop import plot_loop
 from piezo_opt.progress import task
@@ -23,7 +23,7 @@ def _run(args: argparse.Namespace) -> int:
     with task("designing the feedback loop (python-control)", quiet=args.quiet):
         design = design_for_stage(stage)
     design.save(out / "feedback.json")
-    models = stage.design_models()
+    models = stage_model_set(stage)
     plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
     print(
         f"bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "

@@ -8,7 +8,7 @@ from typing import Any
 
 from piezo_opt.cli.argtypes import positive_float
 from piezo_opt.closed_loop import simulate
-from piezo_opt.control.design import design_for_stage
+from piezo_opt.control.design import design_for_stage, stage_model_set
 from piezo_opt.io import save_figure, write_json
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.loop import plot_loop
@@ -55,7 +55,7 @@ def _run(args: argparse.Namespace) -> int:
             [("PID", res)], title=f"PID only, r = 50 − 40 cos(2π·{args.freq:g} Hz·t) µm"
         )
         save_figure(fig, out / "tracking.png")
-        models = stage.design_models()
+        models = stage_model_set(stage)
         plot_loop(design, list(models.values()), labels=list(models), path=out / "loop.png")
     print(
         f"{args.controller} at {args.freq:g} Hz: e_max = {res.e_max_um:.4g} µm, "

@@ -8,7 +8,7 @@ constraints), :mod:`~piezo_opt.control.structures` (candidate structures over a 
 and :mod:`~piezo_opt.control.loop_design` (the loop of a black-box plant).
 """
 
-from piezo_opt.control.design import FeedbackDesign, design_for_stage, design_pid
+from piezo_opt.control.design import FeedbackDesign, design_for_stage, design_pid, stage_model_set
 from piezo_opt.control.identification import (
     LoopIdentification,
     LoopModelFit,
@@ -43,4 +43,5 @@ __all__ = [
     "frequency_response",
     "identify_loop",
     "resonance_hz",
+    "stage_model_set",
 ]

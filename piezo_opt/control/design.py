@@ -565,7 +565,7 @@ def design_for_stage(stage: PiezoStage, *, robust: bool = True, **kwargs: Any) -
     def build() -> FeedbackDesign:
         if robust:
             return design_over_variation(stage.params, **kwargs)
-        return design_pid(list(stage.design_models().values()), stage.fs, **kwargs)
+        return design_pid(list(stage_model_set(stage, robust=False).values()), stage.fs, **kwargs)
 
     try:
         hash(key)
@@ -573,6 +573,28 @@ def design_for_stage(stage: PiezoStage, *, robust: bool = True, **kwargs: Any) -
         return build()
     # the design is deterministic and FeedbackDesign immutable: one design per process
     return memoize("control.design_for_stage", key, build)
+
+
+def stage_model_set(stage: PiezoStage, *, robust: bool = True) -> dict[str, Any]:
+    """Return the linear models (u V → y µm) that :func:`design_for_stage` covers, nominal first.
+
+    Parameters
+    ----------
+    stage : PiezoStage
+        The stage.
+    robust : bool, default True
+        ``True``: the unit-variation model set of the default design
+        (:func:`~piezo_opt.control.robust.variation_model_set` around ``stage.params``);
+        ``False``: the stage's own ``design_models()``.
+
+    Returns
+    -------
+    dict of str to control.StateSpace
+        The models by label.
+    """
+    if robust:
+        return variation_model_set(nominal=stage.params)
+    return stage.design_models()
 
 
 #: Default structure of :func:`design_over_variation` (PI + moderate notch + 2nd-order

@@ -31,7 +31,12 @@ from typing import Any
 import control
 import numpy as np
 
-from piezo_opt.control.design import FeedbackDesign, _controller_freqresp_zi, design_for_stage
+from piezo_opt.control.design import (
+    FeedbackDesign,
+    _controller_freqresp_zi,
+    design_for_stage,
+    stage_model_set,
+)
 from piezo_opt.control.identification import LoopIdentification, identify_loop
 from piezo_opt.control.loop import analyse_loop
 from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
@@ -356,7 +361,8 @@ def design_for_plant(
     """Design the robust feedback loop of any plant.
 
     The built-in ``PiezoStage`` uses its own linear models
-    (:func:`~piezo_opt.control.design.design_for_stage`); any other plant goes through
+    (:func:`~piezo_opt.control.design.design_for_stage`, over the models of
+    :func:`~piezo_opt.control.design.stage_model_set`); any other plant goes through
     :func:`design_black_box`.
 
     Returns
@@ -367,6 +373,6 @@ def design_for_plant(
         The models the design covers.
     """
     if hasattr(plant, "design_models") and hasattr(plant, "params"):
-        return design_for_stage(plant), plant.design_models()
+        return design_for_stage(plant), stage_model_set(plant)
     bb = design_black_box(as_plant(plant), seed=seed, reference_freqs_hz=reference_freqs_hz)
     return bb.design, bb.models

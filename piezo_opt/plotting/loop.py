@@ -23,6 +23,10 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # plotting
 # --------------------------------------------------------------------------------------------
+#: With more models than this, only the first (nominal) gets its own colour and legend entry.
+_MAX_LEGEND_MODELS = 8
+
+
 def plot_loop(
     design_or_gains: FeedbackDesign | PIDGains,
     models: Sequence[control.TransferFunction | control.StateSpace]
@@ -50,7 +54,9 @@ def plot_loop(
         If given, save the figure there atomically (temporary file + ``os.replace``); the
         format follows the suffix (default PNG).
     labels : sequence of str or None, optional
-        Legend labels per model (default ``model 0``, ``model 1``, ...).
+        Legend labels per model (default ``model 0``, ``model 1``, ...). With more than
+        eight models the first (nominal) one is drawn in colour with its label and the
+        others as one grey family (its −3 dB mark only for the nominal model).
     ms_max_db : float, optional
         Sensitivity limit drawn on the |S| axes [dB] (default 6 dB).
     n_freq : int, optional
@@ -84,21 +90,29 @@ def plot_loop(
     ax = fig.subplots(2, 2, sharex=True)
     (ax_lm, ax_s), (ax_lp, ax_t) = ax
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key().get("color", ["C0"])
+    # a large model set: the nominal (first) model in colour, the others as one grey family
+    many = len(models) > _MAX_LEGEND_MODELS
     for i, (model, label) in enumerate(zip(models, labels, strict=True)):
         _check_model(model, ts)
-        color = colors[i % len(colors)]
+        if many and i > 0:
+            style = {"color": "0.6", "lw": 0.6, "alpha": 0.6}
+            label = f"{len(models) - 1} other models of the set" if i == 1 else "_nolegend_"
+        else:
+            style = {"color": colors[i % len(colors)], "lw": 1.5}
         L = control.series(C, model)
         lr = _freqresp(L, omega)
         with np.errstate(divide="ignore", invalid="ignore"):
             s_r = 1.0 / (1.0 + lr)
             t_r = lr / (1.0 + lr)
-            ax_lm.semilogx(f_hz, 20.0 * np.log10(np.abs(lr)), color=color, label=label)
-            ax_lp.semilogx(f_hz, np.degrees(np.unwrap(np.angle(lr))), color=color, label=label)
-            ax_s.semilogx(f_hz, 20.0 * np.log10(np.abs(s_r)), color=color, label=label)
-            ax_t.semilogx(f_hz, 20.0 * np.log10(np.abs(t_r)), color=color, label=label)
+            ax_lm.semilogx(f_hz, 20.0 * np.log10(np.abs(lr)), label=label, **style)
+            ax_lp.semilogx(f_hz, np.degrees(np.unwrap(np.angle(lr))), label=label, **style)
+            ax_s.semilogx(f_hz, 20.0 * np.log10(np.abs(s_r)), label=label, **style)
+            ax_t.semilogx(f_hz, 20.0 * np.log10(np.abs(t_r)), label=label, **style)
+        if many and i > 0:
+            continue
         bw_hz = _bandwidth_from_grid(np.abs(t_r), f_hz)
-        ax_t.axvline(bw_hz, color=color, ls=":", lw=1.0)
-        ax_t.plot([bw_hz], [-3.0], "o", color=color, ms=4)
+        ax_t.axvline(bw_hz, color=style["color"], ls=":", lw=1.0)
+        ax_t.plot([bw_hz], [-3.0], "o", color=style["color"], ms=4)
     ax_lm.axhline(0.0, color="k", lw=0.8)
     ax_lp.axhline(-180.0, color="k", lw=0.8)
     ax_s.axhline(ms_max_db, color="r", ls="--", lw=1.0, label=f"Ms limit {ms_max_db:g} dB")
