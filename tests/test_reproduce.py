@@ -1,6 +1,7 @@
 import json
 import re
 
+import numpy as np
 import pytest
 
 from piezo_opt.cli import main
@@ -158,3 +159,18 @@ def test_load_plant_errors_name_the_problem(tmp_path):
     for spec, message in cases.items():
         with pytest.raises(ValueError, match=re.escape(message)):
             load_plant(spec)
+
+
+def test_a_reference_beyond_the_slew_the_input_range_allows_is_warned():
+    """A 10 Hz lag of 10 µm/V cannot follow ±40 µm at 100 Hz with ±5 V of input."""
+    import control
+
+    from piezo_opt.studies.reproduce import _slew_warnings
+
+    fs = 1000.0
+    lag = control.c2d(control.tf([10.0 * 2 * np.pi * 10.0], [1.0, 2 * np.pi * 10.0]), 1 / fs)
+    warnings = _slew_warnings(lag, fs, (1.0, 100.0), (0.0, 10.0), 10.0)
+    assert len(warnings) == 1
+    assert warnings[0].startswith("the 100 Hz reference (±40 µm) needs about ±")
+    assert "more than the ±5 V the input range allows" in warnings[0]
+    assert _slew_warnings(lag, fs, (1.0,), (0.0, 10.0), 10.0) == []

@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import inspect
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -246,7 +247,7 @@ def prepare(
     loop: dict[str, Any] = {}
     warnings: list[str] = []
     if isinstance(plant, PiezoStage):
-        design, _models = design_for_plant(plant, seed=seed)
+        design, models = design_for_plant(plant, seed=seed)
     else:
         bb = design_black_box(plant, seed=seed, reference_freqs_hz=freqs_hz)
         design, loop = bb.design, bb.to_dict()
@@ -254,6 +255,11 @@ def prepare(
         _say(progress, f"  {bb.reason}; measured in closed loop {bb.measured_bandwidth_hz:.3g} Hz")
         lo, hi = input_range_v(plant)
         warnings += _stroke_warnings(bb.identification.mean_slope_um_per_v * (hi - lo))
+        models, slope = bb.models, bb.identification.mean_slope_um_per_v
+    if isinstance(plant, PiezoStage):
+        slope = plant.stroke_um() / (plant.params.u_max_v - plant.params.u_min_v)
+    nominal_model = next(iter(models.values()))
+    warnings += _slew_warnings(nominal_model, plant.fs, freqs_hz, input_range_v(plant), slope)
     _say(
         progress,
         f"  bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "
@@ -303,6 +309,39 @@ def _stroke_warnings(stroke_um: float) -> list[str]:
             f"measured stroke {stroke_um:.3g} µm: the studies see a small part of its hysteresis"
         ]
     return []
+
+
+def _slew_warnings(
+    model: Any,
+    fs_hz: float,
+    freqs_hz: Sequence[float],
+    u_range_v: tuple[float, float],
+    slope_um_per_v: float,
+) -> list[str]:
+    """Warn when a Table III sine needs more input amplitude than the range allows.
+
+    The sine of amplitude A (µm) at f needs about ``A / (k·|P̂(f)/P̂(0)|)`` V of input
+    amplitude: ``k`` the plant's large-signal slope (µm/V, its stroke over the input range),
+    ``P̂`` the nominal loop model (u V → y µm) for the frequency shape. Around mid-range at
+    most ``(hi − lo)/2`` is there.
+    """
+    out = []
+    half_range = 0.5 * (u_range_v[1] - u_range_v[0])
+    dc = float(np.abs(model(1.0)))
+    for f in freqs_hz:
+        sine = trajectories.sine(float(f), fs_hz=fs_hz)
+        amp_um = 0.5 * float(sine.r.max() - sine.r.min())
+        shape = float(np.abs(model(np.exp(2j * np.pi * float(f) / fs_hz)))) / dc
+        gain = slope_um_per_v * shape
+        need_v = amp_um / gain if gain > 0 else math.inf
+        if need_v > half_range:
+            out.append(
+                f"the {f:g} Hz reference (±{amp_um:.3g} µm) needs about ±{need_v:.3g} V of input "
+                f"({slope_um_per_v:.3g} µm/V large-signal slope, loop model at {f:g} Hz "
+                f"{shape:.3g} of its DC gain), more than the ±{half_range:.3g} V the input "
+                "range allows: the control saturates at that frequency whatever the controller"
+            )
+    return out
 
 
 def metrics_of(result: TrackingResult) -> dict[str, float]:
