@@ -4,7 +4,8 @@ The regularised update law of the paper's eqs. 15–21 (:mod:`~piezo_opt.learnin
 run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`), the effective
 learning gain of one of its sessions (:mod:`~piezo_opt.learning.gains`), the check of
 whether the learning contracts (:mod:`~piezo_opt.learning.convergence`) and its comparison
-with measured learning curves (:mod:`~piezo_opt.learning.measured`).
+with measured learning curves (:mod:`~piezo_opt.learning.measured`); the model-based learning
+filter of docs/design.md §8 (:mod:`~piezo_opt.learning.filter`).
 """
 
 from piezo_opt.learning.convergence import (
@@ -13,6 +14,7 @@ from piezo_opt.learning.convergence import (
     convergence_check,
     harmonic_freqs,
 )
+from piezo_opt.learning.filter import LearningFilter, design_learning_filter, zero_phase_lowpass
 from piezo_opt.learning.gains import (
     MAX_HALVINGS,
     LearningGains,
@@ -56,12 +58,14 @@ __all__ = [
     "VERDICTS",
     "ConvergenceCheck",
     "LearningCurve",
+    "LearningFilter",
     "LearningGains",
     "RunRecord",
     "RunToRunLearner",
     "auto_rates",
     "compare_contraction",
     "convergence_check",
+    "design_learning_filter",
     "effective_learning_gain",
     "error_harmonics",
     "feedforward_function",
@@ -78,4 +82,5 @@ __all__ = [
     "scaling_vector",
     "update_law",
     "warm_start",
+    "zero_phase_lowpass",
 ]
