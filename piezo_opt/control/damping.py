@@ -28,13 +28,13 @@ import control
 import numpy as np
 
 from piezo_opt.control.pid import (
-    _CASADI_OPS,
     _FLOAT_OPS,
     DiscretePID,
     PIDGains,
     PIDStructure,
     _pid_law,
     controller_tf,
+    law_step_function,
 )
 
 __all__ = ["DampedPID", "damping_section_tf"]
@@ -72,22 +72,11 @@ def _law(x, e, u_ff, p, structure: PIDStructure, ops):
 
 @lru_cache(maxsize=16)
 def _casadi_function(structure: PIDStructure) -> casadi.Function:
-    nx = structure.n_states + 2
-    n_p = structure.n_params + 5
-    xc = casadi.SX.sym("xc", nx)
-    e = casadi.SX.sym("e")
-    u_ff = casadi.SX.sym("u_ff")
-    p = casadi.SX.sym("p", n_p)
-    x_next, u_fb = _law(
-        [xc[i] for i in range(nx)], e, u_ff, [p[i] for i in range(n_p)], structure, _CASADI_OPS
-    )
-    return casadi.Function(
-        "damped_pid_step",
-        [xc, e, u_ff, p],
-        [casadi.vertcat(*x_next), u_fb],
-        ["xc", "e", "u_ff", "p"],
-        ["xc_next", "u_fb"],
-    )
+    def law(xs, e, u_ff, ps, ops):
+        return _law(xs, e, u_ff, ps, structure, ops)
+
+    n_states, n_params = structure.n_states + 2, structure.n_params + 5
+    return law_step_function("damped_pid_step", law, n_states, n_params)
 
 
 class DampedPID:

@@ -476,22 +476,35 @@ def _pid_law(
     return x_next, u_fb
 
 
-@lru_cache(maxsize=32)
-def _build_casadi_function(structure: PIDStructure) -> casadi.Function:
-    xc = casadi.SX.sym("xc", structure.n_states)
+def law_step_function(name: str, law: Callable, n_states: int, n_params: int) -> casadi.Function:
+    """Wrap a controller law as the named SX step ``(xc, e, u_ff, p) -> (xc_next, u_fb)``.
+
+    ``law(xs, e, u_ff, ps, ops)`` takes the state and parameter lists and returns
+    ``(x_next, u_fb)``: e in µm, u_ff and u_fb in V. The closed-loop simulator's compiled
+    path calls this signature for every feedback block.
+    """
+    xc = casadi.SX.sym("xc", n_states)
     e = casadi.SX.sym("e")
     u_ff = casadi.SX.sym("u_ff")
-    p = casadi.SX.sym("p", structure.n_params)
-    xs = [xc[i] for i in range(structure.n_states)]
-    ps = [p[i] for i in range(structure.n_params)]
-    x_next, u_fb = _pid_law(xs, e, u_ff, ps, structure, _CASADI_OPS)
+    p = casadi.SX.sym("p", n_params)
+    xs = [xc[i] for i in range(n_states)]
+    ps = [p[i] for i in range(n_params)]
+    x_next, u_fb = law(xs, e, u_ff, ps, _CASADI_OPS)
     return casadi.Function(
-        "pid_step",
+        name,
         [xc, e, u_ff, p],
         [casadi.vertcat(*x_next), u_fb],
         ["xc", "e", "u_ff", "p"],
         ["xc_next", "u_fb"],
     )
+
+
+@lru_cache(maxsize=32)
+def _build_casadi_function(structure: PIDStructure) -> casadi.Function:
+    def law(xs, e, u_ff, ps, ops):
+        return _pid_law(xs, e, u_ff, ps, structure, ops)
+
+    return law_step_function("pid_step", law, structure.n_states, structure.n_params)
 
 
 class DiscretePID:
