@@ -108,6 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         checks, measured = {}, {}
         for name, settings in CASES.items():
             learner = RunToRunLearner(
+                target="paper",
                 network=network,
                 n_runs=args.runs,
                 rise_tol=1e9,  # the divergence guard off (finite: the curve stays JSON)

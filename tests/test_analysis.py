@@ -175,7 +175,9 @@ def start_50hz(stage_loop):
 
 def _learner(network, **kwargs):
     # the divergence guard and the convergence stop off: the iteration as it is
-    return RunToRunLearner(network=network, n_runs=4, rise_tol=1e9, rtol=0.0, seed=0, **kwargs)
+    return RunToRunLearner(
+        target="paper", network=network, n_runs=4, rise_tol=1e9, rtol=0.0, seed=0, **kwargs
+    )
 
 
 def test_check_predicts_contraction_and_divergence_of_the_real_learner(stage_loop, start_50hz):
@@ -324,18 +326,22 @@ def test_learner_settings_outside_the_model_are_refused(stage_loop, start_50hz):
     traj, network, _ = start_50hz
     f = [0.0, 50.0]
     with pytest.raises(ValueError, match="mode='per-run'"):
-        learning_gains(network, traj, f, learner=RunToRunLearner(mode="per-sample"))
+        learning_gains(network, traj, f, learner=RunToRunLearner(target="paper", mode="per-sample"))
     with pytest.raises(ValueError, match="features='reference'"):
-        learning_gains(network, traj, f, learner=RunToRunLearner(features="output"))
+        learning_gains(network, traj, f, learner=RunToRunLearner(target="paper", features="output"))
     with pytest.raises(ValueError, match="either learning_gain or network"):
         convergence_check(stage, design, network=network, trajectory=traj, learning_gain=1.0)
     with pytest.raises(ValueError, match="start from a network"):
         predict_and_measure(stage, design.controller(), traj, RunToRunLearner())
     with pytest.raises(TypeError, match="fitted RBFNetwork"):
         learning_gains(network.theta_, traj, f)
-    one = RunToRunLearner(network=network, n_runs=1).run(stage, traj, design.controller())
+    one = RunToRunLearner(target="paper", network=network, n_runs=1).run(
+        stage, traj, design.controller()
+    )
     with pytest.raises(ValueError, match="at least 2"):
         measured_contraction(one)
     check = convergence_check(stage, design, trajectory=traj)
-    two = RunToRunLearner(network=network, n_runs=2, epochs=1).run(stage, traj, design.controller())
+    two = RunToRunLearner(target="paper", network=network, n_runs=2, epochs=1).run(
+        stage, traj, design.controller()
+    )
     assert compare_contraction(check, two)["ratios_at_predicted_rates"] == 1

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from rbf_cases import network_from
 
 from piezo_opt.control.design import design_for_stage
+from piezo_opt.learning.curve import LearningCurve
 from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
     STATUS_NONFINITE_RESULT,
@@ -19,7 +20,7 @@ from piezo_opt.learning.law import (
     scaling_vector,
     update_law,
 )
-from piezo_opt.learning.learner import LearningCurve, RunToRunLearner
+from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
@@ -262,7 +263,7 @@ def stage_loop():
 def test_learner_lowers_the_100hz_error(stage_loop):
     stage, pid = stage_loop
     traj = trajectories.sine(100.0, n_periods=3, fs_hz=stage.fs)
-    learner = RunToRunLearner(seed=0)
+    learner = RunToRunLearner(target="paper", seed=0)
     curve = learner.run(stage, traj, pid, seed=0)
     e = curve.e_rms_um
     print("\n" + curve.summary())
@@ -283,24 +284,28 @@ def test_learner_lowers_the_100hz_error(stage_loop):
     # JSON-ready, and the same seed gives the same curve
     text = json.dumps(curve.to_dict(), allow_nan=False)
     assert json.loads(text)["e_rms_um"] == pytest.approx(e.tolist())
-    again = RunToRunLearner(seed=0).run(stage, traj, pid, seed=0)
+    again = RunToRunLearner(target="paper", seed=0).run(stage, traj, pid, seed=0)
     np.testing.assert_array_equal(again.e_rms_um, e)
     # an offline network as start: run 1 is already at the learned level
-    warm = RunToRunLearner(network=learner.network_, n_runs=2).run(stage, traj, pid, seed=0)
+    warm = RunToRunLearner(target="paper", network=learner.network_, n_runs=2).run(
+        stage, traj, pid, seed=0
+    )
     assert warm.e_rms_um[0] == pytest.approx(e.min(), rel=1e-9)
 
 
 def test_trigger_starts_learning_only_above_the_threshold(stage_loop):
     stage, pid = stage_loop
     traj = trajectories.sine(100.0, n_periods=2, fs_hz=stage.fs)
-    idle = RunToRunLearner(trigger_um=100.0, n_runs=3)
+    idle = RunToRunLearner(target="paper", trigger_um=100.0, n_runs=3)
     quiet = idle.run(stage, traj, pid, seed=0)
     assert idle.network_ is None
     assert quiet.stop_reason == "not_triggered"
     assert quiet.triggered_at_run is None
     assert not any(r.learned for r in quiet.runs)
     assert np.ptp(quiet.e_rms_um) == 0.0
-    loud = RunToRunLearner(trigger_um=1.0, n_runs=3, epochs=100).run(stage, traj, pid, seed=0)
+    loud = RunToRunLearner(target="paper", trigger_um=1.0, n_runs=3, epochs=100).run(
+        stage, traj, pid, seed=0
+    )
     assert loud.triggered_at_run == 1 and loud.runs[0].learned
     assert loud.e_rms_um[1] < loud.e_rms_um[0]
 
@@ -336,7 +341,9 @@ def test_learner_works_on_any_plant(mode):
     plant = _toy_plant()
     traj = trajectories.sine(20.0, n_periods=3, fs_hz=plant.fs, offset_um=40.0, amplitude_um=20.0)
     epochs = 200 if mode == "per-run" else 20
-    learner = RunToRunLearner(n_hidden=8, mode=mode, epochs=epochs, n_runs=6, rtol=0.0)
+    learner = RunToRunLearner(
+        target="paper", n_hidden=8, mode=mode, epochs=epochs, n_runs=6, rtol=0.0
+    )
     curve = learner.run(plant, traj, _PI())
     assert learner.last_result_.path == "step"
     assert curve.mode == mode
@@ -351,7 +358,9 @@ def test_learner_works_on_any_plant(mode):
 def test_learner_with_output_features_and_the_divergence_guard():
     plant = _toy_plant()
     traj = trajectories.sine(20.0, n_periods=3, fs_hz=plant.fs, offset_um=40.0, amplitude_um=20.0)
-    learner = RunToRunLearner(n_hidden=8, epochs=200, n_runs=6, features="output", filter_hz=200.0)
+    learner = RunToRunLearner(
+        target="paper", n_hidden=8, epochs=200, n_runs=6, features="output", filter_hz=200.0
+    )
     curve = learner.run(plant, traj, _PI())
     e = curve.e_rms_um
     # measured: 10.3, 7.8, 6.1, 8.6 µm: the rise stops learning and restores run 3's network

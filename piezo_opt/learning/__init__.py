@@ -1,7 +1,9 @@
 """Online learning: update law, run-to-run learner and convergence check.
 
 The regularised update law of the paper's eqs. 15–21 (:mod:`~piezo_opt.learning.law`), the
-run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`), the effective
+run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`, its learning curves in
+:mod:`~piezo_opt.learning.curve`), plain periodic ILC and the filtered learning target
+(:mod:`~piezo_opt.learning.ilc`), the effective
 learning gain of one of its sessions (:mod:`~piezo_opt.learning.gains`), the check of
 whether the learning contracts (:mod:`~piezo_opt.learning.convergence`) and its comparison
 with measured learning curves (:mod:`~piezo_opt.learning.measured`); the model-based learning
@@ -14,6 +16,7 @@ from piezo_opt.learning.convergence import (
     convergence_check,
     harmonic_freqs,
 )
+from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter, zero_phase_lowpass
 from piezo_opt.learning.gains import (
     MAX_HALVINGS,
@@ -22,6 +25,7 @@ from piezo_opt.learning.gains import (
     learning_gains,
     learning_samples,
 )
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, filtered_target
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
@@ -36,7 +40,7 @@ from piezo_opt.learning.law import (
     scaling_vector,
     update_law,
 )
-from piezo_opt.learning.learner import MODES, LearningCurve, RunRecord, RunToRunLearner
+from piezo_opt.learning.learner import MODES, TARGETS, RunToRunLearner
 from piezo_opt.learning.measured import (
     compare_contraction,
     error_harmonics,
@@ -55,11 +59,13 @@ __all__ = [
     "STATUS_NONFINITE_INPUT",
     "STATUS_NONFINITE_RESULT",
     "STATUS_OK",
+    "TARGETS",
     "VERDICTS",
     "ConvergenceCheck",
     "LearningCurve",
     "LearningFilter",
     "LearningGains",
+    "PeriodicILC",
     "RunRecord",
     "RunToRunLearner",
     "auto_rates",
@@ -69,6 +75,8 @@ __all__ = [
     "effective_learning_gain",
     "error_harmonics",
     "feedforward_function",
+    "filter_for_trajectory",
+    "filtered_target",
     "gradient_function",
     "harmonic_freqs",
     "learning_gains",

@@ -179,6 +179,8 @@ class LearningFilter:
 
 
 def _controller_model(controller: Any) -> Any:
+    if callable(getattr(controller, "transfer_function", None)):
+        return controller.transfer_function()
     if isinstance(controller, PIDGains):
         return controller_tf(controller)
     gains = getattr(controller, "gains", None)
@@ -187,8 +189,8 @@ def _controller_model(controller: Any) -> Any:
     if isinstance(controller, control.LTI):
         return controller
     raise ValueError(
-        "controller must be a discrete python-control LTI (e µm → u V), PIDGains or have "
-        f".gains (PIDGains), got {type(controller).__name__}"
+        "controller must be a discrete python-control LTI (e µm → u V), PIDGains, or have "
+        f"transfer_function() or .gains (PIDGains), got {type(controller).__name__}"
     )
 
 

@@ -353,6 +353,12 @@ def _learner_settings(learner: Any, overrides: Mapping[str, Any]) -> dict[str, A
             if not hasattr(learner, key):
                 raise TypeError(f"learner must be a RunToRunLearner (it has no {key!r})")
             settings[key] = getattr(learner, key)
+        if getattr(learner, "target", "paper") != "paper":
+            raise ValueError(
+                f"only target='paper' (the total control u_ff + u_fb) is modelled here, got "
+                f"target={learner.target!r}: the filtered target's contraction is predicted by "
+                "its learning filter (design_learning_filter's report)"
+            )
     settings.update({k: v for k, v in overrides.items() if v is not None})
     if settings["mode"] != "per-run":
         raise ValueError(

@@ -6,7 +6,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -14,6 +14,15 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
+from piezo_opt.learning.curve import LearningCurve, RunRecord
+from piezo_opt.learning.filter import LearningFilter
+from piezo_opt.learning.ilc import (
+    filter_for_trajectory,
+    filtered_target,
+    loop_models_of,
+    period_samples,
+    tile_period,
+)
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
@@ -24,6 +33,7 @@ from piezo_opt.learning.law import (
     run_update_law,
     update_law,
 )
+from piezo_opt.plant.protocol import input_range_v
 from piezo_opt.rbf.core import (
     N_FEATURES,
     per_group,
@@ -39,8 +49,7 @@ from piezo_opt.training.problem import residual_jacobian_function
 
 __all__ = [
     "MODES",
-    "LearningCurve",
-    "RunRecord",
+    "TARGETS",
     "RunToRunLearner",
 ]
 
@@ -120,137 +129,14 @@ def _per_sample_runner(
 MODES = ("per-run", "per-sample")
 
 
-INITS = ("least-squares", "zero")
+INITS = ("least-squares", "zero", "refit")
+
+#: What the network learns after a run: the filtered feedforward of docs/design.md §8
+#: (``Q·(u_ff + L·e) + mean(u_fb)``) or the paper's total control ``u_ff + u_fb``.
+TARGETS = ("filtered", "paper")
 
 
 STOP_REASONS = ("converged", "diverging", "n_runs", "not_triggered")
-
-
-@dataclass(frozen=True)
-class RunRecord:
-    """One run of a learning curve.
-
-    Attributes
-    ----------
-    run : int
-        Run number (1-based).
-    e_max_um, e_rms_um : float
-        Maximum and RMS tracking error over the metric window (µm, true position where
-        the plant tells it).
-    e_max_measured_um, e_rms_measured_um : float
-        The same for the measured position (µm).
-    n_saturated : int
-        Samples with a saturated total command.
-    learned : bool
-        Whether the network learned from this run (the next run uses the result).
-    epochs : int
-        Per-run steps (mode 'per-run') or passes over the run (mode 'per-sample') applied.
-    loss_before_v2, loss_after_v2 : float or None
-        Mean ½ (U − U_n)² over the run's samples before and after learning (V²).
-    eta : tuple of float or None
-        Learning rates (C, b, w) used: per sample for 'per-sample', on the *mean* gradient
-        for 'per-run' (the law receives η / N for its sum).
-    status : int or None
-        Status of the last update (0 applied, 1 or 2: non-finite, θ kept).
-    """
-
-    run: int
-    e_max_um: float
-    e_rms_um: float
-    e_max_measured_um: float
-    e_rms_measured_um: float
-    n_saturated: int
-    learned: bool = False
-    epochs: int = 0
-    loss_before_v2: float | None = None
-    loss_after_v2: float | None = None
-    eta: tuple[float, float, float] | None = None
-    status: int | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (JSON)."""
-        out = dict(self.__dict__)
-        out["eta"] = None if self.eta is None else list(self.eta)
-        return out
-
-
-@dataclass(frozen=True)
-class LearningCurve:
-    """Tracking error per run of a run-to-run learning session.
-
-    Attributes
-    ----------
-    runs : tuple of RunRecord
-        One record per run, in order.
-    trajectory : str
-        Name of the tracked reference.
-    mode : str
-        'per-run' or 'per-sample'.
-    features : str
-        'reference' or 'output'.
-    triggered_at_run : int or None
-        Run whose error started the learning (None: never triggered).
-    stopped_at_run : int or None
-        Run after which learning stopped (None: it did not stop before the last run).
-    stop_reason : str
-        'converged' (e_rms change below the tolerance), 'diverging' (e_rms rose above the
-        best run by more than the allowed fraction: the best network was restored),
-        'n_runs' (all runs done) or 'not_triggered'.
-    best_run : int
-        Run with the lowest e_rms.
-    wall_time_s : float
-        Wall time of the session (s).
-    settings : dict
-        The learner's hyper-parameters.
-    """
-
-    runs: tuple[RunRecord, ...]
-    trajectory: str
-    mode: str
-    features: str
-    triggered_at_run: int | None
-    stopped_at_run: int | None
-    stop_reason: str
-    best_run: int
-    wall_time_s: float
-    settings: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def e_rms_um(self) -> np.ndarray:
-        """RMS error per run (µm)."""
-        return np.array([r.e_rms_um for r in self.runs])
-
-    @property
-    def e_max_um(self) -> np.ndarray:
-        """Maximum error per run (µm)."""
-        return np.array([r.e_max_um for r in self.runs])
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-data form (JSON-ready; no NaN)."""
-        return {
-            "trajectory": self.trajectory,
-            "mode": self.mode,
-            "features": self.features,
-            "triggered_at_run": self.triggered_at_run,
-            "stopped_at_run": self.stopped_at_run,
-            "stop_reason": self.stop_reason,
-            "best_run": self.best_run,
-            "wall_time_s": self.wall_time_s,
-            "e_max_um": self.e_max_um.tolist(),
-            "e_rms_um": self.e_rms_um.tolist(),
-            "runs": [r.to_dict() for r in self.runs],
-            "settings": self.settings,
-        }
-
-    def summary(self) -> str:
-        """Return the curve as a small text table (µm)."""
-        lines = [f"{'run':>4} {'e_max (µm)':>11} {'e_rms (µm)':>11}  learned"]
-        for r in self.runs:
-            lines.append(
-                f"{r.run:>4} {r.e_max_um:>11.4g} {r.e_rms_um:>11.4g}  {'yes' if r.learned else ''}"
-            )
-        lines.append(f"stop: {self.stop_reason} (best run {self.best_run})")
-        return "\n".join(lines)
 
 
 def _mean_loss(theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -> float:
@@ -264,7 +150,7 @@ def _mean_loss(theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -
 class _SessionState:
     """Mutable state of one learning session (:meth:`RunToRunLearner.run`).
 
-    ``best`` is (lowest e_rms (µm), its run, the θ that run used).
+    ``best`` is (lowest e_rms (µm), its run, the θ that run used, the scaling it used).
     """
 
     scaler: FeatureScaler | None
@@ -272,29 +158,46 @@ class _SessionState:
     rng: np.random.Generator
     active: bool
     triggered: int | None
-    best: tuple[float, int, np.ndarray | None]
+    best: tuple[float, int, np.ndarray | None, FeatureScaler | None]
     stopped: int | None = None
     reason: str = "n_runs"
     last_learned_rms: float | None = None
+    refit_pending: bool = False
+    filter: LearningFilter | None = None
+    u_range_v: tuple[float, float] | None = None
 
 
 class RunToRunLearner:
     """Run-to-run learning of the RBF feedforward (the paper's Algorithm 2) on any Plant.
 
     Run 1 uses feedback only (or the given ``network``). After a run whose RMS error has
-    reached ``trigger_um`` (default: after every run), the network learns the total control
-    U = u_ff + u_fb of that run with the online update law and the next run uses the new
-    feedforward. Learning stops for good when e_rms changes by less than ``rtol`` between
-    two runs ('converged') or when a run is worse than the best so far by more than
-    ``rise_tol`` ('diverging': the best run's network is restored, since learning the total
-    control is an ILC-like iteration that can amplify errors where the loop's sensitivity
-    exceeds 1). Every one of the ``n_runs`` runs is simulated, so the curve always has
-    ``n_runs`` entries.
+    reached ``trigger_um`` (default: after every run), the network learns a target from that
+    run with the online update law and the next run uses the new feedforward. The target
+    (``target``) is either the filtered feedforward ``Q·(u_ff + L·e) + mean(u_fb)`` of
+    docs/design.md §8, clipped to the plant's input range, whose learning filter
+    ``L = γ·(P̂·Ŝ)⁻¹``, ``Q`` is designed over the loop's model set so that the iteration
+    contracts (:func:`~piezo_opt.learning.ilc.filter_for_trajectory`); or, as the paper's
+    Algorithm 2 writes it, the total control U = u_ff + u_fb of the run, an ILC whose
+    learning filter is the feedback controller (``e ← S·e``), which amplifies every harmonic
+    where ``|S| > 1``. Learning stops for good when e_rms changes by less than ``rtol``
+    between two runs ('converged') or when a run is worse than the best so far by more than
+    ``rise_tol`` ('diverging': the best run's network is restored). Every one of the
+    ``n_runs`` runs is simulated, so the curve always has ``n_runs`` entries.
 
     Parameters
     ----------
     n_hidden : int, default 15
         Hidden nodes J (ignored when ``network`` is given).
+    target : {'filtered', 'paper'}, default 'filtered'
+        What the network learns after a run (see above). 'filtered' needs a periodic
+        reference whose period is a whole number of samples and reference features.
+    loop_models : sequence of control.LTI, optional
+        Discrete models u (V) → y (µm) the feedback was designed for, nominal first, from
+        which the learning filter is designed (target 'filtered'). Default: the built-in
+        stage's (:func:`~piezo_opt.control.design.stage_model_set`); a black-box plant
+        needs its identified models (``design_black_box(plant).models.values()``).
+    learning_filter : LearningFilter, optional
+        Use this filter (for one period of the tracked reference) instead of designing one.
     mode : {'per-run', 'per-sample'}, default 'per-run'
         'per-run': the per-run law (sums of eqs. 16–18 over the run) applied ``epochs``
         times after each run; 'per-sample': the per-sample law streamed over the run's
@@ -329,13 +232,19 @@ class RunToRunLearner:
         Samples of a run used for learning, evenly spread (after ``skip_periods``).
     skip_periods : int, default 1
         Leading periods of a periodic reference left out of the learning data.
-    init : {'least-squares', 'zero'}, default 'least-squares'
+    init : {'least-squares', 'zero', 'refit'}, default 'least-squares'
         Start when no ``network`` is given: k-means++ centres and neighbour-distance widths
         on the first learning run's scaled features with weights by bounded least squares
         (:func:`~piezo_opt.training.init.initial_theta`), or the same with w = 0
-        (the paper's zero feedforward).
+        (the paper's zero feedforward). With a ``network``, 'least-squares' and 'zero'
+        keep it (the paper: the online law refines the offline network); 'refit' runs
+        run 1 with it and then, at the first learning run, places the nodes and the
+        scaling anew on the tracked trajectory as 'least-squares' does, fitted to that
+        run's target: an offline network spread over many trajectories has few nodes on
+        any one of them, and the law alone moves them slowly.
     network : RBFNetwork, optional
-        Fitted offline network to start from (its scaling and bounds are kept).
+        Fitted offline network to start from (its scaling and bounds are kept unless
+        ``init='refit'``).
     width_bounds : (float, float), optional
         [b_min, b_max]; default the network's, else (0.05, 2).
     output_bounds : (float, float), optional
@@ -368,6 +277,9 @@ class RunToRunLearner:
         self,
         n_hidden: int = 15,
         *,
+        target: str = "filtered",
+        loop_models: Sequence[Any] | None = None,
+        learning_filter: LearningFilter | None = None,
         mode: str = "per-run",
         epochs: int = 300,
         eta: str | Sequence[float] = "auto",
@@ -389,6 +301,9 @@ class RunToRunLearner:
         seed: int = 0,
     ) -> None:
         self.n_hidden = n_hidden
+        self.target = target
+        self.loop_models = loop_models
+        self.learning_filter = learning_filter
         self.mode = mode
         self.epochs = epochs
         self.eta = eta
@@ -416,6 +331,7 @@ class RunToRunLearner:
         lam = np.broadcast_to(np.asarray(self.lam, dtype=float), (3,)).tolist()
         return {
             "n_hidden": self._n_hidden(),
+            "target": self.target,
             "mode": self.mode,
             "epochs": int(self.epochs),
             "eta": eta,
@@ -428,13 +344,18 @@ class RunToRunLearner:
             "n_runs": int(self.n_runs),
             "samples_per_run": int(self.samples_per_run),
             "skip_periods": int(self.skip_periods),
-            "init": "network" if self.network is not None else self.init,
+            "init": self._init_name(),
             "width_bounds": list(self._width_bounds()),
             "output_bounds": list(self._output_bounds()),
             "compress": self.compress,
             "filter_hz": float(self.filter_hz),
             "seed": int(self.seed),
         }
+
+    def _init_name(self) -> str:
+        if self.network is None:
+            return self.init
+        return "refit" if self.init == "refit" else "network"
 
     def _n_hidden(self) -> int:
         return int(self.network.n_hidden) if self.network is not None else int(self.n_hidden)
@@ -456,10 +377,19 @@ class RunToRunLearner:
     def _check(self) -> None:
         _check_hidden(self._n_hidden())
         _check_bounds(self._width_bounds(), self._output_bounds())
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        if self.target == "filtered" and self.features != "reference":
+            raise ValueError(
+                "target='filtered' learns the feedforward of the reference: it needs "
+                f"features='reference', got {self.features!r} (or use target='paper')"
+            )
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if self.init == "refit" and self.network is None:
+            raise ValueError("init='refit' re-fits a start network: pass network=")
         if self.features not in ("reference", "output"):
             raise ValueError(f"features must be 'reference' or 'output', got {self.features!r}")
         for name in ("epochs", "n_runs", "samples_per_run"):
@@ -512,6 +442,9 @@ class RunToRunLearner:
         self._check()
         t_start = time.perf_counter()
         state = self._start(trajectory)
+        if self.target == "filtered":
+            state.filter = self._filter(plant, trajectory, feedback)
+            state.u_range_v = input_range_v(plant)
         records: list[RunRecord] = []
         for k in range(1, self.n_runs + 1):
             ff = None if state.theta is None else self._make_network(state.theta, state.scaler)
@@ -531,9 +464,32 @@ class RunToRunLearner:
             stop_reason=state.reason,
             best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
             wall_time_s=time.perf_counter() - t_start,
-            settings=self.get_params(),
+            settings=self._settings(state),
         )
         return self.curve_
+
+    def _filter(self, plant: Any, trajectory: Any, feedback: Any) -> LearningFilter:
+        """Return the learning filter of target 'filtered' for one period of ``trajectory``."""
+        n = period_samples(trajectory)
+        if self.learning_filter is not None:
+            if self.learning_filter.n_period != n:
+                raise ValueError(
+                    f"learning_filter is for {self.learning_filter.n_period} samples per "
+                    f"period, the trajectory has {n}"
+                )
+            return self.learning_filter
+        if feedback is None:
+            raise ValueError("target='filtered' needs the feedback the loop models close")
+        models = self.loop_models if self.loop_models is not None else loop_models_of(plant)
+        filt, _ = filter_for_trajectory(trajectory, list(models), feedback)
+        return filt
+
+    def _settings(self, state: _SessionState) -> dict[str, Any]:
+        settings = self.get_params()
+        if state.filter is not None:
+            settings["filter_gamma"] = float(state.filter.gamma)
+            settings["filter_q_cutoff_hz"] = float(state.filter.q_cutoff_hz)
+        return settings
 
     # -- the session's steps -------------------------------------------------------------------
     def _start(self, trajectory: Any) -> _SessionState:
@@ -551,7 +507,8 @@ class RunToRunLearner:
             rng=np.random.default_rng(self.seed),
             active=active,
             triggered=1 if active else None,
-            best=(math.inf, 0, theta),
+            best=(math.inf, 0, theta, scaler),
+            refit_pending=self.network is not None and self.init == "refit",
         )
 
     def _after_run(self, state: _SessionState, res: Any, k: int) -> RunRecord:
@@ -566,7 +523,8 @@ class RunToRunLearner:
             n_saturated=int(res.n_saturated),
         )
         if e_rms < state.best[0]:
-            state.best = (e_rms, k, None if state.theta is None else state.theta.copy())
+            theta = None if state.theta is None else state.theta.copy()
+            state.best = (e_rms, k, theta, state.scaler)
         if state.stopped is None and not state.active and e_rms > self.trigger_um:
             state.active, state.triggered = True, k
         if state.stopped is not None or not state.active:
@@ -575,6 +533,7 @@ class RunToRunLearner:
         if last is not None and e_rms > (1 + self.rise_tol) * state.best[0]:
             state.stopped, state.reason = k, "diverging"
             state.theta = None if state.best[2] is None else state.best[2].copy()
+            state.scaler = state.best[3]
         elif last is not None and abs(e_rms - last) <= self.rtol * last:
             state.stopped, state.reason = k, "converged"
         else:
@@ -586,7 +545,9 @@ class RunToRunLearner:
     def _learn_from_run(self, state: _SessionState, res: Any) -> dict[str, Any]:
         """Learn from one run's data (scaling and start θ on first use); record fields."""
         j = self._n_hidden()
-        data = self._dataset(res)
+        data = self._dataset(res, state)
+        if state.refit_pending:
+            state.scaler, state.theta, state.refit_pending = None, None, False
         if state.scaler is None:
             state.scaler = self._scaler(data.X)
         x = state.scaler.transform(data.X)
@@ -599,18 +560,22 @@ class RunToRunLearner:
         """Return the network after the session (the best run's if learning diverged)."""
         if state.theta is None or state.scaler is None:
             return None
-        best = state.best[2]
-        final = best if state.reason == "diverging" and best is not None else state.theta
-        return self._make_network(final, state.scaler)
+        if state.reason == "diverging" and state.best[2] is not None:
+            return self._make_network(state.best[2], state.best[3])
+        return self._make_network(state.theta, state.scaler)
 
     # -- pieces ----------------------------------------------------------------------------
     def _scaler(self, X: np.ndarray) -> FeatureScaler:
         return FeatureScaler.from_data(X, self.compress)
 
-    def _dataset(self, res: Any) -> Any:
-
+    def _dataset(self, res: Any, state: _SessionState) -> Any:
+        u_v = None
+        if state.filter is not None:
+            nxt = filtered_target(state.filter, res, u_range_v=state.u_range_v)
+            u_v = tile_period(nxt, res.u.size)
         return Dataset.from_result(
             res,
+            u_v=u_v,
             skip_periods=self.skip_periods,
             features=self.features,
             filter_hz=self.filter_hz,
@@ -628,7 +593,7 @@ class RunToRunLearner:
 
     def _make_network(self, theta: np.ndarray, scaler: FeatureScaler) -> RBFNetwork:
         if self.network is not None:
-            params = self.network.get_params()
+            params = {**self.network.get_params(), "compress": scaler.compress}
         else:
             params = {
                 "n_hidden": self._n_hidden(),

@@ -21,6 +21,7 @@ def plot_learning_curve(
     *,
     title: str,
     reference_levels: dict[str, float] | None = None,
+    dashed: Sequence[str] = (),
 ) -> Figure:
     """Figs. 8–9: e_max and e_rms (µm) per run, one line per learner.
 
@@ -32,14 +33,18 @@ def plot_learning_curve(
         Figure title.
     reference_levels : dict, optional
         Label → e_rms level (µm) drawn as a horizontal line (e.g. offline only).
+    dashed : sequence of str, optional
+        Labels of ``curves`` drawn dashed (e.g. the paper's learning target beside the
+        filtered one in the same colour).
     """
     fig = Figure(figsize=(6.4, 3.4), layout="constrained")
     ax_max, ax_rms = fig.subplots(1, 2, sharex=True)
     for label, curve in curves.items():
         runs = np.arange(1, len(curve) + 1)
         color = controller_color(label)
-        ax_max.semilogy(runs, [c["e_max_um"] for c in curve], "o-", color=color, label=label)
-        ax_rms.semilogy(runs, [c["e_rms_um"] for c in curve], "o-", color=color, label=label)
+        style = "o--" if label in dashed else "o-"
+        ax_max.semilogy(runs, [c["e_max_um"] for c in curve], style, color=color, label=label)
+        ax_rms.semilogy(runs, [c["e_rms_um"] for c in curve], style, color=color, label=label)
     for label, level in (reference_levels or {}).items():
         ax_rms.axhline(level, color=controller_color(label), ls="--", lw=1, label=label)
     ax_max.set_ylabel("e_max (µm)")

@@ -28,8 +28,11 @@ CONTROLLER_COLORS: dict[str, str] = {
     "IFF": "#E69F00",
     "IFF+FB": "#009E73",
     "OfflineRBFNN+FB": "#D55E00",
+    "ILC+FB": "#555555",
     "OnlineRBFNN+FB": "#CC79A7",
     "Online from PID only": "#56B4E9",
+    "OnlineRBFNN+FB, paper target": "#CC79A7",
+    "Online from PID only, paper target": "#56B4E9",
 }
 
 

@@ -36,6 +36,8 @@ from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
+from piezo_opt.learning.filter import LearningFilter
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
@@ -189,6 +191,9 @@ class StudyContext:
         Reduced settings for smoke runs.
     loop : dict
         How a black-box plant's loop was identified and chosen (empty for the built-in stage).
+    models : list of control.LTI
+        The linear models u (V) → y (µm) the loop was designed for, nominal first (the
+        learning filter is designed over them).
     warnings : list of str
         Problems the studies may show (a reference outside the plant's stroke).
     """
@@ -201,6 +206,7 @@ class StudyContext:
     seed: int = 0
     quick: bool = False
     loop: dict[str, Any] = field(default_factory=dict)
+    models: list[Any] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     def pid(self) -> Any:
@@ -290,7 +296,9 @@ def prepare(
     net.fit(data.X, data.U, progress=report_iter)
     training = {"n_samples": data.n_samples, "features": data.features, **net.fit_report_.to_dict()}
     _say(progress, "  " + net.fit_report_.summary())
-    return StudyContext(plant, design, baselines, net, training, seed, quick, loop, warnings)
+    return StudyContext(
+        plant, design, baselines, net, training, seed, quick, loop, list(models.values()), warnings
+    )
 
 
 def _stroke_warnings(stroke_um: float) -> list[str]:
@@ -487,18 +495,58 @@ def write_report(
         markdown_table3(metrics["table3"]),
         "",
     ]
-    for key, title in (
-        ("online_100hz", "Online learning at the highest frequency (Fig. 8)"),
-        ("unknown_trajectory", "Unknown trajectory (Fig. 9)"),
-    ):
-        if metrics.get(key):
-            lines += [f"## {title}", "", "| run | e_max (µm) | e_rms (µm) |", "|---:|---:|---:|"]
-            for run, m in metrics[key].items():
-                lines.append(f"| {run} | {m['e_max_um']:.4f} | {m['e_rms_um']:.4f} |")
-            lines.append("")
+    lines += _learning_filter_lines(metrics)
+    lines += _learning_curve_lines(
+        metrics,
+        "Online learning at the highest frequency (Fig. 8), e_rms (µm)",
+        {
+            "online_100hz": "filtered, from offline",
+            "online_100hz_from_pid_only": "filtered, from PID only",
+            "online_100hz_paper": "paper target, from offline",
+            "online_100hz_paper_from_pid_only": "paper target, from PID only",
+            "ilc_100hz": "ILC+FB",
+        },
+    )
+    lines += _learning_curve_lines(
+        metrics, "Unknown trajectory (Fig. 9), e_rms (µm)", {"unknown_trajectory": "filtered"}
+    )
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     text = "\n".join(lines)
     return atomic_write(out / "report.md", lambda fh: fh.write(text.encode()))
+
+
+def _learning_filter_lines(metrics: dict[str, Any]) -> list[str]:
+    """Markdown table of the learning filter chosen per Table III frequency."""
+    filters = metrics.get("learning_filter") or {}
+    if not filters:
+        return []
+    lines = [
+        "## Learning filter (ILC+FB and OnlineRBFNN+FB, one robust filter for the model set)",
+        "",
+        "| f (Hz) | γ | Q cut-off (Hz) | max predicted contraction |",
+        "|---:|---:|---:|---:|",
+    ]
+    for f, m in filters.items():
+        lines.append(
+            f"| {f} | {m['gamma']:g} | {m['q_cutoff_hz']:.0f} | {m['max_contraction']:.3f} |"
+        )
+    return [*lines, ""]
+
+
+def _learning_curve_lines(metrics: dict[str, Any], title: str, keys: dict[str, str]) -> list[str]:
+    """Markdown table of learning curves, one column per curve (e_rms, µm)."""
+    present = {k: label for k, label in keys.items() if metrics.get(k)}
+    if not present:
+        return []
+    lines = [f"## {title}", "", "| run | " + " | ".join(present.values()) + " |"]
+    lines.append("|---:|" + "---:|" * len(present))
+    runs = list(metrics[next(iter(present))])
+    for run in runs:
+        cells = [
+            f"{metrics[k][run]['e_rms_um']:.4f}" if run in metrics[k] else "–" for k in present
+        ]
+        lines.append(f"| {run} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def run_reproduce(
@@ -542,12 +590,25 @@ def run_reproduce(
         freqs_hz = tuple(getattr(plant, "reference_freqs_hz", None) or TABLE3_FREQS_HZ)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
-    results = table3(ctx, freqs_hz, extra={"OnlineRBFNN+FB": _online_then_track(ctx)})
+    filters = {
+        f"{f:g}": learning_filter(ctx, trajectories.sine(f, fs_hz=ctx.plant.fs)) for f in freqs_hz
+    }
+    extra = {
+        "ILC+FB": _ilc_then_track(ctx, filters),
+        "OnlineRBFNN+FB": _online_then_track(ctx, filters),
+    }
+    results = table3(ctx, freqs_hz, extra=extra)
     metrics: dict[str, Any] = {"table3": table3_metrics(results)}
+    metrics["learning_filter"] = {
+        f: _filter_summary(filt, rep) for f, (filt, rep) in filters.items()
+    }
     metrics["saturated_fraction"] = {
         c: {f: r.n_saturated / r.u.size for f, r in runs.items()} for c, runs in results.items()
     }
-    online = _online_studies(ctx, max(freqs_hz), progress)
+    # learning starts on the unknown trajectory when its error is twice what online learning
+    # reached on the known sine of the highest frequency
+    learned = results["OnlineRBFNN+FB"][f"{max(freqs_hz):g}"].e_rms_um
+    online = _online_studies(ctx, max(freqs_hz), progress, trigger_um=2.0 * learned)
     metrics.update(online.metrics)
     _say(progress, f"writing {out}")
     figures = _figures(out, results) + _online_figures(out, online)
@@ -564,11 +625,56 @@ def run_reproduce(
     return metrics
 
 
-def _online_then_track(ctx: StudyContext) -> Callable[[trajectories.Trajectory], TrackingResult]:
+_Filters = dict[str, tuple[LearningFilter, dict[str, Any]]]
+
+
+def learning_filter(
+    ctx: StudyContext, trajectory: trajectories.Trajectory
+) -> tuple[LearningFilter, dict[str, Any]]:
+    """Design the learning filter for one period of ``trajectory`` over the loop's models.
+
+    Returns the filter and its report (chosen γ, Q cut-off (Hz), predicted contraction per
+    harmonic), see :func:`~piezo_opt.learning.ilc.filter_for_trajectory`.
+    """
+    return filter_for_trajectory(trajectory, ctx.models, ctx.pid())
+
+
+def _filter_summary(filt: LearningFilter, report: dict[str, Any]) -> dict[str, Any]:
+    """Chosen γ, Q cut-off (Hz), worst predicted contraction and candidates tried."""
+    return {
+        "gamma": float(filt.gamma),
+        "q_cutoff_hz": float(filt.q_cutoff_hz),
+        "max_contraction": float(report["max_contraction"]),
+        "n_candidates_tried": len(report["tried"]),
+    }
+
+
+def _for_period(filters: _Filters, traj: trajectories.Trajectory) -> LearningFilter:
+    return filters[f"{1.0 / traj.period_s:g}"][0]
+
+
+def _ilc_then_track(
+    ctx: StudyContext, filters: _Filters
+) -> Callable[[trajectories.Trajectory], TrackingResult]:
+    """Table III runner of ILC+FB: plain periodic ILC run to run, then track with its table."""
+
+    def run(traj: trajectories.Trajectory) -> TrackingResult:
+        ilc = PeriodicILC(ctx.settings.online_runs, learning_filter=_for_period(filters, traj))
+        ilc.run(ctx.plant, traj, ctx.pid(), seed=ctx.seed)
+        return simulate(ctx.plant, traj, ilc.feedforward_, ctx.pid(), seed=ctx.seed)
+
+    return run
+
+
+def _online_then_track(
+    ctx: StudyContext, filters: _Filters
+) -> Callable[[trajectories.Trajectory], TrackingResult]:
     """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network."""
 
     def run(traj: trajectories.Trajectory) -> TrackingResult:
-        _, learner = online_learning(ctx, traj, n_runs=ctx.settings.online_runs)
+        _, learner = online_learning(
+            ctx, traj, n_runs=ctx.settings.online_runs, learning_filter=_for_period(filters, traj)
+        )
         return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
 
     return run
@@ -586,11 +692,18 @@ def online_learning(
     n_runs: int,
     trigger_um: float | None = None,
     from_offline: bool = True,
+    target: str = "filtered",
+    learning_filter: LearningFilter | None = None,
 ) -> tuple[Any, Any]:
-    """Run-to-run learning (Algorithm 2) on one trajectory.
+    """Run-to-run learning on one trajectory.
 
     Starts from the offline network (``from_offline``) or, as in the paper's Algorithm 2,
-    from feedback only with a network initialised on the first run's data.
+    from feedback only with a network initialised on the first run's data. With the
+    ``'filtered'`` target (docs/design.md §8) the network learns ``Q·(u_ff + L·e)`` plus the
+    DC of ``u_fb``, the learning filter designed over the loop's models, and a start from
+    the offline network re-places the nodes on the trajectory at the first learning run
+    (``init='refit'``); ``'paper'`` learns the total control as Algorithm 2 writes it and
+    refines the offline network as it is.
 
     Returns
     -------
@@ -599,8 +712,13 @@ def online_learning(
     learner : RunToRunLearner
         The learner (``network_``, ``last_result_``).
     """
+    refit = from_offline and target == "filtered"
     learner = RunToRunLearner(
+        target=target,
+        loop_models=ctx.models or None,
+        learning_filter=learning_filter,
         network=ctx.network if from_offline else None,
+        init="refit" if refit else "least-squares",
         n_runs=n_runs,
         trigger_um=trigger_um,
         seed=ctx.seed,
@@ -608,6 +726,23 @@ def online_learning(
     )
     curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
     return curve, learner
+
+
+def plain_ilc(
+    ctx: StudyContext, trajectory: trajectories.Trajectory, *, n_runs: int
+) -> tuple[Any, PeriodicILC]:
+    """Plain periodic ILC + feedback (``ILC+FB``) on one trajectory, from feedback only.
+
+    Returns
+    -------
+    curve : LearningCurve
+        e_max, e_rms (µm) per run.
+    ilc : PeriodicILC
+        The learner (``feedforward_``, ``filter_``, ``filter_report_``).
+    """
+    ilc = PeriodicILC(n_runs, loop_models=ctx.models or None)
+    curve = ilc.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
+    return curve, ilc
 
 
 @dataclass(frozen=True)
@@ -621,40 +756,56 @@ class _OnlineStudies:
     final_poly: TrackingResult
 
 
-def _online_studies(ctx: StudyContext, freq_hz: float, progress: Progress | None) -> _OnlineStudies:
-    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory)."""
+def _online_studies(
+    ctx: StudyContext, freq_hz: float, progress: Progress | None, *, trigger_um: float
+) -> _OnlineStudies:
+    """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory).
+
+    Learning on the unknown trajectory starts after a run with e_rms above ``trigger_um`` (µm).
+    """
     plant = ctx.plant
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
-    _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs)")
+    _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets)")
     sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    filt, report = learning_filter(ctx, sine)
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
-    curve_sine, _ = online_learning(ctx, sine, n_runs=n_runs)
-    curve_pid, _ = online_learning(ctx, sine, n_runs=n_runs, from_offline=False)
+    curves = {}
+    for key, from_offline, target in (
+        ("online_100hz", True, "filtered"),
+        ("online_100hz_from_pid_only", False, "filtered"),
+        ("online_100hz_paper", True, "paper"),
+        ("online_100hz_paper_from_pid_only", False, "paper"),
+    ):
+        curves[key], _ = online_learning(
+            ctx, sine, n_runs=n_runs, from_offline=from_offline, target=target, learning_filter=filt
+        )
+    ilc = PeriodicILC(n_runs, learning_filter=filt)
+    curves["ilc_100hz"] = ilc.run(plant, sine, ctx.pid(), seed=ctx.seed)
 
     _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
     # twice the sine period keeps the profile's velocity and jerk near the trained range
     poly = trajectories.polynomial(period_s=2.0 / freq_hz, n_periods=n_periods, fs_hz=plant.fs)
     offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
-    trigger = 2.0 * offline_sine.e_rms_um
+    trigger = float(trigger_um)
     curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
 
-    metrics = {
-        "online_100hz": _curve_metrics(curve_sine),
-        "unknown_trajectory": _curve_metrics(curve_poly),
-        "online_100hz_from_pid_only": _curve_metrics(curve_pid),
-        "online_settings": {
-            "freq_hz": float(freq_hz),
-            "n_runs": n_runs,
-            "offline_only_sine": metrics_of(offline_sine),
-            "offline_only_polynomial": metrics_of(offline_poly),
-            "unknown_trajectory_trigger_um": trigger,
-            "unknown_trajectory_triggered_at_run": curve_poly.triggered_at_run,
-            "stop_reasons": {
-                "sine": curve_sine.stop_reason,
-                "sine_from_pid_only": curve_pid.stop_reason,
-                "polynomial": curve_poly.stop_reason,
-            },
+    metrics: dict[str, Any] = {key: _curve_metrics(c) for key, c in curves.items()}
+    metrics["unknown_trajectory"] = _curve_metrics(curve_poly)
+    metrics["online_settings"] = {
+        "freq_hz": float(freq_hz),
+        "n_runs": n_runs,
+        "learning_filter": _filter_summary(filt, report),
+        "offline_only_sine": metrics_of(offline_sine),
+        "offline_only_polynomial": metrics_of(offline_poly),
+        "unknown_trajectory_trigger_um": trigger,
+        "unknown_trajectory_triggered_at_run": curve_poly.triggered_at_run,
+        "unknown_trajectory_learning_filter": learner_poly.curve_.settings.get(
+            "filter_q_cutoff_hz"
+        ),
+        "stop_reasons": {
+            **{key: c.stop_reason for key, c in curves.items()},
+            "polynomial": curve_poly.stop_reason,
         },
     }
     return _OnlineStudies(freq_hz, metrics, offline_sine, offline_poly, learner_poly.last_result_)
@@ -668,14 +819,19 @@ def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
         "fig9_unknown_trajectory.png",
         "fig9_unknown_trajectory_tracking.png",
     ]
+    paper = ("OnlineRBFNN+FB, paper target", "Online from PID only, paper target")
     save_figure(
         plot_learning_curve(
             {
                 "OnlineRBFNN+FB": metrics["online_100hz"].values(),
                 "Online from PID only": metrics["online_100hz_from_pid_only"].values(),
+                paper[0]: metrics["online_100hz_paper"].values(),
+                paper[1]: metrics["online_100hz_paper_from_pid_only"].values(),
+                "ILC+FB": metrics["ilc_100hz"].values(),
             },
-            title=f"Online learning at {online.freq_hz:g} Hz",
+            title=f"Online learning at {online.freq_hz:g} Hz (solid: filtered target)",
             reference_levels={"OfflineRBFNN+FB": online.offline_sine.e_rms_um},
+            dashed=paper,
         ),
         out / names[0],
     )

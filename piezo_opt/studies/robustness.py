@@ -318,6 +318,7 @@ def _online_rows(
     for f in config.online_freqs_hz:
         traj = trajectories.sine(f, n_periods=config.online_periods, fs_hz=stage.fs)
         learner = RunToRunLearner(
+            target="paper",
             network=bundle.network_model(),
             n_runs=config.online_runs,
             seed=config.seed,

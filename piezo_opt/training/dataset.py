@@ -174,7 +174,14 @@ class Dataset:
         return cls(X[idx], U[idx], features, 1)
 
     @classmethod
-    def from_result(cls, result: Any, *, skip_periods: int = 1, **kwargs: Any) -> Dataset:
+    def from_result(
+        cls,
+        result: Any,
+        *,
+        skip_periods: int = 1,
+        u_v: np.ndarray | None = None,
+        **kwargs: Any,
+    ) -> Dataset:
         """Build a data set from a closed-loop ``TrackingResult``.
 
         Parameters
@@ -184,6 +191,9 @@ class Dataset:
             features, the trajectory's analytic derivatives.
         skip_periods : int, default 1
             Periods of a periodic reference dropped at the start (transient).
+        u_v : numpy.ndarray, optional
+            Targets to learn, one per sample (V); default the run's applied control ``u``
+            (the paper's total control ``u_ff + u_fb``).
         **kwargs
             ``features``, ``filter_hz``, ``max_samples`` of :meth:`from_signals`.
         """
@@ -194,7 +204,7 @@ class Dataset:
         return cls.from_signals(
             t_s=traj.t,
             r_um=traj.r,
-            u_v=result.u,
+            u_v=result.u if u_v is None else u_v,
             y_um=result.y,
             reference_features=traj.features(),
             select=select,

@@ -294,6 +294,7 @@ def hyper_case(bundle: HyperBundle, case: Case) -> list[dict[str, Any]]:
     rows = []
     for alpha in bundle.step_fractions:
         learner = RunToRunLearner(
+            target="paper",
             network=net,
             n_runs=s.online_runs,
             epochs=s.online_epochs,

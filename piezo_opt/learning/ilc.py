@@ -1,0 +1,332 @@
+"""Filtered run-to-run learning of ``u_ff`` on a periodic reference, and plain periodic ILC.
+
+The learning target of docs/design.md §8: after a run in periodic steady state, the next
+period's feedforward is
+
+    u_ff ← Q·(u_ff + L·e) + mean(u_fb),
+
+with ``L = γ·(P̂·Ŝ)⁻¹`` and ``Q`` of :func:`~piezo_opt.learning.filter.design_learning_filter`
+applied per period in the DFT domain, ``e = r − y`` the *measured* error of the last period
+(what a real stage gives) and the mean of the feedback's output moved into the feedforward
+(the integrator holds the operating point; ``L`` is 0 at DC), clipped to the plant's input
+range. :class:`PeriodicILC` applies it to a table of one period (plain ILC + feedback, the
+reference a control engineer would try); the run-to-run learner's ``target='filtered'``
+makes its network learn the same target (:mod:`~piezo_opt.learning.learner`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from piezo_opt.closed_loop import TrackingResult, simulate
+from piezo_opt.control.design import stage_model_set
+from piezo_opt.learning.curve import LearningCurve, RunRecord
+from piezo_opt.learning.filter import LearningFilter, design_learning_filter
+from piezo_opt.plant.protocol import input_range_v
+
+__all__ = [
+    "PeriodicILC",
+    "filter_for_trajectory",
+    "filtered_target",
+    "loop_models_of",
+    "period_samples",
+    "tile_period",
+]
+
+
+def period_samples(trajectory: Any) -> int:
+    """Return the samples in one period of a periodic trajectory.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+        A periodic reference (``period_s`` set) sampled at ``fs_hz`` (Hz).
+
+    Returns
+    -------
+    int
+        ``period_s · fs_hz``, at least 4.
+
+    Raises
+    ------
+    ValueError
+        If the trajectory is not periodic, its period is not a whole number of samples
+        (within 1e-6 of a sample), shorter than 4 samples or longer than the record.
+    """
+    period = getattr(trajectory, "period_s", None)
+    if period is None:
+        raise ValueError(
+            "filtered learning needs a periodic reference (period_s set); "
+            f"{getattr(trajectory, 'name', 'the trajectory')!r} is not periodic"
+        )
+    exact = float(period) * float(trajectory.fs_hz)
+    n = round(exact)
+    if not math.isclose(exact, n, rel_tol=0.0, abs_tol=1e-6):
+        raise ValueError(
+            f"the reference's period ({period:g} s at {trajectory.fs_hz:g} Hz) is "
+            f"{exact:.6g} samples, not a whole number: choose a frequency that divides "
+            "the sample rate"
+        )
+    if n < 4:
+        raise ValueError(f"the reference's period is {n} samples; at least 4 are needed")
+    if n > trajectory.n_samples:
+        raise ValueError(
+            f"the record ({trajectory.n_samples} samples) is shorter than one period ({n})"
+        )
+    return n
+
+
+def loop_models_of(plant: Any) -> list[Any]:
+    """Return the linear models (u V → y µm, nominal first) a plant's loop was designed for.
+
+    The built-in stage's (:func:`~piezo_opt.control.design.stage_model_set`); any other
+    plant has none known here.
+
+    Raises
+    ------
+    ValueError
+        For a plant without known models: pass the models of its loop design
+        (``design_black_box(plant).models``) explicitly.
+    """
+    if hasattr(plant, "design_models") and hasattr(plant, "params"):
+        return list(stage_model_set(plant).values())
+    raise ValueError(
+        f"the loop models of a {type(plant).__name__} are not known: pass loop_models "
+        "(e.g. design_black_box(plant).models.values(), nominal first)"
+    )
+
+
+def filter_for_trajectory(
+    trajectory: Any,
+    loop_models: Sequence[Any],
+    feedback: Any,
+    *,
+    gammas: Sequence[float] = (1.0, 0.5),
+    margin: float = 0.9,
+) -> tuple[LearningFilter, dict[str, Any]]:
+    """Design the learning filter for one period of a trajectory over a loop's model set.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+        Periodic reference; its period must be a whole number of samples.
+    loop_models : sequence of control.LTI
+        Discrete models u (V) → y (µm) at the trajectory's sample rate, nominal first.
+    feedback : object
+        The feedback law: a controller LTI, ``PIDGains``, or an object with
+        ``transfer_function()`` or ``.gains``.
+    gammas, margin
+        As :func:`~piezo_opt.learning.filter.design_learning_filter`.
+
+    Returns
+    -------
+    LearningFilter, dict
+        The filter and its design report.
+    """
+    n = period_samples(trajectory)
+    return design_learning_filter(
+        list(loop_models), feedback, trajectory.fs_hz, n, gammas=gammas, margin=margin
+    )
+
+
+def _last_period(signal: np.ndarray, n: int) -> np.ndarray:
+    return np.asarray(signal, dtype=float)[-n:]
+
+
+def filtered_target(
+    filt: LearningFilter,
+    result: TrackingResult,
+    *,
+    u_range_v: tuple[float, float] | None = None,
+) -> np.ndarray:
+    """Return the next period's feedforward ``Q·(u_ff + L·e) + mean(u_fb)`` of a run (V).
+
+    Parameters
+    ----------
+    filt : LearningFilter
+        Filter for one period of the run's reference.
+    result : TrackingResult
+        The run; its last period is taken as periodic steady state, ``e`` is the measured
+        error ``r − y`` (µm).
+    u_range_v : tuple of float, optional
+        ``(u_min, u_max)`` (V) the result is clipped to.
+
+    Returns
+    -------
+    numpy.ndarray
+        One period, ``filt.n_period`` samples (V), phase-aligned with the run's last period.
+    """
+    n = filt.n_period
+    u_ff = _last_period(result.u_ff, n)
+    e = _last_period(result.e_measured, n)
+    dc_fb = float(np.mean(_last_period(result.u_fb, n)))
+    nxt = filt.update(u_ff, e) + dc_fb
+    if u_range_v is not None:
+        lo, hi = u_range_v
+        nxt = np.clip(nxt, lo, hi)
+    return nxt
+
+
+def tile_period(period_values: np.ndarray, n_samples: int) -> np.ndarray:
+    """Repeat one period over a record so that its last period equals ``period_values``.
+
+    Parameters
+    ----------
+    period_values : numpy.ndarray
+        One period, ``n`` samples.
+    n_samples : int
+        Length of the record.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``n_samples`` values, ``out[j] = period_values[(j − (n_samples − n)) mod n]``.
+    """
+    p = np.asarray(period_values, dtype=float)
+    n = p.size
+    idx = (np.arange(n_samples) - (n_samples - n)) % n
+    return p[idx]
+
+
+class PeriodicILC:
+    """Plain periodic ILC of ``u_ff`` with feedback (``ILC+FB``), through the learning filter.
+
+    Run 1 uses feedback only (or ``u_ff0``); after each run the feedforward table of one
+    period becomes :func:`filtered_target` of that run, repeated over the record. No
+    network: this is the model-based learning a control engineer would try, the reference
+    the learned network is judged against.
+
+    Parameters
+    ----------
+    n_runs : int, default 10
+        Runs in the session (run 1 included); the feedforward after the last run is
+        ``feedforward_``.
+    loop_models : sequence of control.LTI, optional
+        Models u (V) → y (µm) of the loop, nominal first; default the built-in stage's
+        (:func:`loop_models_of`).
+    learning_filter : LearningFilter, optional
+        Use this filter instead of designing one from ``loop_models``.
+    gammas : sequence of float, default (1.0, 0.5)
+        Candidate learning gains γ (-).
+    margin : float, default 0.9
+        Largest allowed predicted contraction (-).
+
+    Attributes
+    ----------
+    feedforward_ : numpy.ndarray
+        The learned feedforward over the trajectory (V).
+    filter_ : LearningFilter
+        The filter used; ``filter_report_`` its design report (None when given).
+    curve_ : LearningCurve
+        e_max, e_rms per run (µm).
+    last_result_ : TrackingResult
+        The last run.
+    """
+
+    def __init__(
+        self,
+        n_runs: int = 10,
+        *,
+        loop_models: Sequence[Any] | None = None,
+        learning_filter: LearningFilter | None = None,
+        gammas: Sequence[float] = (1.0, 0.5),
+        margin: float = 0.9,
+    ) -> None:
+        self.n_runs = n_runs
+        self.loop_models = loop_models
+        self.learning_filter = learning_filter
+        self.gammas = gammas
+        self.margin = margin
+
+    def run(
+        self,
+        plant: Any,
+        trajectory: Any,
+        feedback: Any,
+        *,
+        u_ff0: np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> LearningCurve:
+        """Run ``n_runs`` closed-loop runs of ``trajectory``, learning ``u_ff`` between runs.
+
+        Parameters
+        ----------
+        plant : Plant
+            Any Plant.
+        trajectory : Trajectory
+            Periodic reference.
+        feedback : Feedback
+            The feedback law the filter was designed with (e.g. ``design.controller()``).
+        u_ff0 : numpy.ndarray, optional
+            Feedforward of run 1 (V, one value per sample); default zero.
+        seed : int, optional
+            Noise seed of every run.
+
+        Returns
+        -------
+        LearningCurve
+            One record per run (mode ``'ilc'``).
+        """
+        if not (isinstance(self.n_runs, (int, np.integer)) and self.n_runs >= 1):
+            raise ValueError(f"n_runs must be a positive integer, got {self.n_runs!r}")
+        t0 = time.perf_counter()
+        filt, report = self._filter(plant, trajectory, feedback)
+        u_range = input_range_v(plant)
+        u_ff = np.zeros(trajectory.n_samples) if u_ff0 is None else np.asarray(u_ff0, float)
+        records = []
+        for k in range(1, self.n_runs + 1):
+            res = simulate(plant, trajectory, u_ff, feedback, seed=seed)
+            records.append(
+                RunRecord(
+                    run=k,
+                    e_max_um=res.e_max_um,
+                    e_rms_um=res.e_rms_um,
+                    e_max_measured_um=res.e_max_measured_um,
+                    e_rms_measured_um=res.e_rms_measured_um,
+                    n_saturated=int(res.n_saturated),
+                    learned=True,
+                )
+            )
+            u_ff = tile_period(filtered_target(filt, res, u_range_v=u_range), trajectory.n_samples)
+            self.last_result_ = res
+        self.feedforward_ = u_ff
+        self.filter_, self.filter_report_ = filt, report
+        self.curve_ = LearningCurve(
+            runs=tuple(records),
+            trajectory=getattr(trajectory, "name", ""),
+            mode="ilc",
+            features="reference",
+            triggered_at_run=1,
+            stopped_at_run=None,
+            stop_reason="n_runs",
+            best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
+            wall_time_s=time.perf_counter() - t0,
+            settings={
+                "n_runs": int(self.n_runs),
+                "gamma": filt.gamma,
+                "q_cutoff_hz": filt.q_cutoff_hz,
+                "margin": float(self.margin),
+            },
+        )
+        return self.curve_
+
+    def _filter(
+        self, plant: Any, trajectory: Any, feedback: Any
+    ) -> tuple[LearningFilter, dict[str, Any] | None]:
+        if self.learning_filter is not None:
+            filt = self.learning_filter
+            if filt.n_period != period_samples(trajectory):
+                raise ValueError(
+                    f"learning_filter is for {filt.n_period} samples per period, the "
+                    f"trajectory has {period_samples(trajectory)}"
+                )
+            return filt, None
+        models = self.loop_models if self.loop_models is not None else loop_models_of(plant)
+        return filter_for_trajectory(
+            trajectory, models, feedback, gammas=self.gammas, margin=self.margin
+        )
