@@ -1,0 +1,137 @@
+"""Filtered run-to-run learning (docs/design.md §8): plain ILC and the network learner.
+
+Values measured on the built-in stage (seed 0, default robust loop, 100 Hz sine of 5
+periods): ILC+FB 17.08 → 0.270 µm rms in 10 runs; the network learner with the filtered
+target from PID only 17.08 → 0.277 µm; the paper's total-control target stops on its
+divergence guard (best ~3.5 µm).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piezo_opt.closed_loop import simulate
+from piezo_opt.control.design import design_for_stage, stage_model_set
+from piezo_opt.learning import PeriodicILC, RunToRunLearner, filter_for_trajectory
+from piezo_opt.learning.ilc import filtered_target, period_samples, tile_period
+from piezo_opt.plant.protocol import FunctionPlant
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
+
+
+@pytest.fixture(scope="module")
+def stage_loop():
+    stage = PiezoStage(seed=0)
+    return stage, design_for_stage(stage)
+
+
+@pytest.fixture(scope="module")
+def sine100(stage_loop):
+    stage, _ = stage_loop
+    return trajectories.sine(100.0, n_periods=5, fs_hz=stage.fs)
+
+
+def _monotone(e: np.ndarray, factor: float = 1.02) -> bool:
+    return bool(np.all(e[1:] <= factor * e[:-1]))
+
+
+def test_period_samples_and_tiling():
+    traj = trajectories.sine(100.0, n_periods=3, fs_hz=20_000.0)
+    assert period_samples(traj) == 200
+    with pytest.raises(ValueError, match="not a whole number"):
+        period_samples(trajectories.sine(70.0, n_periods=3, fs_hz=20_000.0))
+    flat = trajectories.from_samples(np.arange(50) / 1000.0, np.linspace(10, 20, 50))
+    with pytest.raises(ValueError, match="periodic"):
+        period_samples(flat)
+    p = np.arange(4.0)
+    out = tile_period(p, 10)
+    np.testing.assert_array_equal(out[-4:], p)
+    np.testing.assert_array_equal(out, [2, 3, 0, 1, 2, 3, 0, 1, 2, 3])
+
+
+def test_filtered_target_is_the_filter_update_plus_the_feedback_dc(stage_loop, sine100):
+    stage, design = stage_loop
+    filt, _ = filter_for_trajectory(sine100, list(stage_model_set(stage).values()), design.gains)
+    res = simulate(stage, sine100, None, design.controller(), seed=0)
+    n = filt.n_period
+    expected = filt.update(res.u_ff[-n:], (res.r - res.y)[-n:]) + res.u_fb[-n:].mean()
+    got = filtered_target(filt, res)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+    clipped = filtered_target(filt, res, u_range_v=(0.0, 1.0))
+    assert clipped.min() >= 0.0 and clipped.max() <= 1.0
+    # the mean of the next feedforward is the mean total control of the run (L = 0 at DC)
+    assert got.mean() == pytest.approx((res.u_ff[-n:] + res.u_fb[-n:]).mean(), abs=1e-9)
+
+
+def test_plain_ilc_converges_monotonically_at_100hz(stage_loop, sine100):
+    stage, design = stage_loop
+    ilc = PeriodicILC(10)
+    curve = ilc.run(stage, sine100, design.controller(), seed=0)
+    e = curve.e_rms_um
+    print("\nILC+FB", np.round(e, 4), ilc.filter_.gamma, ilc.filter_.q_cutoff_hz)
+    assert len(curve.runs) == 10 and curve.mode == "ilc"
+    assert _monotone(e)
+    assert e[-1] < 0.05 * e[0]
+    assert e[-1] < 0.4  # measured 0.270 µm
+    # the check the filter was chosen by: a contraction on every model of the set
+    assert ilc.filter_report_["max_contraction"] <= 0.9
+    assert ilc.feedforward_.shape == (sine100.n_samples,)
+    lo, hi = stage.u_range_v
+    assert ilc.feedforward_.min() >= lo and ilc.feedforward_.max() <= hi
+
+
+def test_filtered_network_learner_is_monotone_where_the_paper_target_diverges(stage_loop, sine100):
+    stage, design = stage_loop
+    filtered = RunToRunLearner(n_runs=10, seed=0).run(stage, sine100, design.controller(), seed=0)
+    e = filtered.e_rms_um
+    print("\nfiltered", np.round(e, 4), filtered.stop_reason)
+    assert filtered.settings["target"] == "filtered"
+    assert _monotone(e)
+    assert filtered.stop_reason != "diverging"
+    assert e[-1] < 0.05 * e[0]
+    assert e[-1] < 0.4  # measured 0.277 µm
+    paper = RunToRunLearner(target="paper", n_runs=10, seed=0).run(
+        stage, sine100, design.controller(), seed=0
+    )
+    print("paper", np.round(paper.e_rms_um, 4), paper.stop_reason)
+    assert paper.stop_reason == "diverging"
+    assert paper.e_rms_um.min() > 5 * e[-1]
+
+
+def test_refit_places_the_nodes_on_the_trajectory(stage_loop, sine100):
+    stage, design = stage_loop
+    start = RunToRunLearner(n_hidden=10, n_runs=1, seed=0)
+    start.run(stage, sine100, design.controller(), seed=0)
+    net = start.network_
+    learner = RunToRunLearner(network=net, init="refit", n_runs=3, seed=0)
+    curve = learner.run(stage, sine100, design.controller(), seed=0)
+    assert curve.settings["init"] == "refit"
+    assert learner.network_.scaler_ is not net.scaler_
+    assert curve.e_rms_um[2] < curve.e_rms_um[0]
+
+
+def test_filtered_learning_checks_its_inputs(stage_loop, sine100):
+    stage, design = stage_loop
+    with pytest.raises(ValueError, match="features='reference'"):
+        RunToRunLearner(features="output").run(stage, sine100, design.controller())
+    with pytest.raises(ValueError, match="refit"):
+        RunToRunLearner(init="refit").run(stage, sine100, design.controller())
+    with pytest.raises(ValueError, match="needs the feedback"):
+        RunToRunLearner().run(stage, sine100, None)
+    odd = trajectories.sine(70.0, n_periods=3, fs_hz=stage.fs)
+    with pytest.raises(ValueError, match="whole number"):
+        RunToRunLearner().run(stage, odd, design.controller())
+    other = trajectories.sine(50.0, n_periods=3, fs_hz=stage.fs)
+    filt, _ = filter_for_trajectory(other, list(stage_model_set(stage).values()), design.gains)
+    with pytest.raises(ValueError, match="samples per period"):
+        RunToRunLearner(learning_filter=filt).run(stage, sine100, design.controller())
+    with pytest.raises(ValueError, match="samples per period"):
+        PeriodicILC(2, learning_filter=filt).run(stage, sine100, design.controller())
+    with pytest.raises(ValueError, match="target"):
+        RunToRunLearner(target="total").run(stage, sine100, design.controller())
+    box = FunctionPlant(lambda u: 5.0 * u, fs=stage.fs)
+    with pytest.raises(ValueError, match="loop models"):
+        PeriodicILC(2).run(box, sine100, design.controller())
+    with pytest.raises(ValueError, match="n_runs"):
+        PeriodicILC(0).run(stage, sine100, design.controller())
