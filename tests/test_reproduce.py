@@ -40,8 +40,8 @@ class UserStage:
         return x
 '''
 
-KEYS = ("table3", "online_100hz", "unknown_trajectory")
-CONTROLLERS = ("PID", "IFF", "IFF+FB", "OfflineRBFNN+FB", "OnlineRBFNN+FB")
+KEYS = ("table3", "online_100hz", "unknown_trajectory", "online_100hz_paper", "ilc_100hz")
+CONTROLLERS = ("PID", "IFF", "IFF+FB", "OfflineRBFNN+FB", "ILC+FB", "OnlineRBFNN+FB")
 
 
 def _run(out, *extra):
@@ -83,6 +83,15 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     for p in out.glob("*.png"):
         assert p.read_bytes()[:4] == b"\x89PNG"
     assert "bandwidth_hz" in m["feedback"]
+    # one learning filter per Table III frequency, its check met (docs/design.md §8)
+    assert set(m["learning_filter"]) == {"10", "100"}
+    for filt in m["learning_filter"].values():
+        assert filt["max_contraction"] <= 0.9 and filt["gamma"] > 0 and filt["q_cutoff_hz"] > 0
+    assert "Learning filter" in report and "ILC+FB" in report
+    # the filtered learners improve at 100 Hz; the paper's target is reported beside them
+    for key in ("online_100hz", "online_100hz_from_pid_only", "ilc_100hz"):
+        runs = [r["e_rms_um"] for r in m[key].values()]
+        assert runs[-1] < 0.5 * runs[0], key
 
 
 def test_same_seed_gives_identical_metrics(quick, tmp_path):
@@ -102,6 +111,10 @@ def test_reproduce_runs_on_a_user_plant(tmp_path, monkeypatch):
     assert m["feedback"]["bandwidth_hz"] > 0
     pid = m["table3"]["PID"]["20"]["e_rms_um"]
     assert m["table3"]["IFF+FB"]["20"]["e_rms_um"] < pid
+    # the learning filter was designed over the identified models of the user's plant (its
+    # 8 µm/V reach only 80 µm at 10 V: the 90 µm peak saturates, learning cannot remove that)
+    assert set(m["learning_filter"]) == {"20", "100"}
+    assert all(f["max_contraction"] <= 0.9 for f in m["learning_filter"].values())
 
 
 def test_bad_plant_spec_is_a_clear_error(tmp_path, capsys):
