@@ -145,7 +145,7 @@ def test_reproduce_quick_on_every_plant_class(tmp_path, name, warned):
 
 
 def test_a_second_mode_is_fitted_only_when_the_data_ask_for_it():
-    from piezo_opt.control.identification import LoopModelFit, fit_loop_model
+    from piezo_opt.control.loop_model import LoopModelFit, fit_loop_model
 
     f = np.geomspace(20.0, 4000.0, 120)
     two = LoopModelFit("lag+2 modes", 5.0, 2000.0, ((300.0, 0.02), (900.0, 0.03)), 0.0, 1, 1e4)

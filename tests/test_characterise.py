@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from piezo_opt.control.identification import frequency_response, resonance_hz
+from piezo_opt.control.frf import measure_response, resonance_hz
 from piezo_opt.plant.characterise import loop_width
 from piezo_opt.plant.protocol import FunctionPlant
 
@@ -28,9 +28,10 @@ def test_frequency_response_of_a_known_first_order_plant():
         return state["y"]
 
     plant = FunctionPlant(step, fs=1000.0, reset=lambda: state.update(y=0.0))
-    f, h = frequency_response(
-        plant, f_min_hz=10, f_max_hz=200, resolution_hz=10, u_offset_v=0.0, u_amplitude_v=1.0
-    )
+    # lines 10-200 Hz every 10 Hz (period 100 samples), 1 V around 0 V; after three skipped
+    # periods the lag's transient (0.9^k) is below 1e-13 of the response
+    r = measure_response(plant, 0.0, 1.0, 100, np.arange(1, 21), n_avg=1, n_skip=3)
+    f, h = r.f_hz, r.response
     z = np.exp(2j * np.pi * f / 1000.0)
     expected = (1 - a) * 2.0 * z / (z - a)  # y after the sample: z·(1−a)·2/(z−a)
     np.testing.assert_allclose(h, expected, rtol=1e-6)

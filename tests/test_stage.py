@@ -4,7 +4,7 @@ import control
 import numpy as np
 import pytest
 
-from piezo_opt.control.identification import frequency_response, resonance_hz
+from piezo_opt.control.frf import measure_response, resonance_hz
 from piezo_opt.plant.characterise import creep_per_decade, hysteresis_loop
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage, StageParams
@@ -43,7 +43,9 @@ def test_rate_dependence_comes_from_the_thresholds(stage):
 
 
 def test_small_signal_resonance_near_2100_hz(stage):
-    f, h = frequency_response(stage, f_min_hz=500.0, f_max_hz=4000.0)
+    # as the characterisation study: 0.3 V at 5 V, lines 500-4000 Hz every 10 Hz
+    r = measure_response(stage, 5.0, 0.3, round(stage.fs / 10.0), np.arange(50, 401), u_start_v=0.0)
+    f, h = r.f_hz, r.response
     assert resonance_hz(f, h) == pytest.approx(2100.0, rel=0.05)
     # the low-frequency gain is the local hysteresis slope around 5 V, within its range
     lo, hi, _ = stage.slope_range_um_per_v()

@@ -1,15 +1,16 @@
 import numpy as np
 import pytest
 
-from piezo_opt.control.identification import fit_loop_model, frequency_response
+from piezo_opt.control.frf import measure_response
 from piezo_opt.control.loop import analyse_loop
 from piezo_opt.control.loop_design import design_for_plant
+from piezo_opt.control.loop_model import fit_loop_model
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 
 
 def test_fit_recovers_a_known_loop_model():
-    from piezo_opt.control.identification import LoopModelFit
+    from piezo_opt.control.loop_model import LoopModelFit
 
     true = LoopModelFit("lag+mode", 8.0, 3000.0, ((1500.0, 0.03),), 0.0, 1, 20_000.0)
     model = true.model()
@@ -21,10 +22,9 @@ def test_fit_recovers_a_known_loop_model():
         return float((c @ state["x"]).item() + d.item() * 0.0)
 
     plant = FunctionPlant(step, fs=20_000.0, reset=lambda: state.update(x=np.zeros(model.nstates)))
-    f, h = frequency_response(
-        plant, f_min_hz=50, f_max_hz=6000, resolution_hz=50, u_offset_v=0.0, u_amplitude_v=1.0
-    )
-    fit = fit_loop_model(f, h, 20_000.0)
+    # lines 50-6000 Hz every 50 Hz (period 400 samples), 1 V around 0 V
+    r = measure_response(plant, 0.0, 1.0, 400, np.arange(1, 121))
+    fit = fit_loop_model(r.f_hz, r.response, 20_000.0)
     assert fit.order == "lag+mode"
     assert fit.delay_samples == 1
     assert fit.gain_um_per_v == pytest.approx(8.0, rel=1e-3)

@@ -350,7 +350,8 @@ def test_dynamic_excitation_matches_former_formula():
     ],
 )
 def test_frequency_response_input_matches_former_formula(kw):
-    from piezo_opt.control.identification import frequency_response
+    """The periods of measure_response's input are the former frequency_response's periods."""
+    from piezo_opt.control.frf import measure_response
     from piezo_opt.plant.protocol import OpenLoopPlant
 
     seen = []
@@ -359,11 +360,22 @@ def test_frequency_response_input_matches_former_formula(kw):
         seen.append(u.copy())
         return 8.0 * u
 
-    frequency_response(OpenLoopPlant(record, 20_000.0), **kw)
+    full = {"f_min_hz": 100.0, "f_max_hz": 5000.0, "resolution_hz": 10.0, "u_offset_v": 5.0}
+    full.update(kw)
+    res = full["resolution_hz"]
+    n_per = round(20_000.0 / res)
+    k = np.arange(int(np.ceil(full["f_min_hz"] / res)), int(full["f_max_hz"] / res) + 1)
+    r = measure_response(
+        OpenLoopPlant(record, 20_000.0), full["u_offset_v"], 0.3, n_per, k, seed=kw.get("seed", 0)
+    )
+    np.testing.assert_allclose(r.response, 8.0, rtol=1e-9)
     # tone by tone with (2π·f)·t instead of numpy's pairwise sum of 2π·(t·f): measured
     # ≤ 2.2e-13 V
     np.testing.assert_allclose(
-        seen[0], _old_frequency_response_input(20_000.0, **kw), rtol=0.0, atol=1e-12
+        seen[0][-n_per:],
+        _old_frequency_response_input(20_000.0, **kw)[-n_per:],
+        rtol=0.0,
+        atol=1e-12,
     )
 
 

@@ -9,7 +9,7 @@ plant (noisy, finite data, fewer operators than the truth), never from its param
   squares;
 * :mod:`piezo_opt.baselines.hammerstein`: static MPI followed by linear dynamics, its inverse
   and its identification (on the frequency response of
-  :func:`piezo_opt.control.identification.estimate_frf`);
+  :func:`piezo_opt.control.frf.record_response`);
 * :mod:`piezo_opt.baselines.feedforward`: the inverse-MPI and inverse-Hammerstein feedforward
   controllers;
 * :mod:`piezo_opt.baselines.identification`: :func:`identify_baselines`, the whole pipeline on

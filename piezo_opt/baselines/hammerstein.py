@@ -13,11 +13,12 @@ be negative (a lead: with the closed-loop convention the sample-and-hold makes t
 Identification (:func:`identify_linear_dynamics`): the static part is identified first
 (:func:`piezo_opt.baselines.mpi_fit.identify_mpi`, slow large-signal data); then x_s is computed
 from a small-signal broadband record (periodic multisine or chirp), the frequency response
-``Y/X_s`` is estimated (period-averaged DFT at the excited lines, or Welch H1 with a
-coherence test) and the second-order model with dead time is fitted to it by nonlinear least
-squares on log-magnitude and phase. A gain factor K is fitted alongside as a nuisance
-(mismatch of the small-signal slope of the static model and the high-frequency creep gain)
-and reported, but not used: the static part defines the gain.
+``Y/X_s`` is estimated by :func:`piezo_opt.control.frf.record_response` (per-period DFT
+with drift removed at the coherent excited lines, or Welch H1 with a coherence test for a
+record without a period) and the second-order model with dead time is fitted to it by
+nonlinear least squares on log-magnitude and phase. A gain factor K is fitted alongside as
+a nuisance (mismatch of the small-signal slope of the static model and the high-frequency
+creep gain) and reported, but not used: the static part defines the gain.
 
 Inverse (:meth:`HammersteinModel.inverse`): the exact derivative form of the
 inverse of the linear part, using the trajectory's analytic derivatives,
@@ -44,7 +45,7 @@ from scipy.optimize import least_squares
 
 from piezo_opt.baselines.mpi import MPIModel
 from piezo_opt.baselines.mpi_fit import MPIFit, identify_mpi
-from piezo_opt.control.identification import estimate_frf
+from piezo_opt.control.frf import record_response
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
@@ -393,11 +394,11 @@ def identify_linear_dynamics(
     skip_samples : int, default 0
         Leading samples (of u) left out of the frequency-response estimate (transients).
     period_samples : int, optional
-        Period of a periodic excitation (see :func:`piezo_opt.control.identification.estimate_frf`).
+        Period of a periodic excitation (see :func:`piezo_opt.control.frf.record_response`).
     f_range_hz : tuple of float, optional
         Frequency band of the fit (Hz).
     min_coherence : float, default 0.9
-        Coherence threshold for a non-periodic record.
+        Coherence threshold of the kept lines.
 
     Returns
     -------
@@ -418,7 +419,7 @@ def identify_linear_dynamics(
     xs = mpi.forward(u)
     x_fit = xs[: xs.size - d][skip_samples:]
     y_fit = y[d:][skip_samples:]
-    f, g = estimate_frf(
+    f, g = record_response(
         x_fit,
         y_fit,
         fs_hz,

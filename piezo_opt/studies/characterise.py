@@ -12,9 +12,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import FeedbackDesign, design_for_stage
-from piezo_opt.control.identification import frequency_response, resonance_hz
+from piezo_opt.control.frf import measure_response, resonance_hz
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.characterise import creep_per_decade, hysteresis_loop
 from piezo_opt.plant.stage import PiezoStage
@@ -97,8 +99,10 @@ def characterise_stage(
         width = {f"{f:g}": 100.0 * hysteresis_loop(stage, f).loop_width for f in freqs_hz}
     with task("creep and small-signal resonance", quiet=quiet):
         creep = 100.0 * creep_per_decade(stage)
-        f_hz, resp = frequency_response(stage, f_min_hz=500.0, f_max_hz=4000.0)
-        resonance = resonance_hz(f_hz, resp)
+        # 0.3 V multisine at 5 V, lines 500-4000 Hz every 10 Hz
+        period = round(stage.fs / 10.0)
+        small = measure_response(stage, 5.0, 0.3, period, np.arange(50, 401), u_start_v=0.0)
+        resonance = resonance_hz(small.f_hz, small.response)
     with task("designing the feedback loop (python-control)", quiet=quiet):
         design = design_for_stage(stage)
     pid_only = {}
