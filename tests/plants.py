@@ -8,7 +8,8 @@ class the black-box loop design must handle (docs/design.md §1):
 * :class:`ModePlant` — a low, lightly damped mode below 50 Hz (1 kHz), valid for references
   below the mode (``reference_freqs_hz``);
 * :class:`SmallStrokeLagPlant` (10 µm, 50 kHz) and :class:`LongStrokeModePlant` (1 mm);
-* :class:`SwitchingGainPlant` — a gain that jumps at random: no linear model explains it.
+* :class:`SwitchingGainPlant` — a gain that jumps at random: no linear model explains it;
+* :class:`DelayPlant` — a lag behind a transport delay whose references need relaxed margins.
 """
 
 from __future__ import annotations
@@ -183,3 +184,23 @@ class SwitchingGainPlant(LagPlant):
         if self._rng.random() < 1.0 / (0.02 * self.fs):
             self.k = float(self._rng.uniform(0.3, 1.7))
         return super()._dynamics(self.k * h)
+
+
+class DelayPlant(LagPlant):
+    """The lag plant (2 ms) behind a two-sample transport delay at 1 kHz: a slow loop.
+
+    The delay limits the bandwidth the default margins allow (~37 Hz); the default
+    references up to 40 Hz ask for more, which the first relaxed margin step gives (~46 Hz).
+    """
+
+    def __init__(self, reference_freqs_hz: tuple[float, ...] = (40.0,)) -> None:
+        self.reference_freqs_hz = tuple(reference_freqs_hz)
+        super().__init__(fs=1_000.0, tau_s=2e-3, stroke_um=100.0, noise_um=0.002)
+
+    def _reset_dynamics(self) -> None:
+        super()._reset_dynamics()
+        self.line = [0.0, 0.0]
+
+    def _dynamics(self, h: float) -> float:
+        self.line.append(h)
+        return super()._dynamics(self.line.pop(0))

@@ -167,3 +167,44 @@ def test_a_bandwidth_the_plant_does_not_confirm_is_an_error(monkeypatch):
     monkeypatch.setattr(loop_design, "_closed_loop_bandwidth", lambda _p, _g, _i, bw, _s: 1.5 * bw)
     with pytest.raises(RuntimeError, match="differs from the designed"):
         design_black_box(plants.LagPlant())
+
+
+def test_margins_are_relaxed_in_the_stated_steps_when_the_references_ask_for_more():
+    from piezo_opt.control.loop_design import RELAXATION_STEPS, relaxation_ladder
+
+    bb = design_black_box(plants.DelayPlant((40.0,)))
+    ladder = relaxation_ladder(6.0, 45.0, 6.0)
+    assert ladder[0] == (6.0, 45.0, 6.0) and ladder[1:] == list(RELAXATION_STEPS)
+    # the default margins give ~37 Hz, the first relaxed step ~46 Hz
+    assert bb.relaxation_step == 1
+    assert bb.margin_limits == RELAXATION_STEPS[0]
+    d = bb.design
+    gm, pm, ms = RELAXATION_STEPS[0]
+    assert d.worst_gain_margin_db >= gm and d.worst_phase_margin_deg >= pm
+    assert d.worst_sensitivity_peak_db <= ms
+    assert d.worst_phase_margin_deg < 45.0  # the requested margin is what had to give
+    assert d.bandwidth_hz >= 40.0
+    assert "relaxed to step 1 of 3 (GM >= 6 dB, PM >= 35 deg, Ms <= 7 dB)" in bb.reason
+    assert "PM >= 45 deg, Ms <= 6 dB: the best loop (pi," in bb.reason
+    assert "slower than the lowest reference frequency 40 Hz" in bb.warnings[0]
+    assert bb.to_dict()["relaxation_step"] == 1
+    assert bb.to_dict()["warnings"] == list(bb.warnings)
+    strict = design_black_box(plants.DelayPlant((1.0,)))
+    assert strict.relaxation_step == 0 and strict.warnings == ()
+    assert strict.design.worst_phase_margin_deg >= 45.0
+
+
+def test_no_relaxation_step_is_an_error_naming_the_best_margins_reached():
+    with pytest.raises(RuntimeError, match=r"at any step down to the floor GM >= 4 dB") as err:
+        design_black_box(plants.DelayPlant((100.0,)))
+    text = str(err.value)
+    assert "the best loop (pi, " in text and "under GM >= 4 dB, PM >= 25 deg" in text
+    assert "reaching GM" in text and "slower than the lowest reference frequency 100 Hz" in text
+    with pytest.raises(RuntimeError, match="slower than the lowest reference frequency 40 Hz"):
+        design_black_box(plants.DelayPlant((40.0,)), relax=False)
+
+
+def test_reproduce_warns_when_the_margins_were_relaxed(tmp_path):
+    m = _reproduce(tmp_path, "tests.plants:DelayPlant")
+    assert m["loop_design"]["relaxation_step"] == 1
+    assert any("margins were relaxed to step 1" in w for w in m["warnings"])

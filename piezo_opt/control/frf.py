@@ -340,9 +340,9 @@ def measure_response(
 
     The input ramps from ``u_start_v`` to ``u0_v`` and holds there (``settle_samples`` each),
     then repeats one period of the multisine (unit line amplitudes, random phases from
-    ``seed``, scaled to peak ``amplitude_v``) ``n_skip + n_avg`` times; the first ``n_skip``
-    periods are discarded (transients) and the rest analysed by :func:`periodic_response` (drift removed,
-    per-line spread and coherence).
+    ``seed``, scaled to peak ``amplitude_v``) ``n_skip + n_avg`` times; the first
+    ``n_skip`` periods are discarded (transients) and the rest analysed by
+    :func:`periodic_response` (drift removed, per-line spread and coherence).
 
     Parameters
     ----------

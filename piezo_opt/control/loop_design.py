@@ -8,12 +8,15 @@
    has a mode) is designed by :func:`~piezo_opt.control.structures.design_robust` under the
    margin limits over the identified model set (gain spread and mode uncertainty); the
    highest nominal bandwidth wins, a simpler structure within 5 % of it is preferred;
-3. the design is refused (``RuntimeError`` saying why) when the model does not explain the
-   measurements where the loop acts — ``max (|ΔP| + 2σ)/|P̂| · |T̂| ≥ 1`` over the measured
-   lines of any operating point, the small-gain test of the multiplicative model error —,
-   when its bandwidth is below the lowest reference frequency, or when the bandwidth measured
-   in closed loop on the plant (a small multisine reference, −3 dB crossing of |T|) differs
-   from the designed one by more than 20 %.
+3. when no structure meets the margins with a bandwidth above the lowest reference
+   frequency, the margins are relaxed in the fixed steps of :data:`RELAXATION_STEPS` down
+   to a floor, the first step that works is used and reported (``reason``, ``warnings``);
+4. the design is refused (``RuntimeError`` saying why) when no step works, when the model
+   does not explain the measurements where the loop acts — ``max (|ΔP| + 2σ)/|P̂| · |T̂| ≥ 1``
+   over the measured lines of any operating point, the small-gain test of the
+   multiplicative model error —, or when the bandwidth measured in closed loop on the plant
+   (a small multisine reference, −3 dB crossing of |T|) differs from the designed one by
+   more than 20 %.
 
 :func:`design_for_plant` dispatches: the built-in stage keeps
 :func:`~piezo_opt.control.design.design_for_stage`, every other plant goes through
@@ -45,9 +48,26 @@ from piezo_opt.control.structures import RobustDesign, design_robust
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
 from piezo_opt.signals.excitation import multisine_samples, random_phases
 
-__all__ = ["BlackBoxDesign", "design_black_box", "design_for_plant"]
+__all__ = [
+    "RELAXATION_STEPS",
+    "BlackBoxDesign",
+    "design_black_box",
+    "design_for_plant",
+    "relaxation_ladder",
+]
 
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
+
+#: Margin limits ``(GM dB, PM deg, Ms dB)`` :func:`design_black_box` relaxes to, in turn,
+#: when no structure meets the requested ones with a bandwidth above the lowest reference
+#: frequency. The last step is the floor: GM 4 dB (a gain error of ×1.6 tolerated), PM 25°
+#: and |S| ≤ 10 dB (noise and disturbances amplified at most ×3.2); below it a loop is
+#: too close to instability on the identified model set to be a result.
+RELAXATION_STEPS: tuple[tuple[float, float, float], ...] = (
+    (6.0, 35.0, 7.0),
+    (5.0, 30.0, 8.0),
+    (4.0, 25.0, 10.0),
+)
 
 
 @dataclass(frozen=True)
@@ -79,6 +99,12 @@ class BlackBoxDesign:
         Wall time of the plant during the identification (s).
     check_time_s : float
         Wall time of the closed-loop measurement (s).
+    margin_limits : tuple of float
+        ``(GM dB, PM deg, Ms dB)`` the design meets on every model.
+    relaxation_step : int
+        Step of :func:`relaxation_ladder` used (0: the requested margins).
+    warnings : tuple of str
+        What a user should know: why the margins were relaxed.
     """
 
     design: FeedbackDesign
@@ -92,6 +118,9 @@ class BlackBoxDesign:
     design_time_s: float
     plant_time_s: float
     check_time_s: float
+    margin_limits: tuple[float, float, float] = (6.0, 45.0, 6.0)
+    relaxation_step: int = 0
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (no models)."""
@@ -105,6 +134,13 @@ class BlackBoxDesign:
             "design_time_s": self.design_time_s,
             "plant_time_s": self.plant_time_s,
             "check_time_s": self.check_time_s,
+            "margin_limits": {
+                "gain_margin_db": self.margin_limits[0],
+                "phase_margin_deg": self.margin_limits[1],
+                "sensitivity_peak_db": self.margin_limits[2],
+            },
+            "relaxation_step": self.relaxation_step,
+            "warnings": list(self.warnings),
             "identification": self.identification.to_dict(),
         }
 
@@ -221,6 +257,32 @@ def _closed_loop_bandwidth(
     return float(10.0 ** (math.log10(f[j - 1]) + tt * math.log10(f[j] / f[j - 1])))
 
 
+def relaxation_ladder(
+    gm_min_db: float, pm_min_deg: float, ms_max_db: float
+) -> list[tuple[float, float, float]]:
+    """Margin limits tried in turn: the requested ones, then :data:`RELAXATION_STEPS`.
+
+    Each step is taken no stricter than the request (``min`` of the GM and PM, ``max`` of the
+    Ms limit); repeated steps are dropped.
+
+    Returns
+    -------
+    list of (float, float, float)
+        ``(GM dB, PM deg, Ms dB)`` per step, the requested limits first.
+    """
+    out = [(float(gm_min_db), float(pm_min_deg), float(ms_max_db))]
+    for gm, pm, ms in RELAXATION_STEPS:
+        step = (min(gm, gm_min_db), min(pm, pm_min_deg), max(ms, ms_max_db))
+        if step not in out:
+            out.append(step)
+    return out
+
+
+def _limits_text(limits: tuple[float, float, float]) -> str:
+    gm, pm, ms = limits
+    return f"GM >= {gm:g} dB, PM >= {pm:g} deg, Ms <= {ms:g} dB"
+
+
 def design_black_box(
     plant: Plant,
     *,
@@ -232,8 +294,15 @@ def design_black_box(
     structures: Sequence[str] | None = None,
     bandwidth_tolerance: float = 0.2,
     min_mode_shift: float = 0.1,
+    relax: bool = True,
 ) -> BlackBoxDesign:
     """Identify a black-box plant, choose and design its loop, and check it on the plant.
+
+    The structures are designed under the requested margins; when none meets them with a
+    bandwidth at least the lowest reference frequency, the margins are relaxed along
+    :func:`relaxation_ladder` (:data:`RELAXATION_STEPS`, down to its last step, the floor)
+    and the first step where some structure succeeds is used; ``reason`` and ``warnings``
+    say which step and why.
 
     Parameters
     ----------
@@ -245,7 +314,7 @@ def design_black_box(
         Reference frequencies the loop must serve (Hz); default the plant's
         ``reference_freqs_hz`` if it has one. A bandwidth below the lowest is an error.
     gm_min_db, pm_min_deg, ms_max_db : float
-        Margins on every model (dB, deg, dB).
+        Requested margins on every model (dB, deg, dB).
     structures : sequence of str, optional
         Candidates (default ``i``, ``pi``, ``pi_lowpass``, plus ``pi_notch`` with a mode).
     bandwidth_tolerance : float, default 0.2
@@ -253,18 +322,20 @@ def design_black_box(
     min_mode_shift : float, default 0.1
         Smallest relative mode shift covered (see
         :func:`~piezo_opt.control.identification.identify_loop`).
+    relax : bool, default True
+        Relax the margins in the steps above; False: the requested margins or an error.
 
     Returns
     -------
     BlackBoxDesign
-        Design, choice, checks and timings.
+        Design, choice, margin step used, checks and timings.
 
     Raises
     ------
     RuntimeError
-        If no structure meets the margins, the model does not explain the data where the
-        loop acts, the bandwidth is below the lowest reference frequency or disagrees with
-        the closed-loop measurement.
+        If no structure meets the margins of any step (the message names the best loop and
+        margins reached), the model does not explain the data where the loop acts, or the
+        bandwidth disagrees with the closed-loop measurement.
     """
     t0 = time.perf_counter()
     idf = identify_loop(plant, seed=seed, min_mode_shift=min_mode_shift)
@@ -280,53 +351,93 @@ def design_black_box(
     refs = reference_freqs_hz
     if refs is None:
         refs = getattr(plant, "reference_freqs_hz", None)
-    f_min = 0.5 if not refs else min(0.5, 0.2 * min(refs))
+    f_ref = min(refs) if refs else 0.0
+    f_min = 0.5 if not refs else min(0.5, 0.2 * f_ref)
     f_min = min(f_min, 0.5 * float(idf.responses[0].f_hz[0]))
-    candidates: dict[str, float | str] = {}
-    designs: dict[str, RobustDesign] = {}
-    for st in structures:
-        try:
-            d = design_robust(st, model_list, fs, gm_min_db=gm_min_db, pm_min_deg=pm_min_deg,
-                              ms_max_db=ms_max_db, mode_hz=mode_hz, band_hz=band,
-                              f_min_hz=f_min)  # fmt: skip
-        except (RuntimeError, ValueError) as exc:
-            candidates[st] = f"failed: {exc}"
+    ladder = relaxation_ladder(gm_min_db, pm_min_deg, ms_max_db)
+    if not relax:
+        ladder = ladder[:1]
+    history: list[str] = []  # why each step before the chosen one failed
+    best: tuple[float, str, tuple[float, float, float], FeedbackDesign] | None = None
+    for limits in ladder:
+        candidates: dict[str, float | str] = {}
+        designs: dict[str, RobustDesign] = {}
+        for st in structures:
+            try:
+                d = design_robust(st, model_list, fs, gm_min_db=limits[0], pm_min_deg=limits[1],
+                                  ms_max_db=limits[2], mode_hz=mode_hz, band_hz=band,
+                                  f_min_hz=f_min)  # fmt: skip
+            except (RuntimeError, ValueError) as exc:
+                candidates[st] = f"failed: {exc}"
+                continue
+            candidates[st] = d.bandwidth_hz
+            designs[st] = d
+        if not designs:
+            history.append(f"{_limits_text(limits)}: no structure meets them")
             continue
-        candidates[st] = d.bandwidth_hz
-        designs[st] = d
-    limits = (gm_min_db, pm_min_deg, ms_max_db)
-    if not designs:
-        raise RuntimeError(
-            f"no loop structure meets GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, "
-            f"Ms <= {ms_max_db} dB on the identified models ({nom.describe()}): {candidates}"
+        best_bw = max(d.bandwidth_hz for d in designs.values())
+        chosen = next(
+            s for s in structures if s in designs and designs[s].bandwidth_hz >= 0.95 * best_bw
         )
-    best_bw = max(d.bandwidth_hz for d in designs.values())
-    chosen = next(
-        s for s in structures if s in designs and designs[s].bandwidth_hz >= 0.95 * best_bw
-    )
-    robust = designs[chosen]
-    robust = replace(robust, gains=replace(robust.gains, u_min_v=lo, u_max_v=hi))
-    design = _feedback_design(robust, model_list, limits)
+        robust = designs[chosen]
+        robust = replace(robust, gains=replace(robust.gains, u_min_v=lo, u_max_v=hi))
+        try:
+            design = _feedback_design(robust, model_list, limits)
+        except RuntimeError as exc:
+            history.append(f"{_limits_text(limits)}: {exc}")
+            continue
+        if best is None or design.bandwidth_hz > best[0]:
+            best = (design.bandwidth_hz, chosen, limits, design)
+        if design.bandwidth_hz < f_ref:
+            history.append(
+                f"{_limits_text(limits)}: the best loop ({chosen}, "
+                f"{design.bandwidth_hz:.3g} Hz) is slower than the lowest reference "
+                f"frequency {f_ref:g} Hz"
+            )
+            continue
+        break
+    else:
+        tried = "; ".join(history)
+        if best is None:
+            raise RuntimeError(
+                f"no loop structure meets the margins on the identified models "
+                f"({nom.describe()}) at any step down to the floor "
+                f"{_limits_text(ladder[-1])}: {tried}"
+            )
+        bw, st_best, lim_best, d_best = best
+        raise RuntimeError(
+            f"no loop meets the margins with a bandwidth above the lowest reference frequency "
+            f"at any step down to the floor {_limits_text(ladder[-1])} on the identified models "
+            f"({nom.describe()}): the best loop ({st_best}, {bw:.3g} Hz under "
+            f"{_limits_text(lim_best)}, reaching GM {d_best.worst_gain_margin_db:.3g} dB, "
+            f"PM {d_best.worst_phase_margin_deg:.3g} deg, "
+            f"Ms {d_best.worst_sensitivity_peak_db:.3g} dB) is slower than the lowest "
+            f"reference frequency {f_ref:g} Hz"
+        )
+    i_step = ladder.index(limits)
     t_design = time.perf_counter() - t0
     others = ", ".join(
         f"{s} {v:.3g} Hz" if isinstance(v, float) else f"{s} failed" for s, v in candidates.items()
     )
     reason = (
         f"{chosen}: the highest nominal bandwidth ({design.bandwidth_hz:.3g} Hz) meeting "
-        f"GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB on all "
-        f"{len(models)} identified models (a simpler structure within 5 % is preferred; "
-        f"candidates: {others})"
+        f"{_limits_text(limits)} on all {len(models)} identified models (a simpler structure "
+        f"within 5 % is preferred; candidates: {others})"
     )
+    warnings: tuple[str, ...] = ()
+    if i_step > 0:
+        note = (
+            f"the loop margins were relaxed to step {i_step} of {len(ladder) - 1} "
+            f"({_limits_text(limits)}) because the requested ones could not be met: "
+            + "; ".join(history)
+        )
+        reason = f"{reason}; {note}"
+        warnings = (note,)
     check, f_check = _model_check(idf, design.gains)
     if check >= 1.0:
         raise RuntimeError(
             f"the identified model ({nom.describe()}) does not explain the plant where the "
             f"loop acts: (|ΔP| + 2σ)/|P̂|·|T̂| = {check:.3g} >= 1 at {f_check:.4g} Hz"
-        )
-    if refs and design.bandwidth_hz < min(refs):
-        raise RuntimeError(
-            f"the best loop ({chosen}, {design.bandwidth_hz:.3g} Hz) is slower than the lowest "
-            f"reference frequency {min(refs):g} Hz"
         )
     t1 = time.perf_counter()
     measured = _closed_loop_bandwidth(plant, design.gains, idf, design.bandwidth_hz, seed)
@@ -349,6 +460,9 @@ def design_black_box(
         design_time_s=t_design - idf.plant_time_s,
         plant_time_s=idf.plant_time_s,
         check_time_s=t_check,
+        margin_limits=limits,
+        relaxation_step=i_step,
+        warnings=warnings,
     )
 
 

@@ -155,6 +155,8 @@ def _ss_matrices(sys: Any) -> tuple[np.ndarray, ...]:
 def ss_freqresp(sys: Any, omega: np.ndarray) -> np.ndarray:
     """Frequency response of a discrete SISO system at ``z = exp(jωTs)`` (numpy, exact).
 
+    Diagonalised when A has a well-conditioned eigenvector basis, else solved per frequency.
+
     Parameters
     ----------
     sys : control.StateSpace or control.TransferFunction
@@ -173,9 +175,15 @@ def ss_freqresp(sys: Any, omega: np.ndarray) -> np.ndarray:
     if a.size == 0:
         return np.full(z.shape, complex(d[0, 0]))
     lam, v = np.linalg.eig(a)
-    cv = (c @ v).ravel()
-    vb = np.linalg.solve(v, b).ravel()
-    return d[0, 0] + ((cv * vb)[None, :] / (z[:, None] - lam[None, :])).sum(axis=1)
+    if np.linalg.cond(v) < 1e8:
+        cv = (c @ v).ravel()
+        vb = np.linalg.solve(v, b).ravel()
+        return d[0, 0] + ((cv * vb)[None, :] / (z[:, None] - lam[None, :])).sum(axis=1)
+    # a defective A (e.g. a chain of delays) has no eigenvector basis: solve (zI − A) x = B
+    n = a.shape[0]
+    m = z[:, None, None] * np.eye(n)[None] - a[None]
+    x = np.linalg.solve(m, np.broadcast_to(b[:, :1], (z.size, n, 1)))[..., 0]
+    return d[0, 0] + x @ c[0]
 
 
 @dataclass(frozen=True)

@@ -255,6 +255,7 @@ def prepare(
         _say(progress, f"  {bb.reason}; measured in closed loop {bb.measured_bandwidth_hz:.3g} Hz")
         lo, hi = input_range_v(plant)
         warnings += _stroke_warnings(bb.identification.mean_slope_um_per_v * (hi - lo))
+        warnings += list(bb.warnings)  # the margin relaxation, if any
         models, slope = bb.models, bb.identification.mean_slope_um_per_v
     if isinstance(plant, PiezoStage):
         slope = plant.stroke_um() / (plant.params.u_max_v - plant.params.u_min_v)
