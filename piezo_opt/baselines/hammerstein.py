@@ -14,8 +14,8 @@ Identification (:func:`identify_linear_dynamics`): the static part is identified
 (:func:`piezo_opt.baselines.mpi_fit.identify_mpi`, slow large-signal data); then x_s is computed
 from a small-signal broadband record (periodic multisine or chirp), the frequency response
 ``Y/X_s`` is estimated by :func:`piezo_opt.control.frf.record_response` (per-period DFT
-with drift removed at the coherent excited lines, or Welch H1 with a coherence test for a
-record without a period) and the second-order model with dead time is fitted to it by
+with drift removed at the excited lines, or Welch H1 with a coherence test for a record
+without a period) and the second-order model with dead time is fitted to it by
 nonlinear least squares on log-magnitude and phase. A gain factor K is fitted alongside as
 a nuisance (mismatch of the small-signal slope of the static model and the high-frequency
 creep gain) and reported, but not used: the static part defines the gain.
@@ -398,7 +398,7 @@ def identify_linear_dynamics(
     f_range_hz : tuple of float, optional
         Frequency band of the fit (Hz).
     min_coherence : float, default 0.9
-        Coherence threshold of the kept lines.
+        Coherence threshold for a non-periodic record.
 
     Returns
     -------

@@ -197,7 +197,8 @@ def record_response(
         ``min(N/8, fs/5)`` samples, Hann window, linear drift removed); frequencies with
         coherence ``≥ min_coherence`` and input power above 1e-6 of its peak are kept.
     min_coherence : float, default 0.9
-        Coherence threshold (both estimates).
+        Coherence threshold of the Welch estimate (a periodic record keeps every excited
+        line; its coherence is in :func:`periodic_response`'s result).
     f_range_hz : tuple of float, optional
         Keep only frequencies in this range (Hz); default all above 0 Hz.
 
@@ -214,9 +215,7 @@ def record_response(
         raise ValueError(f"u and y must be 1-D of equal length, got {u.shape} and {y.shape}")
     if period_samples is not None:
         r = periodic_response(u, y, fs_hz, period_samples)
-        n_per = u.size // int(period_samples)
-        keep = r.coherence >= min_coherence if n_per >= 2 else np.ones(r.f_hz.size, bool)
-        f, frf = r.f_hz[keep], r.response[keep]
+        f, frf = r.f_hz, r.response
     else:
         seg = int(nperseg) if nperseg is not None else int(min(u.size // 8, fs_hz / 5))
         seg = max(seg, 16)
