@@ -194,19 +194,56 @@ def _regulariser(theta: ca.SX, lam: ca.SX, n_hidden: int) -> ca.SX:
     return 0.5 * ca.sum1(per_group(lam, n_hidden) * theta**2)
 
 
+def _sample_step(
+    theta: ca.SX, x: ca.SX, u: ca.SX, eta: ca.SX, lam: ca.SX, n_hidden: int
+) -> tuple[ca.SX, ca.SX]:
+    """Return (η ⊙ ∇_θ E_l, U_n) of one sample, the gradient written out per node.
+
+    The same gradient as the AD one of :func:`_data_term` plus λ ⊙ θ (equal to round-off),
+    in fewer operations: one exponential h_j per node shared by U_n and every derivative,
+    one division 1/b_j per node (‖x − C_j‖²/b_j is taken as (‖x − C_j‖²/b_j²)·b_j), and the
+    group factors η_g λ_g and η_g e s_j taken out of the per-entry products
+    (e = U − U_n, s_j = e w_j h_j / b_j²)::
+
+        δC_ji = η_C λ_C C_ji − η_C s_j (x_i − C_ji)
+        δb_j  = η_b λ_b b_j − η_b s_j ‖x − C_j‖² / b_j
+        δw_j  = η_w λ_w w_j − η_w e h_j
+    """
+    c, b, w = unpack_theta(theta, n_hidden)
+    nodes = []
+    for k in range(n_hidden):
+        d = [x[i] - c[k, i] for i in range(N_FEATURES)]
+        q = _tree([di * di for di in d], lambda p, s: p + s)
+        r = 1 / b[k]
+        r2 = r * r
+        qr2 = q * r2
+        h = ca.exp(-0.5 * qr2)
+        nodes.append((d, qr2 * b[k], r2, h, w[k] * h))
+    u_n = _tree([node[-1] for node in nodes], lambda p, s: p + s)
+    e = u - u_n
+    el = [eta[g] * lam[g] for g in range(3)]
+    ew = eta[2] * e
+    d_c, d_b, d_w = [], [], []
+    for k, (d, q_b, r2, h, wh) in enumerate(nodes):
+        s = e * wh * r2
+        sc = eta[0] * s
+        d_c += [el[0] * c[k, i] - sc * d[i] for i in range(N_FEATURES)]
+        d_b.append(el[1] * b[k] - (eta[1] * s) * q_b)
+        d_w.append(el[2] * w[k] - ew * h)
+    return ca.vertcat(*d_c, *d_b, *d_w), u_n
+
+
 def _step(
     theta: ca.SX,
-    grad: ca.SX,
-    eta: ca.SX,
+    delta: ca.SX,
     ok_in: ca.SX,
     extra_results: ca.SX,
     n_hidden: int,
     width_bounds: Sequence[float],
 ) -> tuple[ca.SX, ca.SX]:
-    """Descent step, width projection and the finiteness guard; returns (θ⁺, status)."""
+    """Descent step θ − δ, width projection and the finiteness guard; returns (θ⁺, status)."""
     j = n_hidden
     b_min, b_max = (float(v) for v in width_bounds)
-    delta = per_group(eta, j) * grad
     cand = theta - delta
     ok_out = _all_finite(cand, extra_results)
     ok = ok_in * ok_out
@@ -317,10 +354,9 @@ def update_law(
     u = ca.SX.sym("u")
     eta = ca.SX.sym("eta", 3)
     lam = ca.SX.sym("lam", 3)
-    _, g_o, u_n = _data_term(theta, x, u, j)
-    grad = g_o + per_group(lam, j) * theta
+    delta, u_n = _sample_step(theta, x, u, eta, lam, j)
     ok_in = _all_finite(x, u, eta, lam)
-    theta_next, status = _step(theta, grad, eta, ok_in, u_n, j, width_bounds)
+    theta_next, status = _step(theta, delta, ok_in, u_n, j, width_bounds)
     return ca.Function(
         name,
         [theta, x, u, eta, lam],
@@ -399,9 +435,8 @@ def run_update_law(
     lam_s = ca.SX.sym("lam", 3)
     bad_s = ca.SX.sym("bad", 2)
     ok_in = _all_finite(eta_s, lam_s) * (bad_s[0] == 0)
-    th_next, status = _step(
-        th_s, g_s + per_group(lam_s, j) * th_s, eta_s, ok_in, bad_s[1], j, width_bounds
-    )
+    delta = per_group(eta_s, j) * (g_s + per_group(lam_s, j) * th_s)
+    th_next, status = _step(th_s, delta, ok_in, bad_s[1], j, width_bounds)
     step = ca.Function(f"rbf_run_step_{j}", [th_s, g_s, eta_s, lam_s, bad_s], [th_next, status])
     th_next_mx, status_mx = step(theta, g_sum, eta, lam, ca.vertcat(bad_in, bad_out))
     lo, hi = (float(v) for v in output_bounds)
