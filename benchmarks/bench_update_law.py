@@ -1,27 +1,40 @@
-"""Per-sample online update law: generated C vs. the CasADi Function vs. numpy.
+"""Per-sample online update law and feedforward: generated C vs. J exponentials vs. numpy.
 
 Run: ``python benchmarks/bench_update_law.py [--calls 1000000] [--repeat 7] [--out
 benchmarks/results]``. Prints a table and writes ``bench_update_law.json``.
 
 Workload: the 4-15-1 network's per-sample update (eqs. 15–21, descent, projection, NaN
 guard), one call per sample with the parameters fed back (a recursion, as in a control
-loop), inputs cycling through 1,000 precomputed samples.
+loop), inputs cycling through 1,000 precomputed samples; the demo θ of ``rbf_params.h``.
 
-* (a) generated C (``piezo_opt.codegen.generator.generate``) in a compiled harness: the harness and
-  the generated ``rbf_update.c`` compiled together into one static executable, 1,000,000
-  calls, best of ``--repeat`` rounds (all executables run in turn each round); double and
-  float, with the Makefile's default flags (``-O2``) and with ``-O3 -march=native``; also
-  the double code through the ``-fPIC`` shared library called from the same harness;
+* (a) generated C (``piezo_opt.codegen.generate``) in a compiled harness: the harness and
+  the generated ``rbf_update.c`` compiled together into one static executable,
+  ``--calls`` calls per round; double and float, with the Makefile's default flags
+  (``-O2``) and with ``-O3 -march=native``; also the double code through the ``-fPIC``
+  shared library called from the same harness;
 * (b) the CasADi ``Function`` called from Python (the SX virtual machine), numpy in/out;
-* (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`).
+* (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`);
+* the generated feedforward (``rbf_feedforward``, raw features in), the other per-sample
+  call of a controller.
 
-Also timed: the generated feedforward (``rbf_feedforward``, raw features in), the other
-per-sample call of a controller. Timings are the best of ``--repeat`` runs; the JSON records
-the load average at the start (another job on this 2-CPU machine slows everything by
-10–30 %).
+References measured in the same run: numpy (c), and **the J exponentials alone** — a
+harness of the same shape that calls ``exp`` (``expf`` in float) on J precomputed
+arguments per call (the update's own exponent arguments −‖x − C_j‖²/(2 b_j²) at θ0),
+compiled with the same flags. Every C figure is printed as ns and as a ratio to the
+exponentials of its precision.
 
-Targets (issue 5): generated C ≤ 500 ns per update in double and ≤ 250 ns in float, and
-≥ 100× faster than numpy.
+Rounds: all executables run in turn, ``--repeat`` rounds; the table gives the minimum and
+the median over rounds (another job on this 2-CPU machine slows everything by 10–30 %;
+the JSON records the load average at the start).
+
+Also reported: the ``.text`` size (bytes, ``size``) of each generated object compiled with
+``-O2``, and the operation count per call, counted from the CasADi function's algorithm
+(``Function.instruction_id`` over ``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL,
+DIV, INV, SQ, TWICE, NEG; ``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX,
+IF_ELSE_ZERO; ``math_calls`` = EXP, ASINH, POW, ….
+
+Targets (issue 16, J = 15, -O2, static): update ≤ 150 ns double and ≤ 105 ns float and
+≤ 2× the J exponentials of the same precision; feedforward ≤ 100 ns double, ≤ 70 ns float.
 """
 
 from __future__ import annotations
@@ -35,11 +48,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 from piezo_opt import codegen
 from piezo_opt.io import write_json
-from piezo_opt.learning.law import numpy_update, update_law
+from piezo_opt.learning.law import feedforward_function, numpy_update, update_law
 
 J = 15
 ETA = (1e-4, 1e-4, 1e-3)
@@ -148,6 +162,83 @@ int main(int argc, char** argv) {
 """
 
 
+HARNESS_EXP = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <math.h>
+#include <time.h>
+#include "rbf_config.h"
+#include "rbf_params.h"
+
+#define N_DATA 1000
+void rbf_exps(const rbf_real* a, rbf_real* out);
+static rbf_real xs[N_DATA][RBF_N_FEATURES], args[N_DATA][RBF_N_HIDDEN];
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
+int main(int argc, char** argv) {
+  long n = argc > 1 ? atol(argv[1]) : 1000000L, k;
+  int repeat = argc > 2 ? atoi(argv[2]) : 7, r, i, j;
+  rbf_real out[RBF_N_HIDDEN];
+  double best = 1e30, sum = 0;
+  for (k = 0; k < N_DATA; ++k) {
+    double p = 6.283185307179586 * k / 200.0;
+    xs[k][0] = (rbf_real)(-cos(p)); xs[k][1] = (rbf_real)cbrt(sin(p));
+    xs[k][2] = (rbf_real)cbrt(cos(p)); xs[k][3] = (rbf_real)cbrt(-sin(p));
+    for (j = 0; j < RBF_N_HIDDEN; ++j) {
+      double q = 0, b = (double)RBF_THETA0[4 * RBF_N_HIDDEN + j];
+      for (i = 0; i < RBF_N_FEATURES; ++i) {
+        double d = (double)xs[k][i] - (double)RBF_THETA0[4 * j + i];
+        q += d * d;
+      }
+      args[k][j] = (rbf_real)(-q / (2.0 * b * b));
+    }
+  }
+  for (r = 0; r < repeat; ++r) {
+    double t0 = now_s(), dt;
+    for (k = 0; k < n; ++k) {
+      rbf_exps(args[k %% N_DATA], out);
+      sum += (double)out[0];
+    }
+    dt = now_s() - t0;
+    if (dt / n < best) best = dt / n;
+  }
+  printf("%%.3f 0 %%.9g\n", 1e9 * best, sum);
+  return 0;
+}
+"""
+
+
+EXPS_C = r"""
+#include <math.h>
+#include "rbf_config.h"
+#ifdef RBF_FLOAT_MATH
+#include "rbf_float_math.h"
+#endif
+void rbf_exps(const rbf_real* a, rbf_real* out) {
+  int j;
+  for (j = 0; j < RBF_N_HIDDEN; ++j) out[j] = exp(a[j]);
+}
+"""
+
+
+def _c_exp_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
+    """Compile the J-exponentials reference with its timing harness; return the executable."""
+    out = workdir / f"exp_{precision}"
+    codegen.generate(out, n_hidden=J, precision=precision)
+    (out / "bench_exp.c").write_text(HARNESS_EXP % {})
+    (out / "exps.c").write_text(EXPS_C)
+    exe = out / "bench_exp"
+    defs = ["-DRBF_FLOAT_MATH"] if precision == "float" else []
+    cmd = ["gcc", *flags, *defs, "-I", str(out), "-o", str(exe)]
+    subprocess.run([*cmd, str(out / "bench_exp.c"), str(out / "exps.c"), "-lm"], check=True)
+    return exe
+
+
 def _c_ff_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
     """Compile the feedforward with its timing harness; return the executable."""
     out = workdir / f"ff_{precision}"
@@ -232,6 +323,32 @@ def _time_python(fn, n: int, repeat: int) -> list[float]:
     return times
 
 
+_FLOPS = ("ADD", "SUB", "MUL", "DIV", "INV", "SQ", "TWICE", "NEG")
+_COMPARE = ("FABS", "LT", "LE", "EQ", "NE", "NOT", "FMIN", "FMAX", "IF_ELSE_ZERO")
+_NOT_COUNTED = ("INPUT", "OUTPUT", "CONST", "PARAMETER")
+
+
+def operation_counts(fun: ca.Function) -> dict[str, object]:
+    """Operations per call of an SX function, counted from its algorithm by op type."""
+    names = {getattr(ca, n): n[3:] for n in dir(ca) if n.startswith("OP_")}
+    by_op: dict[str, int] = {}
+    for k in range(fun.n_instructions()):
+        op = names.get(fun.instruction_id(k), str(fun.instruction_id(k)))
+        by_op[op] = by_op.get(op, 0) + 1
+    flops = sum(by_op.get(op, 0) for op in _FLOPS)
+    compare = sum(by_op.get(op, 0) for op in _COMPARE)
+    calls = {op: n for op, n in by_op.items() if op not in (*_FLOPS, *_COMPARE, *_NOT_COUNTED)}
+    return {"flops": flops, "compare_select": compare, "math_calls": calls, "by_op": by_op}
+
+
+def text_bytes(source: Path, precision: str) -> int:
+    """``.text`` size (bytes, Berkeley ``size``) of ``source`` compiled with ``-O2 -c``."""
+    obj = source.with_suffix(f".{precision}.o")
+    subprocess.run(["gcc", "-O2", "-c", str(source), "-o", str(obj)], check=True)
+    out = subprocess.run(["size", str(obj)], check=True, capture_output=True, text=True)
+    return int(out.stdout.splitlines()[1].split()[0])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=1_000_000)
@@ -240,43 +357,58 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
 
-    rows: dict[str, dict[str, float | str]] = {}
-    feedforward: dict[str, dict[str, float]] = {}
     load_before = os.getloadavg()[0]
+    variants = [
+        ("C double -O2 (static)", "update", "double", ["-O2"], False),
+        (
+            "C double -O3 -march=native (static)",
+            "update",
+            "double",
+            ["-O3", "-march=native"],
+            False,
+        ),
+        ("C double -O2 (-fPIC .so)", "update", "double", ["-O2"], True),
+        ("C float -O2 (static)", "update", "float", ["-O2"], False),
+        ("C float -O3 -march=native (static)", "update", "float", ["-O3", "-march=native"], False),
+        ("feedforward C double -O2 (static)", "feedforward", "double", ["-O2"], False),
+        ("feedforward C float -O2 (static)", "feedforward", "float", ["-O2"], False),
+        (f"{J} exp, C double -O2 (reference)", "exp", "double", ["-O2"], False),
+        (f"{J} expf, C float -O2 (reference)", "exp", "float", ["-O2"], False),
+        (f"{J} exp, C double -O3 -march=native", "exp", "double", ["-O3", "-march=native"], False),
+        (f"{J} expf, C float -O3 -march=native", "exp", "float", ["-O3", "-march=native"], False),
+    ]
+    code: dict[str, dict[str, object]] = {}
+    rounds: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        variants = [
-            ("C double -O2 (static)", "double", ["-O2"], False),
-            ("C double -O3 -march=native (static)", "double", ["-O3", "-march=native"], False),
-            ("C double -O2 (-fPIC .so)", "double", ["-O2"], True),
-            ("C float -O2 (static)", "float", ["-O2"], False),
-            ("C float -O3 -march=native (static)", "float", ["-O3", "-march=native"], False),
-        ]
-        exes = {label: _c_harness(work, p, f, sh) for label, p, f, sh in variants}
-        for precision in ("double", "float"):
-            exes[f"ff {precision}"] = _c_ff_harness(work, precision, ["-O2"])
-        # rounds over all executables (each 1,000,000 calls), best per executable: the
-        # variants see the same background load
-        best: dict[str, dict[str, float]] = {}
+        exes = {}
+        for label, kind, precision, flags, shared in variants:
+            if kind == "update":
+                exes[label] = _c_harness(work, precision, flags, shared)
+            elif kind == "feedforward":
+                exes[label] = _c_ff_harness(work, precision, flags)
+            else:
+                exes[label] = _c_exp_harness(work, precision, flags)
+        for precision in codegen.PRECISIONS:
+            folder = work / f"size_{precision}"
+            codegen.generate(folder, n_hidden=J, precision=precision)
+            code[precision] = {
+                f"{name}_text_bytes": text_bytes(folder / f"{name}.c", precision)
+                for name in ("rbf_update", "rbf_feedforward")
+            }
+        # rounds over all executables, each ``--calls`` calls: the variants see the same
+        # background load; min and median over rounds
+        checks: dict[str, dict[str, float]] = {}
         for _ in range(args.repeat):
             for label, exe in exes.items():
                 res = _run_c(exe, args.calls, 1)
-                if label not in best or res["ns_per_update"] < best[label]["ns_per_update"]:
-                    best[label] = res
-        for label, precision, flags, _ in variants:
-            rows[label] = {
-                **best[label],
-                "precision": precision,
-                "flags": " ".join(flags),
-                "calls": args.calls,
-                "rounds": args.repeat,
-            }
-        for precision in ("double", "float"):
-            feedforward[f"C {precision} -O2 (static)"] = {
-                "ns_per_call": best[f"ff {precision}"]["ns_per_update"],
-                "calls": args.calls,
-            }
+                rounds.setdefault(label, []).append(res["ns_per_update"])
+                checks[label] = res
 
+    ops = {
+        "rbf_update": operation_counts(update_law(J)),
+        "rbf_feedforward": operation_counts(feedforward_function(J)),
+    }
     theta0, x, u = _inputs(1000)
     fun = update_law(J)
     n_py = args.python_calls
@@ -292,29 +424,68 @@ def main() -> None:
             th = numpy_update(th, x[k % 1000], u[k % 1000], ETA, LAM, n_hidden=J)[0]
 
     for label, fn in (("CasADi Function (Python)", run_casadi), ("numpy (Python)", run_numpy)):
-        times = _time_python(fn, n_py, max(3, args.repeat // 2))
-        rows[label] = {
-            "ns_per_update": 1e9 * min(times),
-            "median_ns": 1e9 * statistics.median(times),
-            "calls": n_py,
+        rounds[label] = [1e9 * t for t in _time_python(fn, n_py, max(3, args.repeat // 2))]
+
+    def ref_label(label: str, precision: str) -> str:
+        tuned = "-O3" in label
+        if precision == "double":
+            return f"{J} exp, C double " + ("-O3 -march=native" if tuned else "-O2 (reference)")
+        return f"{J} expf, C float " + ("-O3 -march=native" if tuned else "-O2 (reference)")
+
+    numpy_ns = min(rounds["numpy (Python)"])
+    rows: dict[str, dict[str, object]] = {}
+    for label, times in rounds.items():
+        row: dict[str, object] = {
+            "ns_min": min(times),
+            "ns_median": statistics.median(times),
+            "rounds": len(times),
+            "vs_numpy": numpy_ns / min(times),
         }
-    numpy_ns = rows["numpy (Python)"]["ns_per_update"]
-    d_ns = rows["C double -O2 (static)"]["ns_per_update"]
-    f_ns = rows["C float -O2 (static)"]["ns_per_update"]
+        spec = next((v for v in variants if v[0] == label), None)
+        if spec is not None:
+            _, kind, precision, flags, shared = spec
+            ref = ref_label(label, precision)
+            row.update(
+                kind=kind,
+                precision=precision,
+                flags=" ".join(flags),
+                calls=args.calls,
+                vs_exps=min(times) / min(rounds[ref]),
+                exps_reference=ref,
+                rejected=int(checks[label]["rejected"]),
+                checksum=checks[label]["checksum"],
+            )
+            if kind != "exp":
+                row["ns_per_node"] = min(times) / J
+        else:
+            row["calls"] = n_py
+        rows[label] = row
+
+    def ns(label: str) -> float:
+        return float(rows[label]["ns_min"])
+
+    def ratio(label: str) -> float:
+        return float(rows[label]["vs_exps"])
+
+    d, f = "C double -O2 (static)", "C float -O2 (static)"
+    ffd, fff = "feedforward C double -O2 (static)", "feedforward C float -O2 (static)"
     targets = {
-        "double_ns_max": 500.0,
-        "float_ns_max": 250.0,
-        "speedup_over_numpy_min": 100.0,
-        "double_met": d_ns <= 500.0,
-        "float_met": f_ns <= 250.0,
-        "speedup_double": numpy_ns / d_ns,
-        "speedup_float": numpy_ns / f_ns,
-        "speedup_met": numpy_ns / d_ns >= 100.0 and numpy_ns / f_ns >= 100.0,
+        "update_double_ns_max": 150.0,
+        "update_float_ns_max": 105.0,
+        "update_vs_exps_max": 2.0,
+        "feedforward_double_ns_max": 100.0,
+        "feedforward_float_ns_max": 70.0,
+        "update_double_met": ns(d) <= 150.0,
+        "update_float_met": ns(f) <= 105.0,
+        "update_vs_exps_met": ratio(d) <= 2.0 and ratio(f) <= 2.0,
+        "feedforward_double_met": ns(ffd) <= 100.0,
+        "feedforward_float_met": ns(fff) <= 70.0,
     }
     result = {
         "workload": {"n_hidden": J, "eta": list(ETA), "lam": list(LAM), "c_calls": args.calls},
         "paths": rows,
-        "feedforward_c": feedforward,
+        "code_size": code,
+        "operations_per_call": ops,
         "targets": targets,
         "machine": {
             "cpu_count": os.cpu_count(),
@@ -326,17 +497,31 @@ def main() -> None:
             ).stdout.strip(),
         },
     }
-    print(f"per-sample update law, J = {J} (4-{J}-1 network, {6 * J} parameters)")
-    print(f"{'path':<38} {'ns/update':>10} {'vs numpy':>9}")
-    for label, row in rows.items():
-        ns = float(row["ns_per_update"])
-        print(f"{label:<38} {ns:>10.1f} {numpy_ns / ns:>8.0f}x")
-    for label, row in feedforward.items():
-        print(f"feedforward {label:<26} {row['ns_per_call']:>10.1f}")
+    print(f"per-sample update law and feedforward, J = {J} (4-{J}-1 network, {6 * J} parameters)")
     print(
-        f"targets: double <= 500 ns {'met' if targets['double_met'] else 'NOT met'}, "
-        f"float <= 250 ns {'met' if targets['float_met'] else 'NOT met'}, >= 100x numpy "
-        f"{'met' if targets['speedup_met'] else 'NOT met'} (Makefile default -O2, static)"
+        f"{'path':<38} {'ns min':>9} {'median':>9} {'ns/node':>8} {'vs J exp':>9} {'vs numpy':>9}"
+    )
+    for label, row in rows.items():
+        per_node = f"{row['ns_per_node']:8.2f}" if "ns_per_node" in row else " " * 8
+        vs_exp = f"{row['vs_exps']:8.2f}x" if "vs_exps" in row else " " * 9
+        print(
+            f"{label:<38} {row['ns_min']:>9.1f} {row['ns_median']:>9.1f} {per_node} {vs_exp} "
+            f"{row['vs_numpy']:>8.0f}x"
+        )
+    for name in ("rbf_update", "rbf_feedforward"):
+        o = ops[name]
+        sizes = ", ".join(f"{p} {code[p][f'{name}_text_bytes']} B" for p in codegen.PRECISIONS)
+        print(
+            f"{name}: {o['flops']} flops, {o['compare_select']} compare/select, "
+            f"math calls {o['math_calls']} per call; .text (-O2) {sizes}"
+        )
+    print(
+        "targets: update <= 150 ns double "
+        f"{'met' if targets['update_double_met'] else 'NOT met'}, <= 105 ns float "
+        f"{'met' if targets['update_float_met'] else 'NOT met'}, <= 2x the J exponentials "
+        f"{'met' if targets['update_vs_exps_met'] else 'NOT met'}; feedforward <= 100 ns "
+        f"double {'met' if targets['feedforward_double_met'] else 'NOT met'}, <= 70 ns float "
+        f"{'met' if targets['feedforward_float_met'] else 'NOT met'} (-O2, static)"
     )
     out = write_json(Path(args.out) / "bench_update_law.json", result, kind="benchmark")
     print(f"load average at start {load_before:.2f} on {os.cpu_count()} CPUs; wrote {out}")

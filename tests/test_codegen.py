@@ -15,12 +15,15 @@ from rbf_cases import network_from
 from piezo_opt import codegen
 from piezo_opt.cli.codegen import register as register_codegen
 from piezo_opt.learning.law import (
+    DEFAULT_WIDTH_BOUNDS,
     STATUS_NONFINITE_INPUT,
     STATUS_OK,
     feedforward_function,
+    gradient_function,
     scaling_vector,
     update_law,
 )
+from piezo_opt.rbf.core import per_group, theta_slices
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 
@@ -373,3 +376,80 @@ def test_generator_imports_neither_builder_nor_loader():
             imported.update(alias.name for alias in node.names)
     assert not {"piezo_opt.codegen.builder", "piezo_opt.codegen.loader"} & imported
     assert not any(m and m.startswith("piezo_opt.codegen") for m in imported)
+
+
+def test_update_law_is_the_ad_gradient_step_to_round_off(model):
+    """The per-node gradient of the generated law equals the AD gradient's step (1e-12)."""
+    law = update_law(J)
+    grad = gradient_function(J)
+    x, u = _stream(300, seed=2)
+    theta = model.theta_.copy()
+    wid = theta_slices(J)[1]
+    worst = 0.0
+    for k in range(x.shape[0]):
+        out = law(theta, x[k], u[k], ETA, LAM)
+        g = np.array(grad(theta, x[k], u[k], LAM)[1]).ravel()
+        ref = theta - per_group(ETA, J) * g
+        ref[wid] = np.clip(ref[wid], *DEFAULT_WIDTH_BOUNDS)
+        new = np.array(out[0]).ravel()
+        worst = max(worst, float(np.max(np.abs(new - ref))))
+        u_n = float(grad(theta, x[k], u[k], LAM)[2])
+        assert float(out[1]) == pytest.approx(min(max(u_n, 0.0), 10.0), abs=1e-12)
+        theta = new
+    assert worst <= 1e-12
+    assert np.max(np.abs(theta - model.theta_)) > 1e-3  # the recursion moved θ
+
+
+def _compile_object(source, obj, flags, cc="gcc"):
+    proc = subprocess.run(
+        [cc, *flags, "-c", str(source), "-o", str(obj)], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc.stderr
+
+
+#: Double-precision libm functions the float build must never call.
+DOUBLE_LIBM = {"exp", "log", "pow", "sqrt", "fabs", "fmin", "fmax", "asinh", "sinh", "cosh"}
+
+
+def test_float_build_is_warning_free_with_double_promotion(built, tmp_path):
+    flags = ["-O2", "-std=c99", "-Wall", "-Wextra", "-Wdouble-promotion", "-Werror"]
+    for name in ("rbf_update", "rbf_feedforward", "main_example"):
+        src = built["float"].out_dir / f"{name}.c"
+        obj = tmp_path / f"{name}.o"
+        stderr = _compile_object(src, obj, [*flags, "-I", str(src.parent)])
+        assert stderr == "", stderr
+        if name != "main_example" and shutil.which("nm"):
+            syms = _undefined_symbols(obj)
+            assert not syms & DOUBLE_LIBM, syms
+            assert all(s.endswith("f") for s in syms), syms
+
+
+#: Cortex-M targets with a single-precision FPU: (name, flags).
+CORTEX_M = (
+    ("cortex-m4f", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),
+    ("cortex-m7", ["-mcpu=cortex-m7", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv5-sp-d16"]),
+)
+
+
+@pytest.mark.skipif(
+    shutil.which("arm-none-eabi-gcc") is None,
+    reason="needs arm-none-eabi-gcc (Debian: apt install gcc-arm-none-eabi) to cross-compile "
+    "the float build for Cortex-M4F/M7",
+)
+@pytest.mark.parametrize("target,flags", CORTEX_M, ids=[t for t, _ in CORTEX_M])
+def test_float_build_cross_compiles_for_cortex_m(built, tmp_path, target, flags):
+    folder = built["float"].out_dir
+    strict = ["-O2", "-std=c99", "-Wall", "-Wextra", "-Wdouble-promotion", "-Werror"]
+    for name in ("rbf_update", "rbf_feedforward"):
+        obj = tmp_path / f"{name}_{target}.o"
+        stderr = _compile_object(
+            folder / f"{name}.c", obj, [*flags, *strict, "-I", str(folder)], "arm-none-eabi-gcc"
+        )
+        assert stderr == "", stderr
+        nm = shutil.which("arm-none-eabi-nm") or "nm"
+        out = subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True, check=True)
+        syms = {line.split()[-1] for line in out.stdout.splitlines() if line.strip()}
+        # soft-float helpers (__aeabi_d*) would mean double arithmetic on the FPU-less path
+        assert not {s for s in syms if s.startswith("__aeabi_d")}, syms
+        assert not syms & DOUBLE_LIBM, syms

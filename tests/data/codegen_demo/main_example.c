@@ -53,7 +53,7 @@ int main(void) {
     rbf_feedforward(ff_arg, ff_res, 0, 0, 0);
 
     /* stand-in for u_ff + u_fb of a real loop: a smooth function of the reference */
-    u_target = (rbf_real)(X[0] / 10.0 + 0.3 * s);
+    u_target = (rbf_real)((double)X[0] / 10.0 + 0.3 * s);
 
     up_arg[0] = theta; up_arg[1] = x; up_arg[2] = &u_target; up_arg[3] = eta; up_arg[4] = lam;
     up_res[0] = theta_next; up_res[1] = &u_n; up_res[2] = &status;
