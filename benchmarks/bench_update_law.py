@@ -33,7 +33,7 @@ Also reported: the ``.text`` size (bytes, ``size``) of each generated object com
 DIV, INV, SQ, TWICE, NEG; ``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX,
 IF_ELSE_ZERO; ``math_calls`` = EXP, ASINH, POW, ….
 
-Targets (issue 16, J = 15, -O2, static): update ≤ 150 ns double and ≤ 105 ns float and
+Targets (J = 15, -O2, static): update ≤ 150 ns double and ≤ 105 ns float and
 ≤ 2× the J exponentials of the same precision; feedforward ≤ 100 ns double, ≤ 70 ns float.
 """
 
