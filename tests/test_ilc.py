@@ -130,8 +130,34 @@ def test_filtered_learning_checks_its_inputs(stage_loop, sine100):
         PeriodicILC(2, learning_filter=filt).run(stage, sine100, design.controller())
     with pytest.raises(ValueError, match="target"):
         RunToRunLearner(target="total").run(stage, sine100, design.controller())
-    box = FunctionPlant(lambda u: 5.0 * u, fs=stage.fs)
-    with pytest.raises(ValueError, match="loop models"):
-        PeriodicILC(2).run(box, sine100, design.controller())
     with pytest.raises(ValueError, match="n_runs"):
         PeriodicILC(0).run(stage, sine100, design.controller())
+
+
+def test_candidate_node_counts_are_chosen_by_the_tracking_error_they_cost(stage_loop, sine100):
+    stage, design = stage_loop
+    learner = RunToRunLearner((15, 60), n_runs=2, seed=0)
+    curve = learner.run(stage, sine100, design.controller(), seed=0)
+    choice = curve.settings["hidden_choice"]
+    errors = choice["predicted_e_rms_um"]
+    assert set(errors) == {"15", "60"}
+    assert all(e > 0 for e in errors.values())
+    best = min(errors.values())
+    # the smallest J within the tolerance of the best predicted error
+    expected = min(int(j) for j, e in errors.items() if e <= 1.2 * best)
+    assert choice["n_hidden"] == expected == learner.network_.n_hidden
+    # measured at 100 Hz: 60 nodes carry the 21st harmonic on the mode, 15 do not
+    assert choice["n_hidden"] == 60
+    with pytest.raises(ValueError, match="target='filtered'"):
+        RunToRunLearner((15, 30), target="paper").run(stage, sine100, design.controller())
+    with pytest.raises(ValueError, match="positive integer"):
+        RunToRunLearner((15, 2.5)).run(stage, sine100, design.controller())
+
+
+def test_a_black_box_plant_gets_its_loop_identified_for_the_filter(stage_loop, sine100):
+    stage, design = stage_loop
+    box = FunctionPlant(lambda u: 15.0 * u, fs=stage.fs)  # 15 µm/V, no dynamics
+    ilc = PeriodicILC(3)
+    curve = ilc.run(box, sine100, design.controller(), seed=0)
+    assert ilc.filter_report_["max_contraction"] <= 0.9
+    assert curve.e_rms_um[2] < 0.5 * curve.e_rms_um[0]

@@ -24,16 +24,17 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.closed_loop import TrackingResult, simulate
-from piezo_opt.control.design import stage_model_set
+from piezo_opt.control.identification import identify_loop
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter
 from piezo_opt.plant.protocol import input_range_v
 
 __all__ = [
+    "LEARNING_MODE_SHIFT",
     "PeriodicILC",
     "filter_for_trajectory",
     "filtered_target",
-    "loop_models_of",
+    "identified_loop_models",
     "period_samples",
     "tile_period",
 ]
@@ -81,24 +82,40 @@ def period_samples(trajectory: Any) -> int:
     return n
 
 
-def loop_models_of(plant: Any) -> list[Any]:
-    """Return the linear models (u V → y µm, nominal first) a plant's loop was designed for.
+#: Smallest relative mode-frequency uncertainty (±) the model set of an identified loop covers
+#: for the learning filter: the identification of one unit measures its mode to ~0.2 %
+#: (the built-in stage: 2103 Hz for 2100 Hz), and 1 % leaves room for the drift of a session.
+#: The loop design covers much more (unit-to-unit spread, load), which would keep Q below the
+#: mode; the learning filter is for the unit it was identified on.
+LEARNING_MODE_SHIFT = 0.01
 
-    The built-in stage's (:func:`~piezo_opt.control.design.stage_model_set`); any other
-    plant has none known here.
 
-    Raises
-    ------
-    ValueError
-        For a plant without known models: pass the models of its loop design
-        (``design_black_box(plant).models``) explicitly.
+def identified_loop_models(
+    plant: Any, *, seed: int | None = 0, mode_shift: float = LEARNING_MODE_SHIFT
+) -> list[Any]:
+    """Identify a plant's loop and return the model set its learning filter is designed over.
+
+    The plant is treated as a black box (:func:`~piezo_opt.control.identification.identify_loop`:
+    a step, then multisines at three operating points, ~2 s of plant time on the built-in
+    stage). The set spans the measured slopes and the mode shifted by ± the larger of
+    ``mode_shift`` and the identification's own uncertainty (three standard deviations of the
+    fitted mode frequency or its spread over the operating points).
+
+    Parameters
+    ----------
+    plant : Plant
+        Any Plant.
+    seed : int, optional
+        Seed of the identification experiments.
+    mode_shift : float, default :data:`LEARNING_MODE_SHIFT`
+        Smallest relative mode shift covered (±, -).
+
+    Returns
+    -------
+    list of control.StateSpace
+        Discrete models u (V) → y (µm), nominal first.
     """
-    if hasattr(plant, "design_models") and hasattr(plant, "params"):
-        return list(stage_model_set(plant).values())
-    raise ValueError(
-        f"the loop models of a {type(plant).__name__} are not known: pass loop_models "
-        "(e.g. design_black_box(plant).models.values(), nominal first)"
-    )
+    return list(identify_loop(plant, seed=seed, min_mode_shift=mode_shift).models().values())
 
 
 def filter_for_trajectory(
@@ -207,8 +224,8 @@ class PeriodicILC:
         Runs in the session (run 1 included); the feedforward after the last run is
         ``feedforward_``.
     loop_models : sequence of control.LTI, optional
-        Models u (V) → y (µm) of the loop, nominal first; default the built-in stage's
-        (:func:`loop_models_of`).
+        Models u (V) → y (µm) of the loop, nominal first; default identified on the plant
+        (:func:`identified_loop_models`).
     learning_filter : LearningFilter, optional
         Use this filter instead of designing one from ``loop_models``.
     gammas : sequence of float, default (1.0, 0.5)
@@ -326,7 +343,9 @@ class PeriodicILC:
                     f"trajectory has {period_samples(trajectory)}"
                 )
             return filt, None
-        models = self.loop_models if self.loop_models is not None else loop_models_of(plant)
+        models = self.loop_models
+        if models is None:
+            models = identified_loop_models(plant)
         return filter_for_trajectory(
             trajectory, models, feedback, gammas=self.gammas, margin=self.margin
         )

@@ -12,6 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from piezo_opt.blas import single_threaded_blas
 from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
 from piezo_opt.learning.curve import LearningCurve, RunRecord
@@ -19,7 +20,7 @@ from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import (
     filter_for_trajectory,
     filtered_target,
-    loop_models_of,
+    identified_loop_models,
     period_samples,
     tile_period,
 )
@@ -48,6 +49,7 @@ from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import residual_jacobian_function
 
 __all__ = [
+    "HIDDEN_TOLERANCE",
     "MODES",
     "TARGETS",
     "RunToRunLearner",
@@ -131,6 +133,10 @@ MODES = ("per-run", "per-sample")
 
 INITS = ("least-squares", "zero", "refit")
 
+#: A candidate node count is kept when its predicted tracking error is at most this factor
+#: times the best candidate's (the smallest such J wins).
+HIDDEN_TOLERANCE = 1.2
+
 #: What the network learns after a run: the filtered feedforward of docs/design.md §8
 #: (``Q·(u_ff + L·e) + mean(u_fb)``) or the paper's total control ``u_ff + u_fb``.
 TARGETS = ("filtered", "paper")
@@ -165,6 +171,8 @@ class _SessionState:
     refit_pending: bool = False
     filter: LearningFilter | None = None
     u_range_v: tuple[float, float] | None = None
+    last_target: np.ndarray | None = None
+    hidden_choice: dict[str, Any] | None = None
 
 
 class RunToRunLearner:
@@ -186,16 +194,21 @@ class RunToRunLearner:
 
     Parameters
     ----------
-    n_hidden : int, default 15
-        Hidden nodes J (ignored when ``network`` is given).
+    n_hidden : int or sequence of int, default 15
+        Hidden nodes J (with a ``network``: ignored, unless ``init='refit'``, which re-fits a
+        network of J nodes). Several candidates (target 'filtered' only): at the first
+        learning run each is fitted to the run's target by least squares and the smallest J
+        whose fit residual over one period, mapped through the loop model ``P̂·Ŝ = γ/L`` of
+        the learning filter, costs at most :data:`HIDDEN_TOLERANCE` × the best candidate's
+        tracking error is kept (the capacity the tracked trajectory needs).
     target : {'filtered', 'paper'}, default 'filtered'
         What the network learns after a run (see above). 'filtered' needs a periodic
         reference whose period is a whole number of samples and reference features.
     loop_models : sequence of control.LTI, optional
-        Discrete models u (V) → y (µm) the feedback was designed for, nominal first, from
-        which the learning filter is designed (target 'filtered'). Default: the built-in
-        stage's (:func:`~piezo_opt.control.design.stage_model_set`); a black-box plant
-        needs its identified models (``design_black_box(plant).models.values()``).
+        Discrete models u (V) → y (µm) of the loop, nominal first, from which the learning
+        filter is designed (target 'filtered'). Default: identified on the plant at the start
+        of the session (:func:`~piezo_opt.learning.ilc.identified_loop_models`, the plant as
+        a black box); the loop design's wider model set also works, with a lower Q.
     learning_filter : LearningFilter, optional
         Use this filter (for one period of the tracked reference) instead of designing one.
     mode : {'per-run', 'per-sample'}, default 'per-run'
@@ -275,7 +288,7 @@ class RunToRunLearner:
 
     def __init__(
         self,
-        n_hidden: int = 15,
+        n_hidden: int | Sequence[int] = 15,
         *,
         target: str = "filtered",
         loop_models: Sequence[Any] | None = None,
@@ -357,8 +370,18 @@ class RunToRunLearner:
             return self.init
         return "refit" if self.init == "refit" else "network"
 
-    def _n_hidden(self) -> int:
-        return int(self.network.n_hidden) if self.network is not None else int(self.n_hidden)
+    def _candidates(self) -> tuple[int, ...]:
+        """Candidate node counts of the learned network (the start network's unless re-fitted)."""
+        if self.network is not None and self.init != "refit":
+            return (int(self.network.n_hidden),)
+        if isinstance(self.n_hidden, (Sequence, np.ndarray)):
+            return tuple(self.n_hidden)
+        return (self.n_hidden,)
+
+    def _n_hidden(self) -> int | list[int]:
+        """Hidden nodes as set: one J, or the candidates."""
+        cands = self._candidates()
+        return cands[0] if len(cands) == 1 else list(cands)
 
     def _width_bounds(self) -> tuple[float, float]:
         if self.width_bounds is not None:
@@ -375,7 +398,16 @@ class RunToRunLearner:
         return DEFAULT_OUTPUT_BOUNDS
 
     def _check(self) -> None:
-        _check_hidden(self._n_hidden())
+        cands = self._candidates()
+        if not cands:
+            raise ValueError("n_hidden must hold at least one candidate node count")
+        for j in cands:
+            _check_hidden(j)
+        if len(cands) > 1 and self.target != "filtered":
+            raise ValueError(
+                "several n_hidden candidates are chosen through the learning filter's loop "
+                f"model: they need target='filtered', got target={self.target!r}"
+            )
         _check_bounds(self._width_bounds(), self._output_bounds())
         if self.target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
@@ -439,6 +471,14 @@ class RunToRunLearner:
             e_max and e_rms per run (µm); also stored as ``curve_``, the network as
             ``network_``.
         """
+        # one OpenBLAS thread: the eigenvalues of the learning rates and the least squares of
+        # the start take ~1 s per call with two threads on a busy 2-core machine, 10 ms with
+        # one, and the results do not depend on the machine's thread count
+        with single_threaded_blas():
+            return self._run(plant, trajectory, feedback, seed=seed)
+
+    def _run(self, plant: Any, trajectory: Any, feedback: Any, *, seed: int | None) -> Any:
+        """Run the session of :meth:`run` (its LearningCurve) with the BLAS settings as they are."""
         self._check()
         t_start = time.perf_counter()
         state = self._start(trajectory)
@@ -480,7 +520,9 @@ class RunToRunLearner:
             return self.learning_filter
         if feedback is None:
             raise ValueError("target='filtered' needs the feedback the loop models close")
-        models = self.loop_models if self.loop_models is not None else loop_models_of(plant)
+        models = self.loop_models
+        if models is None:
+            models = identified_loop_models(plant, seed=self.seed)
         filt, _ = filter_for_trajectory(trajectory, list(models), feedback)
         return filt
 
@@ -489,6 +531,8 @@ class RunToRunLearner:
         if state.filter is not None:
             settings["filter_gamma"] = float(state.filter.gamma)
             settings["filter_q_cutoff_hz"] = float(state.filter.q_cutoff_hz)
+        if state.hidden_choice is not None:
+            settings["hidden_choice"] = state.hidden_choice
         return settings
 
     # -- the session's steps -------------------------------------------------------------------
@@ -544,7 +588,6 @@ class RunToRunLearner:
 
     def _learn_from_run(self, state: _SessionState, res: Any) -> dict[str, Any]:
         """Learn from one run's data (scaling and start θ on first use); record fields."""
-        j = self._n_hidden()
         data = self._dataset(res, state)
         if state.refit_pending:
             state.scaler, state.theta, state.refit_pending = None, None, False
@@ -552,9 +595,49 @@ class RunToRunLearner:
             state.scaler = self._scaler(data.X)
         x = state.scaler.transform(data.X)
         if state.theta is None:
-            state.theta = self._initial_theta(x, data.U, j, state.rng)
-        state.theta, info = self._learn(state.theta, x, data.U, j)
+            cands = self._candidates()
+            if len(cands) == 1:
+                state.theta = self._initial_theta(x, data.U, cands[0], state.rng)
+            else:
+                state.theta = self._choose_hidden(state, res, x, data.U, cands)
+        state.theta, info = self._learn(state.theta, x, data.U, state.theta.size // 6)
         return info
+
+    def _choose_hidden(
+        self,
+        state: _SessionState,
+        res: Any,
+        x: np.ndarray,
+        u: np.ndarray,
+        candidates: Sequence[int],
+    ) -> np.ndarray:
+        """Start θ of the candidate J whose fit residual costs the least tracking error.
+
+        Each candidate is initialised on the run's samples (:meth:`_initial_theta`); its
+        residual over the run's last period, ``target − U_n``, moves the error by
+        ``P̂·Ŝ·residual`` (``P̂·Ŝ = γ/L`` on the filter's learned harmonics). The smallest J
+        within :data:`HIDDEN_TOLERANCE` of the best predicted error (µm rms) is kept.
+        """
+        filt = state.filter
+        n = filt.n_period
+        x_period = state.scaler.transform(res.trajectory.features()[-n:])
+        ps = np.zeros(filt.l_gain.size, dtype=complex)
+        learned = filt.l_gain != 0
+        ps[learned] = filt.gamma / filt.l_gain[learned]
+        thetas, errors = {}, {}
+        for j in candidates:
+            theta = self._initial_theta(x, u, j, state.rng)
+            c, b, w = unpack_theta(theta, j)
+            resid = state.last_target - rbf_forward(x_period, c, b, w)
+            moved = np.fft.irfft(ps * np.fft.rfft(resid), n=n)
+            thetas[j], errors[j] = theta, float(np.sqrt(np.mean(moved**2)))
+        best = min(errors.values())
+        chosen = min(j for j in candidates if errors[j] <= HIDDEN_TOLERANCE * best)
+        state.hidden_choice = {
+            "n_hidden": chosen,
+            "predicted_e_rms_um": {str(j): errors[j] for j in candidates},
+        }
+        return thetas[chosen]
 
     def _final_network(self, state: _SessionState) -> RBFNetwork | None:
         """Return the network after the session (the best run's if learning diverged)."""
@@ -572,6 +655,7 @@ class RunToRunLearner:
         u_v = None
         if state.filter is not None:
             nxt = filtered_target(state.filter, res, u_range_v=state.u_range_v)
+            state.last_target = nxt
             u_v = tile_period(nxt, res.u.size)
         return Dataset.from_result(
             res,
@@ -592,11 +676,13 @@ class RunToRunLearner:
         return theta
 
     def _make_network(self, theta: np.ndarray, scaler: FeatureScaler) -> RBFNetwork:
+        n_hidden = theta.size // 6
         if self.network is not None:
             params = {**self.network.get_params(), "compress": scaler.compress}
+            params["n_hidden"] = n_hidden
         else:
             params = {
-                "n_hidden": self._n_hidden(),
+                "n_hidden": n_hidden,
                 "width_bounds": self._width_bounds(),
                 "output_bounds": self._output_bounds(),
                 "regularization": tuple(np.broadcast_to(np.asarray(self.lam, float), (3,))),

@@ -37,7 +37,7 @@ from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.filter import LearningFilter
-from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identified_loop_models
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
@@ -143,6 +143,12 @@ class ReproduceSettings:
         Learning epochs per online run.
     online_periods : int
         Periods of the trajectories of Figs. 8 and 9.
+    online_hidden : tuple of int
+        Candidate node counts of the network online learning re-fits on a trajectory
+        (filtered target; the learner keeps the one whose least-squares fit costs the least
+        tracking error, see :class:`~piezo_opt.learning.learner.RunToRunLearner`): at 100 Hz
+        one period must carry the 21st harmonic, where the built-in stage's 2.1 kHz mode
+        sits (10 runs from PID only: 30 nodes stop at 0.26 µm rms, 60 reach 0.07 µm).
     """
 
     static_duration_s: float = 4.0
@@ -151,6 +157,7 @@ class ReproduceSettings:
     online_runs: int = 10
     online_epochs: int = 300
     online_periods: int = 5
+    online_hidden: tuple[int, ...] = (15, 30, 60, 90)
 
     @staticmethod
     def of(quick: bool) -> ReproduceSettings:
@@ -166,6 +173,7 @@ QUICK = ReproduceSettings(
     online_runs=4,
     online_epochs=100,
     online_periods=3,
+    online_hidden=(15, 30),
 )
 
 
@@ -192,8 +200,10 @@ class StudyContext:
     loop : dict
         How a black-box plant's loop was identified and chosen (empty for the built-in stage).
     models : list of control.LTI
-        The linear models u (V) → y (µm) the loop was designed for, nominal first (the
-        learning filter is designed over them).
+        The linear models u (V) → y (µm) the loop was designed for, nominal first.
+    learning_models : list of control.LTI
+        The loop identified on this plant (:func:`~piezo_opt.learning.ilc.identified_loop_models`),
+        nominal first: the learning filter is designed over them.
     warnings : list of str
         Problems the studies may show (a reference outside the plant's stroke).
     """
@@ -207,6 +217,7 @@ class StudyContext:
     quick: bool = False
     loop: dict[str, Any] = field(default_factory=dict)
     models: list[Any] = field(default_factory=list)
+    learning_models: list[Any] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     def pid(self) -> Any:
@@ -295,10 +306,22 @@ def prepare(
             _say(progress, f"  iteration {k}: objective {obj:.4g} V²")
 
     net.fit(data.X, data.U, progress=report_iter)
+    _say(progress, "identifying the loop for the learning filter")
+    learning_models = identified_loop_models(plant, seed=seed)
     training = {"n_samples": data.n_samples, "features": data.features, **net.fit_report_.to_dict()}
     _say(progress, "  " + net.fit_report_.summary())
     return StudyContext(
-        plant, design, baselines, net, training, seed, quick, loop, list(models.values()), warnings
+        plant,
+        design,
+        baselines,
+        net,
+        training,
+        seed,
+        quick,
+        loop,
+        list(models.values()),
+        learning_models,
+        warnings,
     )
 
 
@@ -522,7 +545,8 @@ def _learning_filter_lines(metrics: dict[str, Any]) -> list[str]:
     if not filters:
         return []
     lines = [
-        "## Learning filter (ILC+FB and OnlineRBFNN+FB, one robust filter for the model set)",
+        "## Learning filter (ILC+FB and OnlineRBFNN+FB; designed over the loop identified on "
+        "this plant)",
         "",
         "| f (Hz) | γ | Q cut-off (Hz) | max predicted contraction |",
         "|---:|---:|---:|---:|",
@@ -632,12 +656,12 @@ _Filters = dict[str, tuple[LearningFilter, dict[str, Any]]]
 def learning_filter(
     ctx: StudyContext, trajectory: trajectories.Trajectory
 ) -> tuple[LearningFilter, dict[str, Any]]:
-    """Design the learning filter for one period of ``trajectory`` over the loop's models.
+    """Design the learning filter for one period of ``trajectory`` over the identified loop.
 
     Returns the filter and its report (chosen γ, Q cut-off (Hz), predicted contraction per
     harmonic), see :func:`~piezo_opt.learning.ilc.filter_for_trajectory`.
     """
-    return filter_for_trajectory(trajectory, ctx.models, ctx.pid())
+    return filter_for_trajectory(trajectory, ctx.learning_models or ctx.models, ctx.pid())
 
 
 def _filter_summary(filt: LearningFilter, report: dict[str, Any]) -> dict[str, Any]:
@@ -701,10 +725,10 @@ def online_learning(
     Starts from the offline network (``from_offline``) or, as in the paper's Algorithm 2,
     from feedback only with a network initialised on the first run's data. With the
     ``'filtered'`` target (docs/design.md §8) the network learns ``Q·(u_ff + L·e)`` plus the
-    DC of ``u_fb``, the learning filter designed over the loop's models, and a start from
-    the offline network re-places the nodes on the trajectory at the first learning run
-    (``init='refit'``); ``'paper'`` learns the total control as Algorithm 2 writes it and
-    refines the offline network as it is.
+    DC of ``u_fb``, the learning filter designed over the loop identified on the plant, and
+    a start from the offline network re-places ``settings.online_hidden`` nodes on the
+    trajectory at the first learning run (``init='refit'``); ``'paper'`` learns the total
+    control as Algorithm 2 writes it and refines the offline network as it is.
 
     Returns
     -------
@@ -715,8 +739,10 @@ def online_learning(
     """
     refit = from_offline and target == "filtered"
     learner = RunToRunLearner(
+        # the paper's learner keeps the offline network's size (the paper's 4-15-1)
+        n_hidden=ctx.settings.online_hidden if target == "filtered" else ctx.network.n_hidden,
         target=target,
-        loop_models=ctx.models or None,
+        loop_models=ctx.learning_models or ctx.models or None,
         learning_filter=learning_filter,
         network=ctx.network if from_offline else None,
         init="refit" if refit else "least-squares",
@@ -741,7 +767,7 @@ def plain_ilc(
     ilc : PeriodicILC
         The learner (``feedforward_``, ``filter_``, ``filter_report_``).
     """
-    ilc = PeriodicILC(n_runs, loop_models=ctx.models or None)
+    ilc = PeriodicILC(n_runs, loop_models=ctx.learning_models or ctx.models or None)
     curve = ilc.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
     return curve, ilc
 
