@@ -10,8 +10,9 @@ covering 0.1 s) every learner runs ``--runs`` runs and the table gives the run a
 ILC+FB (:class:`~piezo_opt.learning.ilc.PeriodicILC`), OnlineRBFNN+FB with the filtered target
 from the offline network (``init='refit'``, as in ``reproduce``) and with the paper's target
 (Algorithm 2), beside PID, IFF+FB and OfflineRBFNN+FB. Then the 100 Hz curves (5 periods)
-on the nominal stage and on stages whose mode is 10 % below and above the nominal (the learning
-filter stays the one designed over the nominal loop's model set), and the unknown trajectory
+on the nominal stage and on stages whose mode is 10 % below and above the nominal, with the
+learning filter identified on each stage (the default: ``identified_loop_models``) and, to show
+why it is per unit, with the filter identified on the nominal stage; and the unknown trajectory
 (4th-order polynomial, period 0.02 s). Targets of issue "learning that converges": Online ≤
 IFF+FB at every frequency; 100 Hz ≤ 0.20 µm within 10 runs, each run ≤ 1.02 × the previous
 (stretch 0.10 µm, also at ±10 %); unknown trajectory ≤ 0.5 µm.
@@ -30,7 +31,7 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.io import write_json
-from piezo_opt.learning.ilc import PeriodicILC
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identified_loop_models
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
@@ -75,11 +76,15 @@ def _curves_100hz(ctx, runs: int) -> dict:
             ctx.plant.params, mode_freq_hz=ctx.plant.params.mode_freq_hz * scale
         )
         stage = PiezoStage(params=params, seed=0)
+        own, _ = filter_for_trajectory(sine, identified_loop_models(stage, seed=0), ctx.pid())
         shifted = dataclasses.replace(ctx, plant=stage)
-        ilc = PeriodicILC(runs, learning_filter=filt)
-        curves = {"ILC+FB": ilc.run(stage, sine, ctx.pid(), seed=0).e_rms_um}
-        curve, _ = online_learning(shifted, sine, n_runs=runs, learning_filter=filt)
-        curves["OnlineRBFNN+FB"] = curve.e_rms_um
+        curves = {}
+        for name, f in (("own filter", own), ("nominal filter", filt)):
+            ilc = PeriodicILC(runs, learning_filter=f)
+            curves[f"ILC+FB, {name}"] = ilc.run(stage, sine, ctx.pid(), seed=0).e_rms_um
+            if name == "own filter":
+                curve, _ = online_learning(shifted, sine, n_runs=runs, learning_filter=f)
+                curves[f"OnlineRBFNN+FB, {name}"] = curve.e_rms_um
         out[label] = {k: [float(v) for v in c] for k, c in curves.items()}
     return out
 
@@ -122,18 +127,19 @@ def main() -> None:
     for label, per in curves.items():
         for name, c in per.items():
             vals = " ".join(f"{v:.3g}" for v in c)
-            print(f"{label:>11} {name:>15}: {vals}   max ratio {_max_ratio(c):.3f}")
+            print(f"{label:>11} {name:>30}: {vals}   max ratio {_max_ratio(c):.3f}")
     print(f"\nunknown trajectory (trigger {unknown['trigger_um']:.3g} µm)")
     for name in ("OnlineRBFNN+FB", "ILC+FB"):
         print(f"{name:>15}: " + " ".join(f"{v:.3g}" for v in unknown[name]))
     online_le_iff = all(r["OnlineRBFNN+FB"] <= r["IFF+FB"] for r in table.values())
-    nominal = curves["nominal"]["OnlineRBFNN+FB"]
+    nominal = curves["nominal"]["OnlineRBFNN+FB, own filter"]
     targets = {
         "online_le_iff_fb_all_freqs": online_le_iff,
         "online_100hz_le_0p20_um": min(nominal) <= 0.20,
         "online_100hz_monotone_1p02": _max_ratio(nominal) <= 1.02,
         "online_100hz_shifted_le_0p20_um": all(
-            min(curves[k]["OnlineRBFNN+FB"]) <= 0.20 for k in ("mode -10 %", "mode +10 %")
+            min(curves[k]["OnlineRBFNN+FB, own filter"]) <= 0.20
+            for k in ("mode -10 %", "mode +10 %")
         ),
         "unknown_trajectory_le_0p5_um": unknown["OnlineRBFNN+FB"][-1] <= 0.5,
     }
