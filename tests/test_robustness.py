@@ -6,8 +6,13 @@ import pytest
 
 from piezo_opt.plant.variation import StageVariation
 from piezo_opt.studies.robustness import (
+    CONFUSION_CONTROLLERS,
     CONTROLLERS,
+    ILC_CONTROLLER,
     ONLINE_CONTROLLER,
+    PAPER_CONTROLLER,
+    REJECTED_CONTROLLER,
+    REJECTED_GAMMA,
     RobustnessConfig,
     evaluate_stage,
     nominal_bundle,
@@ -35,8 +40,25 @@ def test_unperturbed_stage_reproduces_the_nominal_errors(bundle, config):
     """With no variation every drawn stage is the nominal one: Table III exactly."""
     flat = RobustnessConfig(**{**config.__dict__, "variation": StageVariation.none()})
     rows = evaluate_stage(stage_cases(flat)[1], bundle, flat)
-    tracking = [r for r in rows if r["controller"] != ONLINE_CONTROLLER]
+    tracking = [r for r in rows if r["controller"] in CONTROLLERS]
     assert len(tracking) == len(FREQS) * len(CONTROLLERS)
+    learning = {r["controller"]: r for r in rows if r["controller"] not in CONTROLLERS}
+    assert set(learning) == {
+        ONLINE_CONTROLLER,
+        ILC_CONTROLLER,
+        PAPER_CONTROLLER,
+        REJECTED_CONTROLLER,
+    }
+    filt = bundle.learning_filter(50.0)
+    for name in (ONLINE_CONTROLLER, ILC_CONTROLLER):
+        assert learning[name]["filter_gamma"] == filt.gamma
+        assert learning[name]["filter_q_cutoff_hz"] == filt.q_cutoff_hz
+        # the nominal unit's slope extremes lie inside the model set the filter is robust to
+        assert learning[name]["predicted_verdict"] == "contracts"
+        assert learning[name]["predicted_contraction"] < 1.0
+    assert learning[REJECTED_CONTROLLER]["filter_gamma"] == REJECTED_GAMMA
+    assert learning[REJECTED_CONTROLLER]["filter_q_cutoff_hz"] == filt.q_cutoff_hz
+    assert math.isnan(learning[PAPER_CONTROLLER]["filter_gamma"])
     for r in tracking:
         ref = bundle.nominal_metrics[r["controller"]][f"{r['freq_hz']:g}"]
         assert r["e_rms_um"] == pytest.approx(ref["e_rms_um"], rel=1e-12)
@@ -50,26 +72,48 @@ def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkey
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     result, summary = run_robustness(tmp_path, config, workers=1)
     rows = read_sweep_csv(tmp_path / "robustness.csv")
-    per_stage = len(FREQS) * len(CONTROLLERS) + 1
+    per_stage = len(FREQS) * len(CONTROLLERS) + 4  # filtered, γ=2, ILC+FB, paper at 50 Hz
     assert result.n_ok == 3 and result.n_failed == 0 and len(rows) == 3 * per_stage
     assert {r["case_id"] for r in rows} == {"stage-0000", "stage-0001", "stage-0002"}
     for r in rows:
         assert r["status"] == "ok"
         assert 0 < r["e_rms_um"] <= r["e_max_um"] and math.isfinite(r["e_max_um"])
         assert 0.8 * 2100 / math.sqrt(1.3) <= r["mode_freq_hz"] <= 1.2 * 2100
-    online = [r for r in rows if r["controller"] == ONLINE_CONTROLLER]
-    assert len(online) == 3
+    online = [r for r in rows if r["controller"] not in CONTROLLERS]
+    assert len(online) == 3 * 4
     for r in online:
-        assert r["freq_hz"] == 50.0 and r["online_runs"] >= 1
+        assert r["freq_hz"] == 50.0 and r["online_runs"] == 2
         assert r["e_rms_best_um"] <= min(r["e_rms_first_um"], r["e_rms_um"])
-        assert r["predicted_verdict"] in ("contracts", "diverges", "stalls")
-        assert r["measured_verdict"] in ("contracts", "diverges", "stalls")
-    d = [abs(r["predicted_first_ratio"] - r["measured_first_ratio"]) for r in online]
+        assert r["predicted_verdict"] in ("contracts", "diverges")
+        assert r["measured_verdict"] in ("contracts", "diverges")
+        assert r["halved"] == (r["e_rms_um"] <= 0.5 * r["e_rms_first_um"])
+        ratio = r["e_rms_um"] / r["e_rms_first_um"]
+        assert r["measured_first_ratio"] == pytest.approx(ratio)  # two runs: one ratio
+        assert r["max_run_ratio"] == pytest.approx(ratio)
+        assert r["measured_verdict"] == (
+            "contracts" if r["halved"] and ratio <= 1.02 else "diverges"
+        )
+        assert math.isfinite(r["predicted_contraction"]) and r["predicted_contraction"] > 0
+    paper = [r for r in online if r["controller"] == PAPER_CONTROLLER]
+    d = [abs(r["predicted_first_ratio"] - r["measured_first_ratio"]) for r in paper]
     d = [v for v in d if math.isfinite(v)]
     if d:
-        assert summary["online"]["50"]["first_ratio_abs_error_median"] == pytest.approx(
-            float(np.median(d))
+        assert summary["online"]["50"][PAPER_CONTROLLER]["first_ratio_abs_error_median"] == (
+            pytest.approx(float(np.median(d)))
         )
+    for name in (ONLINE_CONTROLLER, ILC_CONTROLLER, PAPER_CONTROLLER, REJECTED_CONTROLLER):
+        s = summary["online"]["50"][name]
+        sel = [r for r in online if r["controller"] == name]
+        stable = [r for r in sel if r["loop_stable"]]
+        assert s["n"] == 3 and s["n_stable_loop"] == len(stable)
+        if stable:
+            assert s["halved_fraction"] == pytest.approx(np.mean([r["halved"] for r in stable]))
+    conf = summary["confusion"]
+    cases = [r for r in online if r["controller"] in CONFUSION_CONTROLLERS]
+    assert conf["n"] + conf["n_excluded"] == len(cases) == 9
+    assert sum(v for row in conf["matrix"].values() for v in row.values()) == conf["n"]
+    assert set(conf["per_controller"]) <= set(CONFUSION_CONTROLLERS)
+    assert summary["learning_filter"]["50"]["gamma"] == bundle.learning_filter(50.0).gamma
     pid = [r["e_rms_um"] for r in rows if r["controller"] == "PID" and r["freq_hz"] == 100.0]
     s = summary["controllers"]["PID"]["100"]
     assert s["n"] == 3 and s["e_rms_um_median"] == pytest.approx(np.median(pid))

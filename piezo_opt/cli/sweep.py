@@ -1,7 +1,9 @@
 """``piezo-opt sweep``: design studies at scale, on local processes or a Dask cluster.
 
 ``piezo-opt sweep robustness`` evaluates every Table III controller (designed and trained
-once on the nominal stage) on N perturbed stages (:mod:`piezo_opt.studies.robustness`);
+once on the nominal stage) on N perturbed stages, with each unit's own run-to-run learning
+(filtered network learner, ILC+FB) and the confusion matrix of the predicted against the
+measured learning verdicts (:mod:`piezo_opt.studies.robustness`);
 ``piezo-opt sweep hyper`` sweeps the network's hidden nodes × λ × η
 (:mod:`piezo_opt.studies.hyper`). Both write their cases as they finish to a journal in ``--out``:
 ``--resume`` continues an interrupted sweep, and a failing case is a row with its error.
@@ -130,14 +132,17 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     rob.add_argument(
         "--online-runs",
         type=nonnegative_int,
-        default=5,
-        help="runs of each unit's own online learning (default 5; 0: none)",
+        default=10,
+        help="runs of each unit's own online learning (default 10; 0: none)",
     )
     rob.add_argument(
         "--online-freqs",
         type=frequency_list,
         default=[10.0, 50.0, 100.0],
-        help="frequencies of the online learning in Hz (default 10,50,100)",
+        help=(
+            "frequencies of the online learning in Hz (default 10,50,100); the confusion "
+            "matrix (paper target, gamma 2) is at the highest"
+        ),
     )
     _common(rob, "results/robustness")
     rob.set_defaults(func=_run_robustness)

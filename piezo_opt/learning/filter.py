@@ -47,7 +47,7 @@ import numpy as np
 from piezo_opt.control.pid import PIDGains, controller_tf
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
-__all__ = ["LearningFilter", "design_learning_filter", "zero_phase_lowpass"]
+__all__ = ["LearningFilter", "design_learning_filter", "loop_ps", "zero_phase_lowpass"]
 
 #: Number of log-spaced candidate cut-offs (Hz) between the fundamental and fs/2 by default.
 N_DEFAULT_CUTOFFS = 24
@@ -222,6 +222,33 @@ def _loop_ps(name: str, plant: Any, ctrl: Any, z: np.ndarray) -> np.ndarray:
     if np.any(np.abs(poles) >= 1.0):
         raise ValueError(f"{name}: the closed loop with the controller is unstable")
     return ps
+
+
+def loop_ps(plant_model: Any, controller: Any, freqs_hz: np.ndarray, fs_hz: float) -> np.ndarray:
+    """Return ``P·S = P/(1 + P·C)`` of a discrete loop at frequencies (µm/V).
+
+    Parameters
+    ----------
+    plant_model : control.LTI
+        Discrete SISO model u (V) → y (µm), ``dt = 1/fs_hz``.
+    controller : control.LTI or PIDGains or object with ``.gains``
+        The feedback, as :func:`design_learning_filter` takes it.
+    freqs_hz : numpy.ndarray
+        Frequencies (Hz), 1-D.
+    fs_hz : float
+        Sample rate (Hz).
+
+    Raises
+    ------
+    ValueError
+        For a bad model or controller, a non-finite or zero ``P·S`` or an unstable loop.
+    """
+    ts = 1.0 / finite_positive("fs_hz", fs_hz)
+    ctrl = _controller_model(controller)
+    _check_discrete("controller", ctrl, ts)
+    _check_discrete("plant_model", plant_model, ts)
+    z = np.exp(2j * np.pi * finite_array("freqs_hz", freqs_hz, ndim=1) * ts)
+    return _loop_ps("plant_model", plant_model, ctrl, z)
 
 
 def design_learning_filter(

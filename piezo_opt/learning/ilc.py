@@ -26,16 +26,20 @@ import numpy as np
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.design import stage_model_set
 from piezo_opt.learning.curve import LearningCurve, RunRecord
-from piezo_opt.learning.filter import LearningFilter, design_learning_filter
+from piezo_opt.learning.filter import LearningFilter, design_learning_filter, loop_ps
 from piezo_opt.plant.protocol import input_range_v
+from piezo_opt.validation import finite_positive
 
 __all__ = [
     "PeriodicILC",
     "filter_for_trajectory",
     "filtered_target",
+    "learning_filter_from_dict",
     "loop_models_of",
     "period_samples",
+    "predicted_contraction",
     "tile_period",
+    "with_gamma",
 ]
 
 
@@ -132,6 +136,95 @@ def filter_for_trajectory(
     return design_learning_filter(
         list(loop_models), feedback, trajectory.fs_hz, n, gammas=gammas, margin=margin
     )
+
+
+def learning_filter_from_dict(data: dict[str, Any]) -> LearningFilter:
+    """Rebuild a :class:`~piezo_opt.learning.filter.LearningFilter` from its ``to_dict()`` form.
+
+    Raises
+    ------
+    ValueError
+        For a missing key or gains of the wrong length or non-finite values.
+    """
+    keys = ("gamma", "q_cutoff_hz", "fs_hz", "n_period", "freqs_hz", "l_gain_real")
+    missing = [k for k in (*keys, "l_gain_imag", "q_gain") if k not in data]
+    if missing:
+        raise ValueError(f"learning filter data lacks {', '.join(missing)}")
+    l_gain = np.asarray(data["l_gain_real"], dtype=float) + 1j * np.asarray(
+        data["l_gain_imag"], dtype=float
+    )
+    return LearningFilter(
+        gamma=float(data["gamma"]),
+        q_cutoff_hz=float(data["q_cutoff_hz"]),
+        fs_hz=float(data["fs_hz"]),
+        n_period=int(data["n_period"]),
+        freqs_hz=np.asarray(data["freqs_hz"], dtype=float),
+        l_gain=l_gain,
+        q_gain=np.asarray(data["q_gain"], dtype=float),
+    )
+
+
+def with_gamma(filt: LearningFilter, gamma: float) -> LearningFilter:
+    """Return the same filter (same ``Q``, same ``P̂·Ŝ``) with learning gain ``gamma`` (-).
+
+    ``L = γ·(P̂·Ŝ)⁻¹`` scales with γ; ``Q`` is kept. Used to show a filter the check rejects.
+    """
+    g = finite_positive("gamma", gamma)
+    return LearningFilter(
+        gamma=g,
+        q_cutoff_hz=filt.q_cutoff_hz,
+        fs_hz=filt.fs_hz,
+        n_period=filt.n_period,
+        freqs_hz=filt.freqs_hz,
+        l_gain=filt.l_gain * (g / filt.gamma),
+        q_gain=filt.q_gain,
+    )
+
+
+def predicted_contraction(
+    filt: LearningFilter, plant_models: Sequence[Any], feedback: Any
+) -> tuple[np.ndarray, float]:
+    """Return the convergence check of a learning filter on other plant models.
+
+    The factor of harmonic ``k`` on a model ``P`` is ``|Q_k|·|1 − L_k·P·S|``, i.e.
+    ``|Q|·|1 − γ·P·S/(P̂·Ŝ)|`` with the filter's own ``P̂·Ŝ`` (docs/design.md §8); the
+    learned harmonics are those of :func:`~piezo_opt.learning.filter.design_learning_filter`
+    (1 … below Nyquist). Below 1 at every harmonic, the iteration contracts monotonically
+    on these models.
+
+    Parameters
+    ----------
+    filt : LearningFilter
+        The filter.
+    plant_models : sequence of control.LTI
+        Discrete models u (V) → y (µm), ``dt = 1/filt.fs_hz`` (e.g. one unit's models at its
+        slope extremes, :func:`~piezo_opt.control.robust.slope_extreme_models`).
+    feedback : object
+        The feedback law the filter was designed with (LTI, ``PIDGains`` or an object with
+        ``transfer_function()`` or ``.gains``).
+
+    Returns
+    -------
+    per_harmonic : numpy.ndarray
+        The maximum over the models of the factor at each learned harmonic
+        ``k·fs/N``, ``k = 1 … (N − 1)//2`` (-).
+    worst : float
+        Its maximum (-).
+
+    Raises
+    ------
+    ValueError
+        For no models, a bad model or feedback, or a loop that is unstable on a model.
+    """
+    models = list(plant_models)
+    if not models:
+        raise ValueError("plant_models must hold at least one model")
+    learned = np.arange(1, (filt.n_period - 1) // 2 + 1)
+    freqs = filt.freqs_hz[learned]
+    q, l_gain = filt.q_gain[learned], filt.l_gain[learned]
+    factors = [q * np.abs(1.0 - l_gain * loop_ps(m, feedback, freqs, filt.fs_hz)) for m in models]
+    per_harmonic = np.max(factors, axis=0)
+    return per_harmonic, float(per_harmonic.max())
 
 
 def _last_period(signal: np.ndarray, n: int) -> np.ndarray:

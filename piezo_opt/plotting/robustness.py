@@ -119,34 +119,61 @@ def plot_online_recovery(
     rows: Sequence[Mapping[str, Any]],
     nominal: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
 ) -> Figure:
-    """Per-unit online learning: e_rms (µm) of the first against the last run.
+    """Per-unit learning: e_rms (µm) of the first against the last run, per learner.
 
-    Points below the diagonal improved; the dashed line is the nominal network's error on
-    the nominal stage. One panel per learning frequency.
+    Every row with a first-run error (``e_rms_first_um``: the learners) is a point; points
+    below the diagonal improved, below the dotted line (half the first run) halved. The
+    dashed line is the nominal network's error on the nominal stage. One panel per
+    learning frequency; the legend gives the fraction that halved per learner.
 
     Parameters
     ----------
     rows : sequence of dict
-        Robustness rows; the ``OnlineRBFNN+FB`` ones are used.
+        Robustness rows; those with ``e_rms_first_um`` are used.
     nominal : dict, optional
         Nominal-stage errors (``nominal["OfflineRBFNN+FB"][f"{f:g}"]["e_rms_um"]``).
     """
-    online = [r for r in rows if r["controller"] == "OnlineRBFNN+FB"]
+    online = [r for r in rows if _finite(r.get("e_rms_first_um"))]
     freqs = sorted({float(r["freq_hz"]) for r in online})
-    fig = Figure(figsize=(3.0 * len(freqs) + 0.4, 3.2), layout="constrained")
+    names = list(dict.fromkeys(r["controller"] for r in online))
+    markers = dict(zip(names, "osD^v<>", strict=False))
+    fig = Figure(figsize=(3.4 * len(freqs) + 0.4, 3.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(freqs)))
     for ax, f in zip(axes, freqs, strict=True):
-        sel = _by(online, "OnlineRBFNN+FB", f)
-        first = np.array([r["e_rms_first_um"] for r in sel])
-        last = np.array([r["e_rms_um"] for r in sel])
-        ax.loglog(first, last, "o", ms=3, color=controller_color("OnlineRBFNN+FB"), alpha=0.7)
-        lim = [min(first.min(), last.min()) * 0.8, max(first.max(), last.max()) * 1.25]
+        lo, hi = np.inf, 0.0
+        for name in names:
+            sel = _by(online, name, f)
+            if not sel:
+                continue
+            first = np.array([r["e_rms_first_um"] for r in sel])
+            last = np.array([r["e_rms_um"] for r in sel])
+            lo, hi = min(lo, first.min(), last.min()), max(hi, first.max(), last.max())
+            ax.loglog(
+                first,
+                last,
+                markers.get(name, "o"),
+                ms=3,
+                mfc="none" if "Online" in name and name != "OnlineRBFNN+FB" else None,
+                color=controller_color(name),
+                alpha=0.7,
+                label=f"{name}: {np.mean(last <= 0.5 * first):.0%} halved",
+            )
+        lim = [lo * 0.8, hi * 1.25]
         ax.plot(lim, lim, "k-", lw=0.8)
+        ax.plot(lim, [0.5 * v for v in lim], "k:", lw=0.8)
         ref = (nominal or {}).get("OfflineRBFNN+FB", {}).get(f"{f:g}")
         if ref is not None:
             ax.axhline(ref["e_rms_um"], color="k", ls="--", lw=0.8)
         ax.set_xlabel("e_rms, first run (µm)")
-        ax.set_title(f"{f:g} Hz: {np.mean(last < first):.0%} improved", fontsize=9)
+        ax.set_title(f"{f:g} Hz", fontsize=9)
+        ax.legend(fontsize=6, loc="upper left")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("e_rms, last run (µm)")
     return fig
+
+
+def _finite(value: Any) -> bool:
+    try:
+        return bool(np.isfinite(float(value)))
+    except (TypeError, ValueError):
+        return False

@@ -3,18 +3,29 @@
 A lab builds many stages and each differs (resonance, damping, hysteresis, creep, amplifier
 lag, load). This study designs and trains every Table III controller **once on the nominal
 stage** (:func:`nominal_bundle`: the designed loop, the identified IFF and IFF+FB
-feedforwards, the offline RBF network) and evaluates them unchanged on N stages drawn by
-:func:`piezo_opt.plant.variation.draw_stage`. Optionally each unit also runs its own
-run-to-run online learning from the nominal network (:class:`RunToRunLearner`, divergence
-guard on, as a unit in the field would), and the convergence check of
-:mod:`piezo_opt.learning.convergence` predicts, for that unit's linearised loop, whether the
-learning contracts; the prediction is recorded beside the measured verdict.
+feedforwards, the offline RBF network, and one robust learning filter per online frequency,
+``L = γ·(P̂·Ŝ)⁻¹`` and ``Q`` designed over the nominal loop's model set, docs/design.md §8)
+and evaluates them unchanged on N stages drawn by :func:`piezo_opt.plant.variation.draw_stage`.
+
+Optionally each unit also learns run to run, as a unit in the field would:
+``OnlineRBFNN+FB`` (the network learner with the filtered target, from the nominal network
+re-placed on the trajectory at its first learning run) and ``ILC+FB`` (plain periodic ILC of
+``u_ff``), both through the bundle's filter. At the highest online frequency the same unit
+also runs under the paper's target (``OnlineRBFNN+FB, paper target``, Algorithm 2) and with
+the filter's γ replaced by :data:`REJECTED_GAMMA` (``OnlineRBFNN+FB, γ=2``, same ``Q``).
+Every learning row carries a predicted verdict from the unit's own linear models at its
+slope extremes (:func:`~piezo_opt.control.robust.slope_extreme_models`): for the filtered
+rows the filter's check ``max |Q|·|1 − γ·P·S/(P̂·Ŝ)|`` over harmonics and models
+(:func:`~piezo_opt.learning.ilc.predicted_contraction`, 'contracts' below 1), for the paper
+row the convergence check of :mod:`piezo_opt.learning.convergence`; and a measured verdict
+(:func:`learning_verdict`). :func:`confusion_matrix` compares them.
 
 One case is one stage; its rows (one per controller × frequency) carry the drawn stage
 parameters. :func:`run_robustness` maps the cases with :func:`piezo_opt.sweep.runner.run_sweep`
 (process pool or Dask, journal, resume), then writes the tidy table ``robustness.csv``,
 ``robustness_summary.json`` (median / 95th percentile / max e_rms per controller and
-frequency, the stage parameter that matters most, online recovery) and the figures.
+frequency, the stage parameter that matters most, the learners' success rates, the
+confusion matrix of the verdicts) and the figures.
 """
 
 from __future__ import annotations
@@ -36,8 +47,16 @@ from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.loop import analyse_loop
 from piezo_opt.control.robust import slope_extreme_models
 from piezo_opt.io import save_figure, write_json
+from piezo_opt.learning.curve import LearningCurve
+from piezo_opt.learning.filter import LearningFilter
+from piezo_opt.learning.ilc import (
+    PeriodicILC,
+    learning_filter_from_dict,
+    predicted_contraction,
+    with_gamma,
+)
 from piezo_opt.learning.learner import RunToRunLearner
-from piezo_opt.learning.measured import measured_verdict, predict_and_measure
+from piezo_opt.learning.measured import predict_and_measure
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
@@ -48,17 +67,26 @@ from piezo_opt.plotting.robustness import (
 )
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
-from piezo_opt.studies.reproduce import prepare, table3, table3_metrics
+from piezo_opt.studies.reproduce import learning_filter, prepare, table3, table3_metrics
 from piezo_opt.sweep.journal import Case, code_fingerprint
 from piezo_opt.sweep.results import SweepResult
 from piezo_opt.sweep.runner import run_sweep
 
 __all__ = [
+    "CONFUSION_CONTROLLERS",
     "CONTROLLERS",
+    "ILC_CONTROLLER",
+    "LEARNING_CONTROLLERS",
     "ONLINE_CONTROLLER",
+    "PAPER_CONTROLLER",
+    "REJECTED_CONTROLLER",
+    "REJECTED_GAMMA",
     "NominalBundle",
     "RobustnessConfig",
+    "confusion_matrix",
     "evaluate_stage",
+    "learning_verdict",
+    "markdown_summary",
     "nominal_bundle",
     "run_robustness",
     "stage_cases",
@@ -70,8 +98,33 @@ __all__ = [
 CONTROLLERS = ("PID", "IFF", "IFF+FB", "OfflineRBFNN+FB")
 
 
-#: Name of the rows of the per-unit online learning variant.
+#: Rows of each unit's own network learner (filtered target, the bundle's learning filter).
 ONLINE_CONTROLLER = "OnlineRBFNN+FB"
+
+#: Rows of each unit's plain periodic ILC + feedback (the bundle's learning filter).
+ILC_CONTROLLER = "ILC+FB"
+
+#: Rows of the unit's network learner under the paper's target (highest online frequency).
+PAPER_CONTROLLER = "OnlineRBFNN+FB, paper target"
+
+#: Learning gain of the rows whose filter keeps ``Q`` but has a γ the check rejects.
+REJECTED_GAMMA = 2.0
+
+#: Rows of the unit's filtered network learner with γ = :data:`REJECTED_GAMMA`.
+REJECTED_CONTROLLER = "OnlineRBFNN+FB, γ=2"
+
+#: Learning rows at every online frequency.
+LEARNING_CONTROLLERS = (ONLINE_CONTROLLER, ILC_CONTROLLER)
+
+#: Learning rows of the confusion matrix (the highest online frequency).
+CONFUSION_CONTROLLERS = (ONLINE_CONTROLLER, PAPER_CONTROLLER, REJECTED_CONTROLLER)
+
+#: Measured verdict: a session contracts when its last run's e_rms is at most this fraction
+#: of run 1's ...
+VERDICT_CUT = 0.5
+
+#: ... and no run's e_rms exceeds the previous run's by more than this fraction (-).
+VERDICT_RISE_TOL = 0.02
 
 
 #: Controllers whose feedforward is a fixed signal computed on the nominal stage.
@@ -111,7 +164,8 @@ class RobustnessConfig:
     online_runs : int
         Runs of each unit's own online learning (0: no online variant).
     online_freqs_hz : tuple of float
-        Sine frequencies (Hz) at which each unit learns online.
+        Sine frequencies (Hz) at which each unit learns online; the paper-target and γ = 2
+        rows of the confusion matrix are at the highest.
     online_periods : int
         Sine periods per online run.
     online_epochs : int
@@ -124,7 +178,7 @@ class RobustnessConfig:
     seed: int = 0
     freqs_hz: tuple[float, ...] = TABLE3_FREQS_HZ
     variation: StageVariation = field(default_factory=StageVariation)
-    online_runs: int = 5
+    online_runs: int = 10
     online_freqs_hz: tuple[float, ...] = (10.0, 50.0, 100.0)
     online_periods: int = 5
     online_epochs: int = 300
@@ -186,6 +240,13 @@ class NominalBundle:
         ``[controller][f"{f:g}"] = {e_max_um, e_rms_um}`` on the nominal stage (µm).
     seed : int
         Seed the bundle was made with.
+    learning_filters : dict
+        ``learning_filters[f"{f:g}"]``: the robust learning filter for one period of the
+        online sine at f, designed once over the nominal loop's model set, in
+        :meth:`LearningFilter.to_dict` form (workers do not redesign it).
+    filter_reports : dict
+        ``filter_reports[f"{f:g}"]``: its γ, ``Q`` cut-off (Hz) and the largest predicted
+        contraction over the model set (-).
     """
 
     nominal: StageParams
@@ -195,6 +256,8 @@ class NominalBundle:
     network: dict[str, Any]
     nominal_metrics: dict[str, dict[str, dict[str, float]]]
     seed: int
+    learning_filters: dict[str, dict[str, Any]] = field(default_factory=dict)
+    filter_reports: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def fingerprint(self) -> str:
         """SHA-256 of the controllers' data: a resumed sweep must use the same controllers.
@@ -206,6 +269,7 @@ class NominalBundle:
         network = {k: v for k, v in self.network.items() if k != "fit_report"}
         h.update(json.dumps(network, sort_keys=True).encode())
         h.update(json.dumps(self.design.to_dict(), sort_keys=True, default=str).encode())
+        h.update(json.dumps(self.learning_filters, sort_keys=True).encode())
         for name in sorted(self.feedforward_v):
             for f in sorted(self.feedforward_v[name]):
                 h.update(f"{name}/{f}".encode())
@@ -216,6 +280,20 @@ class NominalBundle:
         """Return a fresh copy of the nominal offline network."""
         return RBFNetwork.from_dict(self.network)
 
+    def learning_filter(self, freq_hz: float) -> LearningFilter:
+        """Return the robust learning filter of the online sine at ``freq_hz`` (Hz).
+
+        Raises
+        ------
+        ValueError
+            If the bundle has no filter for that frequency.
+        """
+        key = _fkey(freq_hz)
+        if key not in self.learning_filters:
+            have = ", ".join(self.learning_filters) or "none"
+            raise ValueError(f"the bundle has no learning filter for {key} Hz (has: {have})")
+        return learning_filter_from_dict(self.learning_filters[key])
+
 
 def nominal_bundle(
     config: RobustnessConfig, *, progress: Callable[[str], None] | None = None
@@ -225,7 +303,8 @@ def nominal_bundle(
     Parameters
     ----------
     config : RobustnessConfig
-        Uses ``seed``, ``freqs_hz`` and ``quick``.
+        Uses ``seed``, ``freqs_hz``, ``quick`` and, with online learning, ``online_freqs_hz``
+        and ``online_periods`` (one learning filter per online frequency).
     progress : callable, optional
         Receives one line per step.
 
@@ -245,6 +324,17 @@ def nominal_bundle(
         ff["IFF+FB"][_fkey(f)] = np.asarray(ctx.baselines.iff_fb.feedforward(traj), dtype=float)
         ff["OfflineRBFNN+FB"][_fkey(f)] = np.asarray(ctx.network.feedforward(traj), dtype=float)
     metrics = table3_metrics(table3(ctx, config.freqs_hz))
+    filters: dict[str, dict[str, Any]] = {}
+    reports: dict[str, dict[str, float]] = {}
+    for f in config.online_freqs_hz if config.online_runs else ():
+        traj = trajectories.sine(f, n_periods=config.online_periods, fs_hz=stage.fs)
+        filt, report = learning_filter(ctx, traj)
+        filters[_fkey(f)] = filt.to_dict()
+        reports[_fkey(f)] = {
+            "gamma": float(filt.gamma),
+            "q_cutoff_hz": float(filt.q_cutoff_hz),
+            "max_contraction": float(report["max_contraction"]),
+        }
     return NominalBundle(
         nominal=stage.params,
         design=ctx.design,
@@ -253,6 +343,8 @@ def nominal_bundle(
         network=ctx.network.to_dict(),
         nominal_metrics=metrics,
         seed=config.seed,
+        learning_filters=filters,
+        filter_reports=reports,
     )
 
 
@@ -284,16 +376,34 @@ def _tracking_rows(
     return rows
 
 
-def _measured_verdict(e_rms_um: np.ndarray, tol: float) -> str:
-    """Verdict of a guarded learning curve: its ratios up to the first rise (the guard)."""
-    ratios = e_rms_um[1:] / e_rms_um[:-1]
-    rises = np.flatnonzero(ratios > 1.0 + tol)
-    if rises.size:
-        ratios = ratios[: rises[0] + 1]
-    return measured_verdict(ratios, tol=tol)
+def learning_verdict(
+    e_rms_um: Sequence[float] | np.ndarray,
+    *,
+    cut: float = VERDICT_CUT,
+    rise_tol: float = VERDICT_RISE_TOL,
+) -> str:
+    """Measured verdict of a learning session from its e_rms per run (µm).
+
+    'contracts' when the last run's e_rms is at most ``cut`` × run 1's and no run exceeds
+    the previous one by more than ``rise_tol`` (a monotone session that at least halved the
+    error by default); else 'diverges' (the error rose — typically just before a divergence
+    guard restored the best run — or did not fall enough).
+
+    Raises
+    ------
+    ValueError
+        For fewer than two runs or e_rms values that are not finite and > 0.
+    """
+    e = np.asarray(e_rms_um, dtype=float)
+    if e.ndim != 1 or e.size < 2:
+        raise ValueError(f"a verdict needs the e_rms of at least 2 runs, got {e.size}")
+    if not (np.all(np.isfinite(e)) and np.all(e > 0)):
+        raise ValueError("e_rms_um must be finite and > 0 µm")
+    monotone = bool(np.all(e[1:] <= (1.0 + rise_tol) * e[:-1]))
+    return "contracts" if monotone and e[-1] <= cut * e[0] else "diverges"
 
 
-def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
+def _loop_columns(models: Sequence[Any], bundle: NominalBundle) -> dict[str, Any]:
     """Return the nominal loop's stability and margins on this unit, worse slope extreme.
 
     The unit's discrete linear models at its smallest and largest hysteresis slope
@@ -301,7 +411,7 @@ def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
     :func:`analyse_loop`; stable means stable at both, the margins are the smaller and the
     |S| peak the larger of the two.
     """
-    reps = [analyse_loop(m, bundle.design.gains) for m in slope_extreme_models(stage.params)]
+    reps = [analyse_loop(m, bundle.design.gains) for m in models]
     return {
         "loop_stable": all(r.stable for r in reps),
         "loop_gain_margin_db": float(min(r.gain_margin_db for r in reps)),
@@ -310,49 +420,118 @@ def _loop_columns(stage: PiezoStage, bundle: NominalBundle) -> dict[str, Any]:
     }
 
 
-def _online_rows(
-    stage: PiezoStage, bundle: NominalBundle, config: RobustnessConfig
-) -> list[dict[str, Any]]:
+def _learning_row(
+    name: str,
+    freq_hz: float,
+    curve: LearningCurve,
+    predicted: tuple[str, float],
+    filt: LearningFilter | None,
+    predicted_first_ratio: float = math.nan,
+) -> dict[str, Any]:
+    """One learning row: errors per run (µm), verdicts, the filter used."""
+    e_rms = np.asarray(curve.e_rms_um, dtype=float)
+    ratios = e_rms[1:] / e_rms[:-1]
+    return {
+        "controller": name,
+        "freq_hz": float(freq_hz),
+        "e_max_um": float(curve.e_max_um[-1]),
+        "e_rms_um": float(e_rms[-1]),
+        "e_rms_first_um": float(e_rms[0]),
+        "e_rms_best_um": float(e_rms.min()),
+        "online_runs": int(e_rms.size),
+        "online_stop_reason": str(curve.stop_reason),
+        "halved": bool(e_rms[-1] <= VERDICT_CUT * e_rms[0]),
+        "max_run_ratio": float(ratios.max()),
+        "predicted_verdict": predicted[0],
+        "predicted_contraction": predicted[1],
+        "predicted_first_ratio": predicted_first_ratio,
+        "measured_first_ratio": float(ratios[0]),
+        "measured_verdict": learning_verdict(e_rms),
+        "filter_gamma": math.nan if filt is None else float(filt.gamma),
+        "filter_q_cutoff_hz": math.nan if filt is None else float(filt.q_cutoff_hz),
+    }
 
+
+def _filter_prediction(
+    filt: LearningFilter, models: Sequence[Any], feedback: Any
+) -> tuple[str, float]:
+    """Verdict of the filter's check on the unit's models: ('contracts' | 'diverges', max)."""
+    try:
+        _, worst = predicted_contraction(filt, models, feedback)
+    except ValueError as exc:  # this unit's linear loop is unstable
+        return f"not predicted: {exc}", math.nan
+    return ("contracts" if worst < 1.0 else "diverges"), worst
+
+
+def _online_rows(
+    stage: PiezoStage, models: Sequence[Any], bundle: NominalBundle, config: RobustnessConfig
+) -> list[dict[str, Any]]:
+    """Return the unit's learning rows.
+
+    The filtered learner and ILC+FB at every online frequency; at the highest also the
+    paper's target and the filter with γ = :data:`REJECTED_GAMMA`.
+    """
     rows = []
+    gains = bundle.design.gains
     for f in config.online_freqs_hz:
         traj = trajectories.sine(f, n_periods=config.online_periods, fs_hz=stage.fs)
-        learner = RunToRunLearner(
-            target="paper",
-            network=bundle.network_model(),
-            n_runs=config.online_runs,
-            seed=config.seed,
-            epochs=config.online_epochs,
-        )
-        pid = bundle.design.controller()
-        try:
-            check, curve, cmp = predict_and_measure(
-                stage, pid, traj, learner, controller=bundle.design.gains, seed=config.seed
+        filt = bundle.learning_filter(f)
+        filters = [(ONLINE_CONTROLLER, filt)]
+        if f == max(config.online_freqs_hz):
+            filters.append((REJECTED_CONTROLLER, with_gamma(filt, REJECTED_GAMMA)))
+        for name, flt in filters:
+            learner = RunToRunLearner(
+                target="filtered",
+                learning_filter=flt,
+                network=bundle.network_model(),
+                init="refit",
+                n_runs=config.online_runs,
+                seed=config.seed,
+                epochs=config.online_epochs,
             )
-            predicted, rho = check.verdict, float(check.contraction)
-            predicted_ratio, tol = cmp.get("predicted_first_ratio"), check.tol
-        except (ValueError, RuntimeError) as exc:  # e.g. this unit's linear loop is unstable
-            curve = learner.run(stage, traj, pid, seed=config.seed)
-            predicted, rho, predicted_ratio, tol = f"not predicted: {exc}", math.nan, None, 1e-3
-        e_rms = np.asarray(curve.e_rms_um, dtype=float)
-        rows.append(
-            {
-                "controller": ONLINE_CONTROLLER,
-                "freq_hz": float(f),
-                "e_max_um": float(curve.e_max_um[-1]),
-                "e_rms_um": float(e_rms[-1]),
-                "e_rms_first_um": float(e_rms[0]),
-                "e_rms_best_um": float(e_rms.min()),
-                "online_runs": int(e_rms.size),
-                "online_stop_reason": str(curve.stop_reason),
-                "predicted_verdict": predicted,
-                "predicted_contraction": rho,
-                "predicted_first_ratio": math.nan if predicted_ratio is None else predicted_ratio,
-                "measured_first_ratio": float(e_rms[1] / e_rms[0]) if e_rms.size > 1 else math.nan,
-                "measured_verdict": _measured_verdict(e_rms, tol),
-            }
-        )
+            curve = learner.run(stage, traj, bundle.design.controller(), seed=config.seed)
+            predicted = _filter_prediction(flt, models, gains)
+            rows.append(_learning_row(name, f, curve, predicted, flt))
+        ilc = PeriodicILC(config.online_runs, learning_filter=filt)
+        curve = ilc.run(stage, traj, bundle.design.controller(), seed=config.seed)
+        predicted = _filter_prediction(filt, models, gains)
+        rows.append(_learning_row(ILC_CONTROLLER, f, curve, predicted, filt))
+        if f == max(config.online_freqs_hz):
+            rows.append(_paper_row(stage, traj, bundle, config))
     return rows
+
+
+def _paper_row(
+    stage: PiezoStage, traj: Any, bundle: NominalBundle, config: RobustnessConfig
+) -> dict[str, Any]:
+    """Return the row of the unit's network learner under the paper's target.
+
+    Predicted by the convergence check (the existing predict-and-measure path).
+
+    The check's 'contracts' is 'contracts'; its 'diverges' and 'stalls' are 'diverges' (not
+    a contraction) for the two-class confusion matrix.
+    """
+    f = 1.0 / traj.period_s
+    learner = RunToRunLearner(
+        target="paper",
+        network=bundle.network_model(),
+        n_runs=config.online_runs,
+        seed=config.seed,
+        epochs=config.online_epochs,
+    )
+    pid = bundle.design.controller()
+    try:
+        check, curve, cmp = predict_and_measure(
+            stage, pid, traj, learner, controller=bundle.design.gains, seed=config.seed
+        )
+        verdict = "contracts" if check.verdict == "contracts" else "diverges"
+        predicted = (verdict, float(check.contraction))
+        first = cmp.get("predicted_first_ratio")
+    except (ValueError, RuntimeError) as exc:  # e.g. this unit's linear loop is unstable
+        curve = learner.run(stage, traj, pid, seed=config.seed)
+        predicted, first = (f"not predicted: {exc}", math.nan), None
+    first = math.nan if first is None else float(first)
+    return _learning_row(PAPER_CONTROLLER, f, curve, predicted, None, first)
 
 
 def evaluate_stage(case: Case, bundle: NominalBundle, config: RobustnessConfig) -> list[dict]:
@@ -371,19 +550,24 @@ def evaluate_stage(case: Case, bundle: NominalBundle, config: RobustnessConfig) 
     -------
     list of dict
         One row per controller × frequency: e_max_um, e_rms_um (µm, last period, true
-        position), saturated_fraction, the drawn stage parameters (units in their names)
-        and the nominal loop's stability and margins on this unit (dB, deg); online rows
-        also carry the first / best e_rms (µm), the predicted and measured first-run error
-        ratio and learning verdicts.
+        position; of the last run for a learner), saturated_fraction, the drawn stage
+        parameters (units in their names) and the nominal loop's stability and margins on
+        this unit (dB, deg); learning rows (:data:`LEARNING_CONTROLLERS` per online
+        frequency, :data:`PAPER_CONTROLLER` and :data:`REJECTED_CONTROLLER` at the highest)
+        also carry the first / best e_rms (µm), ``halved`` (last ≤ half of run 1), the
+        largest run-to-run ratio, the predicted verdict and contraction, the measured verdict
+        (:func:`learning_verdict`), the first-run error ratios (predicted for the paper row
+        only) and the filter's γ and ``Q`` cut-off (Hz).
     """
     params, drawn = draw_stage(
         config.variation, bundle.nominal, config.seed, int(case.params["stage_index"])
     )
     stage = PiezoStage(params=params, seed=config.seed)
-    drawn = {**drawn, **_loop_columns(stage, bundle)}
+    models = slope_extreme_models(stage.params)
+    drawn = {**drawn, **_loop_columns(models, bundle)}
     rows = _tracking_rows(stage, bundle, config)
     if config.online_runs:
-        rows += _online_rows(stage, bundle, config)
+        rows += _online_rows(stage, models, bundle, config)
     return [{**drawn, **row} for row in rows]
 
 
@@ -412,11 +596,15 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
         ``controllers[name][f"{f:g}"]``: n, median / p95 / max of e_rms_um and e_max_um (µm),
         the nominal e_rms_um, and the stage parameter with the largest |Spearman ρ| against
         e_rms, of the parameter or of its distance from the median (which catches errors
-        growing both ways from the nominal); ``online[f"{f:g}"]``: units that improved,
-        that recovered the nominal offline error (within 10 %), the agreement of predicted
-        and measured learning verdicts and first-run error ratios; ``loop``: units on which
-        the nominal loop is unstable, 5th-percentile margins (dB, deg); ``n_stages``,
-        ``n_failed``.
+        growing both ways from the nominal); ``online[f"{f:g}"][name]`` per learning
+        controller: units, units with a stable loop, the fraction of those that halved
+        e_rms from run 1 by the last run (``halved_fraction``, the robustness target),
+        improved, monotone, the median first / last e_rms (µm), predicted and measured
+        verdict counts; ``confusion``: :func:`confusion_matrix` of the
+        :data:`CONFUSION_CONTROLLERS` rows at the highest online frequency;
+        ``learning_filter``: the bundle's γ, ``Q`` cut-off (Hz) and nominal-set contraction
+        per online frequency; ``loop``: units on which the nominal loop is unstable,
+        5th-percentile margins (dB, deg); ``n_stages``, ``n_failed``.
     """
     ok = [r for r in rows if r.get("status", "ok") == "ok"]
     failed = {r["case_id"] for r in rows if r.get("status") == "failed"}
@@ -433,15 +621,22 @@ def summarise(rows: Sequence[dict[str, Any]], bundle: NominalBundle | None = Non
     if stages and "loop_stable" in stages[0]:
         out["loop"] = _loop_summary(stages)
     freqs = sorted({float(r["freq_hz"]) for r in ok})
-    for name in [*CONTROLLERS, ONLINE_CONTROLLER]:
+    names = [*CONTROLLERS, *LEARNING_CONTROLLERS, PAPER_CONTROLLER, REJECTED_CONTROLLER]
+    for name in names:
         for f in freqs:
             sel = [r for r in ok if r["controller"] == name and float(r["freq_hz"]) == f]
             if not sel:
                 continue
             key = _fkey(f)
             out["controllers"].setdefault(name, {})[key] = _error_summary(sel, bundle, name, key)
-            if name == ONLINE_CONTROLLER:
-                out["online"][key] = _online_summary(sel, bundle, key)
+            if name not in CONTROLLERS:
+                out["online"].setdefault(key, {})[name] = _online_summary(sel, bundle, key)
+    learned = [r for r in ok if r["controller"] in CONFUSION_CONTROLLERS]
+    if learned:
+        top = max(float(r["freq_hz"]) for r in learned)
+        out["confusion"] = confusion_matrix([r for r in learned if float(r["freq_hz"]) == top])
+    if bundle is not None and bundle.filter_reports:
+        out["learning_filter"] = dict(bundle.filter_reports)
     return out
 
 
@@ -486,20 +681,29 @@ def _error_summary(
         "spearman_rho_abs_deviation": ranks_dev,
     }
     if bundle is not None:
-        nominal = "OfflineRBFNN+FB" if name == ONLINE_CONTROLLER else name
+        nominal = "OfflineRBFNN+FB" if name in CONFUSION_CONTROLLERS else name
         ref = bundle.nominal_metrics.get(nominal, {}).get(key)
         entry["nominal_e_rms_um"] = ref["e_rms_um"] if ref else None
     return entry
 
 
 def _online_summary(sel: list[dict], bundle: NominalBundle | None, key: str) -> dict:
+    """Success rates of one learning controller at one frequency (over stable-loop units)."""
     first = np.array([r["e_rms_first_um"] for r in sel], dtype=float)
     final = np.array([r["e_rms_um"] for r in sel], dtype=float)
+    stable = [r for r in sel if r.get("loop_stable", True)]
     predicted = [r["predicted_verdict"] for r in sel]
     measured = [r["measured_verdict"] for r in sel]
     summary: dict[str, Any] = {
         "n": len(sel),
+        "n_stable_loop": len(stable),
+        "halved_fraction": (
+            float(np.mean([bool(r["halved"]) for r in stable])) if stable else None
+        ),
         "improved_fraction": float(np.mean(final < first)),
+        "monotone_fraction": float(
+            np.mean([r["max_run_ratio"] <= 1.0 + VERDICT_RISE_TOL for r in sel])
+        ),
         "e_rms_first_um_median": float(np.median(first)),
         "e_rms_final_um_median": float(np.median(final)),
         "verdict_agreement": float(
@@ -515,6 +719,74 @@ def _online_summary(sel: list[dict], bundle: NominalBundle | None, key: str) -> 
         summary["nominal_offline_e_rms_um"] = ref["e_rms_um"]
         summary["recovered_fraction"] = float(np.mean(final <= 1.1 * ref["e_rms_um"]))
     return summary
+
+
+_CLASSES = ("contracts", "diverges")
+
+
+def confusion_matrix(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Predicted × measured learning verdicts of learning rows, with balanced accuracy.
+
+    Rows on a unit whose nominal loop is unstable (``loop_stable`` False) or without a
+    prediction (``predicted_verdict`` not 'contracts' / 'diverges') are left out and
+    counted.
+
+    Parameters
+    ----------
+    rows : sequence of dict
+        Learning rows (``controller``, ``predicted_verdict``, ``measured_verdict``,
+        optionally ``loop_stable``).
+
+    Returns
+    -------
+    dict
+        ``n`` (cases used), ``n_excluded``, ``matrix[predicted][measured]`` counts,
+        ``per_controller[name]`` the same matrix per controller, ``class_fractions``
+        (measured classes over the cases used), ``recall`` per measured class,
+        ``balanced_accuracy`` (their mean; None when a class is empty) and ``accuracy``.
+
+    Raises
+    ------
+    ValueError
+        For a measured verdict that is not 'contracts' or 'diverges'.
+    """
+    used, excluded = [], 0
+    for r in rows:
+        if r["measured_verdict"] not in _CLASSES:
+            raise ValueError(
+                f"measured_verdict must be one of {_CLASSES}, got {r['measured_verdict']!r}"
+            )
+        if r.get("loop_stable", True) and r["predicted_verdict"] in _CLASSES:
+            used.append(r)
+        else:
+            excluded += 1
+
+    def matrix(sel: list[dict]) -> dict[str, dict[str, int]]:
+        return {
+            p: {
+                m: sum(r["predicted_verdict"] == p and r["measured_verdict"] == m for r in sel)
+                for m in _CLASSES
+            }
+            for p in _CLASSES
+        }
+
+    total = matrix(used)
+    n = len(used)
+    per_class = {m: sum(total[p][m] for p in _CLASSES) for m in _CLASSES}
+    recall = {m: (total[m][m] / per_class[m] if per_class[m] else None) for m in _CLASSES}
+    names = list(dict.fromkeys(r["controller"] for r in used))
+    return {
+        "n": n,
+        "n_excluded": excluded,
+        "matrix": total,
+        "per_controller": {c: matrix([r for r in used if r["controller"] == c]) for c in names},
+        "class_fractions": {m: (per_class[m] / n if n else None) for m in _CLASSES},
+        "recall": recall,
+        "balanced_accuracy": (
+            None if None in recall.values() else float(np.mean(list(recall.values())))
+        ),
+        "accuracy": (sum(total[m][m] for m in _CLASSES) / n) if n else None,
+    }
 
 
 def _median_abs_diff(sel: list[dict]) -> float | None:
@@ -533,7 +805,13 @@ def _sign_agreement(sel: list[dict]) -> float | None:
 
 
 def markdown_summary(summary: dict, freqs_hz: Sequence[float] | None = None) -> str:
-    """Median and 95th-percentile e_rms (µm) per controller and frequency, as Markdown."""
+    """Return the summary as Markdown: e_rms per controller and frequency, learning, confusion.
+
+    Median and 95th-percentile e_rms (µm) per controller and frequency; with online
+    learning, per online frequency the learning filter and the fraction of stable-loop units
+    on which each learner halved e_rms from run 1; and the confusion matrix of the
+    predicted against the measured verdicts with its balanced accuracy and class fractions.
+    """
     freqs = (
         [_fkey(f) for f in freqs_hz]
         if freqs_hz
@@ -551,7 +829,58 @@ def markdown_summary(summary: dict, freqs_hz: Sequence[float] | None = None) -> 
                 "–" if e is None else f"{e['e_rms_um_median']:.3g} / {e['e_rms_um_p95']:.3g}"
             )
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if summary.get("online"):
+        lines += ["", *_markdown_online(summary)]
+    if summary.get("confusion"):
+        lines += ["", *_markdown_confusion(summary["confusion"])]
     return "\n".join(lines)
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100.0 * x:.1f} %"
+
+
+def _markdown_online(summary: dict) -> list[str]:
+    """Per online frequency: the filter and each learner's success rate."""
+    lines = [
+        "| f (Hz) | filter γ, Q cut-off | learner | stable-loop units | halved e_rms "
+        "| monotone | median e_rms run 1 → last (µm) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    filters = summary.get("learning_filter", {})
+    for key in sorted(summary["online"], key=float):
+        flt = filters.get(key)
+        fcell = "–" if flt is None else f"{flt['gamma']:g}, {flt['q_cutoff_hz']:.0f} Hz"
+        for name, s in summary["online"][key].items():
+            lines.append(
+                f"| {key} | {fcell} | {name} | {s['n_stable_loop']} / {s['n']} "
+                f"| {_pct(s['halved_fraction'])} | {_pct(s['monotone_fraction'])} "
+                f"| {s['e_rms_first_um_median']:.3g} → {s['e_rms_final_um_median']:.3g} |"
+            )
+    return lines
+
+
+def _markdown_confusion(c: dict) -> list[str]:
+    """Return the confusion matrix, its balanced accuracy and class fractions as lines."""
+    m = c["matrix"]
+    lines = [
+        f"Confusion matrix ({c['n']} cases, {c['n_excluded']} excluded): predicted × measured",
+        "",
+        "| predicted \\ measured | contracts | diverges |",
+        "|---|---|---|",
+    ]
+    for p in _CLASSES:
+        lines.append(f"| {p} | {m[p]['contracts']} | {m[p]['diverges']} |")
+    fr = c["class_fractions"]
+    lines += [
+        "",
+        f"balanced accuracy {_pct(c['balanced_accuracy'])}, accuracy {_pct(c['accuracy'])}; "
+        f"measured classes: contracts {_pct(fr['contracts'])}, diverges {_pct(fr['diverges'])}",
+    ]
+    for name, mm in c["per_controller"].items():
+        cells = ", ".join(f"{p}→{q} {mm[p][q]}" for p in _CLASSES for q in _CLASSES)
+        lines.append(f"- {name}: {cells}")
+    return lines
 
 
 # -- the study -------------------------------------------------------------------------------
@@ -631,5 +960,5 @@ def _write_figures(out: Path, rows: list[dict], summary: dict, bundle: NominalBu
     nominal = bundle.nominal_metrics
     save_figure(plot_error_distributions(rows, nominal), out / "robustness_errors.png")
     save_figure(plot_error_vs_parameter(rows, summary), out / "robustness_vs_parameter.png")
-    if any(r["controller"] == ONLINE_CONTROLLER for r in rows):
+    if any(r["controller"] in LEARNING_CONTROLLERS for r in rows):
         save_figure(plot_online_recovery(rows, nominal), out / "robustness_online.png")
