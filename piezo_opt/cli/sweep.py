@@ -138,9 +138,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     rob.add_argument(
         "--online-freqs",
         type=frequency_list,
-        default=[10.0, 50.0, 100.0],
+        default=[50.0, 100.0],
         help=(
-            "frequencies of the online learning in Hz (default 10,50,100); the confusion "
+            "frequencies of the online learning in Hz (default 50,100); the confusion "
             "matrix (paper target, gamma 2) is at the highest"
         ),
     )

@@ -179,7 +179,7 @@ class RobustnessConfig:
     freqs_hz: tuple[float, ...] = TABLE3_FREQS_HZ
     variation: StageVariation = field(default_factory=StageVariation)
     online_runs: int = 10
-    online_freqs_hz: tuple[float, ...] = (10.0, 50.0, 100.0)
+    online_freqs_hz: tuple[float, ...] = (50.0, 100.0)
     online_periods: int = 5
     online_epochs: int = 300
     quick: bool = False
@@ -506,10 +506,10 @@ def _paper_row(
 ) -> dict[str, Any]:
     """Return the row of the unit's network learner under the paper's target.
 
-    Predicted by the convergence check (the existing predict-and-measure path).
-
-    The check's 'contracts' is 'contracts'; its 'diverges' and 'stalls' are 'diverges' (not
-    a contraction) for the two-class confusion matrix.
+    The prediction is the convergence check's
+    (:func:`~piezo_opt.learning.measured.predict_and_measure`): its 'contracts' is
+    'contracts', its 'diverges' and 'stalls' are 'diverges' (not a contraction) for the
+    two-class confusion matrix.
     """
     f = 1.0 / traj.period_s
     learner = RunToRunLearner(
