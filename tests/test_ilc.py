@@ -8,13 +8,20 @@ divergence guard (best ~3.5 µm).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage, stage_model_set
 from piezo_opt.learning import PeriodicILC, RunToRunLearner, filter_for_trajectory
-from piezo_opt.learning.ilc import filtered_target, period_samples, tile_period
+from piezo_opt.learning.ilc import (
+    filtered_target,
+    identified_loop_models,
+    period_samples,
+    tile_period,
+)
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
@@ -161,3 +168,25 @@ def test_a_black_box_plant_gets_its_loop_identified_for_the_filter(stage_loop, s
     curve = ilc.run(box, sine100, design.controller(), seed=0)
     assert ilc.filter_report_["max_contraction"] <= 0.9
     assert curve.e_rms_um[2] < 0.5 * curve.e_rms_um[0]
+
+
+def test_plain_ilc_guard_restores_the_best_table_outside_the_check(stage_loop, sine100):
+    """A filter identified on one unit, used on a unit whose mode is 10 % lower, diverges
+    (bench_learning: 17.1, 6.8, 3.2, 6.0, 17.9 … µm); the guard stops and replays the best."""
+    stage, design = stage_loop
+    filt, _ = filter_for_trajectory(sine100, identified_loop_models(stage), design.gains)
+    low = PiezoStage(
+        params=dataclasses.replace(stage.params, mode_freq_hz=0.9 * stage.params.mode_freq_hz),
+        seed=0,
+    )
+    free = PeriodicILC(6, learning_filter=filt, rise_tol=None).run(
+        low, sine100, design.controller(), seed=0
+    )
+    guarded = PeriodicILC(6, learning_filter=filt).run(low, sine100, design.controller(), seed=0)
+    print("\nfree", np.round(free.e_rms_um, 3), "guarded", np.round(guarded.e_rms_um, 3))
+    assert free.e_rms_um[-1] > free.e_rms_um.min() * 2  # the iteration outside its check
+    assert guarded.stop_reason == "diverging"
+    k = guarded.stopped_at_run
+    assert not any(r.learned for r in guarded.runs[k - 1 :])
+    # after the stop the best run's table is replayed: the error returns to the best run's
+    np.testing.assert_allclose(guarded.e_rms_um[-1], guarded.e_rms_um.min(), rtol=1e-9)

@@ -309,7 +309,10 @@ class PeriodicILC:
     Run 1 uses feedback only (or ``u_ff0``); after each run the feedforward table of one
     period becomes :func:`filtered_target` of that run, repeated over the record. No
     network: this is the model-based learning a control engineer would try, the reference
-    the learned network is judged against.
+    the learned network is judged against. A run worse than the best so far by more than
+    ``rise_tol`` stops learning and restores the best run's table for the remaining runs
+    (a filter used on a plant outside its check, e.g. identified on another unit, grows the
+    error by ~3× per run).
 
     Parameters
     ----------
@@ -325,6 +328,9 @@ class PeriodicILC:
         Candidate learning gains γ (-).
     margin : float, default 0.9
         Largest allowed predicted contraction (-).
+    rise_tol : float or None, default 0.1
+        Divergence guard (-): stop when e_rms exceeds the best run's by this fraction; None
+        learns after every run whatever happens.
 
     Attributes
     ----------
@@ -346,12 +352,14 @@ class PeriodicILC:
         learning_filter: LearningFilter | None = None,
         gammas: Sequence[float] = (1.0, 0.5),
         margin: float = 0.9,
+        rise_tol: float | None = 0.1,
     ) -> None:
         self.n_runs = n_runs
         self.loop_models = loop_models
         self.learning_filter = learning_filter
         self.gammas = gammas
         self.margin = margin
+        self.rise_tol = rise_tol
 
     def run(
         self,
@@ -389,21 +397,32 @@ class PeriodicILC:
         u_range = input_range_v(plant)
         u_ff = np.zeros(trajectory.n_samples) if u_ff0 is None else np.asarray(u_ff0, float)
         records = []
+        best = (math.inf, 0, u_ff)
+        stopped, reason = None, "n_runs"
         for k in range(1, self.n_runs + 1):
             res = simulate(plant, trajectory, u_ff, feedback, seed=seed)
+            self.last_result_ = res
+            e_rms = res.e_rms_um
+            if e_rms < best[0]:
+                best = (e_rms, k, u_ff)
+            tol = self.rise_tol
+            if stopped is None and tol is not None and e_rms > (1 + tol) * best[0]:
+                stopped, reason, u_ff = k, "diverging", best[2]
+            learned = stopped is None
             records.append(
                 RunRecord(
                     run=k,
                     e_max_um=res.e_max_um,
-                    e_rms_um=res.e_rms_um,
+                    e_rms_um=e_rms,
                     e_max_measured_um=res.e_max_measured_um,
                     e_rms_measured_um=res.e_rms_measured_um,
                     n_saturated=int(res.n_saturated),
-                    learned=True,
+                    learned=learned,
                 )
             )
-            u_ff = tile_period(filtered_target(filt, res, u_range_v=u_range), trajectory.n_samples)
-            self.last_result_ = res
+            if learned:
+                nxt = filtered_target(filt, res, u_range_v=u_range)
+                u_ff = tile_period(nxt, trajectory.n_samples)
         self.feedforward_ = u_ff
         self.filter_, self.filter_report_ = filt, report
         self.curve_ = LearningCurve(
@@ -412,8 +431,8 @@ class PeriodicILC:
             mode="ilc",
             features="reference",
             triggered_at_run=1,
-            stopped_at_run=None,
-            stop_reason="n_runs",
+            stopped_at_run=stopped,
+            stop_reason=reason,
             best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
             wall_time_s=time.perf_counter() - t0,
             settings={
@@ -421,6 +440,7 @@ class PeriodicILC:
                 "gamma": filt.gamma,
                 "q_cutoff_hz": filt.q_cutoff_hz,
                 "margin": float(self.margin),
+                "rise_tol": self.rise_tol,
             },
         )
         return self.curve_

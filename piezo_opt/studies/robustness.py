@@ -51,6 +51,7 @@ from piezo_opt.learning.curve import LearningCurve
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import (
     PeriodicILC,
+    filter_for_trajectory,
     learning_filter_from_dict,
     predicted_contraction,
     with_gamma,
@@ -67,7 +68,7 @@ from piezo_opt.plotting.robustness import (
 )
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
-from piezo_opt.studies.reproduce import learning_filter, prepare, table3, table3_metrics
+from piezo_opt.studies.reproduce import prepare, table3, table3_metrics
 from piezo_opt.sweep.journal import Case, code_fingerprint
 from piezo_opt.sweep.results import SweepResult
 from piezo_opt.sweep.runner import run_sweep
@@ -328,7 +329,10 @@ def nominal_bundle(
     reports: dict[str, dict[str, float]] = {}
     for f in config.online_freqs_hz if config.online_runs else ():
         traj = trajectories.sine(f, n_periods=config.online_periods, fs_hz=stage.fs)
-        filt, report = learning_filter(ctx, traj)
+        # one robust filter over the loop design's model set (the unit-to-unit variation,
+        # mode ±20 %): a filter identified on the nominal unit (reproduce's) does not hold on
+        # units whose mode is 10 % away (docs/design.md §8)
+        filt, report = filter_for_trajectory(traj, ctx.models, ctx.pid())
         filters[_fkey(f)] = filt.to_dict()
         reports[_fkey(f)] = {
             "gamma": float(filt.gamma),
