@@ -1,15 +1,17 @@
 """Loop design of black-box plants: identified model, structure, bandwidth, time, Table III lead.
 
 Run: ``python benchmarks/bench_black_box.py [--plants LagPlant,ModePlant] [--no-reproduce]
-[--out benchmarks/results]``. Prints a table and writes ``bench_black_box.json``.
+[--quick] [--out benchmarks/results]``. Prints a table and writes ``bench_black_box.json``.
 
 Workload: every test-plant class of ``tests/plants.py`` (default constructor, seed 0):
 :func:`~piezo_opt.control.loop_design.design_black_box` identifies it, chooses and designs
 the loop and measures its bandwidth in closed loop on the plant; ``SwitchingGainPlant`` is
 expected to be refused (no linear model explains it). Then
-``run_reproduce(out_dir, plant=..., quick=True)`` runs the quick study and the table takes
-PID, IFF+FB and OnlineRBFNN+FB e_rms at the plant's highest valid reference frequency
-(its ``reference_freqs_hz``, else 1-100 Hz).
+``run_reproduce(out_dir, plant=...)`` runs the study (10 learning runs; ``--quick``: the quick
+study, 4 runs) and the table takes PID, IFF+FB, ILC+FB and OnlineRBFNN+FB e_rms at the plant's
+highest valid reference frequency (its ``reference_freqs_hz``, else 1-100 Hz) and the
+fraction of saturated samples of PID and OnlineRBFNN+FB there (a reference beyond the plant's
+stroke is limited by saturation, not by the controller).
 
 Design time: the plant is wrapped in a proxy that adds up the wall time spent inside its
 ``reset``/``step`` calls (``time.perf_counter`` around each call); the computation time is
@@ -103,18 +105,20 @@ def _design_row(name: str) -> dict[str, Any]:
     }
 
 
-def _reproduce_row(name: str) -> dict[str, Any]:
+def _reproduce_row(name: str, quick: bool) -> dict[str, Any]:
     plant = getattr(plants, name)()
     freqs = tuple(getattr(plant, "reference_freqs_hz", None) or TABLE3_FREQS_HZ)
     f = f"{max(freqs):g}"
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
-        m = run_reproduce(out, plant=plant, plant_name=name, quick=True)
+        m = run_reproduce(out, plant=plant, plant_name=name, quick=quick)
     tab = m["table3"]
-    e = {c: tab[c][f]["e_rms_um"] for c in ("PID", "IFF+FB", "OnlineRBFNN+FB")}
+    e = {c: tab[c][f]["e_rms_um"] for c in ("PID", "IFF+FB", "ILC+FB", "OnlineRBFNN+FB")}
     return {
         "freq_hz": float(f),
         "e_rms_um": e,
+        "saturated_fraction": {c: m["saturated_fraction"][c][f] for c in e},
+        "learning_filter": m["learning_filter"][f],
         "pid_over_online": e["PID"] / e["OnlineRBFNN+FB"],
         "warnings": m["warnings"],
         "reproduce_s": time.perf_counter() - t0,
@@ -125,6 +129,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plants", default=",".join(PLANTS), help="comma-separated classes")
     parser.add_argument("--no-reproduce", action="store_true", help="loop design only")
+    parser.add_argument(
+        "--quick", action="store_true", help="quick reproduce (4 learning runs instead of 10)"
+    )
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     names = [n.strip() for n in args.plants.split(",") if n.strip()]
@@ -133,12 +140,12 @@ def main() -> None:
         row = _design_row(name)
         row["expected_refused"] = name in REFUSED
         if "refused" not in row and not args.no_reproduce:
-            row["reproduce"] = _reproduce_row(name)
+            row["reproduce"] = _reproduce_row(name, args.quick)
         rows[name] = row
     print(
         f"{'plant':>20} {'structure':>10} {'relax':>5} {'BW Hz':>7} {'meas. Hz':>8} "
         f"{'ratio':>5} {'comp. s':>7} {'plant s':>7} {'f Hz':>6} {'PID µm':>8} "
-        f"{'IFF+FB µm':>9} {'Online µm':>9} {'PID/Onl':>7}"
+        f"{'IFF+FB µm':>9} {'ILC+FB µm':>9} {'Online µm':>9} {'PID/Onl':>7} {'sat. PID/Onl':>12}"
     )
     for name, r in rows.items():
         if "refused" in r:
@@ -152,10 +159,11 @@ def main() -> None:
         )
         rep = r.get("reproduce")
         if rep is not None:
-            e = rep["e_rms_um"]
+            e, sat = rep["e_rms_um"], rep["saturated_fraction"]
             line += (
-                f" {rep['freq_hz']:6g} {e['PID']:8.4f} {e['IFF+FB']:9.4f} "
-                f"{e['OnlineRBFNN+FB']:9.4f} {rep['pid_over_online']:7.1f}"
+                f" {rep['freq_hz']:6g} {e['PID']:8.4f} {e['IFF+FB']:9.4f} {e['ILC+FB']:9.4f} "
+                f"{e['OnlineRBFNN+FB']:9.4f} {rep['pid_over_online']:7.1f} "
+                f"{sat['PID']:5.1%}/{sat['OnlineRBFNN+FB']:5.1%}"
             )
         print(line)
     for name, r in rows.items():
@@ -165,7 +173,7 @@ def main() -> None:
         "workload": {
             "plants": names,
             "seed": 0,
-            "reproduce": "run_reproduce(quick=True)" if not args.no_reproduce else None,
+            "reproduce": None if args.no_reproduce else f"run_reproduce(quick={args.quick})",
             "timing": "compute_s = wall time of design_black_box minus the time inside the "
             "plant's reset/step calls",
         },

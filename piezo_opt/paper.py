@@ -7,6 +7,7 @@ from __future__ import annotations
 
 __all__ = [
     "PAPER_TABLE3",
+    "REFERENCE_RANGE_UM",
     "TABLE3_FREQS_HZ",
     "U_RANGE_V",
 ]
@@ -16,6 +17,11 @@ TABLE3_FREQS_HZ: tuple[float, ...] = (1.0, 10.0, 50.0, 100.0)
 
 #: Control input range of the paper's stage (V): the default wherever a plant does not say.
 U_RANGE_V: tuple[float, float] = (0.0, 10.0)
+
+
+#: Span of the Table III sine 50 − 40·cos(2πft) and of the polynomial profile (µm): the
+#: default wherever a plant does not declare its own ``reference_range_um``.
+REFERENCE_RANGE_UM: tuple[float, float] = (10.0, 90.0)
 
 
 #: The paper's own Table III (e_max, e_rms in µm) for reference; its stage model differs.

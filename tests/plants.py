@@ -96,7 +96,9 @@ class LagPlant(_Base):
 
 
 class SmallStrokeLagPlant(LagPlant):
-    """The lag plant with a 10 µm stroke at 50 kHz (0.3 ms lag)."""
+    """The lag plant with a 10 µm stroke at 50 kHz (0.3 ms lag), references 1–9 µm."""
+
+    reference_range_um = (1.0, 9.0)
 
     def __init__(self) -> None:
         super().__init__(fs=50_000.0, tau_s=3e-4, stroke_um=10.0, noise_um=0.0005)

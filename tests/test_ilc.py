@@ -190,3 +190,14 @@ def test_plain_ilc_guard_restores_the_best_table_outside_the_check(stage_loop, s
     assert not any(r.learned for r in guarded.runs[k - 1 :])
     # after the stop the best run's table is replayed: the error returns to the best run's
     np.testing.assert_allclose(guarded.e_rms_um[-1], guarded.e_rms_um.min(), rtol=1e-9)
+
+
+def test_candidates_larger_than_a_period_are_left_out(stage_loop):
+    stage, design = stage_loop
+    short = trajectories.sine(1000.0, n_periods=6, fs_hz=stage.fs)  # 20 samples per period
+    curve = RunToRunLearner((15, 60), n_runs=2, seed=0).run(
+        stage, short, design.controller(), seed=0
+    )
+    assert set(curve.settings["hidden_choice"]["predicted_e_rms_um"]) == {"15"}
+    with pytest.raises(ValueError, match="fits a period of 20 samples"):
+        RunToRunLearner((30, 60), n_runs=2, seed=0).run(stage, short, design.controller())

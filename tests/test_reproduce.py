@@ -187,3 +187,30 @@ def test_a_reference_beyond_the_slew_the_input_range_allows_is_warned():
     assert warnings[0].startswith("the 100 Hz reference (±40 µm) needs about ±")
     assert "more than the ±5 V the input range allows" in warnings[0]
     assert _slew_warnings(lag, fs, (1.0,), (0.0, 10.0), 10.0) == []
+
+
+def test_a_plant_declares_the_span_of_its_references():
+    from piezo_opt.plant.protocol import reference_range_um
+    from piezo_opt.studies.reproduce import reference_polynomial, reference_sine
+
+    class Small:
+        fs = 50_000.0
+        reference_range_um = (1.0, 9.0)
+
+    class Default:
+        fs = 20_000.0
+
+    sine = reference_sine(Small(), 100.0, n_periods=2)
+    assert sine.r.min() == pytest.approx(1.0) and sine.r.max() == pytest.approx(9.0, rel=1e-6)
+    assert sine.fs_hz == 50_000.0
+    poly = reference_polynomial(Small(), 0.02, 2)
+    assert poly.r.min() == pytest.approx(1.0) and poly.r.max() == pytest.approx(9.0)
+    # without a declaration: the paper's 50 − 40·cos(2πft), bit for bit
+    from piezo_opt.signals import trajectories
+
+    np.testing.assert_array_equal(reference_sine(Default(), 10.0).r, trajectories.sine(10.0).r)
+    assert reference_range_um(Default()) == (10.0, 90.0)
+    for bad in ((9.0, 1.0), (0.0, float("nan")), "wide"):
+        Small.reference_range_um = bad
+        with pytest.raises(ValueError, match="reference_range_um"):
+            reference_range_um(Small())

@@ -616,7 +616,8 @@ class RunToRunLearner:
         Each candidate is initialised on the run's samples (:meth:`_initial_theta`); its
         residual over the run's last period, ``target − U_n``, moves the error by
         ``P̂·Ŝ·residual`` (``P̂·Ŝ = γ/L`` on the filter's learned harmonics). The smallest J
-        within :data:`HIDDEN_TOLERANCE` of the best predicted error (µm rms) is kept.
+        within :data:`HIDDEN_TOLERANCE` of the best predicted error (µm rms) is kept;
+        candidates with more nodes than a period has samples are left out.
         """
         filt = state.filter
         n = filt.n_period
@@ -624,6 +625,14 @@ class RunToRunLearner:
         ps = np.zeros(filt.l_gain.size, dtype=complex)
         learned = filt.l_gain != 0
         ps[learned] = filt.gamma / filt.l_gain[learned]
+        # a period of n samples holds n distinct phases: more nodes than that only repeat them
+        fitting = [j for j in candidates if j <= min(n, x.shape[0])]
+        if not fitting:
+            raise ValueError(
+                f"no n_hidden candidate {list(candidates)} fits a period of {n} samples "
+                f"({x.shape[0]} learning samples): give a smaller one"
+            )
+        candidates = fitting
         thetas, errors = {}, {}
         for j in candidates:
             theta = self._initial_theta(x, u, j, state.rng)

@@ -23,7 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from piezo_opt.paper import U_RANGE_V
+from piezo_opt.paper import REFERENCE_RANGE_UM, U_RANGE_V
 
 __all__ = [
     "FunctionPlant",
@@ -32,6 +32,7 @@ __all__ = [
     "as_plant",
     "input_range_v",
     "open_loop",
+    "reference_range_um",
 ]
 
 
@@ -176,6 +177,41 @@ def input_range_v(plant: object) -> tuple[float, float]:
         raise ValueError(f"u_range_v must be (u_min, u_max) in V, got {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ValueError(f"u_range_v must be finite with u_min < u_max (V), got {value!r}")
+    return (lo, hi)
+
+
+def reference_range_um(plant: object) -> tuple[float, float]:
+    """Return the span of the studies' references on a plant (µm): its own, else 10–90 µm.
+
+    A plant whose stroke does not hold the paper's 10–90 µm (e.g. a 10 µm scanner) declares
+    ``reference_range_um = (low, high)``; the Table III sines then run between ``low`` and
+    ``high`` and the polynomial profile spans them.
+
+    Parameters
+    ----------
+    plant : object
+        A Plant, optionally with ``reference_range_um`` (µm).
+
+    Returns
+    -------
+    tuple of float
+        ``(low, high)`` (µm), :data:`piezo_opt.paper.REFERENCE_RANGE_UM` when the plant does
+        not say.
+
+    Raises
+    ------
+    ValueError
+        If ``reference_range_um`` is not two finite numbers with ``low < high``.
+    """
+    value = getattr(plant, "reference_range_um", None)
+    if value is None:
+        return REFERENCE_RANGE_UM
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"reference_range_um must be (low, high) in µm, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"reference_range_um must be finite with low < high (µm), got {value!r}")
     return (lo, hi)
 
 

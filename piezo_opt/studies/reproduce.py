@@ -39,8 +39,8 @@ from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identified_loop_models
 from piezo_opt.learning.learner import RunToRunLearner
-from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
-from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
+from piezo_opt.paper import PAPER_TABLE3, REFERENCE_RANGE_UM, TABLE3_FREQS_HZ
+from piezo_opt.plant.protocol import Plant, as_plant, input_range_v, reference_range_um
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
@@ -235,6 +235,39 @@ def _say(progress: Progress | None, text: str) -> None:
         progress(text)
 
 
+def reference_sine(plant: Plant, freq_hz: float, **kwargs: Any) -> trajectories.Trajectory:
+    """Return the Table III sine at ``freq_hz`` (Hz) on a plant, spanning its reference range.
+
+    ``trajectories.sine`` between the plant's ``reference_range_um`` (default 10–90 µm:
+    the paper's 50 − 40·cos(2πft)) at the plant's sample rate; ``kwargs`` go to it
+    (``n_periods``, ``duration_s``).
+    """
+    lo, hi = reference_range_um(plant)
+    span = hi - lo
+    return trajectories.sine(
+        freq_hz,
+        offset_um=0.5 * (lo + hi),
+        amplitude_um=0.5 * span,
+        fs_hz=plant.fs,
+        stroke_um=(min(0.0, lo - span), max(100.0, hi + span)),
+        **kwargs,
+    )
+
+
+def reference_polynomial(plant: Plant, period_s: float, n_periods: int) -> trajectories.Trajectory:
+    """Return the polynomial profile (Fig. 9) of period ``period_s`` (s) on a plant's range."""
+    lo, hi = reference_range_um(plant)
+    span = hi - lo
+    return trajectories.polynomial(
+        period_s=period_s,
+        low_um=lo,
+        high_um=hi,
+        n_periods=n_periods,
+        fs_hz=plant.fs,
+        stroke_um=(min(0.0, lo - span), max(100.0, hi + span)),
+    )
+
+
 def prepare(
     plant: Plant | None = None,
     *,
@@ -271,13 +304,17 @@ def prepare(
         _say(progress, f"  identified {bb.identification.nominal.describe()}")
         _say(progress, f"  {bb.reason}; measured in closed loop {bb.measured_bandwidth_hz:.3g} Hz")
         lo, hi = input_range_v(plant)
-        warnings += _stroke_warnings(bb.identification.mean_slope_um_per_v * (hi - lo))
+        warnings += _stroke_warnings(
+            bb.identification.mean_slope_um_per_v * (hi - lo), reference_range_um(plant)
+        )
         warnings += list(bb.warnings)  # the margin relaxation, if any
         models, slope = bb.models, bb.identification.mean_slope_um_per_v
     if isinstance(plant, PiezoStage):
         slope = plant.stroke_um() / (plant.params.u_max_v - plant.params.u_min_v)
     nominal_model = next(iter(models.values()))
-    warnings += _slew_warnings(nominal_model, plant.fs, freqs_hz, input_range_v(plant), slope)
+    warnings += _slew_warnings(
+        nominal_model, plant.fs, freqs_hz, input_range_v(plant), slope, reference_range_um(plant)
+    )
     _say(
         progress,
         f"  bandwidth {design.bandwidth_hz:.1f} Hz, GM {design.gain_margin_db:.1f} dB, "
@@ -295,7 +332,12 @@ def prepare(
     samples = settings.samples_per_freq
     _say(progress, f"closed-loop training runs at {', '.join(f'{f:g}' for f in freqs_hz)} Hz")
     runs = training_runs(
-        plant, design.controller(), freqs_hz=freqs_hz, samples_per_freq=samples, seed=seed
+        plant,
+        design.controller(),
+        freqs_hz=freqs_hz,
+        samples_per_freq=samples,
+        seed=seed,
+        reference_um=reference_range_um(plant),
     )
     data = dataset_from_runs(runs, samples_per_run=samples)
     _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples)")
@@ -325,10 +367,11 @@ def prepare(
     )
 
 
-def _stroke_warnings(stroke_um: float) -> list[str]:
+def _stroke_warnings(
+    stroke_um: float, reference_um: tuple[float, float] = REFERENCE_RANGE_UM
+) -> list[str]:
     """Warn when the references (Table III sine, polynomial) do not fit the plant's stroke."""
-    sine = trajectories.sine(1.0)
-    r_lo, r_hi = float(sine.r.min()), float(sine.r.max())
+    r_lo, r_hi = reference_um
     if r_hi > 0.95 * stroke_um:
         return [
             f"the references span {r_lo:.3g}–{r_hi:.3g} µm but the plant's measured stroke is "
@@ -349,6 +392,7 @@ def _slew_warnings(
     freqs_hz: Sequence[float],
     u_range_v: tuple[float, float],
     slope_um_per_v: float,
+    reference_um: tuple[float, float] = REFERENCE_RANGE_UM,
 ) -> list[str]:
     """Warn when a Table III sine needs more input amplitude than the range allows.
 
@@ -361,8 +405,7 @@ def _slew_warnings(
     half_range = 0.5 * (u_range_v[1] - u_range_v[0])
     dc = float(np.abs(model(1.0)))
     for f in freqs_hz:
-        sine = trajectories.sine(float(f), fs_hz=fs_hz)
-        amp_um = 0.5 * float(sine.r.max() - sine.r.min())
+        amp_um = 0.5 * (reference_um[1] - reference_um[0])
         shape = float(np.abs(model(np.exp(2j * np.pi * float(f) / fs_hz)))) / dc
         gain = slope_um_per_v * shape
         need_v = amp_um / gain if gain > 0 else math.inf
@@ -417,7 +460,7 @@ def table3(
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
     for f in freqs_hz:
-        traj = trajectories.sine(f, fs_hz=plant.fs)
+        traj = reference_sine(plant, f)
         for name, run in runners.items():
             out[name][f"{f:g}"] = run(traj)
     return out
@@ -615,9 +658,7 @@ def run_reproduce(
         freqs_hz = tuple(getattr(plant, "reference_freqs_hz", None) or TABLE3_FREQS_HZ)
     ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
     _say(progress, "Table III: every controller at every frequency")
-    filters = {
-        f"{f:g}": learning_filter(ctx, trajectories.sine(f, fs_hz=ctx.plant.fs)) for f in freqs_hz
-    }
+    filters = {f"{f:g}": learning_filter(ctx, reference_sine(ctx.plant, f)) for f in freqs_hz}
     extra = {
         "ILC+FB": _ilc_then_track(ctx, filters),
         "OnlineRBFNN+FB": _online_then_track(ctx, filters),
@@ -794,7 +835,7 @@ def _online_studies(
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
     _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets)")
-    sine = trajectories.sine(freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    sine = reference_sine(plant, freq_hz, n_periods=n_periods)
     filt, report = learning_filter(ctx, sine)
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
     curves = {}
@@ -812,7 +853,7 @@ def _online_studies(
 
     _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
     # twice the sine period keeps the profile's velocity and jerk near the trained range
-    poly = trajectories.polynomial(period_s=2.0 / freq_hz, n_periods=n_periods, fs_hz=plant.fs)
+    poly = reference_polynomial(plant, 2.0 / freq_hz, n_periods)
     offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
     trigger = float(trigger_um)
     curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)

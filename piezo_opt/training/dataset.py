@@ -20,7 +20,7 @@ from scipy.signal import butter, sosfiltfilt
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.io import RecordedRun
-from piezo_opt.paper import TABLE3_FREQS_HZ
+from piezo_opt.paper import REFERENCE_RANGE_UM, TABLE3_FREQS_HZ
 from piezo_opt.rbf.core import check_features, check_targets
 from piezo_opt.sampling import SampleClock
 from piezo_opt.signals import trajectories
@@ -228,6 +228,7 @@ def training_runs(
     samples_per_freq: int = 5000,
     feedforward: Any = None,
     seed: int | None = 0,
+    reference_um: tuple[float, float] | None = None,
 ) -> list[Any]:
     """Closed-loop runs tracking the Table III sines, long enough for the requested data.
 
@@ -245,17 +246,28 @@ def training_runs(
         Feedforward during the runs (None: feedback only, the paper's first run).
     seed : int, optional
         Noise seed.
+    reference_um : (float, float), optional
+        Span ``(low, high)`` of the sines (µm); default the Table III 10–90 µm.
 
     Returns
     -------
     list of TrackingResult
         One run per frequency.
     """
+    lo, hi = REFERENCE_RANGE_UM if reference_um is None else reference_um
+    span = hi - lo
     runs = []
     for f in freqs_hz:
         per = max(1, math.floor(plant.fs / f + 0.5))
         n_periods = 1 + max(1, math.ceil(samples_per_freq / per))
-        traj = trajectories.sine(f, n_periods=n_periods, fs_hz=plant.fs)
+        traj = trajectories.sine(
+            f,
+            offset_um=0.5 * (lo + hi),
+            amplitude_um=0.5 * span,
+            n_periods=n_periods,
+            fs_hz=plant.fs,
+            stroke_um=(min(0.0, lo - span), max(100.0, hi + span)),
+        )
         runs.append(simulate(plant, traj, feedforward, feedback, seed=seed))
     return runs
 
