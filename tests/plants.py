@@ -166,7 +166,9 @@ class ModePlant(_Base):
 
 
 class LongStrokeModePlant(ModePlant):
-    """The mode plant with a 1 mm stroke (40 Hz mode, 2 kHz)."""
+    """The mode plant with a 1 mm stroke (40 Hz mode, 2 kHz), references 100–900 µm."""
+
+    reference_range_um = (100.0, 900.0)
 
     def __init__(self) -> None:
         super().__init__(fs=2_000.0, mode_hz=40.0, damping=0.02, stroke_um=1000.0, noise_um=0.01)

@@ -254,6 +254,19 @@ def reference_sine(plant: Plant, freq_hz: float, **kwargs: Any) -> trajectories.
     )
 
 
+def settled_periods(ctx: StudyContext, freq_hz: float, at_least: int = 2) -> int:
+    """Return the whole periods a reference at ``freq_hz`` (Hz) needs on the study's plant.
+
+    At least ``at_least`` periods covering 0.1 s (the Table III default); on a black-box plant
+    also two settling times of its identified step response plus one period, so that the
+    last period — the one the metrics and the learning use — is in periodic steady state (a
+    lightly damped low mode rings for seconds). The built-in stage settles in milliseconds.
+    """
+    settling_s = float(ctx.loop.get("identification", {}).get("settling_s") or 0.0)
+    duration_s = max(0.1, 2.0 * settling_s + 1.0 / freq_hz)
+    return max(int(at_least), 2, math.ceil(duration_s * freq_hz - 1e-9))
+
+
 def reference_polynomial(plant: Plant, period_s: float, n_periods: int) -> trajectories.Trajectory:
     """Return the polynomial profile (Fig. 9) of period ``period_s`` (s) on a plant's range."""
     lo, hi = reference_range_um(plant)
@@ -460,7 +473,7 @@ def table3(
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
     for f in freqs_hz:
-        traj = reference_sine(plant, f)
+        traj = reference_sine(plant, f, n_periods=settled_periods(ctx, f))
         for name, run in runners.items():
             out[name][f"{f:g}"] = run(traj)
     return out
@@ -835,7 +848,7 @@ def _online_studies(
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
     _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets)")
-    sine = reference_sine(plant, freq_hz, n_periods=n_periods)
+    sine = reference_sine(plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, n_periods))
     filt, report = learning_filter(ctx, sine)
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
     curves = {}
@@ -853,7 +866,10 @@ def _online_studies(
 
     _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
     # twice the sine period keeps the profile's velocity and jerk near the trained range
-    poly = reference_polynomial(plant, 2.0 / freq_hz, n_periods)
+    poly_period_s = 2.0 / freq_hz
+    poly = reference_polynomial(
+        plant, poly_period_s, settled_periods(ctx, 1.0 / poly_period_s, n_periods)
+    )
     offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
     trigger = float(trigger_um)
     curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
