@@ -168,16 +168,7 @@ def input_range_v(plant: object) -> tuple[float, float]:
     ValueError
         If ``u_range_v`` is not two finite numbers with ``u_min < u_max``.
     """
-    value = getattr(plant, "u_range_v", None)
-    if value is None:
-        return U_RANGE_V
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"u_range_v must be (u_min, u_max) in V, got {value!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise ValueError(f"u_range_v must be finite with u_min < u_max (V), got {value!r}")
-    return (lo, hi)
+    return _declared_range(plant, "u_range_v", ("u_min", "u_max"), "V", U_RANGE_V)
 
 
 def reference_range_um(plant: object) -> tuple[float, float]:
@@ -203,15 +194,30 @@ def reference_range_um(plant: object) -> tuple[float, float]:
     ValueError
         If ``reference_range_um`` is not two finite numbers with ``low < high``.
     """
-    value = getattr(plant, "reference_range_um", None)
+    return _declared_range(plant, "reference_range_um", ("low", "high"), "µm", REFERENCE_RANGE_UM)
+
+
+def _declared_range(
+    plant: object,
+    attr: str,
+    names: tuple[str, str],
+    unit: str,
+    default: tuple[float, float],
+) -> tuple[float, float]:
+    """Return a plant's optional ``(low, high)`` attribute, checked, or ``default``."""
+    value = getattr(plant, attr, None)
     if value is None:
-        return REFERENCE_RANGE_UM
+        return default
+    lo_name, hi_name = names
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise ValueError(f"reference_range_um must be (low, high) in µm, got {value!r}") from None
+        shape = f"({lo_name}, {hi_name}) in {unit}"
+        raise ValueError(f"{attr} must be {shape}, got {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise ValueError(f"reference_range_um must be finite with low < high (µm), got {value!r}")
+        raise ValueError(
+            f"{attr} must be finite with {lo_name} < {hi_name} ({unit}), got {value!r}"
+        )
     return (lo, hi)
 
 
