@@ -75,7 +75,13 @@ class _Base:
 
 
 class LagPlant(_Base):
-    """Hysteresis followed by a first-order lag (1 ms); no resonance. 20 kHz, 140 µm."""
+    """Hysteresis followed by a first-order lag (1 ms); no resonance. 20 kHz, 140 µm.
+
+    References 20–120 µm: the descending branch ends at 8.8 µm at 0 V, so the paper's 10 µm
+    bottom saturates every controller at 100 Hz (21 % of the samples).
+    """
+
+    reference_range_um = (20.0, 120.0)
 
     def __init__(
         self,
@@ -196,6 +202,8 @@ class DelayPlant(LagPlant):
     The delay limits the bandwidth the default margins allow (~37 Hz); the default
     references up to 40 Hz ask for more, which the first relaxed margin step gives (~46 Hz).
     """
+
+    reference_range_um = None  # the paper's 10–90 µm in its 100 µm stroke
 
     def __init__(self, reference_freqs_hz: tuple[float, ...] = (40.0,)) -> None:
         self.reference_freqs_hz = tuple(reference_freqs_hz)

@@ -214,3 +214,18 @@ def test_a_plant_declares_the_span_of_its_references():
         Small.reference_range_um = bad
         with pytest.raises(ValueError, match="reference_range_um"):
             reference_range_um(Small())
+
+
+def test_saturation_everywhere_is_a_warning_not_a_result():
+    from piezo_opt.studies.reproduce import saturation_warnings
+
+    sat = {
+        "PID": {"10": 0.0, "100": 0.21},
+        "IFF": {"10": 0.5, "100": 0.5},  # open loop: not counted
+        "IFF+FB": {"10": 0.0, "100": 0.20},
+        "OnlineRBFNN+FB": {"10": 0.01, "100": 0.30},
+    }
+    (text,) = saturation_warnings(sat)
+    assert text.startswith("at 100 Hz every controller saturates on at least 20%")
+    sat["IFF+FB"]["100"] = 0.01  # one controller stays in range: the control is the limit
+    assert saturation_warnings(sat) == []

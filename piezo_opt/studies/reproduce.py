@@ -380,6 +380,39 @@ def prepare(
     )
 
 
+#: Fraction of saturated samples of a Table III run above which the study warns.
+SATURATION_WARNING_FRACTION = 0.05
+
+
+def saturation_warnings(saturated_fraction: dict[str, dict[str, float]]) -> list[str]:
+    """Warn where every controller saturates at a frequency: the reference, not the control.
+
+    Parameters
+    ----------
+    saturated_fraction : dict
+        ``[controller][f"{f:g}"]`` fraction of saturated samples (-).
+
+    Returns
+    -------
+    list of str
+        One line per frequency at which every controller with feedback saturates on more
+        than :data:`SATURATION_WARNING_FRACTION` of its samples.
+    """
+    out = []
+    with_fb = {c: v for c, v in saturated_fraction.items() if c != "IFF"}
+    if not with_fb:
+        return out
+    for f in next(iter(with_fb.values())):
+        worst = {c: v[f] for c, v in with_fb.items()}
+        if min(worst.values()) > SATURATION_WARNING_FRACTION:
+            out.append(
+                f"at {f} Hz every controller saturates on at least {min(worst.values()):.0%} "
+                "of the samples: the reference reaches the edge of what the input range gives "
+                "(declare a reference_range_um the plant can follow)"
+            )
+    return out
+
+
 def _stroke_warnings(
     stroke_um: float, reference_um: tuple[float, float] = REFERENCE_RANGE_UM
 ) -> list[str]:
@@ -684,6 +717,7 @@ def run_reproduce(
     metrics["saturated_fraction"] = {
         c: {f: r.n_saturated / r.u.size for f, r in runs.items()} for c, runs in results.items()
     }
+    ctx.warnings.extend(saturation_warnings(metrics["saturated_fraction"]))
     # learning starts on the unknown trajectory when its error is twice what online learning
     # reached on the known sine of the highest frequency
     learned = results["OnlineRBFNN+FB"][f"{max(freqs_hz):g}"].e_rms_um
