@@ -254,17 +254,23 @@ def reference_sine(plant: Plant, freq_hz: float, **kwargs: Any) -> trajectories.
     )
 
 
-def settled_periods(ctx: StudyContext, freq_hz: float, at_least: int = 2) -> int:
+def settled_periods(ctx: StudyContext, freq_hz: float, at_least: int) -> int:
     """Return the whole periods a reference at ``freq_hz`` (Hz) needs on the study's plant.
 
-    At least ``at_least`` periods covering 0.1 s (the Table III default); on a black-box plant
-    also two settling times of its identified step response plus one period, so that the
-    last period — the one the metrics and the learning use — is in periodic steady state (a
-    lightly damped low mode rings for seconds). The built-in stage settles in milliseconds.
+    At least ``at_least`` periods; on a black-box plant also two settling times of its
+    identified step response plus one period, so that the last period — the one the metrics
+    and the learning use — is in periodic steady state (a lightly damped low mode rings for
+    seconds). The built-in stage settles in milliseconds: ``at_least`` is what it gets.
     """
     settling_s = float(ctx.loop.get("identification", {}).get("settling_s") or 0.0)
-    duration_s = max(0.1, 2.0 * settling_s + 1.0 / freq_hz)
-    return max(int(at_least), 2, math.ceil(duration_s * freq_hz - 1e-9))
+    if settling_s <= 0.0:
+        return int(at_least)
+    return max(int(at_least), math.ceil((2.0 * settling_s + 1.0 / freq_hz) * freq_hz - 1e-9))
+
+
+def table3_periods(freq_hz: float) -> int:
+    """Periods of a Table III sine: the fewest whole periods, at least 2, covering 0.1 s."""
+    return max(2, math.ceil(0.1 * freq_hz - 1e-9))
 
 
 def reference_polynomial(plant: Plant, period_s: float, n_periods: int) -> trajectories.Trajectory:
@@ -506,7 +512,7 @@ def table3(
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
     for f in freqs_hz:
-        traj = reference_sine(plant, f, n_periods=settled_periods(ctx, f))
+        traj = reference_sine(plant, f, n_periods=settled_periods(ctx, f, table3_periods(f)))
         for name, run in runners.items():
             out[name][f"{f:g}"] = run(traj)
     return out
