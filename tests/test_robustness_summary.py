@@ -13,12 +13,8 @@ import pytest
 from piezo_opt.cli import build_parser
 from piezo_opt.control.design import design_for_stage, stage_model_set
 from piezo_opt.control.robust import slope_extreme_models
-from piezo_opt.learning.ilc import (
-    filter_for_trajectory,
-    learning_filter_from_dict,
-    predicted_contraction,
-    with_gamma,
-)
+from piezo_opt.learning.filter import LearningFilter
+from piezo_opt.learning.ilc import filter_for_trajectory, predicted_contraction
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.robustness import (
@@ -162,7 +158,7 @@ def test_predicted_contraction_is_the_design_check(loop_filter):
 
 def test_gamma_two_keeps_q_and_the_check_rejects_it(loop_filter):
     stage, design, _, filt, _ = loop_filter
-    g2 = with_gamma(filt, 2.0)
+    g2 = filt.with_gamma(2.0)
     assert g2.gamma == 2.0 and g2.q_cutoff_hz == filt.q_cutoff_hz
     np.testing.assert_array_equal(g2.q_gain, filt.q_gain)
     np.testing.assert_allclose(g2.l_gain, filt.l_gain * 2.0 / filt.gamma, rtol=1e-15)
@@ -171,7 +167,7 @@ def test_gamma_two_keeps_q_and_the_check_rejects_it(loop_filter):
     _, bad = predicted_contraction(g2, unit, design.gains)
     assert ok < 1.0 < bad
     with pytest.raises(ValueError, match="gamma"):
-        with_gamma(filt, 0.0)
+        filt.with_gamma(0.0)
 
 
 def test_predicted_contraction_errors(loop_filter):
@@ -186,7 +182,7 @@ def test_predicted_contraction_errors(loop_filter):
 
 def test_filter_round_trips_as_plain_data_in_the_bundle(loop_filter):
     _, _, _, filt, _ = loop_filter
-    back = learning_filter_from_dict(filt.to_dict())
+    back = LearningFilter.from_dict(filt.to_dict())
     for name in ("freqs_hz", "l_gain", "q_gain"):
         np.testing.assert_array_equal(getattr(back, name), getattr(filt, name))
     assert (back.gamma, back.q_cutoff_hz, back.fs_hz, back.n_period) == (
@@ -198,10 +194,10 @@ def test_filter_round_trips_as_plain_data_in_the_bundle(loop_filter):
     data = filt.to_dict()
     del data["q_gain"]
     with pytest.raises(ValueError, match="lacks q_gain"):
-        learning_filter_from_dict(data)
+        LearningFilter.from_dict(data)
     short = {**filt.to_dict(), "q_gain": [1.0, 0.5]}
     with pytest.raises(ValueError, match="q_gain"):
-        learning_filter_from_dict(short)
+        LearningFilter.from_dict(short)
     bundle = NominalBundle(
         nominal=None,
         design=None,

@@ -164,6 +164,57 @@ class LearningFilter:
             out = np.clip(out, lo, hi)
         return out
 
+    @property
+    def loop_model(self) -> np.ndarray:
+        """``P̂·Ŝ = γ/L`` per rfft bin (µm/V): the loop model ``L`` inverts; 0 where L = 0."""
+        ps = np.zeros(self.l_gain.size, dtype=complex)
+        learned = self.l_gain != 0
+        ps[learned] = self.gamma / self.l_gain[learned]
+        return ps
+
+    def with_gamma(self, gamma: float) -> LearningFilter:
+        """Return the same filter (same ``Q``, same ``P̂·Ŝ``) with learning gain ``gamma`` (-).
+
+        ``L = γ·(P̂·Ŝ)⁻¹`` scales with γ; ``Q`` is kept (e.g. to show a filter the check
+        rejects).
+        """
+        g = finite_positive("gamma", gamma)
+        return LearningFilter(
+            gamma=g,
+            q_cutoff_hz=self.q_cutoff_hz,
+            fs_hz=self.fs_hz,
+            n_period=self.n_period,
+            freqs_hz=self.freqs_hz,
+            l_gain=self.l_gain * (g / self.gamma),
+            q_gain=self.q_gain,
+        )
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LearningFilter:
+        """Rebuild a filter from its :meth:`to_dict` form.
+
+        Raises
+        ------
+        ValueError
+            For a missing key or gains of the wrong length or non-finite values.
+        """
+        keys = ("gamma", "q_cutoff_hz", "fs_hz", "n_period", "freqs_hz", "l_gain_real")
+        missing = [k for k in (*keys, "l_gain_imag", "q_gain") if k not in data]
+        if missing:
+            raise ValueError(f"learning filter data lacks {', '.join(missing)}")
+        l_gain = np.asarray(data["l_gain_real"], dtype=float) + 1j * np.asarray(
+            data["l_gain_imag"], dtype=float
+        )
+        return cls(
+            gamma=float(data["gamma"]),
+            q_cutoff_hz=float(data["q_cutoff_hz"]),
+            fs_hz=float(data["fs_hz"]),
+            n_period=int(data["n_period"]),
+            freqs_hz=np.asarray(data["freqs_hz"], dtype=float),
+            l_gain=l_gain,
+            q_gain=np.asarray(data["q_gain"], dtype=float),
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Return the settings and per-bin gains as plain JSON-ready values."""
         return {

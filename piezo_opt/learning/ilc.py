@@ -28,7 +28,6 @@ from piezo_opt.control.identification import identify_loop
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter, loop_ps
 from piezo_opt.plant.protocol import input_range_v
-from piezo_opt.validation import finite_positive
 
 __all__ = [
     "LEARNING_MODE_SHIFT",
@@ -36,11 +35,9 @@ __all__ = [
     "filter_for_trajectory",
     "filtered_target",
     "identified_loop_models",
-    "learning_filter_from_dict",
     "period_samples",
     "predicted_contraction",
     "tile_period",
-    "with_gamma",
 ]
 
 
@@ -152,49 +149,6 @@ def filter_for_trajectory(
     n = period_samples(trajectory)
     return design_learning_filter(
         list(loop_models), feedback, trajectory.fs_hz, n, gammas=gammas, margin=margin
-    )
-
-
-def learning_filter_from_dict(data: dict[str, Any]) -> LearningFilter:
-    """Rebuild a :class:`~piezo_opt.learning.filter.LearningFilter` from its ``to_dict()`` form.
-
-    Raises
-    ------
-    ValueError
-        For a missing key or gains of the wrong length or non-finite values.
-    """
-    keys = ("gamma", "q_cutoff_hz", "fs_hz", "n_period", "freqs_hz", "l_gain_real")
-    missing = [k for k in (*keys, "l_gain_imag", "q_gain") if k not in data]
-    if missing:
-        raise ValueError(f"learning filter data lacks {', '.join(missing)}")
-    l_gain = np.asarray(data["l_gain_real"], dtype=float) + 1j * np.asarray(
-        data["l_gain_imag"], dtype=float
-    )
-    return LearningFilter(
-        gamma=float(data["gamma"]),
-        q_cutoff_hz=float(data["q_cutoff_hz"]),
-        fs_hz=float(data["fs_hz"]),
-        n_period=int(data["n_period"]),
-        freqs_hz=np.asarray(data["freqs_hz"], dtype=float),
-        l_gain=l_gain,
-        q_gain=np.asarray(data["q_gain"], dtype=float),
-    )
-
-
-def with_gamma(filt: LearningFilter, gamma: float) -> LearningFilter:
-    """Return the same filter (same ``Q``, same ``P̂·Ŝ``) with learning gain ``gamma`` (-).
-
-    ``L = γ·(P̂·Ŝ)⁻¹`` scales with γ; ``Q`` is kept. Used to show a filter the check rejects.
-    """
-    g = finite_positive("gamma", gamma)
-    return LearningFilter(
-        gamma=g,
-        q_cutoff_hz=filt.q_cutoff_hz,
-        fs_hz=filt.fs_hz,
-        n_period=filt.n_period,
-        freqs_hz=filt.freqs_hz,
-        l_gain=filt.l_gain * (g / filt.gamma),
-        q_gain=filt.q_gain,
     )
 
 

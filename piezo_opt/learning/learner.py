@@ -622,9 +622,7 @@ class RunToRunLearner:
         filt = state.filter
         n = filt.n_period
         x_period = state.scaler.transform(res.trajectory.features()[-n:])
-        ps = np.zeros(filt.l_gain.size, dtype=complex)
-        learned = filt.l_gain != 0
-        ps[learned] = filt.gamma / filt.l_gain[learned]
+        ps = filt.loop_model
         # a period of n samples holds n distinct phases: more nodes than that only repeat them
         fitting = [j for j in candidates if j <= min(n, x.shape[0])]
         if not fitting:

@@ -52,9 +52,7 @@ from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import (
     PeriodicILC,
     filter_for_trajectory,
-    learning_filter_from_dict,
     predicted_contraction,
-    with_gamma,
 )
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.learning.measured import predict_and_measure
@@ -293,7 +291,7 @@ class NominalBundle:
         if key not in self.learning_filters:
             have = ", ".join(self.learning_filters) or "none"
             raise ValueError(f"the bundle has no learning filter for {key} Hz (has: {have})")
-        return learning_filter_from_dict(self.learning_filters[key])
+        return LearningFilter.from_dict(self.learning_filters[key])
 
 
 def nominal_bundle(
@@ -482,7 +480,7 @@ def _online_rows(
         filt = bundle.learning_filter(f)
         filters = [(ONLINE_CONTROLLER, filt)]
         if f == max(config.online_freqs_hz):
-            filters.append((REJECTED_CONTROLLER, with_gamma(filt, REJECTED_GAMMA)))
+            filters.append((REJECTED_CONTROLLER, filt.with_gamma(REJECTED_GAMMA)))
         for name, flt in filters:
             learner = RunToRunLearner(
                 target="filtered",
