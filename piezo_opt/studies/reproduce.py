@@ -727,7 +727,9 @@ def run_reproduce(
     # learning starts on the unknown trajectory when its error is twice what online learning
     # reached on the known sine of the highest frequency
     learned = results["OnlineRBFNN+FB"][f"{max(freqs_hz):g}"].e_rms_um
-    online = _online_studies(ctx, max(freqs_hz), progress, trigger_um=2.0 * learned)
+    online = _online_studies(
+        ctx, max(freqs_hz), progress, trigger_um=2.0 * learned, filters=filters
+    )
     metrics.update(online.metrics)
     _say(progress, f"writing {out}")
     figures = _figures(out, results) + _online_figures(out, online)
@@ -878,18 +880,25 @@ class _OnlineStudies:
 
 
 def _online_studies(
-    ctx: StudyContext, freq_hz: float, progress: Progress | None, *, trigger_um: float
+    ctx: StudyContext,
+    freq_hz: float,
+    progress: Progress | None,
+    *,
+    trigger_um: float,
+    filters: _Filters,
 ) -> _OnlineStudies:
     """Fig. 8 (online learning at ``freq_hz``) and Fig. 9 (the unknown trajectory).
 
     Learning on the unknown trajectory starts after a run with e_rms above ``trigger_um`` (µm).
+    The sine's learning filter is Table III's at ``freq_hz`` (from ``filters``: it depends on
+    the period only).
     """
     plant = ctx.plant
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
     _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets)")
     sine = reference_sine(plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, n_periods))
-    filt, report = learning_filter(ctx, sine)
+    filt, report = filters[f"{freq_hz:g}"]
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
     curves = {}
     for key, from_offline, target in (
