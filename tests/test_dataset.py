@@ -5,7 +5,13 @@ from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.io import RecordedRun
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
-from piezo_opt.training.dataset import Dataset, dataset_from_runs, output_features, training_runs
+from piezo_opt.training.dataset import (
+    Dataset,
+    dataset_from_runs,
+    learning_samples,
+    output_features,
+    training_runs,
+)
 
 
 @pytest.fixture(scope="module")
@@ -71,3 +77,35 @@ def test_bad_datasets():
     b = Dataset(np.ones((3, 4)), np.ones(3), features="output")
     with pytest.raises(ValueError, match="mix"):
         Dataset.concatenate([a, b])
+
+
+def test_learning_samples_weight_every_phase_equally():
+    fs = 2000.0
+    traj = trajectories.sine(4.0, n_periods=7, fs_hz=fs)  # 500 samples per period
+    idx = learning_samples(traj, skip_periods=1, max_samples=2000)
+    # the last four whole periods: every phase exactly four times
+    np.testing.assert_array_equal(idx, np.arange(7 * 500 - 2000, 7 * 500))
+    assert np.all(np.bincount(idx % 500) == 4)
+    # a period longer than max_samples: every 3rd sample of the last period
+    idx = learning_samples(traj, skip_periods=1, max_samples=200)
+    np.testing.assert_array_equal(idx, np.arange(3000, 3500)[::3])
+    # all samples after the transient when they fit
+    np.testing.assert_array_equal(learning_samples(traj, 1, 10_000), np.arange(500, 3500))
+    np.testing.assert_array_equal(learning_samples(traj, 0, None), np.arange(3500))
+    # a period that is not a whole number of samples: evenly spread
+    odd = trajectories.sine(70.0, n_periods=20, fs_hz=20_000.0)
+    idx = learning_samples(odd, skip_periods=1, max_samples=1000)
+    assert idx.size == 1000 and idx[0] >= round(20_000 / 70) and idx[-1] == odd.t.size - 1
+    assert np.all(np.diff(idx) > 0)
+    with pytest.raises(ValueError, match="no samples after skip_periods=8"):
+        learning_samples(traj, skip_periods=8)
+    with pytest.raises(ValueError, match="max_samples must be >= 1"):
+        learning_samples(traj, max_samples=0)
+
+
+def test_run_dataset_keeps_the_learning_samples(runs):
+    res = runs[0]
+    data = Dataset.from_result(res, skip_periods=1, max_samples=1500)
+    idx = learning_samples(res.trajectory, 1, 1500)
+    np.testing.assert_array_equal(data.X, res.trajectory.features()[idx])
+    np.testing.assert_array_equal(data.U, res.u[idx])

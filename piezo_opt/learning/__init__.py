@@ -23,7 +23,6 @@ from piezo_opt.learning.gains import (
     LearningGains,
     effective_learning_gain,
     learning_gains,
-    learning_samples,
 )
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, filtered_target
 from piezo_opt.learning.law import (
@@ -50,6 +49,7 @@ from piezo_opt.learning.measured import (
     predicted_error_ratio,
     warm_start,
 )
+from piezo_opt.training.dataset import learning_samples
 
 __all__ = [
     "DEFAULT_OUTPUT_BOUNDS",

@@ -66,6 +66,7 @@ from piezo_opt.rbf.core import (
     per_group,
 )
 from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.training.dataset import learning_samples
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
 __all__ = [
@@ -73,7 +74,6 @@ __all__ = [
     "LearningGains",
     "effective_learning_gain",
     "learning_gains",
-    "learning_samples",
 ]
 
 
@@ -378,38 +378,6 @@ def _learner_settings(learner: Any, overrides: Mapping[str, Any]) -> dict[str, A
     if isinstance(skip, bool) or not isinstance(skip, (int, np.integer)) or skip < 0:
         raise ValueError(f"skip_periods must be an integer >= 0, got {skip!r}")
     return settings
-
-
-def learning_samples(trajectory: Any, skip_periods: int = 1, max_samples: int = 2000) -> np.ndarray:
-    """Return the indices of the samples a learner trains on (as ``Dataset.from_result``).
-
-    Parameters
-    ----------
-    trajectory : Trajectory
-        The tracked reference.
-    skip_periods : int, default 1
-        Leading periods of a periodic reference left out.
-    max_samples : int, default 2000
-        At most this many samples, evenly spread.
-
-    Returns
-    -------
-    numpy.ndarray of int
-        Sample indices into the trajectory.
-    """
-    t = np.asarray(trajectory.t, dtype=float)
-    keep = np.ones(t.size, dtype=bool)
-    if trajectory.period_s is not None and skip_periods > 0:
-        keep = t >= skip_periods * trajectory.period_s - 0.5 / trajectory.fs_hz
-    idx = np.flatnonzero(keep)
-    if idx.size == 0:
-        raise ValueError(
-            f"the trajectory has no samples after skip_periods={skip_periods} periods "
-            "(make it longer)"
-        )
-    if idx.size > max_samples:
-        idx = idx[np.linspace(0, idx.size - 1, max_samples).round().astype(int)]
-    return idx
 
 
 def _probe_residual(

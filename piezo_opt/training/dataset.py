@@ -29,12 +29,70 @@ __all__ = [
     "FEATURE_SOURCES",
     "Dataset",
     "dataset_from_runs",
+    "learning_samples",
     "output_features",
     "training_runs",
 ]
 
 
 FEATURE_SOURCES = ("reference", "output")
+
+
+def learning_samples(
+    trajectory: Any, skip_periods: int = 1, max_samples: int | None = 2000
+) -> np.ndarray:
+    """Return the indices of the samples a run's data set keeps (every learner's rule).
+
+    The samples after ``skip_periods`` leading periods of a periodic reference (the
+    transient), at most ``max_samples`` of them. On a reference whose period is a whole
+    number N of samples, the kept samples weight every phase of the period equally: the
+    last ``max_samples // N`` whole periods, or, when one period is longer than
+    ``max_samples``, every ``ceil(N / max_samples)``-th sample of the last period. An uneven
+    pick (every fourth sample dropped, say) would weight the phases unequally, and a
+    target's content the network cannot carry (near Nyquist) would alias into the
+    harmonics it can. Other references keep ``max_samples`` samples evenly spread.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+        The tracked reference (``t`` (s), ``fs_hz`` (Hz), ``period_s`` (s) or None).
+    skip_periods : int, default 1
+        Leading periods of a periodic reference left out.
+    max_samples : int or None, default 2000
+        At most this many samples (None keeps all).
+
+    Returns
+    -------
+    numpy.ndarray of int
+        Sample indices into the trajectory, increasing.
+
+    Raises
+    ------
+    ValueError
+        If no sample is left after ``skip_periods`` or ``max_samples`` < 1.
+    """
+    t = np.asarray(trajectory.t, dtype=float)
+    period = trajectory.period_s
+    keep = np.ones(t.size, dtype=bool)
+    if period is not None and skip_periods > 0:
+        keep = t >= skip_periods * period - 0.5 / trajectory.fs_hz
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        raise ValueError(
+            f"the trajectory has no samples after skip_periods={skip_periods} periods "
+            "(make it longer)"
+        )
+    if max_samples is None or idx.size <= max_samples:
+        return idx
+    if max_samples < 1:
+        raise ValueError(f"max_samples must be >= 1, got {max_samples!r}")
+    n = None if period is None else period * trajectory.fs_hz
+    if n is not None and abs(n - round(n)) <= 1e-6 * n and round(n) <= idx.size:
+        n = round(n)
+        if n <= max_samples:
+            return idx[-(max_samples // n) * n :]
+        return idx[-n:][:: math.ceil(n / max_samples)]
+    return idx[np.linspace(0, idx.size - 1, max_samples).round().astype(int)]
 
 
 def output_features(y_um: np.ndarray, fs_hz: float, filter_hz: float) -> np.ndarray:
@@ -195,12 +253,14 @@ class Dataset:
             Targets to learn, one per sample (V); default the run's applied control ``u``
             (the paper's total control ``u_ff + u_fb``).
         **kwargs
-            ``features``, ``filter_hz``, ``max_samples`` of :meth:`from_signals`.
+            ``features`` and ``filter_hz`` of :meth:`from_signals`; ``max_samples``, the
+            most samples kept, chosen by :func:`learning_samples` (whole periods of a
+            periodic reference).
         """
         traj = result.trajectory
-        select = None
-        if traj.period_s is not None and skip_periods > 0:
-            select = traj.t >= skip_periods * traj.period_s - 0.5 / traj.fs_hz
+        max_samples = kwargs.pop("max_samples", None)
+        select = np.zeros(traj.t.size, dtype=bool)
+        select[learning_samples(traj, skip_periods, max_samples)] = True
         return cls.from_signals(
             t_s=traj.t,
             r_um=traj.r,
