@@ -9,6 +9,9 @@ design-pid
     Design the feedback loop for the built-in stage and write its report and Bode plot.
 train
     Train the RBF network offline (IPOPT) from recorded CSV runs.
+learn
+    One run-to-run learning step from a run recorded with the user's own controller: the
+    next network and the next feedforward table of one period.
 codegen
     Export the online update law and the feedforward as C code for an embedded controller.
 identify
@@ -42,6 +45,7 @@ from piezo_opt.cli import (
     codegen,
     design_pid,
     identify,
+    learn,
     reproduce,
     simulate,
     sweep,
@@ -55,7 +59,17 @@ __all__ = [
 
 
 #: The subcommand modules, in the order of ``piezo-opt --help``.
-COMMANDS = (simulate, design_pid, characterise, identify, train, codegen, reproduce, sweep)
+COMMANDS = (
+    simulate,
+    design_pid,
+    characterise,
+    identify,
+    train,
+    learn,
+    codegen,
+    reproduce,
+    sweep,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,6 +34,7 @@ from piezo_opt.learning.law import (
     run_update_law,
     update_law,
 )
+from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import input_range_v
 from piezo_opt.rbf.core import (
     N_FEATURES,
@@ -507,6 +508,64 @@ class RunToRunLearner:
             settings=self._settings(state),
         )
         return self.curve_
+
+    def learn_step(
+        self,
+        result: Any,
+        *,
+        learning_filter: LearningFilter | None = None,
+        u_range_v: tuple[float, float] = U_RANGE_V,
+    ) -> tuple[RBFNetwork, dict[str, Any]]:
+        """Learn once from one run and return the network the next run uses.
+
+        The step a session (:meth:`run`) takes after a learning run, without running the
+        plant: from ``network`` (or, without one, a network initialised on the run as at a
+        session's first learning run), the update law learns the run's target — with
+        ``target='filtered'`` the next period ``Q·(u_ff + L·e) + mean(u_fb)`` clipped to
+        ``u_range_v`` (docs/design.md §8). The stopping rules of a session are left to the
+        caller.
+
+        Parameters
+        ----------
+        result : TrackingResult
+            The run (its measured y, u_ff, u_fb and a trajectory with the reference's
+            features; periodic for target 'filtered').
+        learning_filter : LearningFilter, optional
+            The filter for one period of the run's reference (needed by target 'filtered'
+            unless the learner's ``learning_filter`` is set).
+        u_range_v : (float, float), default (0, 10)
+            Input range (V) the filtered target is clipped to.
+
+        Returns
+        -------
+        RBFNetwork
+            The next network.
+        dict
+            The step's record: ``epochs``, ``loss_before_v2``, ``loss_after_v2`` (V²),
+            ``eta``, ``status``, and with target 'filtered' ``target_v`` (the learned
+            period, V, phase-aligned with the run's last period) and ``hidden_choice``
+            when several node counts were candidates.
+        """
+        self._check()
+        with single_threaded_blas():
+            state = self._start(result.trajectory)
+            if self.target == "filtered":
+                filt = learning_filter if learning_filter is not None else self.learning_filter
+                if filt is None:
+                    raise ValueError("target='filtered' needs the learning filter of the run")
+                n = period_samples(result.trajectory)
+                if filt.n_period != n:
+                    raise ValueError(
+                        f"the learning filter is for {filt.n_period} samples per period, the "
+                        f"run's reference has {n}"
+                    )
+                state.filter, state.u_range_v = filt, tuple(float(v) for v in u_range_v)
+            info = self._learn_from_run(state, result)
+        if state.last_target is not None:
+            info["target_v"] = state.last_target
+        if state.hidden_choice is not None:
+            info["hidden_choice"] = state.hidden_choice
+        return self._make_network(state.theta, state.scaler), info
 
     def _filter(self, plant: Any, trajectory: Any, feedback: Any) -> LearningFilter:
         """Return the learning filter of target 'filtered' for one period of ``trajectory``."""
