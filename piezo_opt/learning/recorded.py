@@ -294,13 +294,6 @@ class LearningLoop:
 
 
 # -- the run as a periodic tracking result ----------------------------------------------------
-def _repeat_error(r: np.ndarray, n: int) -> tuple[float, int]:
-    """Largest ``|r[k] − r[k − n]|`` (µm) and its row k (0-based)."""
-    diff = np.abs(r[n:] - r[:-n])
-    k = int(np.argmax(diff))
-    return float(diff[k]), k + n
-
-
 def reference_period(
     r_um: np.ndarray, fs_hz: float, *, period_s: float | None = None, name: str = "the run"
 ) -> int:
@@ -359,11 +352,14 @@ def reference_period(
             f"{name}: {r.size} rows hold less than two periods of {n} samples; record at "
             "least two (the first is left out as transient)"
         )
-    worst, k = _repeat_error(r, n)
-    if worst > tol:
+    diff = np.abs(r[n:] - r[:-n])
+    bad = np.flatnonzero(diff > tol)
+    if bad.size:
+        k = int(bad[0]) + n
         raise ValueError(
-            f"{name}: row {k + 1}, column 'r_um': the reference differs by {worst:.6g} µm from "
-            f"row {k + 1 - n}, one period ({n} samples) before; it must repeat every period"
+            f"{name}: row {k + 1}, column 'r_um': the reference differs by {diff[bad[0]]:.6g} µm "
+            f"from row {k + 1 - n}, one period ({n} samples) before ({bad.size} rows differ); "
+            "it must repeat every period"
         )
     return n
 
@@ -380,7 +376,7 @@ def _smallest_period(r: np.ndarray, tol: float) -> int | None:
     for i in range(probe):
         ok &= np.abs(r[lags + i] - r[i]) <= tol
     for n in lags[ok]:
-        if _repeat_error(r, int(n))[0] <= tol:
+        if np.all(np.abs(r[n:] - r[:-n]) <= tol):
             return int(n)
     return None
 
