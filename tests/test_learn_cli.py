@@ -267,3 +267,26 @@ def test_record_learn_play_converges_like_the_in_process_learner(
     # the same maths: the two agree at every run (measured: to 4 significant digits)
     np.testing.assert_allclose(cli, ref, rtol=1e-3)
     assert (tmp_path / f"net{N_RUNS}.json").is_file()
+
+
+def test_learn_step_checks_its_filter_and_the_table_reader_its_file(files, tmp_path):
+    run = read_run_csv(files / "run.csv")
+    res = periodic_run(run)
+    with pytest.raises(ValueError, match="needs the learning filter"):
+        RunToRunLearner().learn_step(res)
+    other, _ = LearningLoop.load(files / "loop.json").design_filter(400)
+    with pytest.raises(ValueError, match="400 samples per period"):
+        RunToRunLearner().learn_step(res, learning_filter=other)
+    bad = tmp_path / "ff.csv"
+    bad.write_text("t_s,u_ff_v\n0,1\n")
+    with pytest.raises(ValueError, match="header"):
+        read_feedforward_csv(bad)
+    bad.write_text("t_s,r_um,u_ff_v,u_target_v\n" + "0,1,2,3\n" * 3 + "0,1,x,3\n")
+    with pytest.raises(ValueError, match="row 4, column 'u_ff_v'"):
+        read_feedforward_csv(bad)
+
+
+def test_without_table_only_the_network_is_written(files, tmp_path):
+    out = tmp_path / "next.json"
+    assert _learn(files / "run.csv", files / "loop.json", out, "--epochs", "20") == 0
+    assert out.is_file() and sorted(p.name for p in tmp_path.iterdir()) == ["next.json"]
