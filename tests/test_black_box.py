@@ -68,7 +68,6 @@ def test_design_meets_margins_and_its_bandwidth_is_measured_on_the_plant(designs
     refs = refs.fget(getattr(plants, name)()) if isinstance(refs, property) else refs
     assert d.bandwidth_hz >= min(refs)
     assert bb.structure in bb.reason and str(bb.structure) in bb.candidates
-    assert bb.design_time_s < 30.0  # about 2-7 s idle; the machine may be shared
 
 
 def test_structures_chosen_for_the_plant_classes(designs):

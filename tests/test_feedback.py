@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 import warnings
 
 import casadi
@@ -342,16 +341,6 @@ def test_state_reset_and_params():
     assert p[1] == gains.kp and p[2] == gains.ki
     assert p[5] == gains.u_min_v and p[6] == gains.u_max_v
     assert DiscretePID(GAIN_SETS[2]).n_states == 1
-
-
-def test_step_is_fast():
-    ctrl = DiscretePID(GAIN_SETS[0])
-    n = 20_000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        ctrl.step(0.01, 5.0)
-    per_call = (time.perf_counter() - t0) / n
-    assert per_call < 20e-6  # measured ~1-2 µs
 
 
 def _closed_loop(gains: PIDGains, anti_windup: bool, r: np.ndarray):

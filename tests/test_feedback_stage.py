@@ -6,7 +6,6 @@ model set; the near-inversion PI + notch on the stage's own ``design_models()``
 """
 
 import math
-import time
 
 import control
 import numpy as np
@@ -107,11 +106,12 @@ def test_default_is_stable_with_margins_on_drawn_units(design):
     assert ev.nominal.bandwidth_hz == pytest.approx(design.bandwidth_hz, rel=0.01)
 
 
-def test_default_design_is_fast_and_cached(stage, design):
-    """Designing again with other margins takes ≤ 5 s (this machine shared; 10 s guard)."""
-    t0 = time.perf_counter()
+def test_default_design_is_cached_and_other_margins_are_met(stage, design):
+    """The stage's design is cached; other margins give another design that meets them.
+
+    Its time is measured by ``benchmarks/bench_loop_design.py``, not asserted here.
+    """
     other = design_over_variation(stage.params, pm_min_deg=31.0)
-    assert time.perf_counter() - t0 < 10.0
     assert other.worst_phase_margin_deg >= 31.0
     assert design_for_stage(stage) is design
 
