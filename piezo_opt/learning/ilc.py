@@ -72,7 +72,8 @@ def period_samples(trajectory: Any) -> int:
         raise ValueError(
             f"the reference's period ({period:g} s at {trajectory.fs_hz:g} Hz) is "
             f"{exact:.6g} samples, not a whole number: choose a frequency that divides "
-            "the sample rate"
+            "the sample rate, or learn over the supercycle of whole samples "
+            "(signals.trajectories.supercycle)"
         )
     if n < 4:
         raise ValueError(f"the reference's period is {n} samples; at least 4 are needed")

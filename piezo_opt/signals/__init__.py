@@ -1,7 +1,8 @@
 """Signals: reference trajectories (µm, with analytic v, a, jerk) and excitation signals.
 
 * :mod:`~piezo_opt.signals.trajectories`: the :class:`Trajectory` container (t in s, r in µm,
-  v in µm/s, a in µm/s², jerk in µm/s³) and the sine, polynomial and sampled references;
+  v in µm/s, a in µm/s², jerk in µm/s³), the sine, polynomial, raster and sampled references
+  and the supercycle of a period that is not a whole number of samples;
 * :mod:`~piezo_opt.signals.excitation`: multisines and chirps; :func:`multisine_samples` is
   the one sum-of-sines builder (also of the identification inputs in V), :func:`random_phases`
   draws random tone phases.
@@ -12,20 +13,28 @@ from piezo_opt.signals.trajectories import (
     DEFAULT_FS_HZ,
     DEFAULT_STROKE_UM,
     Trajectory,
+    central_line_mask,
     from_samples,
     polynomial,
+    raster,
     sine,
+    supercycle,
+    supercycle_periods,
 )
 
 __all__ = [
     "DEFAULT_FS_HZ",
     "DEFAULT_STROKE_UM",
     "Trajectory",
+    "central_line_mask",
     "chirp",
     "from_samples",
     "multisine",
     "multisine_samples",
     "polynomial",
     "random_phases",
+    "raster",
     "sine",
+    "supercycle",
+    "supercycle_periods",
 ]

@@ -11,6 +11,10 @@ Every controller is a feedforward plus the designed feedback loop, run through
 * ``OnlineRBFNN+FB`` — the same network refined run to run (Algorithm 2, 10 runs; 4 in
   quick mode) on each trajectory, then run once more with the best network, with the PID.
 
+The generalisation study (:mod:`~piezo_opt.studies.generalisation`) runs PID, IFF+FB,
+OfflineRBFNN+FB and ILC+FB at run 1 on references absent from the training, and ILC+FB after
+learning on them.
+
 On a user plant the baselines are identified on it, the PID is designed from linear models
 identified on it and the network is trained on its data: nothing uses the built-in stage's
 parameters.
@@ -46,12 +50,18 @@ from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
+from piezo_opt.studies.generalisation import (
+    evaluate_unseen,
+    markdown_generalisation,
+    unseen_trajectories,
+)
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 
 __all__ = [
     "QUICK",
     "ReproduceSettings",
     "StudyContext",
+    "generalisation",
     "load_plant",
     "metrics_of",
     "prepare",
@@ -518,6 +528,48 @@ def table3(
     return out
 
 
+def generalisation(
+    ctx: StudyContext,
+    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
+    *,
+    n_runs: int | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Track references the offline network never saw, at run 1, with every controller.
+
+    The references of :func:`~piezo_opt.studies.generalisation.unseen_trajectories` (fewer in
+    quick mode), each run for :func:`settled_periods` cycles (at least 2 covering 0.1 s), are
+    scored by :func:`~piezo_opt.studies.generalisation.evaluate_unseen`: PID, IFF+FB,
+    OfflineRBFNN+FB and ILC+FB at run 1, ILC+FB after ``n_runs`` runs (default
+    ``settings.online_runs``) on each, and the targets' verdicts.
+
+    Parameters
+    ----------
+    ctx : StudyContext
+        From :func:`prepare`.
+    freqs_hz : sequence of float
+        The training (Table III) frequencies (Hz): the sine variants run at their median.
+    n_runs : int, optional
+        ILC runs per reference.
+    progress : callable, optional
+        Receives one line per reference.
+
+    Returns
+    -------
+    dict
+        The metrics (``trajectories``, ``targets``, ``ilc_runs``, ``skipped``).
+    """
+    cases, skipped = unseen_trajectories(
+        ctx.plant,
+        freqs_hz=freqs_hz,
+        periods=lambda f: settled_periods(ctx, f, table3_periods(f)),
+        quick=ctx.quick,
+    )
+    runs = ctx.settings.online_runs if n_runs is None else n_runs
+    _say(progress, f"generalisation: {len(cases)} unseen references (ILC+FB: {runs} runs)")
+    return evaluate_unseen(ctx, cases, n_runs=runs, skipped=skipped, progress=progress)
+
+
 def table3_metrics(results: dict[str, dict[str, TrackingResult]]) -> dict[str, Any]:
     """``table3[controller][freq] = {e_max_um, e_rms_um}`` from :func:`table3` results."""
     return {c: {f: metrics_of(r) for f, r in runs.items()} for c, runs in results.items()}
@@ -629,9 +681,34 @@ def write_report(
     lines += _learning_curve_lines(
         metrics, "Unknown trajectory (Fig. 9), e_rms (µm)", {"unknown_trajectory": "filtered"}
     )
+    lines += _generalisation_lines(metrics)
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     text = "\n".join(lines)
     return atomic_write(out / "report.md", lambda fh: fh.write(text.encode()))
+
+
+def _generalisation_lines(metrics: dict[str, Any]) -> list[str]:
+    """Markdown section of the generalisation study (e_rms, µm, and the targets' verdicts)."""
+    gen = metrics.get("generalisation")
+    if not gen:
+        return []
+    lines = [
+        "## Generalisation: references absent from the training, at run 1, e_rms (µm)",
+        "",
+        "Over the last period (the last supercycle where a period is not a whole number of "
+        f"samples); raster scans over the central {gen['line_fraction']:.0%} of each line. "
+        "ILC+FB at run 1 is the PID by definition; after learning on the reference it shows "
+        "what learning reaches. Targets: OfflineRBFNN+FB ≤ IFF+FB and ≤ ½ PID.",
+        "",
+        markdown_generalisation(gen),
+        "",
+    ]
+    for key, e in gen["trajectories"].items():
+        lines.append(
+            f"- {key}: {e['note']}" + (f"; ILC+FB {e['ilc_note']}" if "ilc_note" in e else "")
+        )
+    lines += [f"- not run: {key}: {reason}" for key, reason in gen["skipped"].items()]
+    return [*lines, ""]
 
 
 def _learning_filter_lines(metrics: dict[str, Any]) -> list[str]:
@@ -731,6 +808,7 @@ def run_reproduce(
         ctx, max(freqs_hz), progress, trigger_um=2.0 * learned, filters=filters
     )
     metrics.update(online.metrics)
+    metrics["generalisation"] = generalisation(ctx, freqs_hz, progress=progress)
     _say(progress, f"writing {out}")
     figures = _figures(out, results) + _online_figures(out, online)
     metrics["feedback"] = ctx.design.to_dict()

@@ -1,0 +1,451 @@
+"""Generalisation: every controller at run 1 on trajectories the offline network never saw.
+
+The offline network of :func:`piezo_opt.studies.reproduce.prepare` is trained on the Table III
+sines. This study runs it, once and with no learning on them, on references absent from that
+training (:func:`unseen_trajectories`), beside the other controllers:
+
+* ``PID`` — the feedback loop alone;
+* ``IFF+FB`` — the identified inverse MPI feedforward with the PID (its model never saw these
+  references either);
+* ``OfflineRBFNN+FB`` — the offline network as feedforward with the PID;
+* ``ILC+FB`` — plain periodic ILC (:class:`~piezo_opt.learning.ilc.PeriodicILC`): at run 1 it
+  has never run the reference, its feedforward is zero and it *is* the PID (reported as such);
+  after ``n_runs`` runs of learning on the reference it shows what learning on it reaches.
+
+The targets (docs/design.md §9): on every unseen trajectory OfflineRBFNN+FB's e_rms is at most
+IFF+FB's and at most half the PID's. Metrics are over the last period (the last supercycle of a
+period that is not a whole number of samples); on a raster scan over the central 80 % of each
+line of the last period only (:func:`~piezo_opt.signals.trajectories.central_line_mask`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from piezo_opt.closed_loop import TrackingResult, simulate
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
+from piezo_opt.paper import TABLE3_FREQS_HZ
+from piezo_opt.plant.protocol import Plant, reference_range_um
+from piezo_opt.signals import trajectories
+from piezo_opt.signals.trajectories import Trajectory
+
+__all__ = [
+    "AMPLITUDE_SCALES",
+    "CONTROLLERS",
+    "LINE_FRACTION",
+    "OFFSET_SHIFTS",
+    "RASTER_LINE_RATES_HZ",
+    "UNSEEN_SINE_FREQS_HZ",
+    "UnseenCase",
+    "evaluate_unseen",
+    "format_generalisation",
+    "markdown_generalisation",
+    "mid_frequency",
+    "sine_variants",
+    "unseen_trajectories",
+]
+
+Progress = Callable[[str], None]
+
+#: Sine frequencies (Hz) absent from the Table III training (1, 10, 50, 100 Hz).
+UNSEEN_SINE_FREQS_HZ: tuple[float, ...] = (3.0, 30.0, 70.0)
+
+#: Raster line rates (Hz, trace/retrace pairs per second, :func:`~trajectories.raster`).
+RASTER_LINE_RATES_HZ: tuple[float, ...] = (10.0, 50.0)
+
+#: Amplitudes of the sine variants, × the Table III amplitude (half the reference range).
+AMPLITUDE_SCALES: tuple[float, ...] = (0.5, 1.5)
+
+#: Offsets of the sine variants: the centre of the reference range moved by these × the Table III
+#: amplitude.
+OFFSET_SHIFTS: tuple[float, ...] = (-0.5, 0.0, 0.5)
+
+#: Scored fraction of each raster line (the turnarounds are left out).
+LINE_FRACTION = 0.8
+
+#: Controllers of the table, in order; ``ILC+FB`` is at run 1, the learned ILC is its own row.
+CONTROLLERS: tuple[str, ...] = ("PID", "IFF+FB", "OfflineRBFNN+FB", "ILC+FB")
+
+#: Key of the ILC+FB run after learning on the trajectory.
+ILC_LEARNED = "ILC+FB learned"
+
+
+@dataclass(frozen=True, eq=False)
+class UnseenCase:
+    """One unseen reference and the samples its error is scored on.
+
+    Attributes
+    ----------
+    key : str
+        Name of the case (the key of the metrics).
+    trajectory : Trajectory
+        The reference (µm) at the plant's rate; its ``period_s`` is a whole number of samples
+        where a supercycle exists (:func:`~trajectories.supercycle`).
+    window : numpy.ndarray of bool
+        Samples the metrics use (the last period; on a raster its lines' central part).
+    periods_per_cycle : int
+        Periods of the reference in ``trajectory.period_s`` (1, or the supercycle's).
+    note : str
+        What the case is (amplitude, offset, window) in words.
+    """
+
+    key: str
+    trajectory: Trajectory
+    window: np.ndarray
+    periods_per_cycle: int
+    note: str
+
+
+def _table3_rule(freq_hz: float) -> int:
+    """Whole periods at ``freq_hz`` (Hz): at least 2, covering 0.1 s (the Table III rule)."""
+    return max(2, math.ceil(0.1 * freq_hz - 1e-9))
+
+
+def mid_frequency(freqs_hz: Sequence[float]) -> float:
+    """Return the median Table III frequency (Hz), the upper of the two middle ones if even.
+
+    The default 1, 10, 50, 100 Hz give 50 Hz.
+    """
+    fs = sorted(float(f) for f in freqs_hz)
+    if not fs:
+        raise ValueError("freqs_hz must hold at least one frequency")
+    return fs[len(fs) // 2]
+
+
+def _periodic_case(
+    key: str,
+    build: Callable[[int], Trajectory],
+    period_s: float,
+    fs_hz: float,
+    periods: Callable[[float], int],
+    note: str,
+    *,
+    lines: bool = False,
+) -> UnseenCase:
+    """Build a case from ``build(n_periods)``; a period of fractional samples gets a supercycle."""
+    k = trajectories.supercycle_periods(period_s, fs_hz)
+    traj = trajectories.supercycle(build(k * periods(1.0 / (k * period_s))))
+    window = traj.last_period_mask()
+    if lines:
+        window = window & trajectories.central_line_mask(traj, LINE_FRACTION)
+    if k > 1:
+        n = round(traj.period_s * fs_hz)
+        note += f"; supercycle of {k} periods ({n} samples)"
+    return UnseenCase(key, traj, window, k, note)
+
+
+def sine_variants(
+    plant: Plant,
+    freq_hz: float,
+    *,
+    amplitude_scales: Sequence[float] = AMPLITUDE_SCALES,
+    offset_shifts: Sequence[float] = OFFSET_SHIFTS,
+) -> tuple[list[tuple[str, float, float, str]], dict[str, str]]:
+    """Return the sine variants at ``freq_hz`` (Hz) that fit in the plant's reference range.
+
+    Every amplitude ``scale × A0`` and offset ``centre + shift × A0`` of the Table III sine
+    (amplitude ``A0`` half the reference range, centred on it) is kept when it stays within
+    the reference range, the range the offline network was trained on and which the plant's
+    stroke holds. On the default 10–90 µm, × 0.5 fits at the three offsets (10–50, 30–70,
+    50–90 µm) and × 1.5 (± 60 µm, 120 µm of travel) at none: the Table III sine already spans
+    the whole range.
+
+    Returns
+    -------
+    kept : list of (str, float, float, str)
+        ``(key, offset_um, amplitude_um, note)`` of each variant that fits.
+    skipped : dict
+        ``{key: reason}`` of the others.
+    """
+    lo, hi = reference_range_um(plant)
+    a0, centre = 0.5 * (hi - lo), 0.5 * (lo + hi)
+    kept, skipped = [], {}
+    for scale in amplitude_scales:
+        for shift in offset_shifts:
+            amp, offset = float(scale) * a0, centre + float(shift) * a0
+            key = f"sine {freq_hz:g} Hz, amplitude ×{scale:g}" + (
+                f", offset {shift * 100:+.0f} %" if shift else ""
+            )
+            span = f"{offset - amp:.3g}–{offset + amp:.3g} µm"
+            if offset - amp < lo - 1e-9 or offset + amp > hi + 1e-9:
+                skipped[key] = (
+                    f"spans {span}, outside the reference range {lo:.3g}–{hi:.3g} µm the "
+                    "network is trained on"
+                )
+                continue
+            note = f"{span} (amplitude {amp:.3g} µm, offset {offset:.3g} µm)"
+            kept.append((key, offset, amp, note))
+    return kept, skipped
+
+
+def unseen_trajectories(
+    plant: Plant,
+    *,
+    freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
+    periods: Callable[[float], int] | None = None,
+    quick: bool = False,
+) -> tuple[list[UnseenCase], dict[str, str]]:
+    """Return the references of the generalisation study on a plant, and those left out.
+
+    * sines at :data:`UNSEEN_SINE_FREQS_HZ` over the reference range (as Table III's);
+    * the sine variants of :func:`sine_variants` at :func:`mid_frequency` of ``freqs_hz``;
+    * the 4th-order polynomial profile of Fig. 9 (period ``2 / max(freqs_hz)``, over the
+      reference range);
+    * raster scans (:func:`~trajectories.raster`, 10 % of each line in turnarounds) at
+      :data:`RASTER_LINE_RATES_HZ` lines over the reference range, scored on the central
+      :data:`LINE_FRACTION` of each line.
+
+    Quick mode keeps the 70 Hz sine (a supercycle), the variant at the upper offset and the
+    50 Hz raster.
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant (its ``fs`` and ``reference_range_um``).
+    freqs_hz : sequence of float
+        The Table III (training) frequencies (Hz).
+    periods : callable, optional
+        ``periods(cycle_hz) -> int``: whole cycles each reference runs (the last is scored);
+        default at least 2 covering 0.1 s. A cycle is a period, or the supercycle where a
+        period is not a whole number of samples (7 periods of 70 Hz at 20 kHz).
+    quick : bool
+        Three references instead of eleven.
+
+    Returns
+    -------
+    cases : list of UnseenCase
+        The references, in the order above.
+    skipped : dict
+        ``{key: reason}`` of variants that do not fit the reference range.
+    """
+    periods = periods or _table3_rule
+    fs = plant.fs
+    lo, hi = reference_range_um(plant)
+    a0, centre = 0.5 * (hi - lo), 0.5 * (lo + hi)
+    rng = (lo, hi)
+    full = f"{lo:.3g}–{hi:.3g} µm"
+    trained = {float(f) for f in freqs_hz}
+    sine_freqs = [f for f in UNSEEN_SINE_FREQS_HZ if f not in trained]
+    variants, skipped = sine_variants(plant, mid_frequency(freqs_hz))
+    rates = list(RASTER_LINE_RATES_HZ)
+    if quick:
+        sine_freqs = [f for f in sine_freqs if f == max(sine_freqs)]
+        variants = variants[-1:]
+        rates = rates[-1:]
+    cases = []
+    for f in sine_freqs:
+        cases.append(
+            _periodic_case(
+                f"sine {f:g} Hz",
+                lambda n, f=f: trajectories.sine(
+                    f, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
+                ),
+                1.0 / f,
+                fs,
+                periods,
+                full,
+            )
+        )
+    f_mid = mid_frequency(freqs_hz)
+    for key, offset, amp, note in variants:
+        cases.append(
+            _periodic_case(
+                key,
+                lambda n, o=offset, a=amp: trajectories.sine(
+                    f_mid, offset_um=o, amplitude_um=a, n_periods=n, fs_hz=fs, stroke_um=rng
+                ),
+                1.0 / f_mid,
+                fs,
+                periods,
+                note,
+            )
+        )
+    if not quick:
+        poly_period = 2.0 / max(freqs_hz)
+        cases.append(
+            _periodic_case(
+                f"polynomial T = {poly_period:g} s",
+                lambda n: trajectories.polynomial(
+                    period_s=poly_period,
+                    low_um=lo,
+                    high_um=hi,
+                    n_periods=n,
+                    fs_hz=fs,
+                    stroke_um=rng,
+                ),
+                poly_period,
+                fs,
+                periods,
+                f"4th-order profile of Fig. 9, {full}",
+            )
+        )
+    for rate in rates:
+        cases.append(
+            _periodic_case(
+                f"raster {rate:g} Hz lines",
+                lambda n, r=rate: trajectories.raster(
+                    r, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
+                ),
+                1.0 / rate,
+                fs,
+                periods,
+                f"{full}, error over the central {LINE_FRACTION:.0%} of each line",
+                lines=True,
+            )
+        )
+    return cases, skipped
+
+
+def _cell(result: TrackingResult) -> dict[str, float]:
+    return {
+        "e_rms_um": result.e_rms_um,
+        "e_max_um": result.e_max_um,
+        "saturated_fraction": result.n_saturated / result.u.size,
+    }
+
+
+def evaluate_unseen(
+    ctx: Any,
+    cases: Sequence[UnseenCase],
+    *,
+    n_runs: int,
+    skipped: dict[str, str] | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Run every controller at run 1 on each case, and ILC+FB after ``n_runs`` runs on it.
+
+    Parameters
+    ----------
+    ctx : StudyContext
+        From :func:`piezo_opt.studies.reproduce.prepare` (its ``plant``, ``pid()``,
+        ``baselines``, ``network``, ``seed`` and identified loop models are used).
+    cases : sequence of UnseenCase
+        From :func:`unseen_trajectories`.
+    n_runs : int
+        Runs of the ILC on each case; its table after them is then tracked once more.
+    skipped : dict, optional
+        ``{key: reason}`` of references left out, copied into the result.
+    progress : callable, optional
+        Receives one line per case.
+
+    Returns
+    -------
+    dict
+        ``trajectories[key]`` holds ``controllers[name] = {e_rms_um, e_max_um,
+        saturated_fraction}`` for :data:`CONTROLLERS` and ``'ILC+FB learned'`` (None with
+        ``ilc_note`` when the ILC cannot run), ``verdicts`` (``offline_le_iff_fb``,
+        ``offline_le_half_pid``), ``note``, ``period_samples`` and ``periods_per_cycle``;
+        ``targets`` the verdicts over all cases; ``ilc_runs``, ``skipped``, ``line_fraction``.
+    """
+    if not (isinstance(n_runs, (int, np.integer)) and n_runs >= 1):
+        raise ValueError(f"n_runs must be a positive integer, got {n_runs!r}")
+    plant, seed = ctx.plant, ctx.seed
+    loop_models = ctx.learning_models or ctx.models
+    out: dict[str, Any] = {}
+    for case in cases:
+        traj, window = case.trajectory, case.window
+        if progress is not None:
+            progress(f"  {case.key}")
+
+        def track(ff: Any, traj: Trajectory = traj, window: np.ndarray = window) -> TrackingResult:
+            return simulate(plant, traj, ff, ctx.pid(), seed=seed, window=window)
+
+        cells = {
+            "PID": _cell(track(None)),
+            "IFF+FB": _cell(track(ctx.baselines.iff_fb.feedforward(traj))),
+            "OfflineRBFNN+FB": _cell(track(ctx.network)),
+        }
+        cells["ILC+FB"] = dict(cells["PID"])  # run 1: no feedforward yet, the PID alone
+        entry: dict[str, Any] = {
+            "note": case.note,
+            "period_samples": round(traj.period_s * traj.fs_hz),
+            "periods_per_cycle": case.periods_per_cycle,
+        }
+        try:
+            filt, _ = filter_for_trajectory(traj, loop_models, ctx.pid())
+            ilc = PeriodicILC(n_runs, learning_filter=filt)
+            ilc.run(plant, traj, ctx.pid(), seed=seed)
+            cells[ILC_LEARNED] = _cell(track(ilc.feedforward_))
+        except ValueError as exc:
+            cells[ILC_LEARNED] = None
+            entry["ilc_note"] = f"n/a: {exc}"
+        offline, pid = cells["OfflineRBFNN+FB"]["e_rms_um"], cells["PID"]["e_rms_um"]
+        entry["controllers"] = cells
+        entry["verdicts"] = {
+            "offline_le_iff_fb": bool(offline <= cells["IFF+FB"]["e_rms_um"]),
+            "offline_le_half_pid": bool(offline <= 0.5 * pid),
+        }
+        out[case.key] = entry
+    targets = {
+        name: all(e["verdicts"][name] for e in out.values())
+        for name in ("offline_le_iff_fb", "offline_le_half_pid")
+    }
+    return {
+        "trajectories": out,
+        "targets": targets,
+        "ilc_runs": int(n_runs),
+        "line_fraction": LINE_FRACTION,
+        "skipped": dict(skipped or {}),
+    }
+
+
+def _rms(cell: dict[str, float] | None) -> str:
+    return "n/a" if cell is None else f"{cell['e_rms_um']:.4f}"
+
+
+def _columns(metrics: dict[str, Any]) -> list[tuple[str, str]]:
+    """``(key, header)`` of the table's controller columns."""
+    runs = metrics["ilc_runs"]
+    return [(c, c + (" (run 1)" if c == "ILC+FB" else "")) for c in CONTROLLERS] + [
+        (ILC_LEARNED, f"ILC+FB after {runs} runs")
+    ]
+
+
+def markdown_generalisation(metrics: dict[str, Any]) -> str:
+    """Return the generalisation table as Markdown: e_rms (µm), the targets' verdicts."""
+    cols = _columns(metrics)
+    lines = [
+        "| trajectory | " + " | ".join(h for _, h in cols) + " | Offline ≤ IFF+FB | "
+        "Offline ≤ ½ PID |",
+        "|---|" + "---:|" * len(cols) + ":-:|:-:|",
+    ]
+    for key, e in metrics["trajectories"].items():
+        cells = [_rms(e["controllers"][c]) for c, _ in cols]
+        v = e["verdicts"]
+        marks = ["yes" if v[n] else "**no**" for n in ("offline_le_iff_fb", "offline_le_half_pid")]
+        lines.append(f"| {key} | " + " | ".join(cells + marks) + " |")
+    return "\n".join(lines)
+
+
+def format_generalisation(metrics: dict[str, Any]) -> str:
+    """Return the generalisation table as plain text, with the targets met / NOT met."""
+    cols = _columns(metrics)
+    width = max(len(k) for k in metrics["trajectories"]) if metrics["trajectories"] else 10
+    head = f"{'trajectory':<{width}} " + " ".join(f"{h:>22}" for _, h in cols)
+    lines = [head + f" {'Offl ≤ IFF+FB':>14} {'Offl ≤ ½ PID':>13}"]
+    for key, e in metrics["trajectories"].items():
+        cells = " ".join(f"{_rms(e['controllers'][c]):>22}" for c, _ in cols)
+        v = e["verdicts"]
+        marks = [
+            f"{'met' if v['offline_le_iff_fb'] else 'NOT met':>14}",
+            f"{'met' if v['offline_le_half_pid'] else 'NOT met':>13}",
+        ]
+        lines.append(f"{key:<{width}} {cells} " + " ".join(marks))
+    lines.append("(e_rms in µm at run 1 except the learned ILC; raster: central lines only)")
+    for key, e in metrics["trajectories"].items():
+        if "ilc_note" in e:
+            lines.append(f"{key}: ILC+FB {e['ilc_note']}")
+    for key, reason in metrics["skipped"].items():
+        lines.append(f"not run: {key}: {reason}")
+    t = metrics["targets"]
+    lines.append(
+        "targets: OfflineRBFNN+FB ≤ IFF+FB on every trajectory "
+        f"{'met' if t['offline_le_iff_fb'] else 'NOT met'}; ≤ 0.5 × PID on every trajectory "
+        f"{'met' if t['offline_le_half_pid'] else 'NOT met'}"
+    )
+    return "\n".join(lines)
