@@ -588,10 +588,11 @@ def raster(
     ``T_turn = turnaround·T/2`` with the unit S-curve ``S`` of :func:`polynomial`
     (``S' = S'' = 0`` at both ends). Position, velocity, acceleration and jerk are continuous
     everywhere (the jerk's slope jumps at the ends of the turnarounds); the peak acceleration
-    is ``3·v_line/T_turn``. A turnaround overshoots the end of its constant-velocity part by
-    ``0.35·v_line·T_turn``, so ``v_line = 2·amplitude / (T/2·(1 − 0.3·turnaround))``. The
-    constant-velocity part of a line is its central ``1 − turnaround``; score the error on
-    :func:`central_line_mask` (its central 80 % by default) to leave the turnarounds out.
+    is ``4·v_line/T_turn``, at the turning points. A turnaround overshoots the end of its
+    constant-velocity part by ``0.35·v_line·T_turn``, so
+    ``v_line = 2·amplitude / (T/2·(1 − 0.3·turnaround))``. The constant-velocity part of a
+    line is its central ``1 − turnaround``; score the error on :func:`central_line_mask` (its
+    central 80 % by default) to leave the turnarounds out.
 
     Parameters
     ----------
