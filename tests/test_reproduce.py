@@ -40,7 +40,14 @@ class UserStage:
         return x
 '''
 
-KEYS = ("table3", "online_100hz", "unknown_trajectory", "online_100hz_paper", "ilc_100hz")
+KEYS = (
+    "table3",
+    "online_100hz",
+    "unknown_trajectory",
+    "online_100hz_paper",
+    "ilc_100hz",
+    "generalisation",
+)
 CONTROLLERS = ("PID", "IFF", "IFF+FB", "OfflineRBFNN+FB", "ILC+FB", "OnlineRBFNN+FB")
 
 
@@ -92,6 +99,23 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     for key in ("online_100hz", "online_100hz_from_pid_only", "ilc_100hz"):
         runs = [r["e_rms_um"] for r in m[key].values()]
         assert runs[-1] < 0.5 * runs[0], key
+    # the generalisation study: references absent from the training (quick: three)
+    gen = m["generalisation"]
+    assert list(gen["trajectories"]) == [
+        "sine 70 Hz",
+        "sine 100 Hz, amplitude ×0.5, offset +50 %",
+        "raster 50 Hz lines",
+    ]
+    for e in gen["trajectories"].values():
+        assert set(e["controllers"]) == {
+            "PID",
+            "IFF+FB",
+            "OfflineRBFNN+FB",
+            "ILC+FB",
+            "ILC+FB learned",
+        }
+        assert set(e["verdicts"]) == {"offline_le_iff_fb", "offline_le_half_pid"}
+    assert "## Generalisation" in report and "| raster 50 Hz lines |" in report
 
 
 def test_same_seed_gives_identical_metrics(quick, tmp_path):

@@ -337,7 +337,8 @@ def evaluate_unseen(
     -------
     dict
         ``trajectories[key]`` holds ``controllers[name] = {e_rms_um, e_max_um,
-        saturated_fraction}`` for :data:`CONTROLLERS` and ``'ILC+FB learned'`` (None with
+        saturated_fraction}`` (saturated samples of the whole record, -) for
+        :data:`CONTROLLERS` and ``'ILC+FB learned'`` (None with
         ``ilc_note`` when the ILC cannot run), ``verdicts`` (``offline_le_iff_fb``,
         ``offline_le_half_pid``), ``note``, ``period_samples`` and ``periods_per_cycle``;
         ``targets`` the verdicts over all cases; ``ilc_runs``, ``skipped``, ``line_fraction``.
@@ -440,6 +441,13 @@ def format_generalisation(metrics: dict[str, Any]) -> str:
     for key, e in metrics["trajectories"].items():
         if "ilc_note" in e:
             lines.append(f"{key}: ILC+FB {e['ilc_note']}")
+        sat = {
+            c: v["saturated_fraction"]
+            for c, v in e["controllers"].items()
+            if v and v["saturated_fraction"] > 0 and c != "ILC+FB"
+        }
+        if sat:
+            lines.append(f"{key}: saturated " + ", ".join(f"{c} {f:.1%}" for c, f in sat.items()))
     for key, reason in metrics["skipped"].items():
         lines.append(f"not run: {key}: {reason}")
     t = metrics["targets"]
