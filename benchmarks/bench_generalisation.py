@@ -26,7 +26,7 @@ from pathlib import Path
 
 from piezo_opt.io import write_json
 from piezo_opt.studies.generalisation import format_generalisation
-from piezo_opt.studies.reproduce import generalisation, prepare
+from piezo_opt.studies.reproduce import generalisation_study, prepare
 
 
 def main() -> None:
@@ -37,7 +37,7 @@ def main() -> None:
     t0 = time.perf_counter()
     ctx = prepare(seed=0)
     t_prepare = time.perf_counter() - t0
-    metrics = generalisation(ctx, n_runs=args.runs)
+    metrics = generalisation_study(ctx, n_runs=args.runs)
     wall = time.perf_counter() - t0
     print("Generalisation, e_rms (µm), built-in stage, seed 0")
     print(format_generalisation(metrics))

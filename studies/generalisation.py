@@ -1,6 +1,6 @@
 """Generalisation: every controller at run 1 on references the offline network never saw.
 
-A thin script over :func:`piezo_opt.studies.reproduce.generalisation`: prepares the study
+A thin script over :func:`piezo_opt.studies.reproduce.generalisation_study`: prepares the study
 context of ``piezo-opt reproduce`` (loop, baselines, offline network trained on the Table III
 sines) on the built-in stage, runs PID, IFF+FB, OfflineRBFNN+FB and ILC+FB at run 1 and ILC+FB
 after ``--runs`` runs on the unseen references of
@@ -19,7 +19,7 @@ from pathlib import Path
 from piezo_opt.io import write_json
 from piezo_opt.progress import timestamped
 from piezo_opt.studies.generalisation import format_generalisation
-from piezo_opt.studies.reproduce import generalisation, prepare
+from piezo_opt.studies.reproduce import generalisation_study, prepare
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -31,7 +31,7 @@ if __name__ == "__main__":
     args = parser.parse_args()
     progress = timestamped(quiet=args.quiet)
     ctx = prepare(seed=args.seed, quick=args.quick, progress=progress)
-    metrics = generalisation(ctx, n_runs=args.runs, progress=progress)
+    metrics = generalisation_study(ctx, n_runs=args.runs, progress=progress)
     print(format_generalisation(metrics))
     path = write_json(
         Path(args.out) / "generalisation.json",

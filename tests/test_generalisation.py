@@ -12,7 +12,7 @@ from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, period_sa
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories as tr
 from piezo_opt.studies import generalisation as gen
-from piezo_opt.studies.reproduce import generalisation
+from piezo_opt.studies.reproduce import generalisation_study
 
 FS_FINE = 1e6  # high rate for the finite-difference cross-checks
 
@@ -214,7 +214,7 @@ def test_unseen_trajectories_leave_out_the_trained_frequencies():
 # the study on the quick context
 # --------------------------------------------------------------------------------------
 def test_generalisation_on_the_quick_context(quick_context):
-    m = generalisation(quick_context, n_runs=2)
+    m = generalisation_study(quick_context, n_runs=2)
     assert set(m) == {"trajectories", "targets", "ilc_runs", "line_fraction", "skipped"}
     assert m["ilc_runs"] == 2
     assert list(m["trajectories"]) == [
@@ -256,3 +256,33 @@ def test_ilc_that_cannot_run_is_reported_not_applicable(quick_context):
     assert e["controllers"][gen.ILC_LEARNED] is None
     assert e["ilc_note"].startswith("n/a: ") and "not a whole number" in e["ilc_note"]
     assert "n/a" in gen.markdown_generalisation(m)
+
+
+def test_tables_show_verdicts_saturation_and_what_was_not_run():
+    cell = {"e_rms_um": 1.0, "e_max_um": 2.0, "saturated_fraction": 0.0}
+    sat = {"e_rms_um": 0.4, "e_max_um": 0.9, "saturated_fraction": 0.125}
+    m = {
+        "trajectories": {
+            "a": {
+                "controllers": {
+                    "PID": cell,
+                    "IFF+FB": cell,
+                    "OfflineRBFNN+FB": sat,
+                    "ILC+FB": cell,
+                    gen.ILC_LEARNED: None,
+                },
+                "verdicts": {"offline_le_iff_fb": True, "offline_le_half_pid": True},
+                "ilc_note": "n/a: no supercycle",
+            }
+        },
+        "targets": {"offline_le_iff_fb": True, "offline_le_half_pid": True},
+        "ilc_runs": 3,
+        "line_fraction": 0.8,
+        "skipped": {"b": "too wide"},
+    }
+    text = gen.format_generalisation(m)
+    assert "a: saturated OfflineRBFNN+FB 12.5%" in text
+    assert "a: ILC+FB n/a: no supercycle" in text and "not run: b: too wide" in text
+    assert "NOT met" not in text and "every trajectory met" in text
+    table = gen.markdown_generalisation(m)
+    assert "| a | 1.0000 | 1.0000 | 0.4000 | 1.0000 | n/a | yes | yes |" in table

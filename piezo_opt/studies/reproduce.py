@@ -61,7 +61,7 @@ __all__ = [
     "QUICK",
     "ReproduceSettings",
     "StudyContext",
-    "generalisation",
+    "generalisation_study",
     "load_plant",
     "metrics_of",
     "prepare",
@@ -528,7 +528,7 @@ def table3(
     return out
 
 
-def generalisation(
+def generalisation_study(
     ctx: StudyContext,
     freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     *,
@@ -808,7 +808,7 @@ def run_reproduce(
         ctx, max(freqs_hz), progress, trigger_um=2.0 * learned, filters=filters
     )
     metrics.update(online.metrics)
-    metrics["generalisation"] = generalisation(ctx, freqs_hz, progress=progress)
+    metrics["generalisation"] = generalisation_study(ctx, freqs_hz, progress=progress)
     _say(progress, f"writing {out}")
     figures = _figures(out, results) + _online_figures(out, online)
     metrics["feedback"] = ctx.design.to_dict()
