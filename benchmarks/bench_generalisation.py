@@ -7,7 +7,7 @@ Workload: the built-in stage at seed 0 with the loop, baselines and offline netw
 ``piezo-opt reproduce`` (:func:`piezo_opt.studies.reproduce.prepare`, full settings: trained
 on the Table III sines at 1, 10, 50 and 100 Hz). On each reference of
 :func:`~piezo_opt.studies.generalisation.unseen_trajectories` (sines at 3, 30 and 70 Hz over
-10–90 µm, the 70 Hz one scored over its 7-period supercycle; the 50 Hz sine at half the
+10–90 µm, scored over their supercycles of 3, 3 and 7 periods; the 50 Hz sine at half the
 amplitude over 10–50, 30–70 and 50–90 µm; the 4th-order polynomial of period 0.02 s; raster
 scans at 10 and 50 Hz lines, scored on the central 80 % of each line) PID, IFF+FB and
 OfflineRBFNN+FB run once, ILC+FB at run 1 is the PID, and ILC+FB after ``--runs`` runs on the

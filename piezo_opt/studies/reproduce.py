@@ -704,9 +704,15 @@ def _generalisation_lines(metrics: dict[str, Any]) -> list[str]:
         "",
     ]
     for key, e in gen["trajectories"].items():
-        lines.append(
-            f"- {key}: {e['note']}" + (f"; ILC+FB {e['ilc_note']}" if "ilc_note" in e else "")
+        sat = [
+            f"{c} {v['saturated_fraction']:.1%}"
+            for c, v in e["controllers"].items()
+            if v and v["saturated_fraction"] > 0 and c != "ILC+FB"
+        ]
+        extra = (f"; ILC+FB {e['ilc_note']}" if "ilc_note" in e else "") + (
+            f"; saturated: {', '.join(sat)}" if sat else ""
         )
+        lines.append(f"- {key}: {e['note']}{extra}")
     lines += [f"- not run: {key}: {reason}" for key, reason in gen["skipped"].items()]
     return [*lines, ""]
 
