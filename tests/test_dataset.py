@@ -29,6 +29,23 @@ def test_default_training_set_balances_frequencies(runs):
     assert np.all(np.isfinite(ds.X))
 
 
+def test_groups_number_the_runs_of_a_training_set(runs):
+    ds = dataset_from_runs(runs, samples_per_run=300)
+    np.testing.assert_array_equal(ds.groups, np.repeat([0, 1], 300))
+    both = Dataset.concatenate([ds, ds])
+    np.testing.assert_array_equal(np.unique(both.groups), [0, 1, 2, 3])
+    with pytest.raises(ValueError, match="groups"):
+        Dataset(ds.X, ds.U, groups=np.zeros(3, dtype=int))
+    with pytest.raises(ValueError, match="groups"):
+        Dataset(ds.X, ds.U, groups=np.zeros(ds.n_samples))
+    few = ds.per_group(50)
+    np.testing.assert_array_equal(few.groups, np.repeat([0, 1], 50))
+    np.testing.assert_array_equal(few.X[:50], ds.X[np.linspace(0, 299, 50).round().astype(int)])
+    assert ds.per_group(1000).n_samples == 600
+    with pytest.raises(ValueError, match="positive"):
+        ds.per_group(0)
+
+
 def test_output_features_follow_the_measured_position(runs):
     res = runs[1]  # 100 Hz
     ds = Dataset.from_result(res, features="output", max_samples=None, skip_periods=0)

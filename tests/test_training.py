@@ -23,7 +23,12 @@ from piezo_opt.training.gradient_descent import (
     fit_gradient_descent,
 )
 from piezo_opt.training.init import initial_theta
-from piezo_opt.training.selection import kfold_indices, select_hidden_nodes
+from piezo_opt.training.selection import (
+    group_folds,
+    kfold_indices,
+    select_capacity,
+    select_hidden_nodes,
+)
 from piezo_opt.training.solve import FitError, FitInterrupted
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -229,6 +234,72 @@ def test_select_hidden_nodes_rejects_bad_candidates(small):
         select_hidden_nodes(X, U, candidates=())
     with pytest.raises(ValueError, match="n_hidden"):
         select_hidden_nodes(X, U, candidates=(7,), n_hidden=3)
+
+
+def test_group_folds_hold_out_each_group_once():
+    groups = np.array([2, 0, 0, 1, 2, 2, 1, 0])
+    folds, labels = group_folds(groups, 8)
+    assert labels == [0, 1, 2]
+    np.testing.assert_array_equal(np.sort(np.concatenate(folds)), np.arange(8))
+    for fold, lab in zip(folds, labels, strict=True):
+        assert np.all(groups[fold] == lab) and np.sum(groups == lab) == fold.size
+    names, labels = group_folds(np.array(["b", "a", "b"]))
+    assert labels == ["a", "b"] and [f.tolist() for f in names] == [[1], [0, 2]]
+    with pytest.raises(ValueError, match="two distinct"):
+        group_folds(np.zeros(5, dtype=int))
+    with pytest.raises(ValueError, match="one label per sample"):
+        group_folds(np.array([0, 1, 1]), 4)
+    with pytest.raises(ValueError, match="1-D"):
+        group_folds(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        group_folds(np.array([0.0, 1.0, np.nan]))
+
+
+def test_select_hidden_nodes_with_groups_holds_out_whole_groups(small):
+    X, U = small
+    groups = np.repeat([0, 1, 2, 3], 100)
+    sel = select_hidden_nodes(
+        X, U, candidates=(3, 9), groups=groups, max_iter=30, constraint_samples=50
+    )
+    assert sel.k_folds == 4 and sel.held_out_groups == (0, 1, 2, 3)
+    assert all(len(s.fold_val_sse_per_sample) == 4 for s in sel.scores)
+    assert sel.to_dict()["held_out_groups"] == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="k_folds"):
+        select_hidden_nodes(X, U, candidates=(3,), groups=groups, k_folds=3)
+    with pytest.raises(ValueError, match="one label per sample"):
+        select_hidden_nodes(X, U, candidates=(3,), groups=groups[:-1])
+
+
+def test_select_capacity_picks_a_candidate_of_the_grid(small):
+    X, U = small
+    groups = np.repeat([0, 1, 2, 3], 100)
+    seen = []
+    cap = select_capacity(
+        X,
+        U,
+        groups=groups,
+        candidates=(3, 9),
+        compressions=("asinh", "linear"),
+        max_iter=30,
+        constraint_samples=50,
+        progress=lambda c, j, f, rep: seen.append((c, j, f)),
+    )
+    assert len(seen) == 2 * 2 * 4
+    assert cap.best_n_hidden in (3, 9) and cap.best_compress in ("asinh", "linear")
+    means = {
+        (row["compress"], row["n_hidden"]): row["val_sse_per_sample_mean_v2"] for row in cap.curve()
+    }
+    assert len(means) == 4 and all(np.isfinite(v) for v in means.values())
+    assert means[(cap.best_compress, cap.best_n_hidden)] == min(means.values())
+    assert cap.best.val_sse_per_sample_mean == min(means.values())
+    # the data come from a 9-node network on asinh-compressed features
+    assert (cap.best_compress, cap.best_n_hidden) == ("asinh", 9)
+    row = cap.curve()[0]
+    assert set(row["fold_val_sse_per_sample_v2"]) == {"0", "1", "2", "3"}
+    d = cap.to_dict()
+    assert d["best_n_hidden"] == 9 and len(d["curve"]) == 4
+    with pytest.raises(ValueError, match="compressions"):
+        select_capacity(X, U, groups=groups, compressions=())
 
 
 # -- CLI -----------------------------------------------------------------------------------

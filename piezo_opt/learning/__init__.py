@@ -7,7 +7,8 @@ run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`, its learn
 learning gain of one of its sessions (:mod:`~piezo_opt.learning.gains`), the check of
 whether the learning contracts (:mod:`~piezo_opt.learning.convergence`) and its comparison
 with measured learning curves (:mod:`~piezo_opt.learning.measured`); the model-based learning
-filter of docs/design.md §8 (:mod:`~piezo_opt.learning.filter`).
+filter of docs/design.md §8 (:mod:`~piezo_opt.learning.filter`); offline training data refined by
+that filter's learning (:mod:`~piezo_opt.learning.refined`).
 """
 
 from piezo_opt.learning.convergence import (
@@ -50,12 +51,19 @@ from piezo_opt.learning.measured import (
     predicted_error_ratio,
     warm_start,
 )
+from piezo_opt.learning.refined import (
+    REFINE_ITERATIONS,
+    RefinedData,
+    held_out_tracking,
+    refined_training_data,
+)
 
 __all__ = [
     "DEFAULT_OUTPUT_BOUNDS",
     "DEFAULT_WIDTH_BOUNDS",
     "MAX_HALVINGS",
     "MODES",
+    "REFINE_ITERATIONS",
     "STATUS_NONFINITE_INPUT",
     "STATUS_NONFINITE_RESULT",
     "STATUS_OK",
@@ -66,6 +74,7 @@ __all__ = [
     "LearningFilter",
     "LearningGains",
     "PeriodicILC",
+    "RefinedData",
     "RunRecord",
     "RunToRunLearner",
     "auto_rates",
@@ -79,6 +88,7 @@ __all__ = [
     "filtered_target",
     "gradient_function",
     "harmonic_freqs",
+    "held_out_tracking",
     "learning_gains",
     "learning_samples",
     "measured_contraction",
@@ -86,6 +96,7 @@ __all__ = [
     "numpy_update",
     "predict_and_measure",
     "predicted_error_ratio",
+    "refined_training_data",
     "run_update_law",
     "scaling_vector",
     "update_law",

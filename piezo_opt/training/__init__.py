@@ -1,7 +1,7 @@
 """Offline training of the RBF network.
 
 Datasets, initialisation, the NLP and its IPOPT solve, the paper's gradient descent, and
-node selection by cross-validation.
+node count and feature scaling chosen by cross-validation (on held-out trajectories).
 """
 
 from piezo_opt.training.dataset import (
@@ -24,8 +24,11 @@ from piezo_opt.training.init import initial_theta, kmeans_plus_plus
 from piezo_opt.training.problem import FitProblem, FitSettings, residual_jacobian_function
 from piezo_opt.training.selection import (
     CandidateScore,
+    CapacitySelection,
     NodeSelection,
+    group_folds,
     kfold_indices,
+    select_capacity,
     select_hidden_nodes,
 )
 from piezo_opt.training.solve import FitError, FitReport, fit_nlp
@@ -35,6 +38,7 @@ __all__ = [
     "FEATURE_SOURCES",
     "STEP_RULES",
     "CandidateScore",
+    "CapacitySelection",
     "Dataset",
     "DescentHistory",
     "DescentResult",
@@ -48,11 +52,13 @@ __all__ = [
     "fit_gradient_descent",
     "fit_nlp",
     "gradient_descent",
+    "group_folds",
     "initial_theta",
     "kfold_indices",
     "kmeans_plus_plus",
     "output_features",
     "residual_jacobian_function",
+    "select_capacity",
     "select_hidden_nodes",
     "training_runs",
 ]

@@ -76,12 +76,16 @@ class Dataset:
         Where the features come from.
     n_runs : int
         Number of runs the samples were taken from.
+    groups : numpy.ndarray of int, shape (N,), optional
+        The trajectory (run) each sample comes from, for cross-validation on held-out
+        trajectories (:func:`~piezo_opt.training.selection.group_folds`); None: one group.
     """
 
     X: np.ndarray
     U: np.ndarray
     features: str = "reference"
     n_runs: int = 1
+    groups: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         X = check_features(self.X)
@@ -90,25 +94,62 @@ class Dataset:
             raise ValueError(f"features must be one of {FEATURE_SOURCES}, got {self.features!r}")
         object.__setattr__(self, "X", X)
         object.__setattr__(self, "U", U)
+        if self.groups is not None:
+            g = np.asarray(self.groups)
+            if g.shape != U.shape or g.dtype.kind not in "iu":
+                raise ValueError(
+                    f"groups must be one integer label per sample ({U.size}), got "
+                    f"shape {g.shape} of {g.dtype}"
+                )
+            object.__setattr__(self, "groups", g.astype(int))
 
     @property
     def n_samples(self) -> int:
         """Number of samples N."""
         return int(self.U.size)
 
+    def per_group(self, n: int) -> Dataset:
+        """Return at most ``n`` samples of each group, evenly spread over its samples.
+
+        Without groups the whole set is one group. Cross-validation on a cheaper subset
+        keeps every trajectory's share this way.
+        """
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        groups = np.zeros(self.n_samples, dtype=int) if self.groups is None else self.groups
+        keep = []
+        for g in np.unique(groups):
+            idx = np.flatnonzero(groups == g)
+            if idx.size > n:
+                idx = idx[np.linspace(0, idx.size - 1, n).round().astype(int)]
+            keep.append(idx)
+        idx = np.concatenate(keep)
+        return Dataset(self.X[idx], self.U[idx], self.features, self.n_runs, groups[idx])
+
     @classmethod
     def concatenate(cls, parts: Sequence[Dataset]) -> Dataset:
-        """Stack data sets with the same feature source."""
+        """Stack data sets with the same feature source.
+
+        The groups of the result keep the parts apart: a part without groups becomes one
+        group, a part's own groups are renumbered after those of the parts before it.
+        """
         if not parts:
             raise ValueError("no data sets to concatenate")
         sources = {p.features for p in parts}
         if len(sources) != 1:
             raise ValueError(f"cannot mix feature sources {sorted(sources)}")
+        groups, offset = [], 0
+        for p in parts:
+            g = np.zeros(p.n_samples, dtype=int) if p.groups is None else p.groups
+            _, g = np.unique(g, return_inverse=True)
+            groups.append(offset + g)
+            offset += int(g.max()) + 1 if g.size else 0
         return cls(
             np.vstack([p.X for p in parts]),
             np.concatenate([p.U for p in parts]),
             parts[0].features,
             sum(p.n_runs for p in parts),
+            np.concatenate(groups),
         )
 
     @classmethod

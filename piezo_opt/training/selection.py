@@ -11,6 +11,10 @@ folds of different sizes compare. Folds are a seeded random partition of the sam
 (``shuffle=True``). Neighbouring samples of a run at 20 kHz are nearly equal, so a random
 fold mostly tests interpolation between them; ``shuffle=False`` uses contiguous blocks
 instead, a harder test of generalisation (a block may hold a whole part of a period).
+With ``groups`` (one label per sample, e.g. the trajectory it was recorded on) each fold
+holds out one whole group (:func:`group_folds`): the network is scored on a trajectory it
+never saw, the test of what it carries to new references. :func:`select_capacity` runs that
+selection for several feature scalings and picks the node count and the scaling together.
 """
 
 from __future__ import annotations
@@ -33,8 +37,11 @@ from piezo_opt.training.solve import FitError, FitReport, fit_nlp
 
 __all__ = [
     "CandidateScore",
+    "CapacitySelection",
     "NodeSelection",
+    "group_folds",
     "kfold_indices",
+    "select_capacity",
     "select_hidden_nodes",
 ]
 
@@ -69,6 +76,47 @@ def kfold_indices(
         raise ValueError(f"k_folds must be an integer in [2, N = {n_samples}], got {k_folds!r}")
     order = np.random.default_rng(seed).permutation(n_samples) if shuffle else np.arange(n_samples)
     return [np.sort(part) for part in np.array_split(order, int(k_folds))]
+
+
+def group_folds(groups: Any, n_samples: int | None = None) -> tuple[list[np.ndarray], list[Any]]:
+    """Split sample indices into leave-one-group-out validation folds.
+
+    Parameters
+    ----------
+    groups : array_like, shape (N,)
+        One label per sample (integers or strings), e.g. the index of the trajectory the
+        sample was recorded on.
+    n_samples : int, optional
+        Number of samples N the labels must cover (checked when given).
+
+    Returns
+    -------
+    folds : list of numpy.ndarray
+        Sorted validation indices of each fold: fold ``i`` holds every sample of the ``i``-th
+        label in sorted order, so the folds are disjoint and cover 0…N−1 once.
+    labels : list
+        The label each fold holds out.
+
+    Raises
+    ------
+    ValueError
+        If ``groups`` is not one-dimensional, does not have ``n_samples`` entries, holds a
+        NaN, or has fewer than two distinct labels.
+    """
+    g = np.asarray(groups)
+    if g.ndim != 1:
+        raise ValueError(f"groups must be one label per sample (1-D), got shape {g.shape}")
+    if n_samples is not None and g.size != n_samples:
+        raise ValueError(f"groups must have one label per sample ({n_samples}), got {g.size}")
+    if g.dtype.kind == "f" and not np.all(np.isfinite(g)):
+        raise ValueError("groups must not contain NaN or inf")
+    labels, inverse = np.unique(g, return_inverse=True)
+    if labels.size < 2:
+        raise ValueError(
+            f"groups must hold at least two distinct labels to hold one out, got {labels.size}"
+        )
+    folds = [np.flatnonzero(inverse == i) for i in range(labels.size)]
+    return folds, [lab.item() for lab in labels]
 
 
 @dataclass(frozen=True)
@@ -125,6 +173,11 @@ class NodeSelection:
         Samples in the data set.
     wall_time_s : float
         Wall time of the whole selection (s).
+    held_out_groups : tuple or None
+        With grouped folds, the label each fold held out (fold order); None for a sample
+        partition.
+    compress : str
+        Feature compression of every fit (:class:`FeatureScaler`).
     """
 
     scores: tuple[CandidateScore, ...]
@@ -135,6 +188,8 @@ class NodeSelection:
     shuffle: bool
     n_samples: int
     wall_time_s: float
+    held_out_groups: tuple[Any, ...] | None = None
+    compress: str = "asinh"
 
     #: Columns of :meth:`table` and :meth:`to_csv`.
     COLUMNS = (
@@ -201,6 +256,8 @@ class NodeSelection:
             "shuffle": self.shuffle,
             "n_samples": self.n_samples,
             "wall_time_s": self.wall_time_s,
+            "held_out_groups": None if self.held_out_groups is None else list(self.held_out_groups),
+            "compress": self.compress,
         }
 
 
@@ -209,7 +266,8 @@ def select_hidden_nodes(
     U: np.ndarray,
     *,
     candidates: Iterable[int] = PAPER_CANDIDATES,
-    k_folds: int = 5,
+    k_folds: int | None = None,
+    groups: Any = None,
     seed: int = 0,
     shuffle: bool = True,
     compress: str = "asinh",
@@ -220,7 +278,7 @@ def select_hidden_nodes(
 
     For every candidate J and fold, a network with ``FitSettings(J, **fit_settings)`` is
     fitted (IPOPT) to the other folds, with its own feature scaling, and scored on the
-    held-out fold.
+    held-out fold. With ``groups`` the folds are leave-one-group-out (:func:`group_folds`).
 
     Parameters
     ----------
@@ -230,8 +288,11 @@ def select_hidden_nodes(
         Target control (V).
     candidates : iterable of int, default 7…17
         Node counts to try (the paper's range).
-    k_folds : int, default 5
-        Folds.
+    k_folds : int, optional
+        Folds of a sample partition (default 5); with ``groups``, None or the number of
+        distinct labels.
+    groups : array_like, shape (N,), optional
+        One label per sample (e.g. its trajectory): each fold holds out one label.
     seed : int, default 0
         Seed of the folds, and of the networks' initialisation unless ``fit_settings``
         sets ``seed``.
@@ -253,7 +314,8 @@ def select_hidden_nodes(
     Raises
     ------
     ValueError
-        If there are no candidates, a candidate is < 1, or every fit failed.
+        If there are no candidates, a candidate is < 1, the groups are bad (see
+        :func:`group_folds`) or do not match ``k_folds``, or every fit failed.
     """
     t0 = time.perf_counter()
     X = check_features(X)
@@ -264,7 +326,18 @@ def select_hidden_nodes(
     if "n_hidden" in fit_settings:
         raise ValueError("n_hidden is set by the candidates, not by fit_settings")
     fit_settings.setdefault("seed", seed)
-    folds = kfold_indices(X.shape[0], k_folds, seed=seed, shuffle=shuffle)
+    held_out: tuple[Any, ...] | None = None
+    if groups is None:
+        folds = kfold_indices(
+            X.shape[0], 5 if k_folds is None else k_folds, seed=seed, shuffle=shuffle
+        )
+    else:
+        folds, labels = group_folds(groups, X.shape[0])
+        if k_folds is not None and k_folds != len(folds):
+            raise ValueError(
+                f"k_folds = {k_folds} but groups hold {len(folds)} labels (one fold each)"
+            )
+        held_out = tuple(labels)
     scores = []
     for j in cands:
         settings = FitSettings(j, **fit_settings)
@@ -274,7 +347,7 @@ def select_hidden_nodes(
             if progress is not None:
                 progress(j, f, fits[-1][2])
         scores.append(_candidate_score(j, fits))
-    return _selection(scores, folds, seed, shuffle, X.shape[0], t0)
+    return _selection(scores, folds, seed, shuffle, X.shape[0], t0, held_out, compress)
 
 
 def _fit_fold(
@@ -325,6 +398,8 @@ def _selection(
     shuffle: bool,
     n_samples: int,
     t0: float,
+    held_out: tuple[Any, ...] | None = None,
+    compress: str = "asinh",
 ) -> NodeSelection:
     """Pick the best candidate and the one-standard-error choice (``t0``: start, s)."""
     valid = [s for s in scores if math.isfinite(s.val_sse_per_sample_mean)]
@@ -343,4 +418,189 @@ def _selection(
         shuffle=bool(shuffle),
         n_samples=int(n_samples),
         wall_time_s=time.perf_counter() - t0,
+        held_out_groups=held_out,
+        compress=compress,
     )
+
+
+#: Node counts of the capacity selection: the paper's range extended to what a 100 Hz
+#: feedforward needs (docs/design.md §9).
+CAPACITY_CANDIDATES = (7, 10, 15, 20, 30, 45, 60)
+
+#: Feature scalings of the capacity selection (:class:`FeatureScaler` compressions).
+CAPACITY_COMPRESSIONS = ("asinh", "linear")
+
+
+@dataclass(frozen=True)
+class CapacitySelection:
+    """Result of :func:`select_capacity`: node count and feature scaling chosen together.
+
+    Attributes
+    ----------
+    selections : tuple of NodeSelection
+        One node selection per feature scaling, in the order given (each with the same
+        folds).
+    best_n_hidden : int
+        Node count of the lowest mean validation SSE per sample over every candidate and
+        scaling (ties: fewer nodes, then the scaling given first).
+    best_compress : str
+        Feature scaling of that candidate.
+    wall_time_s : float
+        Wall time of the whole selection (s).
+    """
+
+    selections: tuple[NodeSelection, ...]
+    best_n_hidden: int
+    best_compress: str
+    wall_time_s: float
+
+    def selection(self, compress: str) -> NodeSelection:
+        """Return the node selection of one feature scaling."""
+        for sel in self.selections:
+            if sel.compress == compress:
+                return sel
+        raise KeyError(f"{compress!r} was not a candidate scaling")
+
+    @property
+    def best(self) -> CandidateScore:
+        """Score of the chosen candidate."""
+        return self.selection(self.best_compress).score(self.best_n_hidden)
+
+    def curve(self) -> list[dict[str, Any]]:
+        """Return the validation curve: one row per scaling and node count (V², JSON).
+
+        Each row holds ``compress``, ``n_hidden``, the mean and standard deviation of the
+        validation SSE per sample (V²), ``fold_val_sse_per_sample_v2`` keyed by the held-out
+        label (or the fold index for a sample partition) and ``n_failed``.
+        """
+        rows = []
+        for sel in self.selections:
+            labels = sel.held_out_groups or tuple(range(sel.k_folds))
+            for s in sel.scores:
+                rows.append(
+                    {
+                        "compress": sel.compress,
+                        "n_hidden": s.n_hidden,
+                        "val_sse_per_sample_mean_v2": _finite_or_none(s.val_sse_per_sample_mean),
+                        "val_sse_per_sample_std_v2": _finite_or_none(s.val_sse_per_sample_std),
+                        "fold_val_sse_per_sample_v2": {
+                            str(lab): _finite_or_none(v)
+                            for lab, v in zip(labels, s.fold_val_sse_per_sample, strict=True)
+                        },
+                        "fit_time_s": s.fit_time_s,
+                        "n_failed": s.n_failed,
+                    }
+                )
+        return rows
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (JSON; NaN scores become None)."""
+        first = self.selections[0]
+        return {
+            "best_n_hidden": self.best_n_hidden,
+            "best_compress": self.best_compress,
+            "held_out_groups": None
+            if first.held_out_groups is None
+            else list(first.held_out_groups),
+            "n_samples": first.n_samples,
+            "curve": self.curve(),
+            "wall_time_s": self.wall_time_s,
+        }
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def select_capacity(
+    X: np.ndarray,
+    U: np.ndarray,
+    *,
+    groups: Any = None,
+    candidates: Iterable[int] = CAPACITY_CANDIDATES,
+    compressions: Iterable[str] = CAPACITY_COMPRESSIONS,
+    k_folds: int | None = None,
+    seed: int = 0,
+    progress: Callable[[str, int, int, FitReport | None], None] | None = None,
+    **fit_settings: Any,
+) -> CapacitySelection:
+    """Choose the node count and the feature scaling by cross-validated SSE.
+
+    Runs :func:`select_hidden_nodes` once per feature scaling with the same folds
+    (leave-one-group-out with ``groups``, the test of what a network carries to a trajectory
+    it never saw) and keeps the candidate with the lowest mean validation SSE per sample.
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (N, 4)
+        Features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
+    U : numpy.ndarray, shape (N,)
+        Target control (V).
+    groups : array_like, shape (N,), optional
+        One label per sample (e.g. its trajectory); default a sample partition.
+    candidates : iterable of int, default :data:`CAPACITY_CANDIDATES`
+        Node counts to try.
+    compressions : iterable of str, default :data:`CAPACITY_COMPRESSIONS`
+        Feature compressions to try (:class:`FeatureScaler`).
+    k_folds : int, optional
+        As :func:`select_hidden_nodes`.
+    seed : int, default 0
+        Seed of the folds and the initialisations.
+    progress : callable, optional
+        ``progress(compress, n_hidden, fold, report)`` after each fit.
+    **fit_settings
+        Other :class:`~piezo_opt.training.problem.FitSettings` fields (``max_iter``, …).
+
+    Returns
+    -------
+    CapacitySelection
+        The curve and the chosen candidate.
+
+    Raises
+    ------
+    ValueError
+        If there are no scalings, or as :func:`select_hidden_nodes`.
+    """
+    t0 = time.perf_counter()
+    comps = list(compressions)
+    if not comps:
+        raise ValueError("compressions must name at least one feature scaling")
+    cands = tuple(candidates)
+    selections = []
+    for comp in comps:
+        report = None if progress is None else _tagged(progress, comp)
+        selections.append(
+            select_hidden_nodes(
+                X,
+                U,
+                candidates=cands,
+                k_folds=k_folds,
+                groups=groups,
+                seed=seed,
+                compress=comp,
+                progress=report,
+                **fit_settings,
+            )
+        )
+    valid = [
+        (s.val_sse_per_sample_mean, s.n_hidden, i, sel.compress)
+        for i, sel in enumerate(selections)
+        for s in sel.scores
+        if math.isfinite(s.val_sse_per_sample_mean)
+    ]
+    _, best_j, _, best_c = min(valid)
+    return CapacitySelection(
+        selections=tuple(selections),
+        best_n_hidden=int(best_j),
+        best_compress=str(best_c),
+        wall_time_s=time.perf_counter() - t0,
+    )
+
+
+def _tagged(
+    progress: Callable[[str, int, int, FitReport | None], None], compress: str
+) -> Callable[[int, int, FitReport | None], None]:
+    def report(j: int, fold: int, rep: FitReport | None) -> None:
+        progress(compress, j, fold, rep)
+
+    return report

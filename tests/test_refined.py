@@ -1,0 +1,99 @@
+"""Offline training data refined by filtered learning, and the held-out tracking check."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piezo_opt.control.design import design_for_stage, stage_model_set
+from piezo_opt.learning.ilc import filter_for_trajectory
+from piezo_opt.learning.refined import held_out_tracking, refined_training_data
+from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
+
+
+@pytest.fixture(scope="module")
+def case():
+    stage = PiezoStage(seed=0)
+    design = design_for_stage(stage)
+    models = list(stage_model_set(stage).values())
+    trajs = [trajectories.sine(f, n_periods=3, fs_hz=stage.fs) for f in (50.0, 100.0)]
+    return stage, design, models, trajs
+
+
+@pytest.fixture(scope="module")
+def refined(case):
+    stage, design, models, trajs = case
+    return refined_training_data(
+        stage, trajs, design.controller(), models, n_iterations=4, samples_per_trajectory=500
+    )
+
+
+def test_refined_data_shapes_groups_and_learning_curve(case, refined):
+    stage, _, _, trajs = case
+    d = refined.dataset
+    assert d.n_samples == 1000 and d.X.shape == (1000, 4) and d.features == "reference"
+    assert np.all(np.isfinite(d.X)) and np.all(np.isfinite(d.U))
+    np.testing.assert_array_equal(d.groups, np.repeat([0, 1], 500))
+    lo, hi = stage.u_range_v
+    assert d.U.min() >= lo and d.U.max() <= hi
+    assert refined.names == tuple(t.name for t in trajs)
+    for curve, table, traj in zip(refined.e_rms_um, refined.feedforward_v, trajs, strict=True):
+        assert len(curve) == 5  # feedback only, then after each of 4 updates
+        assert curve[-1] < 0.2 * curve[0]  # the filter halves the error per run (γ = 0.5)
+        assert table.shape == (round(traj.period_s * traj.fs_hz),)
+    # the samples pair the reference's features with the converged table: at 100 Hz the
+    # two steady-state periods (400 samples) in order, then repeated from the start
+    table = refined.feedforward_v[1]
+    np.testing.assert_array_equal(d.U[500:900], np.tile(table, 2))
+    np.testing.assert_array_equal(d.X[500:900], trajs[1].features()[200:])
+    np.testing.assert_array_equal(d.U[900:], d.U[500:600])
+    # at 50 Hz an even spread of the 800 steady-state samples, all from the table
+    assert np.all(np.isin(d.U[:500], refined.feedforward_v[0]))
+    assert np.unique(d.U[:500]).size > 300
+    summary = refined.to_dict()
+    assert summary["n_iterations"] == 4 and len(summary["e_rms_um_per_iteration"]) == 2
+
+
+def test_refined_data_from_the_measured_output_and_given_filters(case):
+    stage, design, models, trajs = case
+    filters = [filter_for_trajectory(t, models, design.controller())[0] for t in trajs]
+    out = refined_training_data(
+        stage,
+        trajs,
+        design.controller(),
+        learning_filters=filters,
+        n_iterations=2,
+        features="output",
+        samples_per_trajectory=100,
+    )
+    assert out.dataset.features == "output" and out.dataset.n_samples == 200
+    assert np.all(np.isfinite(out.dataset.X)) and out.filters[0] is filters[0]
+
+
+def test_refined_data_rejects_bad_input(case):
+    stage, design, models, trajs = case
+    pid = design.controller()
+    with pytest.raises(ValueError, match="trajectories"):
+        refined_training_data(stage, [], pid, models)
+    with pytest.raises(ValueError, match="loop_models"):
+        refined_training_data(stage, trajs, pid)
+    with pytest.raises(ValueError, match="one filter per trajectory"):
+        refined_training_data(stage, trajs, pid, learning_filters=[])
+    with pytest.raises(ValueError, match="n_iterations"):
+        refined_training_data(stage, trajs, pid, models, n_iterations=0)
+    with pytest.raises(ValueError, match="features"):
+        refined_training_data(stage, trajs, pid, models, features="input")
+    short = trajectories.sine(100.0, n_periods=1, fs_hz=stage.fs)
+    with pytest.raises(ValueError, match="two"):
+        refined_training_data(stage, [short], pid, models)
+
+
+def test_held_out_tracking_runs_each_network_on_the_trajectory_it_did_not_see(case, refined):
+    stage, design, _, trajs = case
+    e = held_out_tracking(
+        stage, refined.dataset, trajs, design.controller(), n_hidden=5, max_iter=20
+    )
+    assert len(e) == 2 and all(np.isfinite(v) and v > 0 for v in e)
+    with pytest.raises(ValueError, match="groups"):
+        held_out_tracking(stage, refined.dataset, trajs[:1], design.controller(), n_hidden=5)
