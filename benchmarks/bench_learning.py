@@ -15,7 +15,9 @@ learning filter identified on each stage (the default: ``identified_loop_models`
 why it is per unit, with the filter identified on the nominal stage; and the unknown trajectory
 (4th-order polynomial, period 0.02 s). Targets of issue "learning that converges": Online ≤
 IFF+FB at every frequency; 100 Hz ≤ 0.20 µm within 10 runs, each run ≤ 1.02 × the previous
-(stretch 0.10 µm, also at ±10 %); unknown trajectory ≤ 0.5 µm.
+(stretch 0.10 µm, also at ±10 %); unknown trajectory ≤ 0.5 µm; and the offline network
+(refined data, capacity by cross-validation) ≤ IFF+FB at 1, 10 and 50 Hz, with the paper's
+4-15-1 on the same data as its own row.
 """
 
 from __future__ import annotations
@@ -35,7 +37,12 @@ from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identifie
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
-from piezo_opt.studies.reproduce import learning_filter, online_learning, prepare
+from piezo_opt.studies.reproduce import (
+    PAPER_NETWORK_ROW,
+    learning_filter,
+    online_learning,
+    prepare,
+)
 
 
 def _table3(ctx, runs: int) -> dict:
@@ -50,6 +57,9 @@ def _table3(ctx, runs: int) -> dict:
                 ctx.plant, traj, ctx.baselines.iff_fb.feedforward(traj), ctx.pid(), seed=0
             ).e_rms_um,
             "OfflineRBFNN+FB": simulate(ctx.plant, traj, ctx.network, ctx.pid(), seed=0).e_rms_um,
+            PAPER_NETWORK_ROW: simulate(
+                ctx.plant, traj, ctx.paper_network, ctx.pid(), seed=0
+            ).e_rms_um,
         }
         ilc = PeriodicILC(runs, learning_filter=filt)
         ilc.run(ctx.plant, traj, ctx.pid(), seed=0)
@@ -112,12 +122,21 @@ def main() -> None:
     args = parser.parse_args()
     t0 = time.perf_counter()
     ctx = prepare(seed=0)
+    prepare_s = time.perf_counter() - t0
     table = _table3(ctx, args.runs)
     curves = _curves_100hz(ctx, args.runs)
     unknown = _unknown(ctx, args.runs, 2.0 * table["100"]["OnlineRBFNN+FB"])
     wall = time.perf_counter() - t0
 
-    names = ["PID", "IFF+FB", "OfflineRBFNN+FB", "ILC+FB", "OnlineRBFNN+FB", "Online, paper target"]
+    names = [
+        "PID",
+        "IFF+FB",
+        "OfflineRBFNN+FB",
+        PAPER_NETWORK_ROW,
+        "ILC+FB",
+        "OnlineRBFNN+FB",
+        "Online, paper target",
+    ]
     print(f"Table III e_rms (µm) after {args.runs} runs (built-in stage, seed 0)")
     print(f"{'f (Hz)':>7} " + " ".join(f"{n:>20}" for n in names) + f" {'γ':>5} {'Q (Hz)':>7}")
     for f, row in table.items():
@@ -131,9 +150,17 @@ def main() -> None:
     print(f"\nunknown trajectory (trigger {unknown['trigger_um']:.3g} µm)")
     for name in ("OnlineRBFNN+FB", "ILC+FB"):
         print(f"{name:>15}: " + " ".join(f"{v:.3g}" for v in unknown[name]))
+    offline_le_iff = {
+        f: table[f]["OfflineRBFNN+FB"] <= table[f]["IFF+FB"] for f in ("1", "10", "50")
+    }
+    print(
+        f"\noffline network: {ctx.network.n_hidden} nodes, {ctx.network.compress} scaling "
+        f"(chosen by cross-validation); prepare {prepare_s:.1f} s"
+    )
     online_le_iff = all(r["OnlineRBFNN+FB"] <= r["IFF+FB"] for r in table.values())
     nominal = curves["nominal"]["OnlineRBFNN+FB, own filter"]
     targets = {
+        "offline_le_iff_fb_1_10_50hz": all(offline_le_iff.values()),
         "online_le_iff_fb_all_freqs": online_le_iff,
         "online_100hz_le_0p20_um": min(nominal) <= 0.20,
         "online_100hz_monotone_1p02": _max_ratio(nominal) <= 1.02,
@@ -155,6 +182,12 @@ def main() -> None:
             "curves_100hz_e_rms_um": curves,
             "unknown_trajectory_e_rms_um": unknown,
             "targets": targets,
+            "offline_network": {
+                "n_hidden": ctx.network.n_hidden,
+                "compress": ctx.network.compress,
+                "capacity": ctx.training["capacity"],
+            },
+            "prepare_wall_time_s": prepare_s,
             "wall_time_s": wall,
         },
         kind="bench_learning",

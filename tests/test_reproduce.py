@@ -41,7 +41,15 @@ class UserStage:
 '''
 
 KEYS = ("table3", "online_100hz", "unknown_trajectory", "online_100hz_paper", "ilc_100hz")
-CONTROLLERS = ("PID", "IFF", "IFF+FB", "OfflineRBFNN+FB", "ILC+FB", "OnlineRBFNN+FB")
+CONTROLLERS = (
+    "PID",
+    "IFF",
+    "IFF+FB",
+    "OfflineRBFNN+FB",
+    "OfflineRBFNN(4-15-1)+FB",
+    "ILC+FB",
+    "OnlineRBFNN+FB",
+)
 
 
 def _run(out, *extra):
@@ -88,6 +96,19 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     for filt in m["learning_filter"].values():
         assert filt["max_contraction"] <= 0.9 and filt["gamma"] > 0 and filt["q_cutoff_hz"] > 0
     assert "Learning filter" in report and "ILC+FB" in report
+    # the offline network: refined data, its size chosen from the grid by held-out frequencies
+    tr = m["training"]
+    cap = tr["capacity"]
+    assert tr["n_hidden"] in (7, 15) and tr["compress"] == "asinh"
+    assert (cap["best_n_hidden"], cap["best_compress"]) == (tr["n_hidden"], tr["compress"])
+    assert sorted(cap["held_out_groups"]) == ["10", "100"] and len(cap["curve"]) == 2
+    for row in cap["curve"]:
+        assert set(row["fold_val_sse_per_sample_v2"]) == {"10", "100"}
+    assert set(cap["held_out_e_rms_um"]["chosen"]) == {"10", "100"}
+    for f, curve in tr["refined_data"]["e_rms_um_per_iteration"].items():
+        assert curve[-1] < 0.1 * curve[0], f
+    assert tr["paper_network"]["n_hidden"] == 15
+    assert "leave-one-frequency-out" in report
     # the filtered learners improve at 100 Hz; the paper's target is reported beside them
     for key in ("online_100hz", "online_100hz_from_pid_only", "ilc_100hz"):
         runs = [r["e_rms_um"] for r in m[key].values()]

@@ -6,8 +6,12 @@ Every controller is a feedforward plus the designed feedback loop, run through
 * ``PID`` — the robust feedback loop alone (PI + notch + low-pass over the unit variation);
 * ``IFF`` — inverse Hammerstein feedforward, open loop (identified from data);
 * ``IFF+FB`` — inverse MPI feedforward with the PID (identified from data);
-* ``OfflineRBFNN+FB`` — the RBF network trained once (IPOPT) on PID-only closed-loop runs
-  at all Table III frequencies, with the PID;
+* ``OfflineRBFNN+FB`` — the RBF network trained once (IPOPT) on the feedforward that a few
+  filtered-learning runs converge to at each Table III frequency
+  (:func:`~piezo_opt.learning.refined.refined_training_data`), its node count and feature
+  scaling chosen by cross-validation on held-out trajectories
+  (:func:`~piezo_opt.training.selection.select_capacity`), with the PID;
+* ``OfflineRBFNN(4-15-1)+FB`` — the paper's 15-node size fitted to the same data, with the PID;
 * ``OnlineRBFNN+FB`` — the same network refined run to run (Algorithm 2, 10 runs; 4 in
   quick mode) on each trajectory, then run once more with the best network, with the PID.
 
@@ -23,6 +27,7 @@ import importlib.util
 import inspect
 import math
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +44,11 @@ from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identified_loop_models
 from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.refined import (
+    REFINE_ITERATIONS,
+    held_out_tracking,
+    refined_training_data,
+)
 from piezo_opt.paper import PAPER_TABLE3, REFERENCE_RANGE_UM, TABLE3_FREQS_HZ
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v, reference_range_um
 from piezo_opt.plant.stage import PiezoStage
@@ -46,7 +56,7 @@ from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
-from piezo_opt.training.dataset import dataset_from_runs, training_runs
+from piezo_opt.training.selection import CAPACITY_CANDIDATES, select_capacity
 
 __all__ = [
     "QUICK",
@@ -137,6 +147,22 @@ class ReproduceSettings:
         Training samples per Table III frequency.
     max_iter : int
         IPOPT iterations of the offline training.
+    refine_iterations : int
+        Filtered-learning runs per training frequency before the offline training
+        (:data:`~piezo_opt.learning.refined.REFINE_ITERATIONS`).
+    features : {'reference', 'output'}
+        Feature source of the offline training data (docs/design.md §8.6).
+    capacity_candidates : tuple of int
+        Node counts of the cross-validation.
+    capacity_compressions : tuple of str
+        Feature scalings of the cross-validation (:class:`~piezo_opt.rbf.scaler.FeatureScaler`).
+    cv_samples_per_freq : int
+        Samples per held-out frequency of the cross-validation (an even spread of the
+        training samples).
+    cv_max_iter : int
+        IPOPT iterations of each cross-validation fit.
+    paper_hidden : int
+        Nodes of the paper's network, trained beside the chosen one as its own row.
     online_runs : int
         Runs of each online learning study.
     online_epochs : int
@@ -152,8 +178,15 @@ class ReproduceSettings:
     """
 
     static_duration_s: float = 4.0
-    samples_per_freq: int = 5000
+    samples_per_freq: int = 2000
     max_iter: int = 150
+    refine_iterations: int = REFINE_ITERATIONS
+    features: str = "reference"
+    capacity_candidates: tuple[int, ...] = CAPACITY_CANDIDATES
+    capacity_compressions: tuple[str, ...] = ("asinh",)
+    cv_samples_per_freq: int = 250
+    cv_max_iter: int = 60
+    paper_hidden: int = 15
     online_runs: int = 10
     online_epochs: int = 300
     online_periods: int = 5
@@ -170,6 +203,9 @@ QUICK = ReproduceSettings(
     static_duration_s=2.0,
     samples_per_freq=1000,
     max_iter=40,
+    capacity_candidates=(7, 15),
+    cv_samples_per_freq=100,
+    cv_max_iter=20,
     online_runs=4,
     online_epochs=100,
     online_periods=3,
@@ -190,9 +226,10 @@ class StudyContext:
     baselines : Baselines
         Identified IFF and IFF+FB controllers.
     network : RBFNetwork
-        The offline-trained network.
+        The offline-trained network, of the node count and feature scaling chosen by
+        cross-validation.
     training : dict
-        Training report (samples, solver, SSE, wall time).
+        Training report (refined data, cross-validation curve, solver, SSE, wall time).
     seed : int
         Seed of every random choice.
     quick : bool
@@ -206,6 +243,9 @@ class StudyContext:
         nominal first: the learning filter is designed over them.
     warnings : list of str
         Problems the studies may show (a reference outside the plant's stroke).
+    paper_network : RBFNetwork or None
+        The paper's size (``settings.paper_hidden`` nodes) fitted to the same data; the
+        chosen ``network`` itself when the selection chose that size and scaling.
     """
 
     plant: Plant
@@ -219,6 +259,7 @@ class StudyContext:
     models: list[Any] = field(default_factory=list)
     learning_models: list[Any] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    paper_network: RBFNetwork | None = None
 
     def pid(self) -> Any:
         """Return a fresh instance of the designed feedback controller."""
@@ -262,7 +303,12 @@ def settled_periods(ctx: StudyContext, freq_hz: float, at_least: int) -> int:
     and the learning use — is in periodic steady state (a lightly damped low mode rings for
     seconds). The built-in stage settles in milliseconds: ``at_least`` is what it gets.
     """
-    settling_s = float(ctx.loop.get("identification", {}).get("settling_s") or 0.0)
+    return _settled_periods(ctx.loop, freq_hz, at_least)
+
+
+def _settled_periods(loop: dict[str, Any], freq_hz: float, at_least: int) -> int:
+    """:func:`settled_periods` from the loop report of :func:`prepare`."""
+    settling_s = float(loop.get("identification", {}).get("settling_s") or 0.0)
     if settling_s <= 0.0:
         return int(at_least)
     return max(int(at_least), math.ceil((2.0 * settling_s + 1.0 / freq_hz) * freq_hz - 1e-9))
@@ -348,29 +394,11 @@ def prepare(
         feedback=design.controller(),
         static_duration_s=settings.static_duration_s,
     )
-    samples = settings.samples_per_freq
-    _say(progress, f"closed-loop training runs at {', '.join(f'{f:g}' for f in freqs_hz)} Hz")
-    runs = training_runs(
-        plant,
-        design.controller(),
-        freqs_hz=freqs_hz,
-        samples_per_freq=samples,
-        seed=seed,
-        reference_um=reference_range_um(plant),
-    )
-    data = dataset_from_runs(runs, samples_per_run=samples)
-    _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples)")
-    net = RBFNetwork(seed=seed, max_iter=settings.max_iter)
-
-    def report_iter(k: int, obj: float) -> None:
-        if k % 25 == 0:
-            _say(progress, f"  iteration {k}: objective {obj:.4g} V²")
-
-    net.fit(data.X, data.U, progress=report_iter)
     _say(progress, "identifying the loop for the learning filter")
     learning_models = identified_loop_models(plant, seed=seed)
-    training = {"n_samples": data.n_samples, "features": data.features, **net.fit_report_.to_dict()}
-    _say(progress, "  " + net.fit_report_.summary())
+    training, net, paper_net = _offline_network(
+        plant, design, learning_models, loop, freqs_hz, settings, seed, progress
+    )
     return StudyContext(
         plant,
         design,
@@ -383,7 +411,134 @@ def prepare(
         list(models.values()),
         learning_models,
         warnings,
+        paper_net,
     )
+
+
+def _offline_network(
+    plant: Plant,
+    design: FeedbackDesign,
+    learning_models: list[Any],
+    loop: dict[str, Any],
+    freqs_hz: Sequence[float],
+    settings: ReproduceSettings,
+    seed: int,
+    progress: Progress | None,
+) -> tuple[dict[str, Any], RBFNetwork, RBFNetwork]:
+    """Refine the training data, choose the capacity, fit the chosen and the paper's network.
+
+    The training trajectories are the Table III sines (as Table III runs them); the
+    cross-validation holds out one frequency at a time on an even spread of
+    ``settings.cv_samples_per_freq`` samples of each, and the chosen candidate's
+    held-out networks are run once on the frequency they did not see (with the PID).
+
+    Returns
+    -------
+    training : dict
+        The training report of ``metrics.json``.
+    network, paper_network : RBFNetwork
+        The chosen network and the paper's size (the same object if the choice is that).
+    """
+    t0 = time.perf_counter()
+    trajs = [
+        reference_sine(plant, f, n_periods=_settled_periods(loop, f, table3_periods(f)))
+        for f in freqs_hz
+    ]
+    names = [f"{f:g}" for f in freqs_hz]
+    _say(
+        progress,
+        f"refining the training data: {settings.refine_iterations} filtered-learning runs at "
+        f"{', '.join(names)} Hz",
+    )
+    refined = refined_training_data(
+        plant,
+        trajs,
+        design.controller(),
+        learning_models,
+        n_iterations=settings.refine_iterations,
+        features=settings.features,
+        samples_per_trajectory=settings.samples_per_freq,
+        seed=seed,
+        progress=progress,
+    )
+    data = refined.dataset
+    cv = data.per_group(settings.cv_samples_per_freq)
+    _say(
+        progress,
+        f"choosing the capacity: {len(settings.capacity_candidates)} node counts × "
+        f"{len(settings.capacity_compressions)} scalings, one held-out frequency per fold "
+        f"({cv.n_samples} samples)",
+    )
+    cap = select_capacity(
+        cv.X,
+        cv.U,
+        groups=np.asarray(names)[cv.groups],
+        candidates=settings.capacity_candidates,
+        compressions=settings.capacity_compressions,
+        seed=seed,
+        max_iter=settings.cv_max_iter,
+    )
+    j, comp = cap.best_n_hidden, cap.best_compress
+    held_out_v2 = cap.best.val_sse_per_sample_mean
+    _say(progress, f"  chosen {j} nodes, {comp} scaling (held-out {held_out_v2:.3g} V²)")
+    confirm = {
+        label: dict(
+            zip(
+                names,
+                held_out_tracking(
+                    plant,
+                    cv,
+                    trajs,
+                    design.controller(),
+                    seed=seed,
+                    n_hidden=size,
+                    compress=scaling,
+                    max_iter=settings.cv_max_iter,
+                ),
+                strict=True,
+            )
+        )
+        for label, size, scaling in (
+            ("chosen", j, comp),
+            ("paper", settings.paper_hidden, "asinh"),
+        )
+    }
+    _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples, J = {j})")
+
+    def report_iter(k: int, obj: float) -> None:
+        if k % 25 == 0:
+            _say(progress, f"  iteration {k}: objective {obj:.4g} V²")
+
+    net = RBFNetwork(j, compress=comp, seed=seed, max_iter=settings.max_iter)
+    net.fit(data.X, data.U, progress=report_iter)
+    _say(progress, "  " + net.fit_report_.summary())
+    paper = net
+    if (j, comp) != (settings.paper_hidden, "asinh"):
+        _say(progress, f"training the paper's 4-{settings.paper_hidden}-1 network on the same data")
+        paper = RBFNetwork(settings.paper_hidden, seed=seed, max_iter=settings.max_iter)
+        paper.fit(data.X, data.U)
+        _say(progress, "  " + paper.fit_report_.summary())
+    training = {
+        "n_samples": data.n_samples,
+        "features": data.features,
+        "n_hidden": j,
+        "compress": comp,
+        **net.fit_report_.to_dict(),
+        "refined_data": refined.to_dict(),
+        "capacity": {
+            **cap.to_dict(),
+            "cv_samples_per_freq": settings.cv_samples_per_freq,
+            "cv_max_iter": settings.cv_max_iter,
+            "held_out_e_rms_um": confirm,
+        },
+        "paper_network": {"n_hidden": paper.n_hidden, **paper.fit_report_.to_dict()},
+        "wall_time_total_s": time.perf_counter() - t0,
+    }
+    return training, net, paper
+
+
+#: Table III row of the paper's network size beside the chosen one.
+PAPER_NETWORK_ROW = "OfflineRBFNN(4-15-1)+FB"
 
 
 #: Fraction of saturated samples of a Table III run above which the study warns.
@@ -508,6 +663,15 @@ def table3(
             plant, tr, ctx.baselines.iff_fb.feedforward(tr), ctx.pid(), seed=ctx.seed
         ),
         "OfflineRBFNN+FB": lambda tr: simulate(plant, tr, ctx.network, ctx.pid(), seed=ctx.seed),
+        **(
+            {
+                PAPER_NETWORK_ROW: lambda tr: simulate(
+                    plant, tr, ctx.paper_network, ctx.pid(), seed=ctx.seed
+                )
+            }
+            if ctx.paper_network is not None
+            else {}
+        ),
         **(extra or {}),
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
@@ -606,6 +770,7 @@ def write_report(
         f"{ctx.training.get('n_samples')} samples ({ctx.training.get('features')} features), "
         f"{ctx.network.fit_report_.summary()}.",
         "",
+        *_capacity_lines(ctx.training),
         "## Table III (metrics over the last period; true position where the plant knows it)",
         "",
         "The paper's numbers come from its own stage model, which differs from this one; they "
@@ -632,6 +797,49 @@ def write_report(
     lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     text = "\n".join(lines)
     return atomic_write(out / "report.md", lambda fh: fh.write(text.encode()))
+
+
+def _capacity_lines(training: dict[str, Any]) -> list[str]:
+    """Markdown of the refined data and the cross-validation curve of the offline network."""
+    cap = training.get("capacity")
+    if not cap:
+        return []
+    refined = training["refined_data"]
+    last = {f: c[-1] for f, c in refined["e_rms_um_per_iteration"].items()}
+    held = list(cap["held_out_groups"])
+    lines = [
+        f"Training data: the feedforward after {refined['n_iterations']} filtered-learning runs "
+        "at each frequency (e_rms of its run "
+        + ", ".join(f"{e:.3g} µm at {f} Hz" for f, e in last.items())
+        + f"). Chosen by leave-one-frequency-out cross-validation ({cap['n_samples']} samples, "
+        f"{cap['cv_max_iter']} IPOPT iterations per fit): {training['n_hidden']} nodes, "
+        f"{training['compress']} scaling.",
+        "",
+        "| J | scaling | mean held-out V² | " + " | ".join(f"held out {f} Hz" for f in held) + " |",
+        "|---:|---|---:|" + "---:|" * len(held),
+    ]
+    for row in cap["curve"]:
+        folds = row["fold_val_sse_per_sample_v2"]
+        cells = " | ".join(_num(folds[str(f)]) for f in held)
+        lines.append(
+            f"| {row['n_hidden']} | {row['compress']} | "
+            f"{_num(row['val_sse_per_sample_mean_v2'])} | {cells} |"
+        )
+    confirm = cap["held_out_e_rms_um"]
+    lines += [
+        "",
+        "Run 1 with the PID on the held-out frequency, e_rms (µm): chosen "
+        + ", ".join(f"{e:.3g} at {f} Hz" for f, e in confirm["chosen"].items())
+        + "; 4-15-1 "
+        + ", ".join(f"{e:.3g} at {f} Hz" for f, e in confirm["paper"].items())
+        + ".",
+        "",
+    ]
+    return lines
+
+
+def _num(v: float | None) -> str:
+    return "–" if v is None else f"{v:.3g}"
 
 
 def _learning_filter_lines(metrics: dict[str, Any]) -> list[str]:
@@ -835,7 +1043,7 @@ def online_learning(
     """
     refit = from_offline and target == "filtered"
     learner = RunToRunLearner(
-        # the paper's learner keeps the offline network's size (the paper's 4-15-1)
+        # the paper's learner keeps the offline network's size
         n_hidden=ctx.settings.online_hidden if target == "filtered" else ctx.network.n_hidden,
         target=target,
         loop_models=ctx.learning_models or ctx.models or None,
