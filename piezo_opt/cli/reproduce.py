@@ -29,10 +29,12 @@ def _run(args: argparse.Namespace) -> int:
         progress=progress,
     )
     table = metrics["table3"]
-    print(f"{'controller':<18}" + "".join(f"{f + ' Hz':>20}" for f in next(iter(table.values()))))
+    width = max(18, *(len(name) + 1 for name in table))
+    freqs = next(iter(table.values()))
+    print(f"{'controller':<{width}}" + "".join(f"{f + ' Hz':>20}" for f in freqs))
     for name, per in table.items():
         cells = "".join(f"{m['e_max_um']:>9.4f} /{m['e_rms_um']:>8.4f}" for m in per.values())
-        print(f"{name:<18}{cells}")
+        print(f"{name:<{width}}{cells}")
     print(f"(e_max / e_rms in µm) wrote {Path(args.out) / 'report.md'} and metrics.json")
     return 0
 

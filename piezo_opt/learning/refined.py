@@ -5,7 +5,7 @@ reference with the control that produced an output ``y ≠ r``: a network fitted
 learns the first run's mistakes. :func:`refined_training_data` runs a few iterations of
 :class:`~piezo_opt.learning.ilc.PeriodicILC` (the learning filter of docs/design.md §8) on
 each training trajectory first and pairs the trajectory's features with the converged
-feedforward table, the control that makes the plant follow it (docs/design.md §8.6).
+feedforward table, the control that makes the plant follow it (docs/design.md §8).
 :func:`held_out_tracking` then checks what a network of a given size carries to a trajectory
 it was not trained on: fitted without one trajectory's samples, run once on it with feedback.
 """

@@ -151,7 +151,7 @@ class ReproduceSettings:
         Filtered-learning runs per training frequency before the offline training
         (:data:`~piezo_opt.learning.refined.REFINE_ITERATIONS`).
     features : {'reference', 'output'}
-        Feature source of the offline training data (docs/design.md §8.6).
+        Feature source of the offline training data (docs/design.md §8).
     capacity_candidates : tuple of int
         Node counts of the cross-validation.
     capacity_compressions : tuple of str

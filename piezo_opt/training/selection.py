@@ -424,7 +424,7 @@ def _selection(
 
 
 #: Node counts of the capacity selection: the paper's range extended to what a 100 Hz
-#: feedforward needs (docs/design.md §9).
+#: feedforward needs (docs/design.md §8).
 CAPACITY_CANDIDATES = (7, 10, 15, 20, 30, 45, 60)
 
 #: Feature scalings of the capacity selection (:class:`FeatureScaler` compressions).
