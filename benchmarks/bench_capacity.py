@@ -12,7 +12,9 @@ the features). Each fold of the cross-validation holds out one frequency
 (:func:`~piezo_opt.training.selection.select_capacity`) on an even spread of ``--samples``
 samples per frequency, ``--max-iter`` IPOPT iterations per fit, over 7, 10, 15, 20, 30, 45
 and 60 nodes and the asinh and linear scalings: the validation SSE per sample (V²) per
-held-out frequency. Then, for the best candidate of each scaling and for the paper's
+held-out frequency, the choice on every fold and on the interior folds only (the frequencies
+whose features lie inside the others' range, :func:`~piezo_opt.training.selection.interior_groups`:
+the rule of ``reproduce``). Then, for the best candidate of each scaling and for the paper's
 4-15-1, the networks of the folds are run once with the PID on the frequency they did not
 see (e_rms, µm). With ``--closed-loop`` every asinh candidate is also fitted to the full data
 (2,000 samples per frequency, 150 iterations, as ``reproduce``) and run on the four Table III
@@ -37,7 +39,7 @@ from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.studies.reproduce import reference_sine, table3_periods
-from piezo_opt.training.selection import CAPACITY_CANDIDATES, select_capacity
+from piezo_opt.training.selection import CAPACITY_CANDIDATES, interior_groups, select_capacity
 
 
 def _curve(plant, pid, trajs, data, names, args) -> dict:
@@ -61,8 +63,24 @@ def _curve(plant, pid, trajs, data, names, args) -> dict:
         cells = " ".join(f"{folds[h]:>9.4g}" for h in held)
         mean = row["val_sse_per_sample_mean_v2"]
         print(f"{row['n_hidden']:>4} {row['compress']:>8} {mean:>9.4g} {cells}")
-    print(f"chosen {cap.best_n_hidden} nodes, {cap.best_compress} scaling; CV {cv_s:.1f} s")
-    checks = {f"{cap.best_n_hidden}, {cap.best_compress}": (cap.best_n_hidden, cap.best_compress)}
+    print(f"chosen on every fold: {cap.best_n_hidden} nodes, {cap.best_compress}; CV {cv_s:.1f} s")
+    interior = [str(g) for g in interior_groups(data.X, [names[g] for g in data.groups])]
+    means = {
+        (row["n_hidden"], row["compress"]): sum(
+            row["fold_val_sse_per_sample_v2"][h] for h in interior
+        )
+        / len(interior)
+        for row in cap.curve()
+    }
+    inner = min(means, key=lambda k: (means[k], k[0]))
+    print(
+        f"chosen on the interior folds ({', '.join(interior)} Hz, as reproduce): "
+        f"{inner[0]} nodes, {inner[1]} (mean {means[inner]:.4g} V²)"
+    )
+    checks = {
+        f"{cap.best_n_hidden}, {cap.best_compress}": (cap.best_n_hidden, cap.best_compress),
+        f"{inner[0]}, {inner[1]}": inner,
+    }
     for sel in cap.selections:
         checks[f"{sel.best_n_hidden}, {sel.compress}"] = (sel.best_n_hidden, sel.compress)
     checks["15, asinh (paper)"] = (15, "asinh")
@@ -74,7 +92,13 @@ def _curve(plant, pid, trajs, data, names, args) -> dict:
         )
         confirm[label] = dict(zip(names, e, strict=True))
         print(f"{label:>20}: " + " ".join(f"{v:.4g} ({f} Hz)" for f, v in confirm[label].items()))
-    return {"capacity": cap.to_dict(), "cv_wall_time_s": cv_s, "held_out_e_rms_um": confirm}
+    return {
+        "capacity": cap.to_dict(),
+        "interior_folds": interior,
+        "chosen_on_interior_folds": {"n_hidden": inner[0], "compress": inner[1]},
+        "cv_wall_time_s": cv_s,
+        "held_out_e_rms_um": confirm,
+    }
 
 
 def _closed_loop(plant, pid, trajs, data, names, baselines) -> dict:

@@ -95,5 +95,11 @@ def test_held_out_tracking_runs_each_network_on_the_trajectory_it_did_not_see(ca
         stage, refined.dataset, trajs, design.controller(), n_hidden=5, max_iter=20
     )
     assert len(e) == 2 and all(np.isfinite(v) and v > 0 for v in e)
+    one = held_out_tracking(
+        stage, refined.dataset, trajs, design.controller(), held_out=[1], n_hidden=5, max_iter=20
+    )
+    assert one == [e[1]]  # the same fit and run, seeded
+    with pytest.raises(ValueError, match="held_out"):
+        held_out_tracking(stage, refined.dataset, trajs, design.controller(), held_out=[2])
     with pytest.raises(ValueError, match="groups"):
         held_out_tracking(stage, refined.dataset, trajs[:1], design.controller(), n_hidden=5)

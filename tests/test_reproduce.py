@@ -101,10 +101,12 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     cap = tr["capacity"]
     assert tr["n_hidden"] in (7, 15) and tr["compress"] == "asinh"
     assert (cap["best_n_hidden"], cap["best_compress"]) == (tr["n_hidden"], tr["compress"])
-    assert sorted(cap["held_out_groups"]) == ["10", "100"] and len(cap["curve"]) == 2
+    # 100 Hz reaches beyond 10 Hz's features: only 10 Hz is held out (interpolation)
+    assert cap["held_out_rule"] == "interior" and cap["held_out_groups"] == ["10"]
+    assert len(cap["curve"]) == 2
     for row in cap["curve"]:
-        assert set(row["fold_val_sse_per_sample_v2"]) == {"10", "100"}
-    assert set(cap["held_out_e_rms_um"]["chosen"]) == {"10", "100"}
+        assert set(row["fold_val_sse_per_sample_v2"]) == {"10"}
+    assert set(cap["held_out_e_rms_um"]["chosen"]) == {"10"}
     for f, curve in tr["refined_data"]["e_rms_um_per_iteration"].items():
         assert curve[-1] < 0.1 * curve[0], f
     assert tr["paper_network"]["n_hidden"] == 15

@@ -25,6 +25,7 @@ from piezo_opt.training.gradient_descent import (
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.selection import (
     group_folds,
+    interior_groups,
     kfold_indices,
     select_capacity,
     select_hidden_nodes,
@@ -255,6 +256,18 @@ def test_group_folds_hold_out_each_group_once():
         group_folds(np.array([0.0, 1.0, np.nan]))
 
 
+def test_interior_groups_are_inside_the_others_feature_range():
+    rng = np.random.default_rng(0)
+    inner = rng.uniform(-1, 1, (50, 4))
+    outer = 2.0 * inner
+    far = 2.0 * inner
+    far[0, 2] = 5.0  # one acceleration beyond every other group's
+    X = np.vstack([inner, outer, far])
+    groups = np.repeat(["inner", "outer", "far"], 50)
+    assert interior_groups(X, groups) == ["inner", "outer"]
+    assert interior_groups(X[:100], groups[:100]) == ["inner"]
+
+
 def test_select_hidden_nodes_with_groups_holds_out_whole_groups(small):
     X, U = small
     groups = np.repeat([0, 1, 2, 3], 100)
@@ -266,6 +279,14 @@ def test_select_hidden_nodes_with_groups_holds_out_whole_groups(small):
     assert sel.to_dict()["held_out_groups"] == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="k_folds"):
         select_hidden_nodes(X, U, candidates=(3,), groups=groups, k_folds=3)
+    two = select_hidden_nodes(
+        X, U, candidates=(3,), groups=groups, held_out=[1, 3], max_iter=5, constraint_samples=50
+    )
+    assert two.held_out_groups == (1, 3) and len(two.scores[0].fold_val_sse_per_sample) == 2
+    with pytest.raises(ValueError, match="held_out"):
+        select_hidden_nodes(X, U, candidates=(3,), groups=groups, held_out=[7])
+    with pytest.raises(ValueError, match="held_out needs groups"):
+        select_hidden_nodes(X, U, candidates=(3,), held_out=[0])
     with pytest.raises(ValueError, match="one label per sample"):
         select_hidden_nodes(X, U, candidates=(3,), groups=groups[:-1])
 

@@ -217,6 +217,7 @@ def held_out_tracking(
     trajectories: Sequence[Any],
     feedback: Any,
     *,
+    held_out: Sequence[int] | None = None,
     seed: int | None = 0,
     **network_params: Any,
 ) -> list[float]:
@@ -237,6 +238,8 @@ def held_out_tracking(
         The trajectory of each group.
     feedback : Feedback
         The feedback law of the runs.
+    held_out : sequence of int, optional
+        The groups to hold out, in this order (default every one).
     seed : int, optional
         Noise seed of the runs.
     **network_params
@@ -246,12 +249,13 @@ def held_out_tracking(
     Returns
     -------
     list of float
-        e_rms (µm) on each trajectory (true position where the plant knows it).
+        e_rms (µm) on each held-out trajectory (true position where the plant knows it).
 
     Raises
     ------
     ValueError
-        If ``data`` has no groups or they do not number the trajectories.
+        If ``data`` has no groups, they do not number the trajectories, or ``held_out``
+        names another group.
     """
     trajs = list(trajectories)
     groups = data.groups
@@ -259,8 +263,12 @@ def held_out_tracking(
         raise ValueError(
             f"data.groups must number the {len(trajs)} trajectories 0…{len(trajs) - 1}"
         )
+    order = range(len(trajs)) if held_out is None else [int(i) for i in held_out]
+    if any(not 0 <= i < len(trajs) for i in order):
+        raise ValueError(f"held_out must name groups 0…{len(trajs) - 1}, got {list(order)}")
     out = []
-    for i, traj in enumerate(trajs):
+    for i in order:
+        traj = trajs[i]
         keep = groups != i
         net = RBFNetwork(**network_params).fit(data.X[keep], data.U[keep])
         out.append(float(simulate(plant, traj, net, feedback, seed=seed).e_rms_um))

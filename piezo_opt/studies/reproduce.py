@@ -56,7 +56,11 @@ from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
-from piezo_opt.training.selection import CAPACITY_CANDIDATES, select_capacity
+from piezo_opt.training.selection import (
+    CAPACITY_CANDIDATES,
+    interior_groups,
+    select_capacity,
+)
 
 __all__ = [
     "QUICK",
@@ -429,8 +433,10 @@ def _offline_network(
 
     The training trajectories are the Table III sines (as Table III runs them); the
     cross-validation holds out one frequency at a time on an even spread of
-    ``settings.cv_samples_per_freq`` samples of each, and the chosen candidate's
-    held-out networks are run once on the frequency they did not see (with the PID).
+    ``settings.cv_samples_per_freq`` samples of each — the frequencies whose features lie
+    inside the others' range (:func:`~piezo_opt.training.selection.interior_groups`; all if
+    none does) — and the held-out networks of the chosen candidate and of the paper's size
+    are run once on the frequency they did not see (with the PID).
 
     Returns
     -------
@@ -463,16 +469,21 @@ def _offline_network(
     )
     data = refined.dataset
     cv = data.per_group(settings.cv_samples_per_freq)
+    labels = np.asarray(names)[cv.groups]
+    # a held-out frequency outside the others' feature range tests extrapolation: no vote
+    interior = interior_groups(data.X, np.asarray(names)[data.groups])
+    held = interior if interior else list(names)
     _say(
         progress,
         f"choosing the capacity: {len(settings.capacity_candidates)} node counts × "
-        f"{len(settings.capacity_compressions)} scalings, one held-out frequency per fold "
-        f"({cv.n_samples} samples)",
+        f"{len(settings.capacity_compressions)} scalings, holding out {', '.join(held)} Hz "
+        f"one at a time ({cv.n_samples} samples)",
     )
     cap = select_capacity(
         cv.X,
         cv.U,
-        groups=np.asarray(names)[cv.groups],
+        groups=labels,
+        held_out=held,
         candidates=settings.capacity_candidates,
         compressions=settings.capacity_compressions,
         seed=seed,
@@ -481,15 +492,17 @@ def _offline_network(
     j, comp = cap.best_n_hidden, cap.best_compress
     held_out_v2 = cap.best.val_sse_per_sample_mean
     _say(progress, f"  chosen {j} nodes, {comp} scaling (held-out {held_out_v2:.3g} V²)")
+    fold_order = [str(h) for h in cap.selections[0].held_out_groups]
     confirm = {
         label: dict(
             zip(
-                names,
+                fold_order,
                 held_out_tracking(
                     plant,
                     cv,
                     trajs,
                     design.controller(),
+                    held_out=[names.index(h) for h in fold_order],
                     seed=seed,
                     n_hidden=size,
                     compress=scaling,
@@ -527,6 +540,7 @@ def _offline_network(
         "refined_data": refined.to_dict(),
         "capacity": {
             **cap.to_dict(),
+            "held_out_rule": "interior" if interior else "all",
             "cv_samples_per_freq": settings.cv_samples_per_freq,
             "cv_max_iter": settings.cv_max_iter,
             "held_out_e_rms_um": confirm,
@@ -812,8 +826,14 @@ def _capacity_lines(training: dict[str, Any]) -> list[str]:
         "at each frequency (e_rms of its run "
         + ", ".join(f"{e:.3g} µm at {f} Hz" for f, e in last.items())
         + f"). Chosen by leave-one-frequency-out cross-validation ({cap['n_samples']} samples, "
-        f"{cap['cv_max_iter']} IPOPT iterations per fit): {training['n_hidden']} nodes, "
-        f"{training['compress']} scaling.",
+        f"{cap['cv_max_iter']} IPOPT iterations per fit; held out: "
+        + ", ".join(f"{f} Hz" for f in held)
+        + (
+            ", the frequencies whose features lie inside the others' range"
+            if cap.get("held_out_rule") == "interior"
+            else ""
+        )
+        + f"): {training['n_hidden']} nodes, {training['compress']} scaling.",
         "",
         "| J | scaling | mean held-out V² | " + " | ".join(f"held out {f} Hz" for f in held) + " |",
         "|---:|---|---:|" + "---:|" * len(held),

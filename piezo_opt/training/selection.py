@@ -40,6 +40,7 @@ __all__ = [
     "CapacitySelection",
     "NodeSelection",
     "group_folds",
+    "interior_groups",
     "kfold_indices",
     "select_capacity",
     "select_hidden_nodes",
@@ -117,6 +118,42 @@ def group_folds(groups: Any, n_samples: int | None = None) -> tuple[list[np.ndar
         )
     folds = [np.flatnonzero(inverse == i) for i in range(labels.size)]
     return folds, [lab.item() for lab in labels]
+
+
+def interior_groups(X: np.ndarray, groups: Any) -> list[Any]:
+    """Return the groups whose features lie inside the range of the other groups' features.
+
+    A held-out group with a feature outside the per-feature [min, max] of the others (the
+    fastest sine of a training set, say) tests extrapolation, which a Gaussian RBF network
+    does not do at any size: its validation error measures how the basis decays, not what the
+    network carries to a new trajectory between the ones it saw.
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (N, 4)
+        Raw features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
+    groups : array_like, shape (N,)
+        One label per sample (see :func:`group_folds`).
+
+    Returns
+    -------
+    list
+        The interior labels, in sorted order (possibly empty); a feature may reach the
+        others' extremes to 1e-9 of its range.
+    """
+    X = check_features(X)
+    folds, labels = group_folds(groups, X.shape[0])
+    tol = 1e-9 * (X.max(axis=0) - X.min(axis=0))  # round-off of the same value
+    out = []
+    for fold, label in zip(folds, labels, strict=True):
+        rest = np.ones(X.shape[0], dtype=bool)
+        rest[fold] = False
+        inside = (X[fold].min(axis=0) >= X[rest].min(axis=0) - tol) & (
+            X[fold].max(axis=0) <= X[rest].max(axis=0) + tol
+        )
+        if np.all(inside):
+            out.append(label)
+    return out
 
 
 @dataclass(frozen=True)
@@ -268,6 +305,7 @@ def select_hidden_nodes(
     candidates: Iterable[int] = PAPER_CANDIDATES,
     k_folds: int | None = None,
     groups: Any = None,
+    held_out: Sequence[Any] | None = None,
     seed: int = 0,
     shuffle: bool = True,
     compress: str = "asinh",
@@ -293,6 +331,9 @@ def select_hidden_nodes(
         distinct labels.
     groups : array_like, shape (N,), optional
         One label per sample (e.g. its trajectory): each fold holds out one label.
+    held_out : sequence, optional
+        With ``groups``, the labels to hold out (one fold each; default every label), e.g.
+        :func:`interior_groups`; the networks of every fold train on all other labels.
     seed : int, default 0
         Seed of the folds, and of the networks' initialisation unless ``fit_settings``
         sets ``seed``.
@@ -326,18 +367,28 @@ def select_hidden_nodes(
     if "n_hidden" in fit_settings:
         raise ValueError("n_hidden is set by the candidates, not by fit_settings")
     fit_settings.setdefault("seed", seed)
-    held_out: tuple[Any, ...] | None = None
+    fold_labels: tuple[Any, ...] | None = None
+    if held_out is not None and groups is None:
+        raise ValueError("held_out needs groups")
     if groups is None:
         folds = kfold_indices(
             X.shape[0], 5 if k_folds is None else k_folds, seed=seed, shuffle=shuffle
         )
     else:
         folds, labels = group_folds(groups, X.shape[0])
+        if held_out is not None:
+            unknown = [h for h in held_out if h not in labels]
+            if unknown or not held_out:
+                raise ValueError(
+                    f"held_out must name some of the groups {labels}, got {list(held_out)}"
+                )
+            folds = [f for f, lab in zip(folds, labels, strict=True) if lab in held_out]
+            labels = [lab for lab in labels if lab in held_out]
         if k_folds is not None and k_folds != len(folds):
             raise ValueError(
                 f"k_folds = {k_folds} but groups hold {len(folds)} labels (one fold each)"
             )
-        held_out = tuple(labels)
+        fold_labels = tuple(labels)
     scores = []
     for j in cands:
         settings = FitSettings(j, **fit_settings)
@@ -347,7 +398,7 @@ def select_hidden_nodes(
             if progress is not None:
                 progress(j, f, fits[-1][2])
         scores.append(_candidate_score(j, fits))
-    return _selection(scores, folds, seed, shuffle, X.shape[0], t0, held_out, compress)
+    return _selection(scores, folds, seed, shuffle, X.shape[0], t0, fold_labels, compress)
 
 
 def _fit_fold(
@@ -517,6 +568,7 @@ def select_capacity(
     U: np.ndarray,
     *,
     groups: Any = None,
+    held_out: Sequence[Any] | None = None,
     candidates: Iterable[int] = CAPACITY_CANDIDATES,
     compressions: Iterable[str] = CAPACITY_COMPRESSIONS,
     k_folds: int | None = None,
@@ -538,6 +590,8 @@ def select_capacity(
         Target control (V).
     groups : array_like, shape (N,), optional
         One label per sample (e.g. its trajectory); default a sample partition.
+    held_out : sequence, optional
+        The labels held out, one fold each (default all; see :func:`select_hidden_nodes`).
     candidates : iterable of int, default :data:`CAPACITY_CANDIDATES`
         Node counts to try.
     compressions : iterable of str, default :data:`CAPACITY_COMPRESSIONS`
@@ -576,6 +630,7 @@ def select_capacity(
                 candidates=cands,
                 k_folds=k_folds,
                 groups=groups,
+                held_out=held_out,
                 seed=seed,
                 compress=comp,
                 progress=report,
