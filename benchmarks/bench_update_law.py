@@ -1,11 +1,14 @@
 """Per-sample online update law and feedforward: generated C vs. J exponentials vs. numpy.
 
-Run: ``python benchmarks/bench_update_law.py [--calls 1000000] [--repeat 7] [--out
-benchmarks/results]``. Prints a table and writes ``bench_update_law.json``.
+Run: ``python benchmarks/bench_update_law.py [--calls 1000000] [--repeat 7] [--hidden 15]
+[--out benchmarks/results]``. Prints a table and writes ``bench_update_law.json``.
+``--hidden`` sets J, e.g. to the size ``reproduce`` chose (``training.n_hidden`` of its
+``metrics.json``); the targets below are for J = 15.
 
-Workload: the 4-15-1 network's per-sample update (eqs. 15–21, descent, projection, NaN
-guard), one call per sample with the parameters fed back (a recursion, as in a control
-loop), inputs cycling through 1,000 precomputed samples; the demo θ of ``rbf_params.h``.
+Workload: the 4-J-1 network's (default the paper's 4-15-1) per-sample update (eqs. 15–21,
+descent, projection, NaN guard), one call per sample with the parameters fed back (a
+recursion, as in a control loop), inputs cycling through 1,000 precomputed samples; the
+demo θ of ``rbf_params.h``.
 
 * (a) generated C (``piezo_opt.codegen.generate``) in a compiled harness: the harness and
   the generated ``rbf_update.c`` compiled together into one static executable,
@@ -354,8 +357,11 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=1_000_000)
     parser.add_argument("--repeat", type=int, default=7)
     parser.add_argument("--python-calls", type=int, default=20_000)
+    parser.add_argument("--hidden", type=int, default=15, help="hidden nodes J (default 15)")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
+    global J  # every measurement below reads the network size from here
+    J = args.hidden
 
     load_before = os.getloadavg()[0]
     variants = [
