@@ -56,6 +56,7 @@ from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
+from piezo_opt.training.dataset import Dataset
 from piezo_opt.training.selection import (
     CAPACITY_CANDIDATES,
     interior_groups,
@@ -468,6 +469,57 @@ def _offline_network(
         progress=progress,
     )
     data = refined.dataset
+    if len(trajs) < 2:
+        j, comp = settings.paper_hidden, "asinh"
+        capacity: dict[str, Any] = {
+            "held_out_rule": "none",
+            "reason": "one training frequency: nothing to hold out, the paper's size",
+        }
+        _say(progress, f"  one training frequency: no cross-validation, {j} nodes")
+    else:
+        j, comp, capacity = _choose_capacity(
+            plant, design, data, trajs, names, settings, seed, progress
+        )
+    _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples, J = {j})")
+
+    def report_iter(k: int, obj: float) -> None:
+        if k % 25 == 0:
+            _say(progress, f"  iteration {k}: objective {obj:.4g} V²")
+
+    net = RBFNetwork(j, compress=comp, seed=seed, max_iter=settings.max_iter)
+    net.fit(data.X, data.U, progress=report_iter)
+    _say(progress, "  " + net.fit_report_.summary())
+    paper = net
+    if (j, comp) != (settings.paper_hidden, "asinh"):
+        _say(progress, f"training the paper's 4-{settings.paper_hidden}-1 network on the same data")
+        paper = RBFNetwork(settings.paper_hidden, seed=seed, max_iter=settings.max_iter)
+        paper.fit(data.X, data.U)
+        _say(progress, "  " + paper.fit_report_.summary())
+    training = {
+        "n_samples": data.n_samples,
+        "features": data.features,
+        "n_hidden": j,
+        "compress": comp,
+        **net.fit_report_.to_dict(),
+        "refined_data": refined.to_dict(),
+        "capacity": capacity,
+        "paper_network": {"n_hidden": paper.n_hidden, **paper.fit_report_.to_dict()},
+        "wall_time_total_s": time.perf_counter() - t0,
+    }
+    return training, net, paper
+
+
+def _choose_capacity(
+    plant: Plant,
+    design: FeedbackDesign,
+    data: Dataset,
+    trajs: list[trajectories.Trajectory],
+    names: list[str],
+    settings: ReproduceSettings,
+    seed: int,
+    progress: Progress | None,
+) -> tuple[int, str, dict[str, Any]]:
+    """Cross-validate the capacity on held-out frequencies; return J, scaling and report."""
     cv = data.per_group(settings.cv_samples_per_freq)
     labels = np.asarray(names)[cv.groups]
     # a held-out frequency outside the others' feature range tests extrapolation: no vote
@@ -516,39 +568,14 @@ def _offline_network(
             ("paper", settings.paper_hidden, "asinh"),
         )
     }
-    _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples, J = {j})")
-
-    def report_iter(k: int, obj: float) -> None:
-        if k % 25 == 0:
-            _say(progress, f"  iteration {k}: objective {obj:.4g} V²")
-
-    net = RBFNetwork(j, compress=comp, seed=seed, max_iter=settings.max_iter)
-    net.fit(data.X, data.U, progress=report_iter)
-    _say(progress, "  " + net.fit_report_.summary())
-    paper = net
-    if (j, comp) != (settings.paper_hidden, "asinh"):
-        _say(progress, f"training the paper's 4-{settings.paper_hidden}-1 network on the same data")
-        paper = RBFNetwork(settings.paper_hidden, seed=seed, max_iter=settings.max_iter)
-        paper.fit(data.X, data.U)
-        _say(progress, "  " + paper.fit_report_.summary())
-    training = {
-        "n_samples": data.n_samples,
-        "features": data.features,
-        "n_hidden": j,
-        "compress": comp,
-        **net.fit_report_.to_dict(),
-        "refined_data": refined.to_dict(),
-        "capacity": {
-            **cap.to_dict(),
-            "held_out_rule": "interior" if interior else "all",
-            "cv_samples_per_freq": settings.cv_samples_per_freq,
-            "cv_max_iter": settings.cv_max_iter,
-            "held_out_e_rms_um": confirm,
-        },
-        "paper_network": {"n_hidden": paper.n_hidden, **paper.fit_report_.to_dict()},
-        "wall_time_total_s": time.perf_counter() - t0,
+    capacity = {
+        **cap.to_dict(),
+        "held_out_rule": "interior" if interior else "all",
+        "cv_samples_per_freq": settings.cv_samples_per_freq,
+        "cv_max_iter": settings.cv_max_iter,
+        "held_out_e_rms_um": confirm,
     }
-    return training, net, paper
+    return j, comp, capacity
 
 
 #: Table III row of the paper's network size beside the chosen one.
@@ -816,7 +843,7 @@ def write_report(
 def _capacity_lines(training: dict[str, Any]) -> list[str]:
     """Markdown of the refined data and the cross-validation curve of the offline network."""
     cap = training.get("capacity")
-    if not cap:
+    if not cap or "curve" not in cap:
         return []
     refined = training["refined_data"]
     last = {f: c[-1] for f, c in refined["e_rms_um_per_iteration"].items()}
