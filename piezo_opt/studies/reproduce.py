@@ -851,7 +851,7 @@ def _capacity_lines(training: dict[str, Any]) -> list[str]:
     lines = [
         f"Training data: the feedforward after {refined['n_iterations']} filtered-learning runs "
         "at each frequency (e_rms of its run "
-        + ", ".join(f"{e:.3g} µm at {f} Hz" for f, e in last.items())
+        + ", ".join(f"{e:.3g} µm ({name})" for name, e in last.items())
         + f"). Chosen by leave-one-frequency-out cross-validation ({cap['n_samples']} samples, "
         f"{cap['cv_max_iter']} IPOPT iterations per fit; held out: "
         + ", ".join(f"{f} Hz" for f in held)
