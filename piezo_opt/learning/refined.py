@@ -35,8 +35,8 @@ __all__ = [
 
 #: Learning iterations per training trajectory. On the built-in stage (seed 0, Table III
 #: sines, γ = 0.5) each iteration halves the error: after 10 the tables track to
-#: 0.002–0.010 µm rms at 1–100 Hz, well under what a 15–60-node network fitted to them
-#: reaches (0.005–0.2 µm); after 5 they are still at 0.016–0.37 µm, which the network copies.
+#: 0.002–0.007 µm rms at 1–100 Hz, well under what a 15–60-node network fitted to them
+#: reaches (0.005–0.6 µm); after 5 they are still at 0.008–0.17 µm, which the network copies.
 REFINE_ITERATIONS = 10
 
 
