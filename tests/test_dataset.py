@@ -37,17 +37,19 @@ def test_default_training_set_balances_frequencies(runs):
 
 def test_groups_number_the_runs_of_a_training_set(runs):
     ds = dataset_from_runs(runs, samples_per_run=300)
-    np.testing.assert_array_equal(ds.groups, np.repeat([0, 1], 300))
+    # whole periods: 300 of the 10 Hz run's 2000-sample period (every 7th), one 100 Hz period
+    np.testing.assert_array_equal(ds.groups, np.repeat([0, 1], [286, 200]))
     both = Dataset.concatenate([ds, ds])
     np.testing.assert_array_equal(np.unique(both.groups), [0, 1, 2, 3])
     with pytest.raises(ValueError, match="groups"):
         Dataset(ds.X, ds.U, groups=np.zeros(3, dtype=int))
     with pytest.raises(ValueError, match="groups"):
         Dataset(ds.X, ds.U, groups=np.zeros(ds.n_samples))
-    few = ds.per_group(50)
-    np.testing.assert_array_equal(few.groups, np.repeat([0, 1], 50))
-    np.testing.assert_array_equal(few.X[:50], ds.X[np.linspace(0, 299, 50).round().astype(int)])
-    assert ds.per_group(1000).n_samples == 600
+    few = ds.per_group(50)  # a regular stride: every 6th of 286, every 4th of 200
+    np.testing.assert_array_equal(few.groups, np.repeat([0, 1], [48, 50]))
+    np.testing.assert_array_equal(few.X[:48], ds.X[0:286:6])
+    np.testing.assert_array_equal(few.X[48:], ds.X[286::4])
+    assert ds.per_group(1000).n_samples == 486
     with pytest.raises(ValueError, match="positive"):
         ds.per_group(0)
 

@@ -32,9 +32,10 @@ def refined(case):
 def test_refined_data_shapes_groups_and_learning_curve(case, refined):
     stage, _, _, trajs = case
     d = refined.dataset
-    assert d.n_samples == 1000 and d.X.shape == (1000, 4) and d.features == "reference"
+    # every phase weighted the same: one 50 Hz period (400 samples), the 100 Hz period twice
+    assert d.n_samples == 800 and d.X.shape == (800, 4) and d.features == "reference"
     assert np.all(np.isfinite(d.X)) and np.all(np.isfinite(d.U))
-    np.testing.assert_array_equal(d.groups, np.repeat([0, 1], 500))
+    np.testing.assert_array_equal(d.groups, np.repeat([0, 1], 400))
     lo, hi = stage.u_range_v
     assert d.U.min() >= lo and d.U.max() <= hi
     assert refined.names == tuple(t.name for t in trajs)
@@ -42,15 +43,11 @@ def test_refined_data_shapes_groups_and_learning_curve(case, refined):
         assert len(curve) == 5  # feedback only, then after each of 4 updates
         assert curve[-1] < 0.2 * curve[0]  # the filter halves the error per run (γ = 0.5)
         assert table.shape == (round(traj.period_s * traj.fs_hz),)
-    # the samples pair the reference's features with the converged table: at 100 Hz the
-    # two steady-state periods (400 samples) in order, then repeated from the start
-    table = refined.feedforward_v[1]
-    np.testing.assert_array_equal(d.U[500:900], np.tile(table, 2))
-    np.testing.assert_array_equal(d.X[500:900], trajs[1].features()[200:])
-    np.testing.assert_array_equal(d.U[900:], d.U[500:600])
-    # at 50 Hz an even spread of the 800 steady-state samples, all from the table
-    assert np.all(np.isin(d.U[:500], refined.feedforward_v[0]))
-    assert np.unique(d.U[:500]).size > 300
+    # the samples pair the reference's features with the converged table, phase by phase
+    np.testing.assert_array_equal(d.U[:400], refined.feedforward_v[0])
+    np.testing.assert_array_equal(d.X[:400], trajs[0].features()[-400:])
+    np.testing.assert_array_equal(d.U[400:], np.tile(refined.feedforward_v[1], 2))
+    np.testing.assert_array_equal(d.X[400:], np.tile(trajs[1].features()[-200:], (2, 1)))
     summary = refined.to_dict()
     assert summary["n_iterations"] == 4 and len(summary["e_rms_um_per_iteration"]) == 2
 

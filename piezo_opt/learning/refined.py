@@ -12,6 +12,7 @@ it was not trained on: fitted without one trajectory's samples, run once on it w
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -89,11 +90,19 @@ class RefinedData:
         }
 
 
-def _equal_share(data: Dataset, n: int, group: int) -> Dataset:
-    """``n`` samples of one trajectory: an even spread, or its samples repeated in turn."""
+def _equal_share(data: Dataset, n: int, n_period: int, group: int) -> Dataset:
+    """About ``n`` samples of one trajectory, every phase of its period weighted the same.
+
+    From the last period of ``data``: every ``ceil(N/n)``-th sample when a period of N samples
+    is longer than ``n``, else the period repeated ``n // N`` times (as
+    :func:`~piezo_opt.training.dataset.learning_samples`: an uneven pick would alias what the
+    network cannot carry into what it can).
+    """
     m = data.n_samples
-    idx = np.linspace(0, m - 1, n).round().astype(int) if m >= n else np.arange(n) % m
-    return Dataset(data.X[idx], data.U[idx], data.features, 1, np.full(n, group))
+    last = np.arange(max(0, m - n_period), m)
+    stride = math.ceil(last.size / n) if last.size > n else 1
+    idx = np.tile(last[::stride], max(1, n // last.size))
+    return Dataset(data.X[idx], data.U[idx], data.features, 1, np.full(idx.size, group))
 
 
 def refined_training_data(
@@ -116,9 +125,10 @@ def refined_training_data(
     ``n_iterations`` runs from feedback only; the feedforward table after the last update
     is run once more, and the steady-state periods of that run (all but the first) give the
     samples: the features of the reference (or of the measured output) against the table's
-    feedforward (V). Every trajectory contributes ``samples_per_trajectory`` samples (an even
-    spread of a long period, the samples of a short one repeated in turn) so that each
-    carries the same weight in a fit, and is its own group of ``Dataset.groups``.
+    feedforward (V). Every trajectory contributes about ``samples_per_trajectory`` samples,
+    each phase of its period weighted the same (every k-th sample of a long period, a short
+    one repeated whole), so that trajectories weigh about the same in a fit; each is its own
+    group of ``Dataset.groups``.
 
     Parameters
     ----------
@@ -194,7 +204,7 @@ def refined_training_data(
         tables.append(np.asarray(final.u_ff[-n:], dtype=float).copy())
         names.append(str(traj.name))
         data = Dataset.from_result(final, u_v=final.u_ff, features=features, filter_hz=filter_hz)
-        parts.append(_equal_share(data, n_samples, i))
+        parts.append(_equal_share(data, n_samples, n, i))
         if progress is not None:
             progress(
                 f"  {traj.name}: e_rms {curves[-1][0]:.4g} → {curves[-1][-1]:.4g} µm after "

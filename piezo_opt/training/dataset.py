@@ -167,7 +167,10 @@ class Dataset:
         return int(self.U.size)
 
     def per_group(self, n: int) -> Dataset:
-        """Return at most ``n`` samples of each group, evenly spread over its samples.
+        """Return at most ``n`` samples of each group, every k-th of its samples.
+
+        A regular stride (k = ceil(size/n)) keeps the phases of a group made of whole periods
+        near-equally weighted, where an uneven pick would not (see :func:`learning_samples`).
 
         Without groups the whole set is one group. Cross-validation on a cheaper subset
         keeps every trajectory's share this way.
@@ -179,7 +182,7 @@ class Dataset:
         for g in np.unique(groups):
             idx = np.flatnonzero(groups == g)
             if idx.size > n:
-                idx = idx[np.linspace(0, idx.size - 1, n).round().astype(int)]
+                idx = idx[:: math.ceil(idx.size / n)]
             keep.append(idx)
         idx = np.concatenate(keep)
         return Dataset(self.X[idx], self.U[idx], self.features, self.n_runs, groups[idx])
