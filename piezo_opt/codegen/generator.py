@@ -185,6 +185,12 @@ def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
     if precision == "float":
         opts.update(casadi_real="float", casadi_int="int")
     name = fun.name()
+    # one local per operation (no reuse of locals): each input local is assigned once,
+    # which _inputs_from_memory relies on
+    sx_in = fun.sx_in()
+    fun = ca.Function(
+        name, sx_in, fun.call(sx_in), fun.name_in(), fun.name_out(), {"live_variables": False}
+    )
     cg = ca.CodeGenerator(f"{name}.c", opts)
     cg.add(fun)
     cg.generate(str(out_dir) + os.sep)
@@ -192,7 +198,7 @@ def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
     source = c_file.read_text()
     if "#include <math.h>" not in source:
         raise RuntimeError(f"unexpected CasADi output for {name}: no '#include <math.h>'")
-    source = _comparison_minmax(source)
+    source = _inputs_from_memory(_comparison_minmax(source))
     if precision == "float":
         source = source.replace(
             "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"', 1
@@ -218,6 +224,65 @@ def _comparison_minmax(source: str) -> str:
                 raise RuntimeError(f"unexpected CasADi output: no '{body.strip()}' in {helper}")
             source = source.replace(body, f"  return x{op}y ? x : y;")
     return source
+
+
+_BODY = re.compile(
+    r"static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
+    r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n"
+)
+
+
+_LOAD = re.compile(r"^  (a\d+)=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;\n", re.M)
+
+
+_LOCAL = re.compile(r"\ba\d+\b")
+
+
+def _inputs_from_memory(source: str) -> str:
+    """Read each input entry from its argument array at every use, not once into a local.
+
+    CasADi copies every input entry into a local variable when first needed. Every
+    ``exp`` call clobbers all floating-point registers (and, for the compiler, memory),
+    so a local still needed after a call is stored to the stack and loaded back; an
+    input read from its argument array at each use is only loaded again. The arithmetic
+    is unchanged: the same operations in the same order on the same values. An argument
+    pointer may be null (CasADi's convention for an all-zero input): then a static zero
+    array of the function's largest input size is read.
+    """
+    m = _BODY.search(source)
+    if m is None:
+        raise RuntimeError("unexpected CasADi output: no 'static int casadi_f0(...)'")
+    start = m.end()
+    end = source.index("  return 0;\n}", start)
+    body = source[start:end]
+    loads = {v: (int(i), int(k)) for v, i, k in _LOAD.findall(body)}
+    if not loads:
+        return source
+    assigned = re.findall(r"^  (a\d+)=", body, re.M)
+    if len(assigned) != len(set(assigned)):
+        raise RuntimeError("unexpected CasADi output: a local is assigned twice")
+    lines = []
+    for line in _LOAD.sub("", body).splitlines(keepends=True):
+        if line.startswith("  casadi_real "):
+            names = [n.strip() for n in line.strip()[len("casadi_real ") : -1].split(",")]
+            names = [n for n in names if n not in loads]
+            if names:
+                lines.append("  casadi_real " + ", ".join(names) + ";\n")
+        else:
+            lines.append(
+                _LOCAL.sub(
+                    lambda v: (
+                        "in{}[{}]".format(*loads[v.group(0)]) if v.group(0) in loads else v.group(0)
+                    ),
+                    line,
+                )
+            )
+    n_in = 1 + max(i for i, _ in loads.values())
+    size = 1 + max(k for _, k in loads.values())
+    decl = f"  static const casadi_real zeros[{size}];\n" + "".join(
+        f"  const casadi_real* in{i} = arg[{i}] ? arg[{i}] : zeros;\n" for i in range(n_in)
+    )
+    return source[:start] + decl + "".join(lines) + source[end:]
 
 
 _LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:e[+-]?\d+)?|\d+e[+-]?\d+)(?![\w.])")
