@@ -17,10 +17,12 @@ from piezo_opt.cli.codegen import register as register_codegen
 from piezo_opt.learning.law import (
     DEFAULT_WIDTH_BOUNDS,
     STATUS_NONFINITE_INPUT,
+    STATUS_NONFINITE_RESULT,
     STATUS_OK,
     feedforward_function,
     gradient_function,
     scaling_vector,
+    unguarded_update_law,
     update_law,
 )
 from piezo_opt.rbf.core import per_group, theta_slices
@@ -159,6 +161,50 @@ int main(void) {
   }
 }
 """
+
+
+def test_double_build_keeps_theta_bit_for_bit_when_rejected(built, model):
+    loaded = codegen.load(built["double"].out_dir)
+    law = update_law(J)
+    theta = model.theta_.copy()
+    theta[[0, 7, 5 * J + 2]] = -0.0
+    x, u = _stream(3)
+    bad = STATUS_NONFINITE_RESULT
+    cases = [
+        (theta, [np.nan, 0, 0, 0], 1.0, STATUS_NONFINITE_INPUT),
+        (np.where(np.arange(6 * J) == 5 * J + 4, np.nan, theta), x[1], u[1], bad),
+        (np.where(np.arange(6 * J) == 3, -np.inf, theta), x[2], u[2], bad),
+        (np.where(np.arange(6 * J) == 4 * J + 1, 0.0, theta), x[0], u[0], bad),  # b_j = 0
+    ]
+    for th, xk, uk, status in cases:
+        out_c = loaded.update(th, xk, uk, ETA, LAM)
+        out_py = law(th, xk, uk, ETA, LAM)
+        assert int(out_c[2]) == int(out_py[2]) == status
+        assert np.array(out_c[0]).ravel().tobytes() == th.tobytes()  # −0.0 and NaN kept
+        assert float(out_c[1]) == float(out_py[1])
+    # an applied step: the same bits as the CasADi law
+    out_c = loaded.update(theta, x[0], u[0], ETA, LAM)
+    out_py = law(theta, x[0], u[0], ETA, LAM)
+    assert int(out_c[2]) == STATUS_OK
+    assert np.array(out_c[0]).tobytes() == np.array(out_py[0]).tobytes()
+
+
+def test_unguarded_law_is_the_law_where_the_step_is_applied(model):
+    law, raw = update_law(J), unguarded_update_law(J)
+    x, u = _stream(40, seed=3)
+    theta = model.theta_.copy()
+    for k in range(x.shape[0]):
+        a, b = law(theta, x[k], u[k], ETA, LAM), raw(theta, x[k], u[k], ETA, LAM)
+        assert int(a[2]) == int(b[2]) == STATUS_OK
+        for p, q in zip(a, b, strict=True):
+            assert np.array(p).tobytes() == np.array(q).tobytes()
+        theta = np.array(a[0]).ravel()
+    # rejected: the same status and U_n; θ⁺ is the caller's to discard
+    for th, uk in ((theta, np.nan), (np.where(np.arange(6 * J) == 2, np.nan, theta), 1.0)):
+        a, b = law(th, x[0], uk, ETA, LAM), raw(th, x[0], uk, ETA, LAM)
+        assert int(a[2]) == int(b[2]) != STATUS_OK
+        assert float(a[1]) == float(b[1])
+        assert np.array(a[0]).ravel().tobytes() == th.tobytes()
 
 
 def test_float_build_matches_through_a_c_harness(built, model, tmp_path):

@@ -3,7 +3,9 @@
 Three separate steps, in the style of acados:
 
 * :func:`generate` writes plain C99 for a controller: ``rbf_update.c/.h`` (the
-  per-sample update law of :func:`piezo_opt.learning.law.update_law`),
+  per-sample update law of :func:`piezo_opt.learning.law.update_law`: the CasADi code of
+  :func:`~piezo_opt.learning.law.unguarded_update_law`, whose entry point copies θ over
+  a rejected step),
   ``rbf_feedforward.c/.h`` (network evaluation on raw features,
   :func:`~piezo_opt.learning.law.feedforward_function`), ``rbf_config.h`` (sizes,
   bounds, precision), ``rbf_params.h`` (the trained θ and feature scaling of a model as C
@@ -46,7 +48,7 @@ from piezo_opt.learning.law import (
     DEFAULT_WIDTH_BOUNDS,
     feedforward_function,
     scaling_vector,
-    update_law,
+    unguarded_update_law,
 )
 from piezo_opt.rbf.core import N_FEATURES
 from piezo_opt.rbf.network import RBFNetwork
@@ -283,6 +285,39 @@ def _inputs_from_memory(source: str) -> str:
         f"  const casadi_real* in{i} = arg[{i}] ? arg[{i}] : zeros;\n" for i in range(n_in)
     )
     return source[:start] + decl + "".join(lines) + source[end:]
+
+
+_GUARD = """  casadi_real status;
+  casadi_real* r[3];
+  int i;
+  r[0] = res[0];
+  r[1] = res[1];
+  r[2] = res[2] ? res[2] : &status;
+  casadi_f0(arg, r, iw, w, mem);
+  if (r[2][0] != 0 && res[0] != 0) {{
+    /* not applied: theta_next = theta, bit for bit */
+    for (i = 0; i < {n_theta}; ++i) res[0][i] = arg[0] ? arg[0][i] : 0;
+  }}
+  return 0;
+}}"""
+
+
+def _guarded_entry(source: str, name: str, n_theta: int) -> str:
+    """Make the update's entry point keep θ when the step is not applied.
+
+    The CasADi function is :func:`~piezo_opt.learning.law.unguarded_update_law`, which
+    writes the step's result (status 0) or a rejected one (status 1, 2) into
+    ``theta_next``; the entry copies ``theta`` over a rejected one. Together they return
+    :func:`~piezo_opt.learning.law.update_law`'s outputs bit for bit, without holding the
+    6J step entries until the finiteness test is known.
+    """
+    call = "  return casadi_f0(arg, res, iw, w, mem);\n}"
+    entry = f"CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res,"
+    i = source.find(entry)
+    if i < 0 or source.count(call, i) != 1:
+        raise RuntimeError(f"unexpected CasADi output: no entry point {name}(...)")
+    j = source.index(call, i)
+    return source[:j] + _GUARD.format(n_theta=n_theta) + source[j + len(call) :]
 
 
 _LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:e[+-]?\d+)?|\d+e[+-]?\d+)(?![\w.])")
@@ -559,10 +594,12 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
     for stale in (LIBRARY, "main_example", *(f"{n}.o" for n in (_UPDATE, _FEEDFORWARD))):
         (out / stale).unlink(missing_ok=True)  # never load a build of other sources
-    upd = update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
+    upd = unguarded_update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
     ff = feedforward_function(n_hidden, compress=compress, output_bounds=ob, name=_FEEDFORWARD)
     for fun in (upd, ff):
         _generate_function(fun, out, precision)
+    c_file = out / f"{_UPDATE}.c"
+    _write_text(c_file, _guarded_entry(c_file.read_text(), _UPDATE, 6 * n_hidden))
     sizes = {name: _header_sizes(out, name) for name in (_UPDATE, _FEEDFORWARD)}
     files = [f"{n}{ext}" for n in (_UPDATE, _FEEDFORWARD) for ext in (".c", ".h")]
     texts = {

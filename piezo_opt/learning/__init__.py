@@ -37,6 +37,7 @@ from piezo_opt.learning.law import (
     numpy_update,
     run_update_law,
     scaling_vector,
+    unguarded_update_law,
     update_law,
 )
 from piezo_opt.learning.learner import MODES, TARGETS, RunToRunLearner
@@ -88,6 +89,7 @@ __all__ = [
     "predicted_error_ratio",
     "run_update_law",
     "scaling_vector",
+    "unguarded_update_law",
     "update_law",
     "warm_start",
     "zero_phase_lowpass",

@@ -101,6 +101,7 @@ __all__ = [
     "numpy_update",
     "run_update_law",
     "scaling_vector",
+    "unguarded_update_law",
     "update_law",
 ]
 
@@ -247,6 +248,7 @@ def _step(
     cand = theta - delta
     ok_out = _all_finite(cand, extra_results)
     ok = ok_in * ok_out
+    status = _status(ok_in, ok_out)
     # When ok = 0 every entry is θ − (+0.0): θ bit for bit (also −0.0 and NaN payloads; a
     # sum of two ``if_else`` branches would turn −0.0 into +0.0). When ok = 1 the centres
     # and weights are θ − ηg, exactly ``cand``; the widths are selected twice so that the
@@ -257,10 +259,37 @@ def _step(
     b_next = ca.if_else(ok, 0.0, theta[wid]) - ca.if_else(ok, -widths, 0.0)
     w_next = theta[wei] - ca.if_else(ok, delta[wei], 0.0)
     theta_next = ca.vertcat(c_next, b_next, w_next)
-    status = ca.if_else(
-        ok_in, ca.if_else(ok_out, float(STATUS_OK), float(STATUS_NONFINITE_RESULT)), 1.0
-    )
     return theta_next, status
+
+
+def _status(ok_in: ca.SX, ok_out: ca.SX) -> ca.SX:
+    """Status of an update from the two finiteness tests (0, 1 or 2)."""
+    return ca.if_else(
+        ok_in,
+        ca.if_else(ok_out, float(STATUS_OK), float(STATUS_NONFINITE_RESULT)),
+        float(STATUS_NONFINITE_INPUT),
+    )
+
+
+def _unguarded_step(
+    theta: ca.SX,
+    delta: ca.SX,
+    ok_in: ca.SX,
+    extra_results: ca.SX,
+    n_hidden: int,
+    width_bounds: Sequence[float],
+) -> tuple[ca.SX, ca.SX]:
+    """Descent step θ − δ and width projection, whatever the tests; returns (θ⁺, status).
+
+    The same operations as :func:`_step` without its final selection: where ``status``
+    is 0 the result equals :func:`_step`'s bit for bit.
+    """
+    b_min, b_max = (float(v) for v in width_bounds)
+    cand = theta - delta
+    ok_out = _all_finite(cand, extra_results)
+    cen, wid, wei = theta_slices(n_hidden)
+    theta_next = ca.vertcat(cand[cen], _clip(cand[wid], b_min, b_max), cand[wei])
+    return theta_next, _status(ok_in, ok_out)
 
 
 def auto_rates(jac: np.ndarray, n_hidden: int, step_fraction: float) -> np.ndarray:
@@ -357,6 +386,59 @@ def update_law(
     delta, u_n = _sample_step(theta, x, u, eta, lam, j)
     ok_in = _all_finite(x, u, eta, lam)
     theta_next, status = _step(theta, delta, ok_in, u_n, j, width_bounds)
+    return ca.Function(
+        name,
+        [theta, x, u, eta, lam],
+        [theta_next, _saturate(u_n, output_bounds), status],
+        ["theta", "x", "u", "eta", "lam"],
+        ["theta_next", "u_n", "status"],
+    )
+
+
+def unguarded_update_law(
+    n_hidden: int = 15,
+    *,
+    width_bounds: Sequence[float] = DEFAULT_WIDTH_BOUNDS,
+    output_bounds: Sequence[float] = DEFAULT_OUTPUT_BOUNDS,
+    name: str = "rbf_update",
+) -> ca.Function:
+    """Return the update law without the guard's final selection (for generated code).
+
+    The same function as :func:`update_law` except where ``status`` is not 0: there
+    ``theta_next`` is the step's result (possibly NaN) instead of ``theta``, and the
+    caller keeps ``theta``. The generated C (:mod:`piezo_opt.codegen`) writes this step's
+    result straight into the output and copies ``theta`` over it when ``status`` is not
+    0, which gives :func:`update_law`'s outputs without holding the 6J step entries
+    until the finiteness test is known.
+
+    Parameters
+    ----------
+    n_hidden : int, default 15
+        Hidden nodes J.
+    width_bounds : (float, float), default (0.05, 2.0)
+        Projection interval [b_min, b_max] of the widths (scaled-feature units).
+    output_bounds : (float, float), default (0, 10)
+        Saturation of the returned U_n (V).
+    name : str, default 'rbf_update'
+        Function name (also the C symbol of generated code).
+
+    Returns
+    -------
+    casadi.Function
+        ``(theta[6J], x[4], u, eta[3], lam[3]) -> (theta_next[6J], u_n, status)`` as
+        :func:`update_law`; where ``status`` is 0 all outputs equal :func:`update_law`'s
+        bit for bit.
+    """
+    j = _check_hidden(n_hidden)
+    _check_bounds(width_bounds, output_bounds)
+    theta = ca.SX.sym("theta", 6 * j)
+    x = ca.SX.sym("x", N_FEATURES)
+    u = ca.SX.sym("u")
+    eta = ca.SX.sym("eta", 3)
+    lam = ca.SX.sym("lam", 3)
+    delta, u_n = _sample_step(theta, x, u, eta, lam, j)
+    ok_in = _all_finite(x, u, eta, lam)
+    theta_next, status = _unguarded_step(theta, delta, ok_in, u_n, j, width_bounds)
     return ca.Function(
         name,
         [theta, x, u, eta, lam],
