@@ -200,7 +200,7 @@ def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
     source = c_file.read_text()
     if "#include <math.h>" not in source:
         raise RuntimeError(f"unexpected CasADi output for {name}: no '#include <math.h>'")
-    source = _inputs_from_memory(_comparison_minmax(source))
+    source = _hoist_tail(_inputs_from_memory(_comparison_minmax(source)))
     if precision == "float":
         source = source.replace(
             "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"', 1
@@ -285,6 +285,51 @@ def _inputs_from_memory(source: str) -> str:
         f"  const casadi_real* in{i} = arg[{i}] ? arg[{i}] : zeros;\n" for i in range(n_in)
     )
     return source[:start] + decl + "".join(lines) + source[end:]
+
+
+_ASSIGN = re.compile(r"^  (a\d+)=(.*);$")
+
+
+def _hoist_tail(source: str) -> str:
+    """Move each statement after the first output's last store up to its operands.
+
+    CasADi orders the statements depth first from the outputs, so the last outputs'
+    operations (the update's finiteness test: a sum over all 6J step entries) come after
+    the first output is written, and every entry they read is kept, on the stack, until
+    then. Placed right after its last operand's definition each of these statements
+    uses a value when it is made. Only the order changes: the statements are pure
+    arithmetic, each local is assigned once, and each still follows its operands.
+    """
+    m = _BODY.search(source)
+    if m is None:
+        raise RuntimeError("unexpected CasADi output: no 'static int casadi_f0(...)'")
+    start = m.end()
+    end = source.index("  return 0;\n}", start)
+    lines = source[start:end].splitlines(keepends=True)
+    stores = [i for i, line in enumerate(lines) if "res[0][" in line]
+    if not stores:
+        return source
+    head, tail = lines[: stores[-1] + 1], lines[stores[-1] + 1 :]
+    where: dict[str, int] = {}
+    for i, line in enumerate(head):
+        stmt = _ASSIGN.match(line.rstrip("\n"))
+        if stmt is not None:
+            where[stmt.group(1)] = i
+    first = min(where.values(), default=stores[0])  # after the declarations
+    rest = []
+    for line in tail:
+        stmt = _ASSIGN.match(line.rstrip("\n"))
+        if stmt is None:
+            rest.append(line)
+            continue
+        deps = [where[v] for v in _LOCAL.findall(stmt.group(2)) if v in where]
+        pos = max(deps, default=first - 1) + 1
+        head.insert(pos, line)
+        for name, i in where.items():
+            if i >= pos:
+                where[name] = i + 1
+        where[stmt.group(1)] = pos
+    return source[:start] + "".join(head + rest) + source[end:]
 
 
 _GUARD = """  casadi_real status;
