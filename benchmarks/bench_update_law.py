@@ -11,7 +11,11 @@ loop), inputs cycling through 1,000 precomputed samples; the demo θ of ``rbf_pa
   the generated ``rbf_update.c`` compiled together into one static executable,
   ``--calls`` calls per round; double and float, with the Makefile's default flags
   (``-O2``) and with ``-O3 -march=native``; also the double code through the ``-fPIC``
-  shared library called from the same harness;
+  shared library called from the same harness; and, as the reference of the generator's
+  post-processing, CasADi's code of :func:`~piezo_opt.learning.law.update_law` as CasADi
+  writes it ("CasADi as written": the guarded law, inputs copied into locals, CasADi's
+  statement order; only the precision handling and the ``fmin``/``fmax`` comparisons
+  applied), same harness and flags;
 * (b) the CasADi ``Function`` called from Python (the SX virtual machine), numpy in/out;
 * (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`);
 * the generated feedforward (``rbf_feedforward``, raw features in), the other per-sample
@@ -28,7 +32,8 @@ the median over rounds (another job on this 2-CPU machine slows everything by 10
 the JSON records the load average at the start).
 
 Also reported: the ``.text`` size (bytes, ``size``) of each generated object compiled with
-``-O2``, and the operation count per call, counted from the CasADi function's algorithm
+``-O2``, and the operation count per call, counted from the generated CasADi function's
+algorithm (``rbf_update``: :func:`~piezo_opt.learning.law.unguarded_update_law`)
 (``Function.instruction_id`` over ``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL,
 DIV, INV, SQ, TWICE, NEG; ``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX,
 IF_ELSE_ZERO; ``math_calls`` = EXP, ASINH, POW, ….
@@ -52,8 +57,14 @@ import casadi as ca
 import numpy as np
 
 from piezo_opt import codegen
+from piezo_opt.codegen import generator
 from piezo_opt.io import write_json
-from piezo_opt.learning.law import feedforward_function, numpy_update, update_law
+from piezo_opt.learning.law import (
+    feedforward_function,
+    numpy_update,
+    unguarded_update_law,
+    update_law,
+)
 
 J = 15
 ETA = (1e-4, 1e-4, 1e-3)
@@ -262,10 +273,37 @@ def _c_ff_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
     return exe
 
 
-def _c_harness(workdir: Path, precision: str, flags: list[str], shared: bool) -> Path:
+def _casadi_as_written(out: Path, precision: str) -> None:
+    """Replace ``rbf_update.c`` by CasADi's code of :func:`update_law` as CasADi writes it.
+
+    The reference of the generator's own post-processing: the guarded law, inputs copied
+    into locals, statements in CasADi's order; only the precision's types, literals and
+    math calls and the comparisons for ``fmin``/``fmax`` (as the generator does).
+    """
+    opts: dict[str, object] = {"with_header": True, "static_aux": True}
+    if precision == "float":
+        opts.update(casadi_real="float", casadi_int="int")
+    cg = ca.CodeGenerator("rbf_update.c", opts)
+    cg.add(update_law(J, name="rbf_update"))
+    cg.generate(str(out) + os.sep)
+    source = generator._comparison_minmax((out / "rbf_update.c").read_text())
+    if precision == "float":
+        source = source.replace(
+            "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"'
+        )
+        source = generator._float_literals(source)
+    (out / "rbf_update.c").write_text(generator._PRAGMA + source)
+
+
+def _c_harness(
+    workdir: Path, precision: str, flags: list[str], shared: bool, as_written: bool = False
+) -> Path:
     """Generate the code, compile it with the timing harness; return the executable."""
-    out = workdir / f"{precision}{'_so' if shared else ''}_{'_'.join(f.strip('-') for f in flags)}"
+    tag = ("_so" if shared else "") + ("_as_written" if as_written else "")
+    out = workdir / f"{precision}{tag}_{'_'.join(f.strip('-') for f in flags)}"
     codegen.generate(out, n_hidden=J, precision=precision)
+    if as_written:
+        _casadi_as_written(out, precision)
     src = HARNESS % {
         "eta": ", ".join(map(str, ETA)),
         "lam": ", ".join(map(str, LAM)),
@@ -360,6 +398,7 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     variants = [
         ("C double -O2 (static)", "update", "double", ["-O2"], False),
+        ("C double -O2, CasADi as written", "as_written", "double", ["-O2"], False),
         (
             "C double -O3 -march=native (static)",
             "update",
@@ -369,6 +408,7 @@ def main() -> None:
         ),
         ("C double -O2 (-fPIC .so)", "update", "double", ["-O2"], True),
         ("C float -O2 (static)", "update", "float", ["-O2"], False),
+        ("C float -O2, CasADi as written", "as_written", "float", ["-O2"], False),
         ("C float -O3 -march=native (static)", "update", "float", ["-O3", "-march=native"], False),
         ("feedforward C double -O2 (static)", "feedforward", "double", ["-O2"], False),
         ("feedforward C float -O2 (static)", "feedforward", "float", ["-O2"], False),
@@ -383,8 +423,8 @@ def main() -> None:
         work = Path(tmp)
         exes = {}
         for label, kind, precision, flags, shared in variants:
-            if kind == "update":
-                exes[label] = _c_harness(work, precision, flags, shared)
+            if kind in ("update", "as_written"):
+                exes[label] = _c_harness(work, precision, flags, shared, kind == "as_written")
             elif kind == "feedforward":
                 exes[label] = _c_ff_harness(work, precision, flags)
             else:
@@ -396,6 +436,12 @@ def main() -> None:
                 f"{name}_text_bytes": text_bytes(folder / f"{name}.c", precision)
                 for name in ("rbf_update", "rbf_feedforward")
             }
+            folder = work / f"size_{precision}_as_written"
+            codegen.generate(folder, n_hidden=J, precision=precision)
+            _casadi_as_written(folder, precision)
+            code[precision]["rbf_update_as_written_text_bytes"] = text_bytes(
+                folder / "rbf_update.c", precision
+            )
         # rounds over all executables, each ``--calls`` calls: the variants see the same
         # background load; min and median over rounds
         checks: dict[str, dict[str, float]] = {}
@@ -406,7 +452,8 @@ def main() -> None:
                 checks[label] = res
 
     ops = {
-        "rbf_update": operation_counts(update_law(J)),
+        "rbf_update": operation_counts(unguarded_update_law(J)),
+        "rbf_update_as_written": operation_counts(update_law(J)),
         "rbf_feedforward": operation_counts(feedforward_function(J)),
     }
     theta0, x, u = _inputs(1000)
@@ -508,7 +555,7 @@ def main() -> None:
             f"{label:<38} {row['ns_min']:>9.1f} {row['ns_median']:>9.1f} {per_node} {vs_exp} "
             f"{row['vs_numpy']:>8.0f}x"
         )
-    for name in ("rbf_update", "rbf_feedforward"):
+    for name in ops:
         o = ops[name]
         sizes = ", ".join(f"{p} {code[p][f'{name}_text_bytes']} B" for p in codegen.PRECISIONS)
         print(
