@@ -189,6 +189,43 @@ def test_double_build_keeps_theta_bit_for_bit_when_rejected(built, model):
     assert np.array(out_c[0]).tobytes() == np.array(out_py[0]).tobytes()
 
 
+NULL_OUTPUTS = r"""
+#include <math.h>
+#include <string.h>
+#include "rbf_config.h"
+#include "rbf_params.h"
+#include "rbf_update.h"
+int main(void) {
+  rbf_real out[RBF_N_THETA], u_n = -1, x[4] = {NAN, 0, 0, 0}, u = 1;
+  const rbf_real eta[3] = {1e-3, 1e-3, 1e-2}, lam[3] = {0, 0, 0};
+  const casadi_real* arg[RBF_UPDATE_SZ_ARG] = {RBF_THETA0, x, &u, eta, lam};
+  casadi_real* res[RBF_UPDATE_SZ_RES] = {out, 0, 0};
+  int bad = 0;
+  memset(out, 0, sizeof out);
+  rbf_update(arg, res, 0, 0, 0); /* rejected, no status requested: theta kept */
+  bad += memcmp(out, RBF_THETA0, sizeof out) != 0;
+  x[0] = 0.1;
+  res[1] = &u_n;
+  rbf_update(arg, res, 0, 0, 0); /* applied */
+  bad += 2 * (memcmp(out, RBF_THETA0, sizeof out) == 0 || !(u_n > 0));
+  res[0] = 0;
+  x[0] = NAN;
+  rbf_update(arg, res, 0, 0, 0); /* no theta_next requested: nothing written */
+  return bad;
+}
+"""
+
+
+@pytest.mark.parametrize("precision", codegen.PRECISIONS)
+def test_update_entry_point_with_null_outputs(built, tmp_path, precision):
+    folder = built[precision].out_dir
+    (tmp_path / "null_outputs.c").write_text(NULL_OUTPUTS)
+    exe = tmp_path / "null_outputs"
+    cmd = ["gcc", *STRICT, "-I", str(folder), "-o", str(exe), str(tmp_path / "null_outputs.c")]
+    subprocess.run([*cmd, str(folder / "rbf_update.c"), "-lm"], check=True)
+    assert subprocess.run([str(exe)]).returncode == 0
+
+
 def test_unguarded_law_is_the_law_where_the_step_is_applied(model):
     law, raw = update_law(J), unguarded_update_law(J)
     x, u = _stream(40, seed=3)
