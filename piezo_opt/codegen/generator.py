@@ -3,7 +3,9 @@
 Three separate steps, in the style of acados:
 
 * :func:`generate` writes plain C99 for a controller: ``rbf_update.c/.h`` (the
-  per-sample update law of :func:`piezo_opt.learning.law.update_law`),
+  per-sample update law of :func:`piezo_opt.learning.law.update_law`: the CasADi code of
+  :func:`~piezo_opt.learning.law.unguarded_update_law`, whose entry point copies θ over
+  a rejected step),
   ``rbf_feedforward.c/.h`` (network evaluation on raw features,
   :func:`~piezo_opt.learning.law.feedforward_function`), ``rbf_config.h`` (sizes,
   bounds, precision), ``rbf_params.h`` (the trained θ and feature scaling of a model as C
@@ -46,7 +48,7 @@ from piezo_opt.learning.law import (
     DEFAULT_WIDTH_BOUNDS,
     feedforward_function,
     scaling_vector,
-    update_law,
+    unguarded_update_law,
 )
 from piezo_opt.rbf.core import N_FEATURES
 from piezo_opt.rbf.network import RBFNetwork
@@ -185,6 +187,12 @@ def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
     if precision == "float":
         opts.update(casadi_real="float", casadi_int="int")
     name = fun.name()
+    # one local per operation (no reuse of locals): each input local is assigned once,
+    # which _inputs_from_memory relies on
+    sx_in = fun.sx_in()
+    fun = ca.Function(
+        name, sx_in, fun.call(sx_in), fun.name_in(), fun.name_out(), {"live_variables": False}
+    )
     cg = ca.CodeGenerator(f"{name}.c", opts)
     cg.add(fun)
     cg.generate(str(out_dir) + os.sep)
@@ -192,7 +200,7 @@ def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
     source = c_file.read_text()
     if "#include <math.h>" not in source:
         raise RuntimeError(f"unexpected CasADi output for {name}: no '#include <math.h>'")
-    source = _comparison_minmax(source)
+    source = _hoist_tail(_inputs_from_memory(_comparison_minmax(source)))
     if precision == "float":
         source = source.replace(
             "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"', 1
@@ -218,6 +226,143 @@ def _comparison_minmax(source: str) -> str:
                 raise RuntimeError(f"unexpected CasADi output: no '{body.strip()}' in {helper}")
             source = source.replace(body, f"  return x{op}y ? x : y;")
     return source
+
+
+_BODY = re.compile(
+    r"static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
+    r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n"
+)
+
+
+_LOAD = re.compile(r"^  (a\d+)=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;\n", re.M)
+
+
+_LOCAL = re.compile(r"\ba\d+\b")
+
+
+def _inputs_from_memory(source: str) -> str:
+    """Read each input entry from its argument array at every use, not once into a local.
+
+    CasADi copies every input entry into a local variable when first needed. Every
+    ``exp`` call clobbers all floating-point registers (and, for the compiler, memory),
+    so a local still needed after a call is stored to the stack and loaded back; an
+    input read from its argument array at each use is only loaded again. The arithmetic
+    is unchanged: the same operations in the same order on the same values. An argument
+    pointer may be null (CasADi's convention for an all-zero input): then a static zero
+    array of the function's largest input size is read.
+    """
+    m = _BODY.search(source)
+    if m is None:
+        raise RuntimeError("unexpected CasADi output: no 'static int casadi_f0(...)'")
+    start = m.end()
+    end = source.index("  return 0;\n}", start)
+    body = source[start:end]
+    loads = {v: (int(i), int(k)) for v, i, k in _LOAD.findall(body)}
+    if not loads:
+        return source
+    assigned = re.findall(r"^  (a\d+)=", body, re.M)
+    if len(assigned) != len(set(assigned)):
+        raise RuntimeError("unexpected CasADi output: a local is assigned twice")
+    lines = []
+    for line in _LOAD.sub("", body).splitlines(keepends=True):
+        if line.startswith("  casadi_real "):
+            names = [n.strip() for n in line.strip()[len("casadi_real ") : -1].split(",")]
+            names = [n for n in names if n not in loads]
+            if names:
+                lines.append("  casadi_real " + ", ".join(names) + ";\n")
+        else:
+            lines.append(
+                _LOCAL.sub(
+                    lambda v: (
+                        "in{}[{}]".format(*loads[v.group(0)]) if v.group(0) in loads else v.group(0)
+                    ),
+                    line,
+                )
+            )
+    n_in = 1 + max(i for i, _ in loads.values())
+    size = 1 + max(k for _, k in loads.values())
+    decl = f"  static const casadi_real zeros[{size}];\n" + "".join(
+        f"  const casadi_real* in{i} = arg[{i}] ? arg[{i}] : zeros;\n" for i in range(n_in)
+    )
+    return source[:start] + decl + "".join(lines) + source[end:]
+
+
+_ASSIGN = re.compile(r"^  (a\d+)=(.*);$")
+
+
+def _hoist_tail(source: str) -> str:
+    """Move each statement after the first output's last store up to its operands.
+
+    CasADi orders the statements depth first from the outputs, so the last outputs'
+    operations (the update's finiteness test: a sum over all 6J step entries) come after
+    the first output is written, and every entry they read is kept, on the stack, until
+    then. Placed right after its last operand's definition each of these statements
+    uses a value when it is made. Only the order changes: the statements are pure
+    arithmetic, each local is assigned once, and each still follows its operands.
+    """
+    m = _BODY.search(source)
+    if m is None:
+        raise RuntimeError("unexpected CasADi output: no 'static int casadi_f0(...)'")
+    start = m.end()
+    end = source.index("  return 0;\n}", start)
+    lines = source[start:end].splitlines(keepends=True)
+    stores = [i for i, line in enumerate(lines) if "res[0][" in line]
+    if not stores:
+        return source
+    head, tail = lines[: stores[-1] + 1], lines[stores[-1] + 1 :]
+    where: dict[str, int] = {}
+    for i, line in enumerate(head):
+        stmt = _ASSIGN.match(line.rstrip("\n"))
+        if stmt is not None:
+            where[stmt.group(1)] = i
+    first = min(where.values(), default=stores[0])  # after the declarations
+    rest = []
+    for line in tail:
+        stmt = _ASSIGN.match(line.rstrip("\n"))
+        if stmt is None:
+            rest.append(line)
+            continue
+        deps = [where[v] for v in _LOCAL.findall(stmt.group(2)) if v in where]
+        pos = max(deps, default=first - 1) + 1
+        head.insert(pos, line)
+        for name, i in where.items():
+            if i >= pos:
+                where[name] = i + 1
+        where[stmt.group(1)] = pos
+    return source[:start] + "".join(head + rest) + source[end:]
+
+
+_GUARD = """  casadi_real status;
+  casadi_real* r[3];
+  int i;
+  r[0] = res[0];
+  r[1] = res[1];
+  r[2] = res[2] ? res[2] : &status;
+  casadi_f0(arg, r, iw, w, mem);
+  if (r[2][0] != 0 && res[0] != 0) {{
+    /* not applied: theta_next = theta, bit for bit */
+    for (i = 0; i < {n_theta}; ++i) res[0][i] = arg[0] ? arg[0][i] : 0;
+  }}
+  return 0;
+}}"""
+
+
+def _guarded_entry(source: str, name: str, n_theta: int) -> str:
+    """Make the update's entry point keep θ when the step is not applied.
+
+    The CasADi function is :func:`~piezo_opt.learning.law.unguarded_update_law`, which
+    writes the step's result (status 0) or a rejected one (status 1, 2) into
+    ``theta_next``; the entry copies ``theta`` over a rejected one. Together they return
+    :func:`~piezo_opt.learning.law.update_law`'s outputs bit for bit, without holding the
+    6J step entries until the finiteness test is known.
+    """
+    call = "  return casadi_f0(arg, res, iw, w, mem);\n}"
+    entry = f"CASADI_SYMBOL_EXPORT int {name}(const casadi_real** arg, casadi_real** res,"
+    i = source.find(entry)
+    if i < 0 or source.count(call, i) != 1:
+        raise RuntimeError(f"unexpected CasADi output: no entry point {name}(...)")
+    j = source.index(call, i)
+    return source[:j] + _GUARD.format(n_theta=n_theta) + source[j + len(call) :]
 
 
 _LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:e[+-]?\d+)?|\d+e[+-]?\d+)(?![\w.])")
@@ -494,10 +639,12 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
     for stale in (LIBRARY, "main_example", *(f"{n}.o" for n in (_UPDATE, _FEEDFORWARD))):
         (out / stale).unlink(missing_ok=True)  # never load a build of other sources
-    upd = update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
+    upd = unguarded_update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
     ff = feedforward_function(n_hidden, compress=compress, output_bounds=ob, name=_FEEDFORWARD)
     for fun in (upd, ff):
         _generate_function(fun, out, precision)
+    c_file = out / f"{_UPDATE}.c"
+    _write_text(c_file, _guarded_entry(c_file.read_text(), _UPDATE, 6 * n_hidden))
     sizes = {name: _header_sizes(out, name) for name in (_UPDATE, _FEEDFORWARD)}
     files = [f"{n}{ext}" for n in (_UPDATE, _FEEDFORWARD) for ext in (".c", ".h")]
     texts = {

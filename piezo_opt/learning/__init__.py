@@ -38,6 +38,7 @@ from piezo_opt.learning.law import (
     numpy_update,
     run_update_law,
     scaling_vector,
+    unguarded_update_law,
     update_law,
 )
 from piezo_opt.learning.learner import MODES, TARGETS, RunToRunLearner
@@ -99,6 +100,7 @@ __all__ = [
     "refined_training_data",
     "run_update_law",
     "scaling_vector",
+    "unguarded_update_law",
     "update_law",
     "warm_start",
     "zero_phase_lowpass",
