@@ -261,7 +261,7 @@ def test_cli_train_writes_a_loadable_model(recorded, tmp_path, capsys):
     assert rc == 0
     assert "IPOPT iteration    0" in captured.err and "IPOPT iteration   20" in captured.err
     assert "IPOPT iteration    5" not in captured.err
-    assert "ipopt (least-squares)" in captured.out and str(out) in captured.out
+    assert "ipopt (varpro)" in captured.out and str(out) in captured.out
     net = RBFNetwork.load(out)
     assert net.n_hidden == 7 and net.seed == 1
     traj = trajectories.sine(10.0, n_periods=1)
@@ -286,8 +286,10 @@ def test_cli_train_init_starts_from_a_saved_model(recorded, tmp_path, capsys):
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     warm = _objective_at_iteration_0(captured.err)
-    # the warm start begins where the saved model ended (½ SSE plus the tiny λ term)
-    assert warm == pytest.approx(0.5 * saved, rel=1e-3) and warm < 0.5 * cold
+    # the warm start begins where the saved model ended (½ SSE + ½ λ‖θ‖²)
+    start = RBFNetwork.load(first)
+    objective = 0.5 * saved + 0.5 * float(start.theta_ @ (1e-6 * start.theta_))
+    assert warm == pytest.approx(objective, rel=1e-4) and warm < 0.5 * cold
     assert RBFNetwork.load(refined).scaler_ == RBFNetwork.load(first).scaler_
     rc = _train(
         [*argv[:2], "--hidden", "9", "--out", str(tmp_path / "x.json"), "--init", str(first)]
@@ -414,7 +416,7 @@ def test_output_hessian_function_equals_casadi_hessian():
 def test_every_hessian_option_fits_within_bounds(small, hessian):
     X, U = small
     sse0 = fit_gradient_descent(RBFNetwork(9, seed=0), X, U, max_iter=0).fit_report_.sse
-    net = RBFNetwork(9, seed=0, max_iter=40, hessian=hessian).fit(X, U)
+    net = RBFNetwork(9, seed=0, max_iter=40, hessian=hessian, method="full").fit(X, U)
     rep = net.fit_report_
     assert rep.success and rep.hessian == hessian and rep.iterations > 0
     assert rep.sse < 0.5 * sse0
@@ -507,10 +509,24 @@ def test_ipopt_failure_keeps_the_best_iterate_made_feasible(above_bound, monkeyp
     monkeypatch.setattr(solve, "_USABLE_STATUS", ())
     X, U = above_bound
     messages = []
-    net = RBFNetwork(6, seed=0, max_iter=30).fit(X, U, log=messages.append)
+    net = RBFNetwork(6, seed=0, max_iter=30, method="full").fit(X, U, log=messages.append)
     rep = net.fit_report_
     _assert_feasible(net, X, U)
     assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and rep.iterations == 30
+    assert any("IPOPT failed (Maximum_Iterations_Exceeded)" in m for m in messages)
+
+
+def test_a_failed_projection_goes_on_with_the_full_space_nlp(above_bound, monkeypatch):
+    from piezo_opt.training import solve
+
+    monkeypatch.setattr(solve, "_USABLE_STATUS", ())
+    X, U = above_bound
+    messages = []
+    net = RBFNetwork(6, seed=0, max_iter=30).fit(X, U, log=messages.append)
+    rep = net.fit_report_
+    _assert_feasible(net, X, U)
+    assert rep.method == "varpro+full" and rep.iterations == 60 and not rep.converged
+    assert any("variable projection (30 iterations" in m and "IPOPT failed" in m for m in messages)
     assert any("IPOPT failed (Maximum_Iterations_Exceeded)" in m for m in messages)
 
 

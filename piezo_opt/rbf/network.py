@@ -62,8 +62,20 @@ class RBFNetwork:
         λ of eq. 15, one value or one per group (C, b, w).
     compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
         Feature compression (see :class:`FeatureScaler`); 'linear' is the paper's scaling.
+    method : {'varpro', 'full'}, default 'varpro'
+        How IPOPT solves the NLP. 'varpro' (variable projection): the output is linear in
+        the weights, so for given centres and widths they are solved exactly (ridge least
+        squares) and IPOPT optimises only the centres and widths, with the Gauss–Newton
+        Hessian of that reduced problem; if the result violates ``output_bounds`` on some
+        training sample, the full-space NLP with the output constraints follows from it.
+        'full': IPOPT over all of θ with the output constraints and ``hessian``.
+    continuation_samples : int, default 3000
+        With 'varpro' and more than twice this many samples, the centres and widths are
+        first fitted on a seeded random subset of this many samples (a cheap start), then
+        on all of them; 0 turns this off.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
-        Hessian given to IPOPT. Default 'least-squares': the exact Lagrangian Hessian
+        Hessian given to IPOPT in the full-space NLP. Default 'least-squares': the exact
+        Lagrangian Hessian
         assembled from the problem's structure (JᵀJ of the residual Jacobian plus the
         block-diagonal per-node output Hessians), milliseconds per iteration; 'gauss-newton'
         keeps only JᵀJ (damped); 'exact' lets CasADi differentiate the whole objective
@@ -91,6 +103,8 @@ class RBFNetwork:
         output_bounds: tuple[float, float] = U_RANGE_V,
         regularization: float | tuple[float, float, float] = 1e-6,
         compress: str = "asinh",
+        method: str = "varpro",
+        continuation_samples: int = 3000,
         hessian: str = "least-squares",
         max_iter: int = 500,
         tol: float = 1e-8,
@@ -103,6 +117,8 @@ class RBFNetwork:
         self.output_bounds = output_bounds
         self.regularization = regularization
         self.compress = compress
+        self.method = method
+        self.continuation_samples = continuation_samples
         self.hessian = hessian
         self.max_iter = max_iter
         self.tol = tol
@@ -127,6 +143,8 @@ class RBFNetwork:
             "output_bounds": tuple(float(v) for v in self.output_bounds),
             "regularization": tuple(self.lambdas.tolist()),
             "compress": self.compress,
+            "method": self.method,
+            "continuation_samples": int(self.continuation_samples),
             "hessian": self.hessian,
             "max_iter": int(self.max_iter),
             "tol": float(self.tol),
@@ -159,6 +177,8 @@ class RBFNetwork:
             output_bounds=tuple(self.output_bounds),
             lambdas=tuple(self.lambdas),
             hessian=self.hessian,
+            method=self.method,
+            continuation_samples=self.continuation_samples,
             max_iter=self.max_iter,
             tol=self.tol,
             constraint_samples=self.constraint_samples,

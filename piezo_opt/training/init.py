@@ -1,7 +1,7 @@
 """Initialisation of the offline fit.
 
-k-means++ centres, widths from the distances between centres, weights by bounded linear
-least squares (V).
+k-means++ centres, widths from the distances between centres (optionally scaled by the
+factor of a small grid that fits best), weights by bounded linear least squares (V).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from piezo_opt.rbf.core import pack_theta, rbf_forward
+from piezo_opt.rbf.core import pack_theta
 
 __all__ = [
     "initial_theta",
@@ -60,8 +60,9 @@ def kmeans_plus_plus(
 
 
 def _hidden(x: np.ndarray, c: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hidden-layer outputs h (N×J); ``rbf_forward`` with unit weights per column."""
-    return np.column_stack([rbf_forward(x, c, b, np.eye(c.shape[0])[j]) for j in range(len(b))])
+    """Hidden-layer outputs h (N×J) of eq. 3, as in ``rbf_forward`` (whose output is h @ w)."""
+    d2 = np.sum((x[:, None, :] - c[None, :, :]) ** 2, axis=2)
+    return np.exp(-d2 / (2.0 * np.asarray(b).reshape(1, -1) ** 2))
 
 
 def initial_theta(
@@ -71,6 +72,7 @@ def initial_theta(
     width_bounds: tuple[float, float],
     rng: np.random.Generator,
     w_max_v: float = 1e3,
+    width_scales: tuple[float, ...] = (1.0,),
 ) -> np.ndarray:
     """Return initial parameters: k-means++ centres, neighbour-distance widths, LS weights.
 
@@ -88,6 +90,9 @@ def initial_theta(
         Random source.
     w_max_v : float, default 1000
         Bound on |w_j| in the linear least-squares fit of the weights (V).
+    width_scales : tuple of float, default (1.0,)
+        Factors tried on the neighbour-distance widths; the one whose (unbounded) linear
+        least-squares fit of the weights has the lowest SSE is kept (the first on ties).
 
     Returns
     -------
@@ -101,6 +106,16 @@ def initial_theta(
         nearest = np.sort(d, axis=1)[:, : min(2, n_hidden - 1)].mean(axis=1)
     else:
         nearest = np.array([np.sqrt(np.sum(np.var(x, axis=0)))])
+    scales = np.asarray(width_scales, dtype=float).ravel()
+    if scales.size == 0 or not np.all(np.isfinite(scales) & (scales > 0)):
+        raise ValueError(f"width_scales must be positive finite factors, got {width_scales!r}")
+    if scales.size > 1:
+        sse = []
+        for s in scales:
+            h = _hidden(x, c, np.clip(s * nearest, *width_bounds))
+            resid = u - h @ np.linalg.lstsq(h, u, rcond=None)[0]
+            sse.append(float(resid @ resid))
+        nearest = scales[int(np.argmin(sse))] * nearest
     b = np.clip(nearest, *width_bounds)
     h = _hidden(x, c, b)
     w = lsq_linear(h, u, bounds=(-w_max_v, w_max_v)).x

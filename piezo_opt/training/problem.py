@@ -19,6 +19,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dsyrk
 
 from piezo_opt.compiled import ChunkedMap, compile_function, memoize
@@ -34,6 +35,7 @@ from piezo_opt.rbf.core import (
 
 __all__ = [
     "HESSIANS",
+    "METHODS",
     "FitProblem",
     "FitSettings",
     "residual_jacobian_function",
@@ -42,6 +44,10 @@ __all__ = [
 
 #: Hessian options of the offline fit.
 HESSIANS = ("least-squares", "gauss-newton", "exact", "limited-memory")
+
+
+#: Solve methods of the offline fit: the weights projected out, or all of θ at once.
+METHODS = ("varpro", "full")
 
 
 @dataclass(frozen=True)
@@ -59,9 +65,18 @@ class FitSettings:
     lambdas : float or (float, float, float)
         λ of eq. 15 per group (C, b, w); one value is used for every group.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
-        Hessian given to IPOPT (see :class:`~piezo_opt.rbf.network.RBFNetwork`).
+        Hessian given to IPOPT in the full-space solve (see
+        :class:`~piezo_opt.rbf.network.RBFNetwork`).
+    method : {'varpro', 'full'}
+        'varpro': IPOPT over the centres and widths with the weights solved exactly for
+        each (variable projection, Gauss–Newton Hessian of the reduced problem), then the
+        full-space NLP only if the output bounds are violated; 'full': IPOPT over all of θ.
+    continuation_samples : int
+        With 'varpro' and more than twice this many samples, the reduced problem is first
+        solved on a seeded random subset of this many samples and the full set is solved
+        from its result (0: no continuation).
     max_iter : int
-        IPOPT iteration limit.
+        IPOPT iteration limit of each solve.
     tol : float
         IPOPT convergence tolerance.
     constraint_samples : int
@@ -77,6 +92,8 @@ class FitSettings:
     output_bounds: tuple[float, float] = U_RANGE_V
     lambdas: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
     hessian: str = "least-squares"
+    method: str = "varpro"
+    continuation_samples: int = 3000
     max_iter: int = 500
     tol: float = 1e-8
     constraint_samples: int = 200
@@ -100,6 +117,12 @@ class FitSettings:
             raise ValueError(f"regularization must be >= 0, got {self.lambdas}")
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        cs = self.continuation_samples
+        if not (isinstance(cs, (int, np.integer)) and not isinstance(cs, bool) and cs >= 0):
+            raise ValueError(f"continuation_samples must be an integer >= 0, got {cs!r}")
+        object.__setattr__(self, "continuation_samples", int(cs))
         object.__setattr__(self, "n_hidden", int(self.n_hidden))
         object.__setattr__(self, "width_bounds", (b_min, b_max))
         object.__setattr__(self, "output_bounds", (lo, hi))
@@ -107,6 +130,12 @@ class FitSettings:
 
 
 _MARQUARDT_DAMPING = 1e-4
+
+
+#: Marquardt term c·diag of the reduced (variable projection) Gauss–Newton Hessian: its
+#: start, range and the gain ratios that adapt it between iterations (Levenberg–Marquardt).
+_PROJECTED_DAMPING = (1e-4, 1e-9, 1e2)
+_PROJECTED_RATIOS = (0.25, 0.75)
 
 
 #: Samples per compiled call of the per-sample terms (data sets with fewer: the small one).
@@ -427,6 +456,33 @@ class _Residuals:
         self._h_theta = np.array(theta, dtype=float)
         return self._e
 
+    def project_weights(self, p: np.ndarray, lam_w: np.ndarray) -> np.ndarray:
+        """θ = (p, w*) with the weights w* solved exactly for the centres and widths ``p``.
+
+        ``p`` holds the first 5J entries of θ (C row-major, b). With them fixed the output
+        is linear in w, U_n = H w (H the N×J node outputs), and
+        ``w* = argmin ½‖U − H w‖² + ½ Σ λ_w w²`` solves (HᵀH + diag λ_w) w = HᵀU (Cholesky;
+        a ridge at rounding level keeps it definite when λ_w = 0). The residuals and node
+        outputs at θ are kept for the Jacobian pass.
+        """
+        j = self.n_hidden
+        theta = np.zeros(6 * j)
+        theta[: 5 * j] = p
+        np.exp(self._get("e")(theta)[0], out=self._h)
+        h = self._h[: self.n]
+        gram = dsyrk(1.0, h.T, trans=0, lower=0)
+        gram[np.diag_indices(j)] += lam_w + 1e-14 * max(float(np.trace(gram)), 1.0)
+        rhs = h.T @ self._u
+        try:
+            w = cho_solve(cho_factor(gram, lower=False, check_finite=False), rhs)
+        except np.linalg.LinAlgError:
+            w = np.linalg.lstsq(np.triu(gram) + np.triu(gram, 1).T, rhs, rcond=None)[0]
+        theta[5 * j :] = w
+        np.dot(h, w, out=self._e)
+        np.subtract(self._u, self._e, out=self._e)
+        self._h_theta = theta.copy()
+        return theta
+
     def node_outputs(self, theta: np.ndarray) -> np.ndarray:
         """Node outputs h_j(x_k) at θ, a new (N, J) array (U_n = h @ w, V)."""
         self.residuals(theta)
@@ -470,6 +526,8 @@ class _LeastSquaresState:
     def __init__(self, residuals: _Residuals, lam_diag: np.ndarray, with_hessian: bool) -> None:
         self.res = residuals
         self.lam = lam_diag
+        #: Entries of the IPOPT variable (θ).
+        self.size = lam_diag.size
         self.with_hessian = with_hessian
         self.theta: np.ndarray | None = None
         self.e = self.jac = self.jte = np.zeros(0)
@@ -498,13 +556,157 @@ class _LeastSquaresState:
         return self.jte + self.lam * theta
 
 
+class _ProjectedState:
+    """The reduced problem of variable projection, shared by its IPOPT callbacks.
+
+    The variable is p = (C, b), the first 5J entries of θ; the weights are eliminated,
+    w = w*(p) (:meth:`_Residuals.project_weights`). The reduced objective
+    φ(p) = f(p, w*(p)) = ½ Σ e² + ½ Σ λ θ² (V²) has the gradient ∇φ = (Jᵀe)_p + λ_p p
+    (∂f/∂w = 0 at w*), and its Gauss–Newton Hessian is the Schur complement
+    M_pp − M_pw M_ww⁻¹ M_wp of M = JᵀJ + diag λ over θ (the Hessian of the reduced
+    Gauss–Newton model), plus a Marquardt term c·diag whose factor c is adapted as in
+    Levenberg–Marquardt: from the ratio of the actual to the predicted decrease of the
+    step IPOPT took to reach the point. Evaluations are kept until p changes.
+    """
+
+    def __init__(self, residuals: _Residuals, lam_diag: np.ndarray) -> None:
+        self.res = residuals
+        j = residuals.n_hidden
+        self._np = 5 * j
+        self.lam = lam_diag
+        #: Entries of the IPOPT variable p = (C, b): 5J.
+        self.size = self._np
+        self._p: np.ndarray | None = None
+        self._theta = np.zeros(6 * j)
+        self._f = math.nan
+        self._terms_p: np.ndarray | None = None
+        self.grad = np.zeros(self._np)
+        self.hess = np.zeros((self._np, self._np))
+        self._gn = np.zeros((self._np, self._np))
+        self._f_terms = math.nan
+        #: Current Marquardt factor c (adapted from step to step).
+        self.damping = _PROJECTED_DAMPING[0]
+
+    def theta(self, p: np.ndarray) -> np.ndarray:
+        """θ = (p, w*(p)) (a new array)."""
+        self._project(p)
+        return self._theta.copy()
+
+    def _project(self, p: np.ndarray) -> None:
+        if self._p is not None and np.array_equal(p, self._p):
+            return
+        self._theta = self.res.project_weights(p, self.lam[self._np :])
+        e = self.res._e
+        self._f = 0.5 * float(e @ e) + 0.5 * float(self._theta @ (self.lam * self._theta))
+        self._p = np.array(p, dtype=float)
+
+    def objective(self, p: np.ndarray) -> float:
+        """Reduced objective φ(p) (V²)."""
+        self._project(p)
+        return self._f
+
+    def update(self, p: np.ndarray) -> None:
+        """Evaluate the gradient and Gauss–Newton Hessian at p unless already there."""
+        if self._terms_p is not None and np.array_equal(p, self._terms_p):
+            return
+        self._project(p)
+        _, jac, jte, _ = self.res.terms(self._theta, with_hessian=False)
+        n_p = self._np
+        m = dsyrk(1.0, jac.T, trans=0, lower=0)
+        m = np.triu(m) + np.triu(m, 1).T
+        m[np.diag_indices(m.shape[0])] += self.lam
+        m_ww = m[n_p:, n_p:]
+        m_ww[np.diag_indices(m_ww.shape[0])] += 1e-14 * max(float(np.trace(m_ww)), 1.0)
+        m_pw = m[:n_p, n_p:]
+        try:
+            z = cho_solve(cho_factor(m_ww, check_finite=False), m_pw.T)
+        except np.linalg.LinAlgError:
+            z = np.linalg.lstsq(m_ww, m_pw.T, rcond=None)[0]
+        gn = m[:n_p, :n_p] - m_pw @ z
+        grad = jte[:n_p] + self.lam[:n_p] * self._p
+        if self._terms_p is not None:
+            self._adapt_damping(self._p - self._terms_p)
+        self._gn, self.grad, self._f_terms = gn, grad, self._f
+        self.hess = gn.copy()
+        self.hess[np.diag_indices(n_p)] += self.damping * np.abs(np.diag(gn))
+        self._terms_p = self._p.copy()
+
+    def _adapt_damping(self, step: np.ndarray) -> None:
+        """Adapt c from the gain ratio ρ of the step from the previous evaluation point.
+
+        ρ = actual decrease of φ / decrease predicted by the Gauss–Newton model there
+        (``self._gn``, ``self.grad`` and φ still of the previous point); c shrinks by 3
+        when ρ > 0.75 and grows by 4 when ρ < 0.25 (within :data:`_PROJECTED_DAMPING`).
+        """
+        pred = -(self.grad @ step + 0.5 * step @ (self._gn @ step))
+        actual = self._f_terms - self._f
+        if not pred > 0:
+            return
+        rho = actual / pred
+        lo_ratio, hi_ratio = _PROJECTED_RATIOS
+        _, c_min, c_max = _PROJECTED_DAMPING
+        if rho > hi_ratio:
+            self.damping = max(c_min, self.damping / 3.0)
+        elif rho < lo_ratio:
+            self.damping = min(c_max, self.damping * 4.0)
+
+    def gradient(self, p: np.ndarray) -> np.ndarray:
+        """∇φ(p) = (Jᵀe)_p + λ_p p."""
+        self.update(p)
+        return self.grad
+
+
+class _ProjectedHessian(ca.Callback):
+    """IPOPT Hessian of the reduced problem (no constraints), upper triangle.
+
+    σ times the damped Gauss–Newton Schur complement of :class:`_ProjectedState`.
+    """
+
+    def __init__(self, state: _ProjectedState) -> None:
+        ca.Callback.__init__(self)
+        self._state = state
+        self._n = state.size
+        self._sp = ca.Sparsity.upper(self._n)
+        tri_r, tri_c = self._sp.get_triplet()
+        self._tri = (np.asarray(tri_r), np.asarray(tri_c))
+        self.construct("rbf_projected_hessian", {})
+
+    def get_n_in(self) -> int:
+        return 4
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ("x", "p", "lam_f", "lam_g")[i]
+
+    def get_name_out(self, i: int) -> str:
+        return "hess_gamma_x_x"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense((self._n, 0, 1, 0)[i], 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self._sp
+
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: Any, res: Any) -> int:
+        p = np.frombuffer(arg[0], dtype=np.float64)
+        sigma = float(np.frombuffer(arg[2], dtype=np.float64)[0])
+        self._state.update(p)
+        np.frombuffer(res[0], dtype=np.float64)[:] = sigma * self._state.hess[self._tri]
+        return 0
+
+
 class _Objective(ca.Callback):
     """f(θ) = ½ Σ e² + ½ Σ λ θ² for IPOPT, with its gradient as the Jacobian callback."""
 
-    def __init__(self, state: _LeastSquaresState) -> None:
+    def __init__(self, state: _LeastSquaresState | _ProjectedState) -> None:
         ca.Callback.__init__(self)
         self._state = state
-        self._n = state.lam.size
+        self._n = state.size
         self._grad: _ObjectiveGradient | None = None
         self.construct("rbf_fit_objective", {})
 
@@ -540,11 +742,16 @@ class _ObjectiveGradient(ca.Callback):
     """Jacobian of :class:`_Objective`: ``(θ, f) -> ∇fᵀ`` (1 × 6J)."""
 
     def __init__(
-        self, state: _LeastSquaresState, name: str, inames: list[str], onames: list[str], opts: dict
+        self,
+        state: _LeastSquaresState | _ProjectedState,
+        name: str,
+        inames: list[str],
+        onames: list[str],
+        opts: dict,
     ) -> None:
         ca.Callback.__init__(self)
         self._state = state
-        self._n = state.lam.size
+        self._n = state.size
         self._inames, self._onames = inames, onames
         self.construct(name, opts)
 
@@ -751,3 +958,12 @@ class FitProblem:
     def least_squares_state(self, with_hessian: bool) -> _LeastSquaresState:
         """Shared objective, gradient and Hessian pieces for the IPOPT callbacks."""
         return _LeastSquaresState(self.residuals, self.lam_diag, with_hessian)
+
+    def projected_state(self) -> _ProjectedState:
+        """Shared pieces of the reduced (variable projection) problem over p = (C, b)."""
+        return _ProjectedState(self.residuals, self.lam_diag)
+
+    def projected_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds (lbx, ubx) on p = (C, b), the first 5J entries of θ."""
+        lbx, ubx = self.theta_bounds()
+        return lbx[: 5 * self.n_hidden], ubx[: 5 * self.n_hidden]

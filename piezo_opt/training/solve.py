@@ -75,6 +75,7 @@ from piezo_opt.training.problem import (
     _LeastSquaresHessian,
     _LeastSquaresState,
     _Objective,
+    _ProjectedHessian,
 )
 
 __all__ = [
@@ -105,6 +106,31 @@ _WARM_START_OPTIONS: dict[str, Any] = {
 
 
 _CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+#: ``FitReport.hessian`` of a variable projection fit.
+REDUCED_HESSIAN = "reduced-gauss-newton"
+
+
+#: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
+#: objective changes by less than 1e-6 relative (SSE settled) with the scaled optimality
+#: error below 1e-2. The flat valleys of the centres and widths otherwise keep it drifting
+#: by ~1e-6 per iteration for hundreds of iterations.
+_PROJECTED_ACCEPTABLE: dict[str, Any] = {
+    "ipopt.acceptable_tol": 1e-2,
+    "ipopt.acceptable_obj_change_tol": 1e-6,
+    "ipopt.acceptable_iter": 15,
+}
+
+
+#: Width factors the 'varpro' initialisation tries (:func:`initial_theta`): on the default
+#: set the neighbour-distance widths are 2–4× too narrow (initial SSE 4–20× the best
+#: factor's at J = 15–60).
+_INIT_WIDTH_SCALES = (1.0, 1.5, 2.0, 3.0, 4.0)
+
+
+#: Seed stream of the continuation subset (apart from the initialisation's starts).
+_CONTINUATION_STREAM = 1_000_003
 
 
 #: Largest number of violating samples added to the weights QP per round (at least 4 J).
@@ -159,7 +185,8 @@ class FitReport:
     n_constraint_samples : int
         Samples carrying an explicit output constraint in the last solve.
     hessian : str
-        Hessian used.
+        Hessian used: the ``hessian`` setting, or ``'reduced-gauss-newton'`` for
+        ``method='varpro'`` (the Gauss–Newton Hessian of the reduced problem).
     feasibility_step : str or None
         ``'weights-qp'`` if the weights were re-solved as a QP with the output bounds on
         every sample (centres and widths fixed), because the bounds were still violated
@@ -167,6 +194,11 @@ class FitReport:
     violation_before_step_v : float or None
         Largest violation of the output bounds before the feasibility step (V); None
         without one.
+    method : str
+        How θ was solved: ``'varpro'`` (IPOPT over the centres and widths, the weights
+        solved exactly; the output bounds held without a constraint), ``'varpro+full'``
+        (then the full-space NLP with the output constraints, from that iterate) or
+        ``'full'`` (the full-space NLP only).
     """
 
     solver: str
@@ -183,6 +215,7 @@ class FitReport:
     hessian: str
     feasibility_step: str | None = None
     violation_before_step_v: float | None = None
+    method: str = "full"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON)."""
@@ -196,8 +229,11 @@ class FitReport:
                 f", feasibility step {self.feasibility_step} (bound violation "
                 f"{self.violation_before_step_v:.2g} V before)"
             )
+        how = {"full": self.hessian, "varpro": "varpro"}.get(
+            self.method, f"{self.method}, {self.hessian}"
+        )
         return (
-            f"{self.solver} ({self.hessian}): {self.status}, {self.iterations} iterations, "
+            f"{self.solver} ({how}): {self.status}, {self.iterations} iterations, "
             f"SSE {self.sse:.6g} V², RMS {self.rms_v:.4g} V, max bound violation "
             f"{self.max_violation_v:.2g} V{step}, {self.wall_time_s:.2f} s, "
             f"{self.n_samples} samples"
@@ -277,6 +313,11 @@ class _FitMonitor:
                 out.append(theta)
         return out
 
+    def forget_iterates(self) -> None:
+        """Drop the iterates recorded so far (those of a solve on other data)."""
+        self.best_f = self._best_feasible_f = math.inf
+        self.best_theta = self._best_feasible = self._last = None
+
     def log(self, message: str) -> None:
         """Pass one message to ``log``."""
         if self._log is not None:
@@ -335,12 +376,20 @@ def _sigint_sets_flag(monitor: _FitMonitor) -> Iterator[None]:
 class _Progress(ca.Callback):
     """IPOPT iteration callback passing (iteration, θ, objective) to a :class:`_FitMonitor`.
 
+    ``to_theta`` maps the solver's variable to θ (the reduced problem's p = (C, b)).
+
     Returns 1 (IPOPT stops with ``User_Requested_Stop``) once the monitor asks to stop.
     """
 
-    def __init__(self, solver_sizes: dict[str, int], monitor: _FitMonitor):
+    def __init__(
+        self,
+        solver_sizes: dict[str, int],
+        monitor: _FitMonitor,
+        to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
+    ):
         ca.Callback.__init__(self)
         self._monitor = monitor
+        self._to_theta = to_theta
         self.k = 0
         self._sizes = solver_sizes
         self.construct("rbf_fit_progress", {})
@@ -365,6 +414,8 @@ class _Progress(ca.Callback):
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
         theta = np.array(arg[0], dtype=float).ravel()
+        if self._to_theta is not None:
+            theta = self._to_theta(theta)
         g = np.asarray(arg[2], dtype=float).ravel()
         stop = self._monitor.iteration(self.k, theta, float(arg[1]), g)
         self.k += 1
@@ -510,6 +561,66 @@ def _solve(
     )
 
 
+def _solve_projected(
+    problem: FitProblem, settings: FitSettings, theta0: np.ndarray, monitor: _FitMonitor
+) -> _SolveResult:
+    """One IPOPT solve of the reduced problem over p = (C, b), the weights solved exactly.
+
+    Variable projection (see :class:`~piezo_opt.training.problem._ProjectedState`): the
+    width bounds are the only bounds; the output bounds are checked by the caller. The
+    result carries θ = (p, w*(p)); its multipliers are zero (no constraint was imposed).
+    """
+    state = problem.projected_state()
+    obj = _Objective(state)
+    hess = _ProjectedHessian(state)
+    cb = _Progress({"x": state.size, "g": 0, "p": 0}, monitor, to_theta=state.theta)
+    opts = _ipopt_options(settings, warm=False)
+    opts["hess_lag"] = hess
+    opts["iteration_callback"] = cb
+    # as for the full-space Gauss–Newton Hessian: the watchdog's trial steps overshoot
+    opts["ipopt.watchdog_shortened_iter_trigger"] = 0
+    # the width bounds are seldom active: the monotone barrier's first subproblems
+    # (μ = 0.1) pull the widths to mid-range for ~100 iterations before μ drops
+    opts["ipopt.mu_strategy"] = "adaptive"
+    opts.update(_PROJECTED_ACCEPTABLE)
+    p = ca.MX.sym("p", state.size)
+    solver = ca.nlpsol("rbf_fit_projected", "ipopt", {"x": p, "f": obj(p)}, opts)
+    lbx, ubx = problem.projected_bounds()
+    p0 = np.clip(theta0[: state.size], lbx, ubx)
+    try:
+        sol = solver(x0=p0, lbx=lbx, ubx=ubx)
+    except KeyboardInterrupt:  # should CasADi pass it on instead of stopping IPOPT
+        monitor.interrupted = True
+        theta = state.theta(p0) if monitor.best_theta is None else monitor.best_theta
+        return _SolveResult(theta.copy(), "interrupted", False, cb.k, *_no_multipliers(problem))
+    if monitor.error is not None:
+        raise monitor.error
+    stats = solver.stats()
+    status = str(stats.get("return_status", "unknown"))
+    p_opt = np.asarray(sol["x"]).ravel()
+    theta = state.theta(p_opt) if np.all(np.isfinite(p_opt)) else problem.check_theta(theta0)
+    del obj, hess, cb
+    return _SolveResult(
+        theta=theta,
+        status=status,
+        success=status in _USABLE_STATUS,
+        iterations=int(stats.get("iter_count", 0)),
+        lam_x=np.zeros(problem.n_theta),
+        lam_g=np.zeros(0),
+    )
+
+
+def _project(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
+    """θ with the weights re-solved exactly on ``problem``'s data (centres, widths kept)."""
+    lam_w = problem.lam_diag[5 * problem.n_hidden :]
+    return problem.residuals.project_weights(theta[: 5 * problem.n_hidden], lam_w)
+
+
+def _no_multipliers(problem: FitProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Zero multipliers (λ_x, λ_g) of a solve without constraints."""
+    return np.zeros(problem.n_theta), np.zeros(0)
+
+
 def fit_nlp(
     settings: FitSettings,
     x: np.ndarray,
@@ -576,7 +687,10 @@ def _start(
     if theta0 is not None:
         return problem.check_theta(theta0)
     rng = np.random.default_rng([int(settings.seed), start])
-    return initial_theta(problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng)
+    scales = _INIT_WIDTH_SCALES if settings.method == "varpro" else (1.0,)
+    return initial_theta(
+        problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng, width_scales=scales
+    )
 
 
 def _solve_and_refine(
@@ -707,6 +821,55 @@ def _feasibility_step(
     return None if best is None else best[1:]
 
 
+def _solve_start(
+    problem: FitProblem, settings: FitSettings, theta: np.ndarray, monitor: _FitMonitor
+) -> tuple[_SolveResult, int, int, str]:
+    """Solve from one start θ by ``settings.method``.
+
+    'varpro': the reduced problem first; if its θ violates the output bounds on some
+    sample, or IPOPT failed, the full-space NLP (with refinement) follows from that θ.
+    Returns the last solve, the iterations over all solves, the constraint samples of the
+    last solve and the method label of :class:`FitReport`.
+    """
+    iterations = 0
+    if settings.method == "varpro":
+        n_sub = settings.continuation_samples
+        if n_sub and problem.x.shape[0] > 2 * n_sub and n_sub >= problem.n_hidden:
+            rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
+            idx = np.sort(rng.choice(problem.x.shape[0], n_sub, replace=False))
+            sub = FitProblem(problem.x[idx], problem.u[idx], settings)
+            res = _solve_projected(sub, settings, theta, monitor)
+            iterations += res.iterations
+            if monitor.interrupted:
+                return replace(res, theta=_project(problem, res.theta)), iterations, 0, "varpro"
+            monitor.forget_iterates()
+            monitor.log(
+                f"continuation: {res.iterations} iterations ({res.status}) on {n_sub} of "
+                f"{problem.x.shape[0]} samples; solving on all of them"
+            )
+            if res.success:
+                theta = res.theta
+        res = _solve_projected(problem, settings, theta, monitor)
+        iterations += res.iterations
+        if monitor.interrupted:
+            return res, iterations, 0, "varpro"
+        viol = problem.max_violation(res.theta)
+        if res.success and viol <= _VIOLATION_TOL_V:
+            return res, iterations, 0, "varpro"
+        why = (
+            f"the output bounds are violated by up to {viol:.2g} V"
+            if res.success
+            else f"IPOPT failed ({res.status})"
+        )
+        monitor.log(
+            f"variable projection ({res.iterations} iterations, {res.status}): {why}; "
+            "solving the full-space NLP with the output constraints from its iterate"
+        )
+        theta = res.theta
+    res, more, n_cons = _solve_and_refine(problem, settings, theta, monitor)
+    return res, iterations + more, n_cons, "full" if settings.method == "full" else "varpro+full"
+
+
 def _fit_nlp(
     settings: FitSettings,
     problem: FitProblem,
@@ -722,15 +885,17 @@ def _fit_nlp(
         if monitor.interrupted:
             break
         theta = _start(problem, settings, theta0, start)
-        res, iterations, n_cons = _solve_and_refine(problem, settings, theta, monitor)
+        res, iterations, n_cons, method = _solve_start(problem, settings, theta, monitor)
         total_iter += iterations
         sse = problem.sse(res.theta)
         if best is None or (res.success and (not best[1].success or sse < best[0])):
-            best = (sse, res, total_iter, n_cons)
-    sse, res, _, n_cons = best
+            best = (sse, res, n_cons, method)
+    sse, res, n_cons, method = best
     interrupted = monitor.interrupted
     status = "interrupted" if interrupted else res.status
-    report = functools.partial(_report, settings, problem, status, total_iter, n_cons, t0)
+    report = functools.partial(
+        _report, settings, problem, status, total_iter, n_cons, t0, method=method
+    )
     if res.success and not interrupted:
         if problem.max_violation(res.theta) <= _VIOLATION_TOL_V:
             return res.theta, report(res.theta, converged=res.status in _CONVERGED_STATUS, sse=sse)
@@ -779,6 +944,7 @@ def _report(
     step: str | None = None,
     violation_before: float | None = None,
     sse: float | None = None,
+    method: str = "full",
 ) -> FitReport:
     """Build the :class:`FitReport` of θ (``sse`` in V² if known; ``t0``: fit start, s).
 
@@ -798,7 +964,8 @@ def _report(
         wall_time_s=time.perf_counter() - t0,
         n_samples=int(problem.x.shape[0]),
         n_constraint_samples=int(n_cons),
-        hessian=str(settings.hessian),
+        hessian=REDUCED_HESSIAN if method == "varpro" else str(settings.hessian),
         feasibility_step=step,
         violation_before_step_v=violation_before,
+        method=method,
     )
