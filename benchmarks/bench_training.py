@@ -1,34 +1,40 @@
-"""Offline training speed: IPOPT (bounded NLP) against the paper's gradient descent.
+"""Offline training speed: converged IPOPT fits against a long reference solve and gradient descent.
 
 Run: ``python benchmarks/bench_training.py [--quick] [--gd-budget-s 120] [--out
-benchmarks/results]``. Prints tables and writes ``bench_training.json``.
+benchmarks/results]``; ``--reference`` (re)computes the long reference solves and stores them
+in ``benchmarks/bench_training_reference.json`` (the main run reads them). Prints tables and
+writes ``bench_training.json``.
 
-Workload: the default training set, closed-loop runs of the built-in stage with the designed
-PI + notch tracking the Table III sines at 1, 10, 50, 100 Hz (5,000 steady-state samples
-each, 20,000 in all), a 15-node network, λ = 1e-6, from the same initialisation.
+Workload: the default training set, closed-loop runs of the built-in stage (seed 0) with the
+designed loop tracking the Table III sines at 1, 10, 50, 100 Hz (5,000 steady-state samples
+each, 20,000 in all), networks of J = 15 and J = 60 nodes, λ = 1e-6, seed 0.
 
-Measured:
+Measured, in one run:
 
-* gradient descent (fixed step, default η) for a wall-time budget; its final SSE is the
-  target;
-* IPOPT with the 'least-squares' (default), 'gauss-newton' and 'limited-memory' Hessians:
-  the time to reach the target SSE and the SSE reached within the same budget. IPOPT's
-  iteration callback reports the objective f = ½ SSE + ½ λ‖θ‖², so 2f ≥ SSE; the first
-  iteration k with 2f ≤ target is found and confirmed by a separate fit stopped after k
-  iterations, whose wall time (initialisation included, as for gradient descent) is the
-  time to target;
-* the closed-loop e_max / e_rms (µm, true position, last period; noise seed 1, the training
-  runs used seed 0) of OfflineRBFNN+FB (the IPOPT network, trained once on all four
-  frequencies, as feedforward with the PID) next to PID only, and of the gradient-descent
-  network for comparison.
+* reference (stored, ``--reference``): the full-space IPOPT solve (``method='full'``, the
+  path of version 0.2.0) from the default initialisation, 5,000 iterations at J = 15 and
+  ``--reference-iter-60`` (default 1,000; ~1 s per iteration) at J = 60; the target is an
+  SSE within 1e-3 relative of its SSE, ``SSE ≤ (1 + 1e-3) SSE_ref``;
+* before: the full-space fit as it was the default (500 iterations; at J = 60
+  ``--before-iter-60``, default 100);
+* after: the default fit (``method='varpro'``: variable projection with continuation);
+  its wall time, status, SSE, and the time at which it first reached the target (from its
+  iteration history on the full set: 2f = SSE + λ‖θ‖² ≥ SSE, so the time is an upper
+  bound; the final SSE is exact);
+* gradient descent (fixed step, default η) for a wall-time budget at J = 15; its final SSE
+  is the GD target, and the ratio is GD's time over the time each IPOPT fit first reached
+  that SSE (same upper-bound rule);
+* the closed-loop e_max / e_rms (µm, true position, last period; noise seed 1) of the default
+  network (OfflineRBFNN+FB) next to PID only.
 
-Targets (issue 3): IPOPT reaches gradient descent's final SSE ≥ 20× faster, and fits the
-default set in ≤ 30 s on a 2-core machine.
+Targets: converged (SSE within 1e-3 relative of the reference) in ≤ 10 s at J = 15 and
+≤ 30 s at J = 60; ≥ 100× faster than gradient descent to GD's SSE.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
 import os
 import platform
@@ -40,7 +46,7 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
-from piezo_opt.io import write_json
+from piezo_opt.io import read_json, write_json
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.network import RBFNetwork
@@ -50,68 +56,80 @@ from piezo_opt.training.gradient_descent import DEFAULT_LEARNING_RATES, fit_grad
 from piezo_opt.training.solve import FitError
 
 FREQS_HZ = TABLE3_FREQS_HZ
+NODES = (15, 60)
+REL_TOL = 1e-3
+TARGET_S = {15: 10.0, 60: 30.0}
+SPEEDUP_MIN = 100.0
+REFERENCE = Path(__file__).with_name("bench_training_reference.json")
+_REFERENCE_KIND = "benchmark-reference"
 
 
-def _ipopt(X: np.ndarray, U: np.ndarray, hessian: str, max_iter: int) -> dict[str, Any]:
-    """Fit with IPOPT recording (iteration, 2·objective, wall time)."""
-    net = RBFNetwork(hessian=hessian, max_iter=max_iter)
-    hist: list[tuple[int, float, float]] = []
+def _fingerprint(X: np.ndarray, U: np.ndarray) -> str:
+    """SHA-256 of the training set's bytes (the reference belongs to one data set)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(X, dtype=float).tobytes())
+    h.update(np.ascontiguousarray(U, dtype=float).tobytes())
+    return h.hexdigest()
+
+
+def _fit(X: np.ndarray, U: np.ndarray, **params: Any) -> dict[str, Any]:
+    """Fit with IPOPT, recording (iteration, 2·objective, wall time, on the full set)."""
+    net = RBFNetwork(**params)
+    hist: list[tuple[int, float, float, bool]] = []
+    full = [params.get("method", "varpro") == "full" or X.shape[0] <= 2 * 3000]
+
+    def log(message: str) -> None:
+        if message.startswith("continuation:"):
+            full[0] = True
+
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        net.fit(X, U, progress=lambda k, f: hist.append((k, 2.0 * f, time.perf_counter() - t0)))
+        net.fit(
+            X,
+            U,
+            progress=lambda k, f: hist.append((k, 2.0 * f, time.perf_counter() - t0, full[0])),
+            log=log,
+        )
         report, error = net.fit_report_, None
     except FitError as exc:
         report, error, net = exc.report, str(exc), None
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "net": net,
         "report": report,
         "error": error,
-        "wall_s": wall,
-        "cpu_s": cpu,
-        "history": hist,
+        "wall_s": time.perf_counter() - t0,
+        "cpu_s": time.process_time() - c0,
+        "history": [(k, b, t) for k, b, t, on_full in hist if on_full],
     }
 
 
-def _first_below(hist: list[tuple[int, float, float]], target: float) -> tuple[int, float] | None:
-    """First (iteration, time) whose SSE bound 2f is at most ``target``."""
-    for k, bound, t in hist:
+def _first_below(hist: list[tuple[int, float, float]], target: float) -> float | None:
+    """Time of the first iterate whose SSE bound 2f is at most ``target``."""
+    for _, bound, t in hist:
         if bound <= target:
-            return k, t
+            return t
     return None
 
 
-def _bound_at(hist: list[tuple[int, float, float]], time_s: float) -> float:
-    vals = [bound for _, bound, t in hist if t <= time_s]
-    return min(vals) if vals else math.inf
+def _time_to(run: dict[str, Any], target: float) -> float | None:
+    """Time at which the fit reached SSE ≤ target: from its history, else its end if its
+    final SSE is below (the history bound 2f includes λ‖θ‖²)."""
+    t = _first_below(run["history"], target)
+    if t is None and run["report"].sse <= target:
+        t = run["wall_s"]
+    return t
 
 
-def _confirm(X: np.ndarray, U: np.ndarray, hessian: str, k: int) -> dict[str, Any]:
-    """Fit stopped after ``k`` iterations: exact SSE and wall time."""
-    net = RBFNetwork(hessian=hessian, max_iter=max(1, k))
-    t0 = time.perf_counter()
-    try:
-        net.fit(X, U)
-        rep = net.fit_report_
-    except FitError as exc:
-        rep = exc.report
-    return {"iterations": k, "sse_v2": rep.sse, "wall_s": time.perf_counter() - t0}
-
-
-def _closed_loop(stage: PiezoStage, pid: Any, nets: dict[str, Any]) -> dict[str, Any]:
+def _closed_loop(stage: PiezoStage, pid: Any, net: RBFNetwork | None) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     for f in FREQS_HZ:
         traj = trajectories.sine(f, fs_hz=stage.fs)
         row = {}
-        for label, ff in {"PID": None, **nets}.items():
+        for label, ff in (("PID", None), ("OfflineRBFNN+FB", net)):
             if label != "PID" and ff is None:
                 continue
             res = simulate(stage, traj, ff, pid, seed=1)
-            row[label] = {
-                "e_max_um": res.e_max_um,
-                "e_rms_um": res.e_rms_um,
-                "n_saturated": int(res.n_saturated),
-            }
+            row[label] = {"e_max_um": res.e_max_um, "e_rms_um": res.e_rms_um}
         rows[f"{f:g}"] = row
     return rows
 
@@ -131,177 +149,182 @@ def _fmt(v: float | None, spec: str = ".3g") -> str:
     return "—" if v is None or not math.isfinite(v) else format(v, spec)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--quick",
-        action="store_true",
-        help="least-squares Hessian only, 100 IPOPT iterations, 10 s of gradient descent",
-    )
-    parser.add_argument("--gd-budget-s", type=float, default=None, help="default 120 (quick 10)")
-    parser.add_argument("--out", default="benchmarks/results")
-    args = parser.parse_args()
-    budget = args.gd_budget_s or (10.0 if args.quick else 120.0)
-    hessians = (
-        ("least-squares",) if args.quick else ("least-squares", "gauss-newton", "limited-memory")
-    )
-    max_iter = 100 if args.quick else 500
-    load0 = os.getloadavg()
-
+def _default_set() -> tuple[np.ndarray, np.ndarray, PiezoStage, Any, float]:
     stage = PiezoStage(seed=0)
     pid = design_for_stage(stage).controller()
     t0 = time.perf_counter()
     data = dataset_from_runs(training_runs(stage, pid, freqs_hz=FREQS_HZ))
-    data_s = time.perf_counter() - t0
-    X, U = data.X, data.U
-    print(f"default training set: {data.n_samples} samples ({data_s:.2f} s to simulate)")
+    return data.X, data.U, stage, pid, time.perf_counter() - t0
 
+
+def _reference(X: np.ndarray, U: np.ndarray, iters: dict[int, int]) -> dict[str, Any]:
+    """Long full-space solves (method='full'), one per J, stored as the reference."""
+    out: dict[str, Any] = {"fingerprint": _fingerprint(X, U), "n_samples": int(X.shape[0])}
+    for j in NODES:
+        print(f"reference J = {j}: full-space IPOPT, {iters[j]} iterations …", flush=True)
+        run = _fit(X, U, n_hidden=j, method="full", max_iter=iters[j], seed=0)
+        rep = run["report"]
+        print(f"  {rep.summary()}", flush=True)
+        out[str(j)] = {
+            "method": "full",
+            "max_iter": iters[j],
+            "report": rep.to_dict(),
+            "theta": None if run["net"] is None else run["net"].theta_.tolist(),
+            "wall_s": run["wall_s"],
+        }
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reference", action="store_true", help="recompute the reference")
+    parser.add_argument("--reference-iter-15", type=int, default=5000)
+    parser.add_argument("--reference-iter-60", type=int, default=1000)
+    parser.add_argument("--before-iter-60", type=int, default=100)
+    parser.add_argument(
+        "--quick", action="store_true", help="J = 15 only, 10 s of gradient descent"
+    )
+    parser.add_argument("--gd-budget-s", type=float, default=None, help="default 120 (quick 10)")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    load0 = os.getloadavg()
+
+    X, U, stage, pid, data_s = _default_set()
+    print(f"default training set: {X.shape[0]} samples ({data_s:.2f} s to simulate)")
+    if args.reference:
+        ref = _reference(X, U, {15: args.reference_iter_15, 60: args.reference_iter_60})
+        print(f"wrote {write_json(REFERENCE, _clean(ref), kind=_REFERENCE_KIND)}")
+        return
+    ref = read_json(REFERENCE, _REFERENCE_KIND, what="the training benchmark's reference")
+    if ref["fingerprint"] != _fingerprint(X, U):
+        raise SystemExit(f"{REFERENCE} belongs to another training set: run with --reference")
+
+    budget = args.gd_budget_s or (10.0 if args.quick else 120.0)
+    nodes = (15,) if args.quick else NODES
     gd_net = fit_gradient_descent(RBFNetwork(), X, U, max_iter=10**9, time_budget_s=budget)
-    gd_rep, gd_hist = gd_net.fit_report_, gd_net.fit_history_
-    target = gd_rep.sse
+    gd_rep = gd_net.fit_report_
     print(f"gradient descent: {gd_rep.summary()}")
 
-    ipopt: dict[str, dict[str, Any]] = {}
-    for h in hessians:
-        run = _ipopt(X, U, h, max_iter)
-        hit = _first_below(run["history"], target)
-        run["confirm"] = None if hit is None else _confirm(X, U, h, hit[0])
-        run["hit"] = hit
-        ipopt[h] = run
-        rep = run["report"]
-        print(f"IPOPT: {rep.summary()}" + (f" [{run['error']}]" if run["error"] else ""))
-
     rows = []
-    for h, run in ipopt.items():
-        rep, conf = run["report"], run["confirm"]
-        t_hit = None if conf is None else conf["wall_s"]
-        done_in_budget = run["wall_s"] <= budget
-        sse_budget = rep.sse if done_in_budget else _bound_at(run["history"], budget)
-        rows.append(
-            {
-                "solver": "ipopt",
-                "hessian": h,
-                "iterations": rep.iterations,
-                "status": rep.status,
-                "fit_wall_s": run["wall_s"],
-                "fit_cpu_s": run["cpu_s"],
-                "ms_per_iteration": 1e3 * run["wall_s"] / max(rep.iterations, 1),
-                "final_sse_v2": rep.sse,
-                "time_to_target_s": t_hit,
-                "iterations_to_target": None if conf is None else conf["iterations"],
-                "sse_at_target_iter_v2": None if conf is None else conf["sse_v2"],
-                "speedup_vs_gd": None if t_hit is None else gd_rep.wall_time_s / t_hit,
-                "sse_within_gd_budget_v2": sse_budget,
-                "sse_within_gd_budget_is_bound": not done_in_budget,
-                "gd_sse_at_ipopt_fit_time_v2": gd_hist.sse_at(run["wall_s"]),
-            }
-        )
+    nets: dict[int, Any] = {}
+    for j in nodes:
+        r = ref[str(j)]["report"]
+        target = (1.0 + REL_TOL) * r["sse"]
+        before_iter = 500 if j == 15 else args.before_iter_60
+        runs = {
+            "before": _fit(X, U, n_hidden=j, method="full", max_iter=before_iter, seed=0),
+            "after": _fit(X, U, n_hidden=j, seed=0),
+        }
+        nets[j] = runs["after"]["net"]
+        for label, run in runs.items():
+            rep = run["report"]
+            error = f" [{run['error']}]" if run["error"] else ""
+            print(f"J = {j} {label}: {rep.summary()}{error}")
+            t_ref = _time_to(run, target)
+            t_gd = _time_to(run, gd_rep.sse) if j == 15 else None
+            rows.append(
+                {
+                    "n_hidden": j,
+                    "path": label,
+                    "method": rep.method,
+                    "status": rep.status,
+                    "converged": rep.converged,
+                    "iterations": rep.iterations,
+                    "fit_wall_s": run["wall_s"],
+                    "fit_cpu_s": run["cpu_s"],
+                    "sse_v2": rep.sse,
+                    "reference_sse_v2": r["sse"],
+                    "sse_rel_to_reference": rep.sse / r["sse"] - 1.0,
+                    "time_to_reference_s": t_ref,
+                    "reference_met": t_ref is not None and t_ref <= TARGET_S[j],
+                    "time_to_gd_sse_s": t_gd,
+                    "speedup_vs_gd": None if t_gd is None else gd_rep.wall_time_s / t_gd,
+                }
+            )
 
-    # SSE levels gradient descent reaches at fractions of its budget, and IPOPT's times.
-    ref = ipopt["least-squares"]
-    checkpoints = []
-    for frac in (0.125, 0.25, 0.5, 1.0):
-        t_gd = frac * budget
-        level = gd_hist.sse_at(t_gd)
-        hit = _first_below(ref["history"], level)
-        checkpoints.append(
-            {
-                "gd_time_s": t_gd,
-                "gd_sse_v2": level,
-                "ipopt_time_s_upper": None if hit is None else hit[1],
-                "ratio": None if hit is None else t_gd / hit[1],
-            }
-        )
-
-    # default fit: time to come within 10 % / 1 % of its final SSE (objective bound)
-    final = ref["report"].sse
-    near = {}
-    for pct in (10, 1):
-        hit = _first_below(ref["history"], final * (1 + pct / 100))
-        near[f"within_{pct}pct_s"] = None if hit is None else hit[1]
-
-    nets = {"OfflineRBFNN+FB": ref["net"], "OfflineRBFNN+FB (GD)": gd_net}
-    loop = _closed_loop(stage, pid, nets)
+    loop = _closed_loop(stage, pid, nets.get(15))
 
     print()
-    print(f"gradient descent (η = {DEFAULT_LEARNING_RATES}, fixed step), budget {budget:g} s:")
     print(
-        f"  {gd_rep.iterations} iterations, SSE {gd_hist.sse[0]:.4g} → {target:.4g} V², "
+        f"gradient descent (η = {DEFAULT_LEARNING_RATES}, fixed step), J = 15, budget "
+        f"{budget:g} s: {gd_rep.iterations} iterations, SSE {gd_rep.sse:.4g} V², "
         f"{gd_rep.wall_time_s:.1f} s"
     )
+    print(
+        "reference: "
+        + "; ".join(
+            f"J = {j}: full-space IPOPT {ref[str(j)]['report']['iterations']} iterations "
+            f"({ref[str(j)]['report']['status']}), SSE {ref[str(j)]['report']['sse']:.6g} V²"
+            for j in nodes
+        )
+    )
     head = (
-        f"{'solver':<26} {'fit (s)':>8} {'cpu (s)':>8} {'ms/iter':>8} {'iters':>6} "
-        f"{'final SSE':>10} {'t→GD SSE (s)':>13} "
-        f"{'ratio':>7} {'SSE in GD budget':>17} {'GD SSE at fit time':>19}"
+        f"{'J':>3} {'path':<7} {'method':<12} {'status':<28} {'iters':>6} {'fit (s)':>8} "
+        f"{'SSE (V²)':>10} {'vs ref':>9} {'t→ref (s)':>10} {'target':>8} {'t→GD (s)':>9} "
+        f"{'× GD':>7}"
     )
     print(head)
+    for r in rows:
+        limit = TARGET_S[r["n_hidden"]]
+        met = "met" if r["reference_met"] else "NOT met"
+        print(
+            f"{r['n_hidden']:>3} {r['path']:<7} {r['method']:<12} {r['status']:<28} "
+            f"{r['iterations']:>6} {r['fit_wall_s']:>8.1f} {r['sse_v2']:>10.5g} "
+            f"{r['sse_rel_to_reference']:>+9.2e} {_fmt(r['time_to_reference_s'], '.1f'):>10} "
+            f"{met + f' ≤{limit:g}':>8} {_fmt(r['time_to_gd_sse_s'], '.2f'):>9} "
+            f"{_fmt(r['speedup_vs_gd'], '.1f'):>7}"
+        )
+    after15 = next(r for r in rows if r["n_hidden"] == 15 and r["path"] == "after")
+    speed_met = bool(after15["speedup_vs_gd"] and after15["speedup_vs_gd"] >= SPEEDUP_MIN)
     print(
-        f"{'gradient descent':<26} {gd_rep.wall_time_s:>8.1f} {'—':>8} "
-        f"{1e3 * gd_rep.wall_time_s / max(gd_rep.iterations, 1):>8.2f} {gd_rep.iterations:>6} "
-        f"{target:>10.4g} {gd_rep.wall_time_s:>13.1f} {1.0:>7.1f} {target:>17.4g} {'—':>19}"
+        f"target ≥ {SPEEDUP_MIN:g}× faster than GD to GD's SSE (J = 15, after): "
+        f"{'met' if speed_met else 'NOT met'} ({_fmt(after15['speedup_vs_gd'], '.1f')}×)"
     )
     for r in rows:
-        bound = "≤" if r["sse_within_gd_budget_is_bound"] else ""
-        print(
-            f"{'IPOPT ' + r['hessian']:<26} {r['fit_wall_s']:>8.1f} {r['fit_cpu_s']:>8.1f} "
-            f"{r['ms_per_iteration']:>8.1f} {r['iterations']:>6} "
-            f"{r['final_sse_v2']:>10.4g} {_fmt(r['time_to_target_s'], '.2f'):>13} "
-            f"{_fmt(r['speedup_vs_gd'], '.1f'):>7} "
-            f"{bound + _fmt(r['sse_within_gd_budget_v2'], '.4g'):>17} "
-            f"{_fmt(r['gd_sse_at_ipopt_fit_time_v2'], '.4g'):>19}"
-        )
-    print("SSE that gradient descent reaches after t, and when IPOPT (least-squares) gets there:")
-    for c in checkpoints:
-        print(
-            f"  GD {c['gd_time_s']:6.1f} s: SSE {c['gd_sse_v2']:8.4g} V²; IPOPT ≤ "
-            f"{_fmt(c['ipopt_time_s_upper'], '.2f')} s (ratio {_fmt(c['ratio'], '.1f')})"
-        )
-    print(
-        f"default IPOPT fit: {ref['wall_s']:.1f} s ({ref['cpu_s']:.1f} s CPU) for "
-        f"{ref['report'].iterations} iterations ({ref['report'].status}); "
-        f"within 10 % of its final SSE after "
-        f"{_fmt(near['within_10pct_s'], '.1f')} s, within 1 % after "
-        f"{_fmt(near['within_1pct_s'], '.1f')} s"
-    )
+        if r["path"] == "after" and r["sse_rel_to_reference"] > REL_TOL:
+            print(
+                f"J = {r['n_hidden']}: the reference solve found a lower SSE than the fast path "
+                f"({r['reference_sse_v2']:.6g} vs {r['sse_v2']:.6g} V²)"
+            )
+        elif r["path"] == "after" and r["sse_rel_to_reference"] < -REL_TOL:
+            print(
+                f"J = {r['n_hidden']}: the fast path found a lower SSE than the reference solve "
+                f"({r['sse_v2']:.6g} vs {r['reference_sse_v2']:.6g} V²)"
+            )
     print()
-    labels = ["PID", *nets]
-    print("closed loop, e_max / e_rms (µm), true position, last period:")
-    print(f"{'freq (Hz)':>9} " + " ".join(f"{lab:>28}" for lab in labels))
+    print("closed loop (J = 15 after), e_max / e_rms (µm), true position, last period:")
     for f, row in loop.items():
-        cells = [
-            f"{row[lab]['e_max_um']:.4g} / {row[lab]['e_rms_um']:.4g}" if lab in row else "—"
-            for lab in labels
-        ]
-        print(f"{f:>9} " + " ".join(f"{c:>28}" for c in cells))
+        cells = "   ".join(
+            f"{lab} {v['e_max_um']:.4g} / {v['e_rms_um']:.4g}" for lab, v in row.items()
+        )
+        print(f"{f:>6} Hz: {cells}")
 
-    ls = rows[0]
     result = {
         "workload": {
-            "samples": data.n_samples,
+            "samples": int(X.shape[0]),
             "freqs_hz": list(FREQS_HZ),
-            "n_hidden": 15,
+            "n_hidden": list(nodes),
             "regularization": 1e-6,
+            "seed": 0,
             "quick": args.quick,
+            "fingerprint": ref["fingerprint"],
         },
+        "reference": {j: {k: v for k, v in ref[str(j)].items() if k != "theta"} for j in nodes},
         "gradient_descent": {
             "learning_rates": list(DEFAULT_LEARNING_RATES),
             "budget_s": budget,
             "report": gd_rep.to_dict(),
-            "history": {k: v[::10] for k, v in gd_hist.to_dict().items()},
         },
-        "ipopt": rows,
-        "ipopt_histories": {
-            h: [{"iteration": k, "sse_bound_v2": b, "wall_s": t} for k, b, t in run["history"]]
-            for h, run in ipopt.items()
-        },
-        "checkpoints_least_squares": checkpoints,
-        "default_fit": {"wall_s": ref["wall_s"], "cpu_s": ref["cpu_s"], **near},
+        "fits": rows,
         "closed_loop": loop,
         "targets": {
-            "speedup_min": 20.0,
-            "fit_time_max_s": 30.0,
-            "speedup_met": bool(ls["speedup_vs_gd"] and ls["speedup_vs_gd"] >= 20.0),
-            "fit_time_met": ref["wall_s"] <= 30.0,
+            "rel_tol": REL_TOL,
+            "time_s": {str(j): TARGET_S[j] for j in nodes},
+            "speedup_min": SPEEDUP_MIN,
+            "reference_met": {
+                str(r["n_hidden"]): r["reference_met"] for r in rows if r["path"] == "after"
+            },
+            "speedup_met": speed_met,
         },
         "machine": {
             "cpu_count": os.cpu_count(),
@@ -311,13 +334,7 @@ def main() -> None:
             "platform": platform.platform(),
         },
     }
-    t = result["targets"]
-    print(
-        f"\ntargets: IPOPT ≥ 20× faster to GD's SSE: {'met' if t['speedup_met'] else 'NOT met'} "
-        f"({_fmt(ls['speedup_vs_gd'], '.1f')}×); default fit ≤ 30 s: "
-        f"{'met' if t['fit_time_met'] else 'NOT met'} ({ref['wall_s']:.1f} s); "
-        f"load average {load0[0]:.2f} → {os.getloadavg()[0]:.2f}"
-    )
+    print(f"load average {load0[0]:.2f} → {os.getloadavg()[0]:.2f}")
     name = "bench_training_quick.json" if args.quick else "bench_training.json"
     out = write_json(Path(args.out) / name, _clean(result), kind="benchmark")
     print(f"wrote {out}")

@@ -601,3 +601,136 @@ def test_cli_train_on_ctrl_c_saves_the_model_and_exits_130(recorded, tmp_path, c
     data = json.loads(out.read_text())
     assert data["fit_report"]["status"] == "interrupted"
     assert RBFNetwork.load(out).n_hidden == 7
+
+
+# -- variable projection ------------------------------------------------------------------
+def _scaled(X):
+    return FeatureScaler.from_data(X).transform(X)
+
+
+def test_projected_weights_solve_the_ridge_least_squares_problem(small):
+    from piezo_opt.training.problem import FitProblem, FitSettings
+
+    X, U = small
+    x = _scaled(X)
+    settings = FitSettings(n_hidden=9, lambdas=(1e-6, 1e-6, 1e-3))
+    problem = FitProblem(x, U, settings)
+    theta0 = initial_theta(x, U, 9, settings.width_bounds, np.random.default_rng(0))
+    theta = problem.residuals.project_weights(theta0[:45], problem.lam_diag[45:])
+    np.testing.assert_array_equal(theta[:45], theta0[:45])
+    h = problem.node_outputs(theta)
+    w = np.linalg.solve(h.T @ h + 1e-3 * np.eye(9), h.T @ U)
+    np.testing.assert_allclose(theta[45:], w, rtol=1e-8, atol=1e-10)
+    assert problem.sse(theta) == pytest.approx(np.sum((U - h @ w) ** 2), rel=1e-10)
+
+
+def test_reduced_gradient_equals_central_finite_differences(small):
+    from piezo_opt.training.problem import FitProblem, FitSettings
+
+    X, U = small
+    x = _scaled(X)
+    problem = FitProblem(x, U, FitSettings(n_hidden=4, lambdas=(1e-3, 1e-3, 1e-2)))
+    state = problem.projected_state()
+    p = initial_theta(x, U, 4, (0.05, 2.0), np.random.default_rng(1))[:20]
+    grad = state.gradient(p).copy()
+    fd = np.zeros_like(p)
+    for i in range(p.size):
+        step = np.zeros_like(p)
+        step[i] = 1e-6
+        fd[i] = (state.objective(p + step) - state.objective(p - step)) / 2e-6
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_varpro_fit_meets_the_bounds_and_reports_honestly(small):
+    X, U = small
+    net = RBFNetwork(9, seed=0).fit(X, U)
+    rep = net.fit_report_
+    assert rep.method == "varpro" and rep.hessian == "reduced-gauss-newton"
+    assert rep.success and rep.converged
+    assert rep.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert rep.n_constraint_samples == 0 and rep.feasibility_step is None
+    assert "ipopt (varpro): " in rep.summary()
+    _assert_feasible(net, X, U)
+    assert np.all(net.widths_ >= 0.05) and np.all(net.widths_ <= 2.0)
+    short = RBFNetwork(9, seed=0, max_iter=5).fit(X, U).fit_report_
+    assert short.status == "Maximum_Iterations_Exceeded" and not short.converged
+    assert short.success and short.iterations == 5 and short.sse > rep.sse
+
+
+def test_varpro_and_full_space_reach_the_same_sse_from_the_same_start():
+    # a 4-node network plus 10 mV noise, started at its parameters: one basin for both
+    X = random_features(300, seed=1)
+    scaler = FeatureScaler.from_data(X)
+    truth = known_network(4, seed=1)
+    U = rbf_forward(scaler.transform(X), *truth)
+    U = U + np.random.default_rng(1).normal(0.0, 0.01, U.size)
+    start = RBFNetwork.from_theta(pack_theta(*truth), scaler, n_hidden=4)
+    fits = {m: RBFNetwork(4, method=m).fit(X, U, init=start) for m in ("varpro", "full")}
+    full, varpro = fits["full"].fit_report_, fits["varpro"].fit_report_
+    assert full.converged and varpro.converged and varpro.method == "varpro"
+    assert varpro.sse == pytest.approx(full.sse, rel=1e-4)
+    np.testing.assert_allclose(fits["varpro"].predict(X), fits["full"].predict(X), atol=1e-4)
+
+
+def test_varpro_with_active_output_bounds_ends_in_the_full_space_nlp(above_bound):
+    X, U = above_bound
+    messages = []
+    net = RBFNetwork(6, seed=0, max_iter=100).fit(X, U, log=messages.append)
+    rep = net.fit_report_
+    _assert_feasible(net, X, U)
+    assert rep.method == "varpro+full" and rep.hessian == "least-squares"
+    assert rep.n_constraint_samples > 0
+    assert any(
+        m.startswith("variable projection (") and "the output bounds are violated" in m
+        for m in messages
+    )
+
+
+def test_continuation_fits_a_subset_first_then_every_sample(small):
+    X, U = small
+    messages, seen = [], []
+    net = RBFNetwork(9, seed=0, continuation_samples=150).fit(
+        X, U, log=messages.append, progress=lambda k, f: seen.append(k)
+    )
+    rep = net.fit_report_
+    assert any(m.startswith("continuation: ") and "on 150 of 400 samples" in m for m in messages)
+    assert rep.success and rep.method == "varpro" and rep.n_samples == 400
+    assert seen.count(0) == 2 and rep.iterations == len(seen) - 2  # two solves
+    assert rep.sse == pytest.approx(np.sum((U - net.predict(X)) ** 2), rel=1e-9)
+    again = RBFNetwork(9, seed=0, continuation_samples=150).fit(X, U)
+    np.testing.assert_array_equal(again.theta_, net.theta_)  # seeded subset
+    # no continuation at or below twice the subset size
+    messages.clear()
+    RBFNetwork(9, seed=0, max_iter=5, continuation_samples=200).fit(X, U, log=messages.append)
+    assert not any(m.startswith("continuation") for m in messages)
+
+
+def test_varpro_errors_still_raise(small):
+    X, U = small
+    bad = X.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite value at row 3"):
+        RBFNetwork(9).fit(bad, U)
+
+
+def test_ipopt_failure_without_an_iterate_raises_fit_error(small, monkeypatch):
+    from piezo_opt.training import solve
+
+    # every solve fails and no iterate is recorded: nothing usable to keep
+    monkeypatch.setattr(solve, "_USABLE_STATUS", ())
+    monkeypatch.setattr(solve._FitMonitor, "iteration", lambda self, k, theta, f, g: False)
+    X, U = small
+    net = RBFNetwork(9, seed=0, max_iter=5)
+    with pytest.raises(FitError, match="IPOPT failed") as info:
+        net.fit(X, U)
+    assert info.value.report.method == "varpro+full" and not info.value.report.converged
+    assert not hasattr(net, "weights_")  # the network stays unfitted
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"method": "lbfgs"}, "method must be one of"), ({"continuation_samples": -1}, ">= 0")],
+)
+def test_fit_settings_reject_bad_method_and_continuation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RBFNetwork(**kwargs).check_params()

@@ -136,7 +136,7 @@ class ReproduceSettings:
     samples_per_freq : int
         Training samples per Table III frequency.
     max_iter : int
-        IPOPT iterations of the offline training.
+        IPOPT iteration limit of each solve of the offline training.
     online_runs : int
         Runs of each online learning study.
     online_epochs : int
@@ -153,7 +153,7 @@ class ReproduceSettings:
 
     static_duration_s: float = 4.0
     samples_per_freq: int = 5000
-    max_iter: int = 150
+    max_iter: int = 500
     online_runs: int = 10
     online_epochs: int = 300
     online_periods: int = 5

@@ -3,6 +3,20 @@
 The problem (objective, width bounds, output bounds on a constraint set) is described in
 :mod:`piezo_opt.training.problem`; this module solves it.
 
+Methods. 'varpro' (default, variable projection): the output is linear in the weights, so
+for given centres and widths p = (C, b) the weights are solved exactly (ridge least squares,
+w*(p)) and IPOPT solves the reduced NLP min_p f(p, w*(p)) with the width bounds, using the
+Gauss–Newton Hessian of the reduced problem (the Schur complement of JᵀJ + diag λ) with a
+Levenberg–Marquardt-adapted damping, IPOPT's adaptive barrier update, and an acceptable-level
+stop once the objective has settled. With more than 2 × ``continuation_samples`` samples the
+reduced problem is first solved on a seeded random subset of that size and the full set is
+solved from its result. The initial widths are the neighbour distances times the factor of a
+small grid whose linear least-squares fit is best. If the result violates the output bounds
+on some sample (the reduced problem has no output constraint), or IPOPT failed, the
+full-space NLP below follows from its θ (``FitReport.method == 'varpro+full'``); a fit whose
+bounds hold is a KKT point of the full NLP with inactive output constraints.
+'full': the full-space NLP over all of θ, as described next.
+
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
 Hessians, IPOPT sees the objective through Python callbacks backed by compiled per-sample
 functions (C, cached on disk, mapped over chunks of 500 samples and written straight into
@@ -113,12 +127,12 @@ REDUCED_HESSIAN = "reduced-gauss-newton"
 
 
 #: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
-#: objective changes by less than 1e-6 relative (SSE settled) with the scaled optimality
-#: error below 1e-2. The flat valleys of the centres and widths otherwise keep it drifting
-#: by ~1e-6 per iteration for hundreds of iterations.
+#: objective changes by less than 1e-8 · max(1, |f|) with the scaled optimality error below
+#: 1e-2 (``Solved_To_Acceptable_Level``). The flat valleys of the centres and widths
+#: otherwise keep it creeping on for hundreds of iterations below the SSE's resolution.
 _PROJECTED_ACCEPTABLE: dict[str, Any] = {
     "ipopt.acceptable_tol": 1e-2,
-    "ipopt.acceptable_obj_change_tol": 1e-6,
+    "ipopt.acceptable_obj_change_tol": 1e-8,
     "ipopt.acceptable_iter": 15,
 }
 
