@@ -476,7 +476,8 @@ def test_bounds_still_violated_after_refinement_end_in_the_weights_qp(above_boun
     # the fit used to end with "output bounds still violated after refinement"
     X, U = above_bound
     messages = []
-    net = RBFNetwork(6, seed=0, max_iter=60, n_starts=2).fit(X, U, log=messages.append)
+    net = RBFNetwork(6, seed=0, max_iter=60, n_starts=2, method="full")
+    net.fit(X, U, log=messages.append)
     rep = net.fit_report_
     _assert_feasible(net, X, U)
     assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and not rep.converged

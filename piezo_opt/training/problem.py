@@ -964,6 +964,19 @@ class FitProblem:
         return _ProjectedState(self.residuals, self.lam_diag)
 
     def projected_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds (lbx, ubx) on p = (C, b), the first 5J entries of θ."""
+        """Bounds (lbx, ubx) on p = (C, b), the first 5J entries of θ.
+
+        The widths keep ``width_bounds``; each centre coordinate is kept within the data's
+        range widened by that range on either side. In the reduced problem a node whose
+        outputs vanish on the data leaves the objective flat along its centre, and without
+        a bound a Gauss–Newton step can throw it arbitrarily far (the solve then ends as
+        ``Diverging_Iterates``); such a node is useless for the fit anyway.
+        """
         lbx, ubx = self.theta_bounds()
-        return lbx[: 5 * self.n_hidden], ubx[: 5 * self.n_hidden]
+        lo, hi = self.x.min(axis=0), self.x.max(axis=0)
+        span = np.maximum(hi - lo, self.width_bounds[1])
+        j = self.n_hidden
+        lbx, ubx = lbx[: 5 * j].copy(), ubx[: 5 * j].copy()
+        lbx[: N_FEATURES * j] = np.tile(lo - span, j)
+        ubx[: N_FEATURES * j] = np.tile(hi + span, j)
+        return lbx, ubx
