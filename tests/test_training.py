@@ -646,9 +646,9 @@ def test_varpro_fit_meets_the_bounds_and_reports_honestly(small):
     X, U = small
     net = RBFNetwork(9, seed=0).fit(X, U)
     rep = net.fit_report_
-    assert rep.method == "varpro" and rep.hessian == "reduced-gauss-newton"
+    assert rep.method == "varpro" and rep.hessian == "reduced"
     assert rep.success and rep.converged
-    assert rep.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert rep.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Objective_Settled")
     assert rep.n_constraint_samples == 0 and rep.feasibility_step is None
     assert "ipopt (varpro): " in rep.summary()
     _assert_feasible(net, X, U)

@@ -65,9 +65,10 @@ class RBFNetwork:
     method : {'varpro', 'full'}, default 'varpro'
         How IPOPT solves the NLP. 'varpro' (variable projection): the output is linear in
         the weights, so for given centres and widths they are solved exactly (ridge least
-        squares) and IPOPT optimises only the centres and widths, with the Gauss–Newton
-        Hessian of that reduced problem; if the result violates ``output_bounds`` on some
-        training sample, the full-space NLP with the output constraints follows from it.
+        squares) and IPOPT optimises only the centres and widths, with the Hessian of that
+        reduced problem (Gauss–Newton where the exact one is indefinite); if the result
+        violates ``output_bounds`` on some training sample, the full-space NLP with the
+        output constraints follows from it.
         'full': IPOPT over all of θ with the output constraints and ``hessian``.
     continuation_samples : int, default 3000
         With 'varpro' and more than twice this many samples, the centres and widths are
@@ -75,13 +76,13 @@ class RBFNetwork:
         on all of them; 0 turns this off.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT in the full-space NLP. Default 'least-squares': the exact
-        Lagrangian Hessian
-        assembled from the problem's structure (JᵀJ of the residual Jacobian plus the
-        block-diagonal per-node output Hessians), milliseconds per iteration; 'gauss-newton'
+        Lagrangian Hessian assembled from the problem's structure (JᵀJ of the residual
+        Jacobian plus the block-diagonal per-node output Hessians); 'gauss-newton'
         keeps only JᵀJ (damped); 'exact' lets CasADi differentiate the whole objective
         (about a second per iteration at N = 20,000); 'limited-memory' is IPOPT's L-BFGS.
     max_iter : int, default 500
-        IPOPT iteration limit.
+        IPOPT iteration limit of each solve (the continuation's subset, the full set, each
+        refinement round).
     tol : float, default 1e-8
         IPOPT convergence tolerance.
     constraint_samples : int, default 200

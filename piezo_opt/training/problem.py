@@ -69,7 +69,7 @@ class FitSettings:
         :class:`~piezo_opt.rbf.network.RBFNetwork`).
     method : {'varpro', 'full'}
         'varpro': IPOPT over the centres and widths with the weights solved exactly for
-        each (variable projection, Gauss–Newton Hessian of the reduced problem), then the
+        each (variable projection, see :class:`_ProjectedState`), then the
         full-space NLP only if the output bounds are violated; 'full': IPOPT over all of θ.
     continuation_samples : int
         With 'varpro' and more than twice this many samples, the reduced problem is first
@@ -556,14 +556,32 @@ class _LeastSquaresState:
         return self.jte + self.lam * theta
 
 
+#: Use the exact reduced Hessian where it is positive definite (else Gauss–Newton).
+_PROJECTED_EXACT = True
+
+
+def _schur(m: np.ndarray, n_p: int) -> np.ndarray:
+    """Schur complement M_pp − M_pw M_ww⁻¹ M_wp of the upper triangle ``m`` (n_p leading rows)."""
+    m = np.triu(m) + np.triu(m, 1).T
+    m_ww = m[n_p:, n_p:]
+    m_ww[np.diag_indices(m_ww.shape[0])] += 1e-14 * max(float(np.trace(m_ww)), 1.0)
+    m_pw = m[:n_p, n_p:]
+    try:
+        z = cho_solve(cho_factor(m_ww, check_finite=False), m_pw.T)
+    except np.linalg.LinAlgError:
+        z = np.linalg.lstsq(m_ww, m_pw.T, rcond=None)[0]
+    return m[:n_p, :n_p] - m_pw @ z
+
+
 class _ProjectedState:
     """The reduced problem of variable projection, shared by its IPOPT callbacks.
 
     The variable is p = (C, b), the first 5J entries of θ; the weights are eliminated,
     w = w*(p) (:meth:`_Residuals.project_weights`). The reduced objective
     φ(p) = f(p, w*(p)) = ½ Σ e² + ½ Σ λ θ² (V²) has the gradient ∇φ = (Jᵀe)_p + λ_p p
-    (∂f/∂w = 0 at w*), and its Gauss–Newton Hessian is the Schur complement
-    M_pp − M_pw M_ww⁻¹ M_wp of M = JᵀJ + diag λ over θ (the Hessian of the reduced
+    (∂f/∂w = 0 at w*), and its Hessian is the Schur complement M_pp − M_pw M_ww⁻¹ M_wp
+    of the full-space Hessian M = JᵀJ + Σ e ∇²e + diag λ at (p, w*) where that is positive
+    definite, else of its Gauss–Newton part JᵀJ + diag λ (the Hessian of the reduced
     Gauss–Newton model), plus a Marquardt term c·diag whose factor c is adapted as in
     Levenberg–Marquardt: from the ratio of the actual to the predicted decrease of the
     step IPOPT took to reach the point. Evaluations are kept until p changes.
@@ -606,29 +624,29 @@ class _ProjectedState:
         return self._f
 
     def update(self, p: np.ndarray) -> None:
-        """Evaluate the gradient and Gauss–Newton Hessian at p unless already there."""
+        """Evaluate the gradient and the Hessian model at p unless already there."""
         if self._terms_p is not None and np.array_equal(p, self._terms_p):
             return
         self._project(p)
-        _, jac, jte, _ = self.res.terms(self._theta, with_hessian=False)
+        _, jac, jte, ehe = self.res.terms(self._theta, with_hessian=_PROJECTED_EXACT)
         n_p = self._np
         m = dsyrk(1.0, jac.T, trans=0, lower=0)
-        m = np.triu(m) + np.triu(m, 1).T
         m[np.diag_indices(m.shape[0])] += self.lam
-        m_ww = m[n_p:, n_p:]
-        m_ww[np.diag_indices(m_ww.shape[0])] += 1e-14 * max(float(np.trace(m_ww)), 1.0)
-        m_pw = m[:n_p, n_p:]
-        try:
-            z = cho_solve(cho_factor(m_ww, check_finite=False), m_pw.T)
-        except np.linalg.LinAlgError:
-            z = np.linalg.lstsq(m_ww, m_pw.T, rcond=None)[0]
-        gn = m[:n_p, :n_p] - m_pw @ z
+        model = _schur(m, n_p)
+        if ehe is not None:
+            m[self.res.hess_rows, self.res.hess_cols] += ehe
+            exact = _schur(m, n_p)
+            try:
+                cho_factor(exact, check_finite=False)
+                model = exact
+            except np.linalg.LinAlgError:
+                pass
         grad = jte[:n_p] + self.lam[:n_p] * self._p
         if self._terms_p is not None:
             self._adapt_damping(self._p - self._terms_p)
-        self._gn, self.grad, self._f_terms = gn, grad, self._f
-        self.hess = gn.copy()
-        self.hess[np.diag_indices(n_p)] += self.damping * np.abs(np.diag(gn))
+        self._gn, self.grad, self._f_terms = model, grad, self._f
+        self.hess = model.copy()
+        self.hess[np.diag_indices(n_p)] += self.damping * np.abs(np.diag(model))
         self._terms_p = self._p.copy()
 
     def _adapt_damping(self, step: np.ndarray) -> None:

@@ -6,15 +6,18 @@ The problem (objective, width bounds, output bounds on a constraint set) is desc
 Methods. 'varpro' (default, variable projection): the output is linear in the weights, so
 for given centres and widths p = (C, b) the weights are solved exactly (ridge least squares,
 w*(p)) and IPOPT solves the reduced NLP min_p f(p, w*(p)) with the width bounds, using the
-Gauss–Newton Hessian of the reduced problem (the Schur complement of JᵀJ + diag λ) with a
-Levenberg–Marquardt-adapted damping, IPOPT's adaptive barrier update, and an acceptable-level
-stop once the objective has settled. With more than 2 × ``continuation_samples`` samples the
-reduced problem is first solved on a seeded random subset of that size and the full set is
-solved from its result. The initial widths are the neighbour distances times the factor of a
-small grid whose linear least-squares fit is best. If the result violates the output bounds
-on some sample (the reduced problem has no output constraint), or IPOPT failed, the
-full-space NLP below follows from its θ (``FitReport.method == 'varpro+full'``); a fit whose
-bounds hold is a KKT point of the full NLP with inactive output constraints.
+Hessian of the reduced problem (the Schur complement of the full-space Hessian where that is
+positive definite, else of its Gauss–Newton part JᵀJ + diag λ) with a
+Levenberg–Marquardt-adapted damping, IPOPT's adaptive barrier update, and a stop once the
+objective has settled (status ``Objective_Settled``, see :data:`SETTLED_STATUS`). The
+centres are bounded to the data's range widened by it on either side. With more than
+2 × ``continuation_samples`` samples the reduced problem is first solved on a seeded random
+subset of that size and the full set is solved from its result. The initial widths are the
+neighbour distances times the factor of a small grid whose linear least-squares fit is
+best. If the result violates the output bounds on some sample (the reduced problem has no
+output constraint), or IPOPT failed, the full-space NLP below follows from its θ
+(``FitReport.method == 'varpro+full'``); a fit whose bounds hold is a KKT point of the full
+NLP with inactive output constraints (unless a centre sits on its bound).
 'full': the full-space NLP over all of θ, as described next.
 
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
@@ -119,11 +122,24 @@ _WARM_START_OPTIONS: dict[str, Any] = {
 }
 
 
-_CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: Status of a variable projection solve stopped because its objective settled: it fell by
+#: at most 1e-5 relative over the last 25 iterations (:data:`_SETTLE`), i.e. the SSE still
+#: creeps down by less than ~4e-7 relative per iteration along a flat valley.
+SETTLED_STATUS = "Objective_Settled"
+
+
+_SETTLE = (25, 1e-5)
+
+
+#: The same rule for the continuation's subset, whose solve is only a start: 1e-4.
+_SETTLE_SUBSET = (25, 1e-4)
+
+
+_CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level", SETTLED_STATUS)
 
 
 #: ``FitReport.hessian`` of a variable projection fit.
-REDUCED_HESSIAN = "reduced-gauss-newton"
+REDUCED_HESSIAN = "reduced"
 
 
 #: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
@@ -174,8 +190,10 @@ class FitReport:
     solver : str
         ``'ipopt'`` or ``'gradient-descent'``.
     status : str
-        Solver return status of the solve the model comes from, or ``'interrupted'``
-        (Ctrl-C; see :class:`FitInterrupted`).
+        Solver return status of the solve the model comes from, ``'Objective_Settled'``
+        (variable projection stopped because its objective fell by at most 1e-5 relative
+        over the last 25 iterations; counted as converged), or ``'interrupted'`` (Ctrl-C;
+        see :class:`FitInterrupted`).
     success : bool
         True if the model is usable: the output bounds hold on every training sample (to
         1e-6 V, after the feasibility step if one was taken) and the fit was not
@@ -183,7 +201,8 @@ class FitReport:
         ``Solved_To_Acceptable_Level``), stopped at its iteration or time budget, or failed
         with a usable iterate (``status`` tells which).
     converged : bool
-        True if the solver met its convergence tolerance.
+        True if the solver met its convergence tolerance (or acceptable level), or the
+        variable projection's objective settled.
     iterations : int
         Iterations over all solves.
     sse : float
@@ -199,8 +218,8 @@ class FitReport:
     n_constraint_samples : int
         Samples carrying an explicit output constraint in the last solve.
     hessian : str
-        Hessian used: the ``hessian`` setting, or ``'reduced-gauss-newton'`` for
-        ``method='varpro'`` (the Gauss–Newton Hessian of the reduced problem).
+        Hessian used: the ``hessian`` setting, or ``'reduced'`` for ``method='varpro'``
+        (the reduced problem's exact Hessian where positive definite, else Gauss–Newton).
     feasibility_step : str or None
         ``'weights-qp'`` if the weights were re-solved as a QP with the output bounds on
         every sample (centres and widths fixed), because the bounds were still violated
@@ -390,7 +409,9 @@ def _sigint_sets_flag(monitor: _FitMonitor) -> Iterator[None]:
 class _Progress(ca.Callback):
     """IPOPT iteration callback passing (iteration, θ, objective) to a :class:`_FitMonitor`.
 
-    ``to_theta`` maps the solver's variable to θ (the reduced problem's p = (C, b)).
+    ``to_theta`` maps the solver's variable to θ (the reduced problem's p = (C, b));
+    ``settle`` = (window, rel) also stops the solve once the objective fell by at most
+    rel·|f| over the last ``window`` iterations (``settled`` is then True).
 
     Returns 1 (IPOPT stops with ``User_Requested_Stop``) once the monitor asks to stop.
     """
@@ -400,11 +421,17 @@ class _Progress(ca.Callback):
         solver_sizes: dict[str, int],
         monitor: _FitMonitor,
         to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
+        settle: tuple[int, float] | None = None,
     ):
         ca.Callback.__init__(self)
         self._monitor = monitor
         self._to_theta = to_theta
         self.k = 0
+        #: (window, rel): stop once f fell by at most rel·|f| over ``window`` iterations.
+        self.settle = settle
+        #: True if the solve was stopped by that rule.
+        self.settled = False
+        self._f: list[float] = []
         self._sizes = solver_sizes
         self.construct("rbf_fit_progress", {})
 
@@ -431,8 +458,16 @@ class _Progress(ca.Callback):
         if self._to_theta is not None:
             theta = self._to_theta(theta)
         g = np.asarray(arg[2], dtype=float).ravel()
-        stop = self._monitor.iteration(self.k, theta, float(arg[1]), g)
+        f = float(arg[1])
+        stop = self._monitor.iteration(self.k, theta, f, g)
         self.k += 1
+        if self.settle is not None and not stop:
+            window, rel = self.settle
+            self._f.append(f)
+            if len(self._f) > window:
+                drop = self._f[-window - 1] - f
+                if math.isfinite(drop) and 0 <= drop <= rel * abs(f):
+                    self.settled = stop = True
         return [ca.DM(1 if stop else 0)]
 
 
@@ -576,18 +611,24 @@ def _solve(
 
 
 def _solve_projected(
-    problem: FitProblem, settings: FitSettings, theta0: np.ndarray, monitor: _FitMonitor
+    problem: FitProblem,
+    settings: FitSettings,
+    theta0: np.ndarray,
+    monitor: _FitMonitor,
+    settle: tuple[int, float] = (25, 1e-5),
 ) -> _SolveResult:
     """One IPOPT solve of the reduced problem over p = (C, b), the weights solved exactly.
 
     Variable projection (see :class:`~piezo_opt.training.problem._ProjectedState`): the
     width bounds are the only bounds; the output bounds are checked by the caller. The
     result carries θ = (p, w*(p)); its multipliers are zero (no constraint was imposed).
+    ``settle`` = (window, rel): the solve also stops once the objective fell by at most
+    rel·|f| over the last ``window`` iterations (status :data:`SETTLED_STATUS`).
     """
     state = problem.projected_state()
     obj = _Objective(state)
     hess = _ProjectedHessian(state)
-    cb = _Progress({"x": state.size, "g": 0, "p": 0}, monitor, to_theta=state.theta)
+    cb = _Progress({"x": state.size, "g": 0, "p": 0}, monitor, to_theta=state.theta, settle=settle)
     opts = _ipopt_options(settings, warm=False)
     opts["hess_lag"] = hess
     opts["iteration_callback"] = cb
@@ -611,6 +652,8 @@ def _solve_projected(
         raise monitor.error
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
+    if cb.settled and not monitor.interrupted:
+        status = SETTLED_STATUS
     p_opt = np.asarray(sol["x"]).ravel()
     theta = state.theta(p_opt) if np.all(np.isfinite(p_opt)) else problem.check_theta(theta0)
     del obj, hess, cb
@@ -852,7 +895,7 @@ def _solve_start(
             rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
             idx = np.sort(rng.choice(problem.x.shape[0], n_sub, replace=False))
             sub = FitProblem(problem.x[idx], problem.u[idx], settings)
-            res = _solve_projected(sub, settings, theta, monitor)
+            res = _solve_projected(sub, settings, theta, monitor, _SETTLE_SUBSET)
             iterations += res.iterations
             if monitor.interrupted:
                 return replace(res, theta=_project(problem, res.theta)), iterations, 0, "varpro"
@@ -863,7 +906,7 @@ def _solve_start(
             )
             if res.success:
                 theta = res.theta
-        res = _solve_projected(problem, settings, theta, monitor)
+        res = _solve_projected(problem, settings, theta, monitor, _SETTLE)
         iterations += res.iterations
         if monitor.interrupted:
             return res, iterations, 0, "varpro"
