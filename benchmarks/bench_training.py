@@ -22,8 +22,9 @@ Measured, in one run:
   iteration history on the full set: 2f = SSE + λ‖θ‖² ≥ SSE, so the time is an upper
   bound; the final SSE is exact);
 * gradient descent (fixed step, default η) for a wall-time budget at J = 15; its final SSE
-  is the GD target, and the ratio is GD's time over the time each IPOPT fit first reached
-  that SSE (same upper-bound rule);
+  is the GD target, and the ratio is GD's time over the wall time (initialisation included)
+  of the shortest fit of that path whose SSE is at most the target (iteration limit 1, 2,
+  4, … per solve);
 * the closed-loop e_max / e_rms (µm, true position, last period; noise seed 1) of the default
   network (OfflineRBFNN+FB) next to PID only.
 
@@ -118,6 +119,28 @@ def _time_to(run: dict[str, Any], target: float) -> float | None:
     if t is None and run["report"].sse <= target:
         t = run["wall_s"]
     return t
+
+
+def _confirm_time(
+    X: np.ndarray, U: np.ndarray, target: float, **params: Any
+) -> dict[str, Any] | None:
+    """Shortest fit (iteration limit 1, 2, 4, …, 256 per solve) whose SSE is ≤ ``target``.
+
+    Returns its iteration limit, SSE and wall time (initialisation included), or None.
+    """
+    k = 1
+    while k <= 256:
+        net = RBFNetwork(**params, max_iter=k)
+        t0 = time.perf_counter()
+        try:
+            rep = net.fit(X, U).fit_report_
+        except FitError as exc:
+            rep = exc.report
+        wall = time.perf_counter() - t0
+        if rep.sse <= target:
+            return {"max_iter": k, "iterations": rep.iterations, "sse_v2": rep.sse, "wall_s": wall}
+        k *= 2
+    return None
 
 
 def _closed_loop(stage: PiezoStage, pid: Any, net: RBFNetwork | None) -> dict[str, Any]:
@@ -221,7 +244,11 @@ def main() -> None:
             error = f" [{run['error']}]" if run["error"] else ""
             print(f"J = {j} {label}: {rep.summary()}{error}")
             t_ref = _time_to(run, target)
-            t_gd = _time_to(run, gd_rep.sse) if j == 15 else None
+            conf = None
+            if j == 15:
+                kw = {"method": "full"} if label == "before" else {}
+                conf = _confirm_time(X, U, gd_rep.sse, n_hidden=j, seed=0, **kw)
+            t_gd = None if conf is None else conf["wall_s"]
             rows.append(
                 {
                     "n_hidden": j,
@@ -238,6 +265,7 @@ def main() -> None:
                     "time_to_reference_s": t_ref,
                     "reference_met": t_ref is not None and t_ref <= TARGET_S[j],
                     "time_to_gd_sse_s": t_gd,
+                    "gd_sse_confirmed_by": conf,
                     "speedup_vs_gd": None if t_gd is None else gd_rep.wall_time_s / t_gd,
                 }
             )

@@ -91,8 +91,9 @@ def initial_theta(
     w_max_v : float, default 1000
         Bound on |w_j| in the linear least-squares fit of the weights (V).
     width_scales : tuple of float, default (1.0,)
-        Factors tried on the neighbour-distance widths; the one whose (unbounded) linear
-        least-squares fit of the weights has the lowest SSE is kept (the first on ties).
+        Factors tried on the neighbour-distance widths; the one whose (unbounded, normal
+        equations with a ridge at rounding level) linear least-squares fit of the weights
+        has the lowest SSE is kept (the first on ties).
 
     Returns
     -------
@@ -113,7 +114,9 @@ def initial_theta(
         sse = []
         for s in scales:
             h = _hidden(x, c, np.clip(s * nearest, *width_bounds))
-            resid = u - h @ np.linalg.lstsq(h, u, rcond=None)[0]
+            gram = h.T @ h
+            gram[np.diag_indices(n_hidden)] += 1e-12 * max(float(np.trace(gram)), 1.0)
+            resid = u - h @ np.linalg.solve(gram, h.T @ u)
             sse.append(float(resid @ resid))
         nearest = scales[int(np.argmin(sse))] * nearest
     b = np.clip(nearest, *width_bounds)

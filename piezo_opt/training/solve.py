@@ -12,12 +12,13 @@ Levenberg–Marquardt-adapted damping, IPOPT's adaptive barrier update, and a st
 objective has settled (status ``Objective_Settled``, see :data:`SETTLED_STATUS`). The
 centres are bounded to the data's range widened by it on either side. With more than
 2 × ``continuation_samples`` samples the reduced problem is first solved on a seeded random
-subset of that size and the full set is solved from its result. The initial widths are the
-neighbour distances times the factor of a small grid whose linear least-squares fit is
-best. If the result violates the output bounds on some sample (the reduced problem has no
-output constraint), or IPOPT failed, the full-space NLP below follows from its θ
-(``FitReport.method == 'varpro+full'``); a fit whose bounds hold is a KKT point of the full
-NLP with inactive output constraints (unless a centre sits on its bound).
+subset of that size and the full set is solved from its result; the initialisation then
+runs on that subset too. The initial widths are the neighbour distances times the factor of
+a small grid whose linear least-squares fit is best. If the result violates the output
+bounds on some sample (the reduced problem has no output constraint), or IPOPT failed, the
+full-space NLP below follows from its θ (``FitReport.method == 'varpro+full'``); a fit
+whose bounds hold is a KKT point of the full NLP with inactive output constraints (unless
+a centre sits on its bound).
 'full': the full-space NLP over all of θ, as described next.
 
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
@@ -878,23 +879,35 @@ def _feasibility_step(
     return None if best is None else best[1:]
 
 
+def _continuation_subset(problem: FitProblem, settings: FitSettings) -> FitProblem | None:
+    """Return the problem on the seeded continuation subset (None: no continuation)."""
+    n_sub, n = settings.continuation_samples, problem.x.shape[0]
+    if settings.method != "varpro" or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
+        return None
+    rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
+    idx = np.sort(rng.choice(n, n_sub, replace=False))
+    return FitProblem(problem.x[idx], problem.u[idx], settings)
+
+
 def _solve_start(
-    problem: FitProblem, settings: FitSettings, theta: np.ndarray, monitor: _FitMonitor
+    problem: FitProblem,
+    settings: FitSettings,
+    theta: np.ndarray,
+    monitor: _FitMonitor,
+    sub: FitProblem | None = None,
 ) -> tuple[_SolveResult, int, int, str]:
     """Solve from one start θ by ``settings.method``.
 
-    'varpro': the reduced problem first; if its θ violates the output bounds on some
+    'varpro': the reduced problem first (on the continuation subset ``sub`` first, if
+    given); if its θ violates the output bounds on some
     sample, or IPOPT failed, the full-space NLP (with refinement) follows from that θ.
     Returns the last solve, the iterations over all solves, the constraint samples of the
     last solve and the method label of :class:`FitReport`.
     """
     iterations = 0
     if settings.method == "varpro":
-        n_sub = settings.continuation_samples
-        if n_sub and problem.x.shape[0] > 2 * n_sub and n_sub >= problem.n_hidden:
-            rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
-            idx = np.sort(rng.choice(problem.x.shape[0], n_sub, replace=False))
-            sub = FitProblem(problem.x[idx], problem.u[idx], settings)
+        if sub is not None:
+            n_sub = sub.x.shape[0]
             res = _solve_projected(sub, settings, theta, monitor, _SETTLE_SUBSET)
             iterations += res.iterations
             if monitor.interrupted:
@@ -938,11 +951,13 @@ def _fit_nlp(
     best: tuple[float, _SolveResult, int, int] | None = None
     total_iter = 0
     n_starts = 1 if theta0 is not None else max(1, int(settings.n_starts))
+    sub = _continuation_subset(problem, settings)
     for start in range(n_starts):
         if monitor.interrupted:
             break
-        theta = _start(problem, settings, theta0, start)
-        res, iterations, n_cons, method = _solve_start(problem, settings, theta, monitor)
+        # with a continuation the initialisation (k-means++) runs on its subset
+        theta = _start(problem if sub is None else sub, settings, theta0, start)
+        res, iterations, n_cons, method = _solve_start(problem, settings, theta, monitor, sub)
         total_iter += iterations
         sse = problem.sse(res.theta)
         if best is None or (res.success and (not best[1].success or sse < best[0])):
