@@ -161,7 +161,7 @@ class ReproduceSettings:
     samples_per_freq : int
         Training samples per Table III frequency.
     max_iter : int
-        IPOPT iterations of the offline training.
+        IPOPT iteration limit of each solve of the offline training.
     refine_iterations : int
         Filtered-learning runs per training frequency before the offline training
         (:data:`~piezo_opt.learning.refined.REFINE_ITERATIONS`).
@@ -194,7 +194,7 @@ class ReproduceSettings:
 
     static_duration_s: float = 4.0
     samples_per_freq: int = 2000
-    max_iter: int = 150
+    max_iter: int = 500
     refine_iterations: int = REFINE_ITERATIONS
     features: str = "reference"
     capacity_candidates: tuple[int, ...] = CAPACITY_CANDIDATES

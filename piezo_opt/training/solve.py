@@ -3,6 +3,24 @@
 The problem (objective, width bounds, output bounds on a constraint set) is described in
 :mod:`piezo_opt.training.problem`; this module solves it.
 
+Methods. 'varpro' (default, variable projection): the output is linear in the weights, so
+for given centres and widths p = (C, b) the weights are solved exactly (ridge least squares,
+w*(p)) and IPOPT solves the reduced NLP min_p f(p, w*(p)) with the width bounds, using the
+Hessian of the reduced problem (the Schur complement of the full-space Hessian where that is
+positive definite, else of its Gauss–Newton part JᵀJ + diag λ) with a
+Levenberg–Marquardt-adapted damping, IPOPT's adaptive barrier update, and a stop once the
+objective has settled (status ``Objective_Settled``, see :data:`SETTLED_STATUS`). The
+centres are bounded to the data's range widened by it on either side. With more than
+2 × ``continuation_samples`` samples the reduced problem is first solved on a seeded random
+subset of that size and the full set is solved from its result; the initialisation then
+runs on that subset too. The initial widths are the neighbour distances times the factor of
+a small grid whose linear least-squares fit is best. If the result violates the output
+bounds on some sample (the reduced problem has no output constraint), or IPOPT failed, the
+full-space NLP below follows from its θ (``FitReport.method == 'varpro+full'``); a fit
+whose bounds hold is a KKT point of the full NLP with inactive output constraints (unless
+a centre sits on its bound).
+'full': the full-space NLP over all of θ, as described next.
+
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
 Hessians, IPOPT sees the objective through Python callbacks backed by compiled per-sample
 functions (C, cached on disk, mapped over chunks of 500 samples and written straight into
@@ -75,6 +93,7 @@ from piezo_opt.training.problem import (
     _LeastSquaresHessian,
     _LeastSquaresState,
     _Objective,
+    _ProjectedHessian,
 )
 
 __all__ = [
@@ -104,7 +123,45 @@ _WARM_START_OPTIONS: dict[str, Any] = {
 }
 
 
-_CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: Status of a variable projection solve stopped because its objective settled: it fell by
+#: at most 1e-5 relative over the last 25 iterations (:data:`_SETTLE`), i.e. the SSE still
+#: creeps down by less than ~4e-7 relative per iteration along a flat valley.
+SETTLED_STATUS = "Objective_Settled"
+
+
+_SETTLE = (25, 1e-5)
+
+
+#: The same rule for the continuation's subset, whose solve is only a start: 1e-4.
+_SETTLE_SUBSET = (25, 1e-4)
+
+
+_CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level", SETTLED_STATUS)
+
+
+#: ``FitReport.hessian`` of a variable projection fit.
+REDUCED_HESSIAN = "reduced"
+
+
+#: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
+#: objective changes by less than 1e-8 · max(1, |f|) with the scaled optimality error below
+#: 1e-2 (``Solved_To_Acceptable_Level``). The flat valleys of the centres and widths
+#: otherwise keep it creeping on for hundreds of iterations below the SSE's resolution.
+_PROJECTED_ACCEPTABLE: dict[str, Any] = {
+    "ipopt.acceptable_tol": 1e-2,
+    "ipopt.acceptable_obj_change_tol": 1e-8,
+    "ipopt.acceptable_iter": 15,
+}
+
+
+#: Width factors the 'varpro' initialisation tries (:func:`initial_theta`): on the default
+#: set the neighbour-distance widths are 2–4× too narrow (initial SSE 4–20× the best
+#: factor's at J = 15–60).
+_INIT_WIDTH_SCALES = (1.0, 1.5, 2.0, 3.0, 4.0)
+
+
+#: Seed stream of the continuation subset (apart from the initialisation's starts).
+_CONTINUATION_STREAM = 1_000_003
 
 
 #: Largest number of violating samples added to the weights QP per round (at least 4 J).
@@ -134,8 +191,10 @@ class FitReport:
     solver : str
         ``'ipopt'`` or ``'gradient-descent'``.
     status : str
-        Solver return status of the solve the model comes from, or ``'interrupted'``
-        (Ctrl-C; see :class:`FitInterrupted`).
+        Solver return status of the solve the model comes from, ``'Objective_Settled'``
+        (variable projection stopped because its objective fell by at most 1e-5 relative
+        over the last 25 iterations; counted as converged), or ``'interrupted'`` (Ctrl-C;
+        see :class:`FitInterrupted`).
     success : bool
         True if the model is usable: the output bounds hold on every training sample (to
         1e-6 V, after the feasibility step if one was taken) and the fit was not
@@ -143,7 +202,8 @@ class FitReport:
         ``Solved_To_Acceptable_Level``), stopped at its iteration or time budget, or failed
         with a usable iterate (``status`` tells which).
     converged : bool
-        True if the solver met its convergence tolerance.
+        True if the solver met its convergence tolerance (or acceptable level), or the
+        variable projection's objective settled.
     iterations : int
         Iterations over all solves.
     sse : float
@@ -159,7 +219,8 @@ class FitReport:
     n_constraint_samples : int
         Samples carrying an explicit output constraint in the last solve.
     hessian : str
-        Hessian used.
+        Hessian used: the ``hessian`` setting, or ``'reduced'`` for ``method='varpro'``
+        (the reduced problem's exact Hessian where positive definite, else Gauss–Newton).
     feasibility_step : str or None
         ``'weights-qp'`` if the weights were re-solved as a QP with the output bounds on
         every sample (centres and widths fixed), because the bounds were still violated
@@ -167,6 +228,11 @@ class FitReport:
     violation_before_step_v : float or None
         Largest violation of the output bounds before the feasibility step (V); None
         without one.
+    method : str
+        How θ was solved: ``'varpro'`` (IPOPT over the centres and widths, the weights
+        solved exactly; the output bounds held without a constraint), ``'varpro+full'``
+        (then the full-space NLP with the output constraints, from that iterate) or
+        ``'full'`` (the full-space NLP only).
     """
 
     solver: str
@@ -183,6 +249,7 @@ class FitReport:
     hessian: str
     feasibility_step: str | None = None
     violation_before_step_v: float | None = None
+    method: str = "full"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON)."""
@@ -196,8 +263,11 @@ class FitReport:
                 f", feasibility step {self.feasibility_step} (bound violation "
                 f"{self.violation_before_step_v:.2g} V before)"
             )
+        how = {"full": self.hessian, "varpro": "varpro"}.get(
+            self.method, f"{self.method}, {self.hessian}"
+        )
         return (
-            f"{self.solver} ({self.hessian}): {self.status}, {self.iterations} iterations, "
+            f"{self.solver} ({how}): {self.status}, {self.iterations} iterations, "
             f"SSE {self.sse:.6g} V², RMS {self.rms_v:.4g} V, max bound violation "
             f"{self.max_violation_v:.2g} V{step}, {self.wall_time_s:.2f} s, "
             f"{self.n_samples} samples"
@@ -277,6 +347,11 @@ class _FitMonitor:
                 out.append(theta)
         return out
 
+    def forget_iterates(self) -> None:
+        """Drop the iterates recorded so far (those of a solve on other data)."""
+        self.best_f = self._best_feasible_f = math.inf
+        self.best_theta = self._best_feasible = self._last = None
+
     def log(self, message: str) -> None:
         """Pass one message to ``log``."""
         if self._log is not None:
@@ -335,13 +410,29 @@ def _sigint_sets_flag(monitor: _FitMonitor) -> Iterator[None]:
 class _Progress(ca.Callback):
     """IPOPT iteration callback passing (iteration, θ, objective) to a :class:`_FitMonitor`.
 
+    ``to_theta`` maps the solver's variable to θ (the reduced problem's p = (C, b));
+    ``settle`` = (window, rel) also stops the solve once the objective fell by at most
+    rel·|f| over the last ``window`` iterations (``settled`` is then True).
+
     Returns 1 (IPOPT stops with ``User_Requested_Stop``) once the monitor asks to stop.
     """
 
-    def __init__(self, solver_sizes: dict[str, int], monitor: _FitMonitor):
+    def __init__(
+        self,
+        solver_sizes: dict[str, int],
+        monitor: _FitMonitor,
+        to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
+        settle: tuple[int, float] | None = None,
+    ):
         ca.Callback.__init__(self)
         self._monitor = monitor
+        self._to_theta = to_theta
         self.k = 0
+        #: (window, rel): stop once f fell by at most rel·|f| over ``window`` iterations.
+        self.settle = settle
+        #: True if the solve was stopped by that rule.
+        self.settled = False
+        self._f: list[float] = []
         self._sizes = solver_sizes
         self.construct("rbf_fit_progress", {})
 
@@ -365,9 +456,19 @@ class _Progress(ca.Callback):
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
         theta = np.array(arg[0], dtype=float).ravel()
+        if self._to_theta is not None:
+            theta = self._to_theta(theta)
         g = np.asarray(arg[2], dtype=float).ravel()
-        stop = self._monitor.iteration(self.k, theta, float(arg[1]), g)
+        f = float(arg[1])
+        stop = self._monitor.iteration(self.k, theta, f, g)
         self.k += 1
+        if self.settle is not None and not stop:
+            window, rel = self.settle
+            self._f.append(f)
+            if len(self._f) > window:
+                drop = self._f[-window - 1] - f
+                if math.isfinite(drop) and 0 <= drop <= rel * abs(f):
+                    self.settled = stop = True
         return [ca.DM(1 if stop else 0)]
 
 
@@ -510,6 +611,74 @@ def _solve(
     )
 
 
+def _solve_projected(
+    problem: FitProblem,
+    settings: FitSettings,
+    theta0: np.ndarray,
+    monitor: _FitMonitor,
+    settle: tuple[int, float] = (25, 1e-5),
+) -> _SolveResult:
+    """One IPOPT solve of the reduced problem over p = (C, b), the weights solved exactly.
+
+    Variable projection (see :class:`~piezo_opt.training.problem._ProjectedState`): the
+    width bounds are the only bounds; the output bounds are checked by the caller. The
+    result carries θ = (p, w*(p)); its multipliers are zero (no constraint was imposed).
+    ``settle`` = (window, rel): the solve also stops once the objective fell by at most
+    rel·|f| over the last ``window`` iterations (status :data:`SETTLED_STATUS`).
+    """
+    state = problem.projected_state()
+    obj = _Objective(state)
+    hess = _ProjectedHessian(state)
+    cb = _Progress({"x": state.size, "g": 0, "p": 0}, monitor, to_theta=state.theta, settle=settle)
+    opts = _ipopt_options(settings, warm=False)
+    opts["hess_lag"] = hess
+    opts["iteration_callback"] = cb
+    # as for the full-space Gauss–Newton Hessian: the watchdog's trial steps overshoot
+    opts["ipopt.watchdog_shortened_iter_trigger"] = 0
+    # the width bounds are seldom active: the monotone barrier's first subproblems
+    # (μ = 0.1) pull the widths to mid-range for ~100 iterations before μ drops
+    opts["ipopt.mu_strategy"] = "adaptive"
+    opts.update(_PROJECTED_ACCEPTABLE)
+    p = ca.MX.sym("p", state.size)
+    solver = ca.nlpsol("rbf_fit_projected", "ipopt", {"x": p, "f": obj(p)}, opts)
+    lbx, ubx = problem.projected_bounds()
+    p0 = np.clip(theta0[: state.size], lbx, ubx)
+    try:
+        sol = solver(x0=p0, lbx=lbx, ubx=ubx)
+    except KeyboardInterrupt:  # should CasADi pass it on instead of stopping IPOPT
+        monitor.interrupted = True
+        theta = state.theta(p0) if monitor.best_theta is None else monitor.best_theta
+        return _SolveResult(theta.copy(), "interrupted", False, cb.k, *_no_multipliers(problem))
+    if monitor.error is not None:
+        raise monitor.error
+    stats = solver.stats()
+    status = str(stats.get("return_status", "unknown"))
+    if cb.settled and not monitor.interrupted:
+        status = SETTLED_STATUS
+    p_opt = np.asarray(sol["x"]).ravel()
+    theta = state.theta(p_opt) if np.all(np.isfinite(p_opt)) else problem.check_theta(theta0)
+    del obj, hess, cb
+    return _SolveResult(
+        theta=theta,
+        status=status,
+        success=status in _USABLE_STATUS,
+        iterations=int(stats.get("iter_count", 0)),
+        lam_x=np.zeros(problem.n_theta),
+        lam_g=np.zeros(0),
+    )
+
+
+def _project(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
+    """θ with the weights re-solved exactly on ``problem``'s data (centres, widths kept)."""
+    lam_w = problem.lam_diag[5 * problem.n_hidden :]
+    return problem.residuals.project_weights(theta[: 5 * problem.n_hidden], lam_w)
+
+
+def _no_multipliers(problem: FitProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Zero multipliers (λ_x, λ_g) of a solve without constraints."""
+    return np.zeros(problem.n_theta), np.zeros(0)
+
+
 def fit_nlp(
     settings: FitSettings,
     x: np.ndarray,
@@ -576,7 +745,10 @@ def _start(
     if theta0 is not None:
         return problem.check_theta(theta0)
     rng = np.random.default_rng([int(settings.seed), start])
-    return initial_theta(problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng)
+    scales = _INIT_WIDTH_SCALES if settings.method == "varpro" else (1.0,)
+    return initial_theta(
+        problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng, width_scales=scales
+    )
 
 
 def _solve_and_refine(
@@ -707,6 +879,67 @@ def _feasibility_step(
     return None if best is None else best[1:]
 
 
+def _continuation_subset(problem: FitProblem, settings: FitSettings) -> FitProblem | None:
+    """Return the problem on the seeded continuation subset (None: no continuation)."""
+    n_sub, n = settings.continuation_samples, problem.x.shape[0]
+    if settings.method != "varpro" or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
+        return None
+    rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
+    idx = np.sort(rng.choice(n, n_sub, replace=False))
+    return FitProblem(problem.x[idx], problem.u[idx], settings)
+
+
+def _solve_start(
+    problem: FitProblem,
+    settings: FitSettings,
+    theta: np.ndarray,
+    monitor: _FitMonitor,
+    sub: FitProblem | None = None,
+) -> tuple[_SolveResult, int, int, str]:
+    """Solve from one start θ by ``settings.method``.
+
+    'varpro': the reduced problem first (on the continuation subset ``sub`` first, if
+    given); if its θ violates the output bounds on some
+    sample, or IPOPT failed, the full-space NLP (with refinement) follows from that θ.
+    Returns the last solve, the iterations over all solves, the constraint samples of the
+    last solve and the method label of :class:`FitReport`.
+    """
+    iterations = 0
+    if settings.method == "varpro":
+        if sub is not None:
+            n_sub = sub.x.shape[0]
+            res = _solve_projected(sub, settings, theta, monitor, _SETTLE_SUBSET)
+            iterations += res.iterations
+            if monitor.interrupted:
+                return replace(res, theta=_project(problem, res.theta)), iterations, 0, "varpro"
+            monitor.forget_iterates()
+            monitor.log(
+                f"continuation: {res.iterations} iterations ({res.status}) on {n_sub} of "
+                f"{problem.x.shape[0]} samples; solving on all of them"
+            )
+            if res.success:
+                theta = res.theta
+        res = _solve_projected(problem, settings, theta, monitor, _SETTLE)
+        iterations += res.iterations
+        if monitor.interrupted:
+            return res, iterations, 0, "varpro"
+        viol = problem.max_violation(res.theta)
+        if res.success and viol <= _VIOLATION_TOL_V:
+            return res, iterations, 0, "varpro"
+        why = (
+            f"the output bounds are violated by up to {viol:.2g} V"
+            if res.success
+            else f"IPOPT failed ({res.status})"
+        )
+        monitor.log(
+            f"variable projection ({res.iterations} iterations, {res.status}): {why}; "
+            "solving the full-space NLP with the output constraints from its iterate"
+        )
+        theta = res.theta
+    res, more, n_cons = _solve_and_refine(problem, settings, theta, monitor)
+    return res, iterations + more, n_cons, "full" if settings.method == "full" else "varpro+full"
+
+
 def _fit_nlp(
     settings: FitSettings,
     problem: FitProblem,
@@ -718,19 +951,23 @@ def _fit_nlp(
     best: tuple[float, _SolveResult, int, int] | None = None
     total_iter = 0
     n_starts = 1 if theta0 is not None else max(1, int(settings.n_starts))
+    sub = _continuation_subset(problem, settings)
     for start in range(n_starts):
         if monitor.interrupted:
             break
-        theta = _start(problem, settings, theta0, start)
-        res, iterations, n_cons = _solve_and_refine(problem, settings, theta, monitor)
+        # with a continuation the initialisation (k-means++) runs on its subset
+        theta = _start(problem if sub is None else sub, settings, theta0, start)
+        res, iterations, n_cons, method = _solve_start(problem, settings, theta, monitor, sub)
         total_iter += iterations
         sse = problem.sse(res.theta)
         if best is None or (res.success and (not best[1].success or sse < best[0])):
-            best = (sse, res, total_iter, n_cons)
-    sse, res, _, n_cons = best
+            best = (sse, res, n_cons, method)
+    sse, res, n_cons, method = best
     interrupted = monitor.interrupted
     status = "interrupted" if interrupted else res.status
-    report = functools.partial(_report, settings, problem, status, total_iter, n_cons, t0)
+    report = functools.partial(
+        _report, settings, problem, status, total_iter, n_cons, t0, method=method
+    )
     if res.success and not interrupted:
         if problem.max_violation(res.theta) <= _VIOLATION_TOL_V:
             return res.theta, report(res.theta, converged=res.status in _CONVERGED_STATUS, sse=sse)
@@ -779,6 +1016,7 @@ def _report(
     step: str | None = None,
     violation_before: float | None = None,
     sse: float | None = None,
+    method: str = "full",
 ) -> FitReport:
     """Build the :class:`FitReport` of θ (``sse`` in V² if known; ``t0``: fit start, s).
 
@@ -798,7 +1036,8 @@ def _report(
         wall_time_s=time.perf_counter() - t0,
         n_samples=int(problem.x.shape[0]),
         n_constraint_samples=int(n_cons),
-        hessian=str(settings.hessian),
+        hessian=REDUCED_HESSIAN if method == "varpro" else str(settings.hessian),
         feasibility_step=step,
         violation_before_step_v=violation_before,
+        method=method,
     )
