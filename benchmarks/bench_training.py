@@ -15,9 +15,10 @@ Measured, in one run:
   path of version 0.2.0) from the default initialisation, 5,000 iterations at J = 15 and
   ``--reference-iter-60`` (default 1,000; ~1 s per iteration) at J = 60; the target is an
   SSE within 1e-3 relative of its SSE, ``SSE ≤ (1 + 1e-3) SSE_ref``;
-* before: the full-space fit as it was the default (500 iterations; at J = 60
+* before: the full-space fit, the default (500 iterations; at J = 60
   ``--before-iter-60``, default 100);
-* after: the default fit (``method='varpro'``: variable projection with continuation);
+* after: the variable-projection fit (``method='varpro'``, with continuation; opt-in: it
+  extrapolates worse on the built-in stage, docs/design.md §7);
   its wall time, status, SSE, and the time at which it first reached the target (from its
   iteration history on the full set: 2f = SSE + λ‖θ‖² ≥ SSE, so the time is an upper
   bound; the final SSE is exact);
@@ -77,7 +78,7 @@ def _fit(X: np.ndarray, U: np.ndarray, **params: Any) -> dict[str, Any]:
     """Fit with IPOPT, recording (iteration, 2·objective, wall time, on the full set)."""
     net = RBFNetwork(**params)
     hist: list[tuple[int, float, float, bool]] = []
-    full = [params.get("method", "varpro") == "full" or X.shape[0] <= 2 * 3000]
+    full = [params.get("method", "full") == "full" or X.shape[0] <= 2 * 3000]
 
     def log(message: str) -> None:
         if message.startswith("continuation:"):
@@ -236,7 +237,7 @@ def main() -> None:
         before_iter = 500 if j == 15 else args.before_iter_60
         runs = {
             "before": _fit(X, U, n_hidden=j, method="full", max_iter=before_iter, seed=0),
-            "after": _fit(X, U, n_hidden=j, seed=0),
+            "after": _fit(X, U, n_hidden=j, method="varpro", seed=0),
         }
         nets[j] = runs["after"]["net"]
         for label, run in runs.items():

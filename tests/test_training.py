@@ -353,7 +353,7 @@ def test_cli_train_writes_a_loadable_model(recorded, tmp_path, capsys):
     assert rc == 0
     assert "IPOPT iteration    0" in captured.err and "IPOPT iteration   20" in captured.err
     assert "IPOPT iteration    5" not in captured.err
-    assert "ipopt (varpro)" in captured.out and str(out) in captured.out
+    assert "ipopt (least-squares)" in captured.out and str(out) in captured.out
     net = RBFNetwork.load(out)
     assert net.n_hidden == 7 and net.seed == 1
     traj = trajectories.sine(10.0, n_periods=1)
@@ -615,7 +615,7 @@ def test_a_failed_projection_goes_on_with_the_full_space_nlp(above_bound, monkey
     monkeypatch.setattr(solve, "_USABLE_STATUS", ())
     X, U = above_bound
     messages = []
-    net = RBFNetwork(6, seed=0, max_iter=30).fit(X, U, log=messages.append)
+    net = RBFNetwork(6, seed=0, max_iter=30, method="varpro").fit(X, U, log=messages.append)
     rep = net.fit_report_
     _assert_feasible(net, X, U)
     assert rep.method == "varpro+full" and rep.iterations == 60 and not rep.converged
@@ -736,7 +736,7 @@ def test_reduced_gradient_equals_central_finite_differences(small):
 
 def test_varpro_fit_meets_the_bounds_and_reports_honestly(small):
     X, U = small
-    net = RBFNetwork(9, seed=0).fit(X, U)
+    net = RBFNetwork(9, seed=0, method="varpro").fit(X, U)
     rep = net.fit_report_
     assert rep.method == "varpro" and rep.hessian == "reduced"
     assert rep.success and rep.converged
@@ -768,7 +768,7 @@ def test_varpro_and_full_space_reach_the_same_sse_from_the_same_start():
 def test_varpro_with_active_output_bounds_ends_in_the_full_space_nlp(above_bound):
     X, U = above_bound
     messages = []
-    net = RBFNetwork(6, seed=0, max_iter=100).fit(X, U, log=messages.append)
+    net = RBFNetwork(6, seed=0, max_iter=100, method="varpro").fit(X, U, log=messages.append)
     rep = net.fit_report_
     _assert_feasible(net, X, U)
     assert rep.method == "varpro+full" and rep.hessian == "least-squares"
@@ -782,7 +782,7 @@ def test_varpro_with_active_output_bounds_ends_in_the_full_space_nlp(above_bound
 def test_continuation_fits_a_subset_first_then_every_sample(small):
     X, U = small
     messages, seen = [], []
-    net = RBFNetwork(9, seed=0, continuation_samples=150).fit(
+    net = RBFNetwork(9, seed=0, method="varpro", continuation_samples=150).fit(
         X, U, log=messages.append, progress=lambda k, f: seen.append(k)
     )
     rep = net.fit_report_
@@ -790,11 +790,12 @@ def test_continuation_fits_a_subset_first_then_every_sample(small):
     assert rep.success and rep.method == "varpro" and rep.n_samples == 400
     assert seen.count(0) == 2 and rep.iterations == len(seen) - 2  # two solves
     assert rep.sse == pytest.approx(np.sum((U - net.predict(X)) ** 2), rel=1e-9)
-    again = RBFNetwork(9, seed=0, continuation_samples=150).fit(X, U)
+    again = RBFNetwork(9, seed=0, method="varpro", continuation_samples=150).fit(X, U)
     np.testing.assert_array_equal(again.theta_, net.theta_)  # seeded subset
     # no continuation at or below twice the subset size
     messages.clear()
-    RBFNetwork(9, seed=0, max_iter=5, continuation_samples=200).fit(X, U, log=messages.append)
+    net = RBFNetwork(9, seed=0, method="varpro", max_iter=5, continuation_samples=200)
+    net.fit(X, U, log=messages.append)
     assert not any(m.startswith("continuation") for m in messages)
 
 
@@ -803,7 +804,7 @@ def test_varpro_errors_still_raise(small):
     bad = X.copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="non-finite value at row 3"):
-        RBFNetwork(9).fit(bad, U)
+        RBFNetwork(9, method="varpro").fit(bad, U)
 
 
 def test_ipopt_failure_without_an_iterate_raises_fit_error(small, monkeypatch):
@@ -813,7 +814,7 @@ def test_ipopt_failure_without_an_iterate_raises_fit_error(small, monkeypatch):
     monkeypatch.setattr(solve, "_USABLE_STATUS", ())
     monkeypatch.setattr(solve._FitMonitor, "iteration", lambda self, k, theta, f, g: False)
     X, U = small
-    net = RBFNetwork(9, seed=0, max_iter=5)
+    net = RBFNetwork(9, seed=0, max_iter=5, method="varpro")
     with pytest.raises(FitError, match="IPOPT failed") as info:
         net.fit(X, U)
     assert info.value.report.method == "varpro+full" and not info.value.report.converged

@@ -62,8 +62,9 @@ class RBFNetwork:
         λ of eq. 15, one value or one per group (C, b, w).
     compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
         Feature compression (see :class:`FeatureScaler`); 'linear' is the paper's scaling.
-    method : {'varpro', 'full'}, default 'varpro'
-        How IPOPT solves the NLP. 'varpro' (variable projection): the output is linear in
+    method : {'full', 'varpro'}, default 'full'
+        How IPOPT solves the NLP. 'full': IPOPT over all of θ. 'varpro' (variable
+        projection, opt-in: it extrapolates worse, docs/design.md §7): the output is linear in
         the weights, so for given centres and widths they are solved exactly (ridge least
         squares) and IPOPT optimises only the centres and widths, with the Hessian of that
         reduced problem (Gauss–Newton where the exact one is indefinite); if the result
@@ -104,7 +105,7 @@ class RBFNetwork:
         output_bounds: tuple[float, float] = U_RANGE_V,
         regularization: float | tuple[float, float, float] = 1e-6,
         compress: str = "asinh",
-        method: str = "varpro",
+        method: str = "full",
         continuation_samples: int = 3000,
         hessian: str = "least-squares",
         max_iter: int = 500,

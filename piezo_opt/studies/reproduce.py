@@ -194,7 +194,7 @@ class ReproduceSettings:
 
     static_duration_s: float = 4.0
     samples_per_freq: int = 2000
-    max_iter: int = 500
+    max_iter: int = 150
     refine_iterations: int = REFINE_ITERATIONS
     features: str = "reference"
     capacity_candidates: tuple[int, ...] = CAPACITY_CANDIDATES

@@ -67,10 +67,12 @@ class FitSettings:
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT in the full-space solve (see
         :class:`~piezo_opt.rbf.network.RBFNetwork`).
-    method : {'varpro', 'full'}
-        'varpro': IPOPT over the centres and widths with the weights solved exactly for
-        each (variable projection, see :class:`_ProjectedState`), then the
-        full-space NLP only if the output bounds are violated; 'full': IPOPT over all of θ.
+    method : {'full', 'varpro'}
+        'full' (default): IPOPT over all of θ. 'varpro': IPOPT over the centres and widths
+        with the weights solved exactly for each (variable projection, see
+        :class:`_ProjectedState`), then the full-space NLP only if the output bounds are
+        violated — faster to a low SSE, but at λ = 1e-6 its weights grow large and partly
+        cancel, and the network extrapolates worse (docs/design.md §7).
     continuation_samples : int
         With 'varpro' and more than twice this many samples, the reduced problem is first
         solved on a seeded random subset of this many samples and the full set is solved
@@ -92,7 +94,7 @@ class FitSettings:
     output_bounds: tuple[float, float] = U_RANGE_V
     lambdas: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
     hessian: str = "least-squares"
-    method: str = "varpro"
+    method: str = "full"
     continuation_samples: int = 3000
     max_iter: int = 500
     tol: float = 1e-8
