@@ -13,7 +13,10 @@ Python step loop. Both give the same numbers on the built-in stage.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import numbers
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -216,16 +219,45 @@ def _closed_loop_step(stage: PiezoStage, fb_fun: ca.Function) -> ca.Function:
     )
 
 
+@functools.lru_cache(maxsize=16)
+def _function_digest(fun: ca.Function) -> str:
+    """SHA-256 of a serialized CasADi function (cached per function object)."""
+    return hashlib.sha256(fun.serialize().encode()).hexdigest()
+
+
 def _compiled_runner(stage: PiezoStage, fb_fun: ca.Function) -> ChunkedRunner:
     """Build (once per model structure) the compiled closed-loop runner."""
-    key = hashlib.sha256((repr(stage.params.structure) + fb_fun.serialize()).encode()).hexdigest()
-    if stage.use_compiler:
-        key += "-cc"
+    key = (stage.params.structure, _function_digest(fb_fun), stage.use_compiler)
     return memoize(
         "closed_loop",
         key,
         lambda: ChunkedRunner(_closed_loop_step(stage, fb_fun), use_compiler=stage.use_compiler),
     )
+
+
+_NOISE_CACHE: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+_NOISE_CACHE_SIZE = 8
+
+
+def _unit_noise(seed: object, n: int) -> np.ndarray:
+    """Return ``default_rng(seed).standard_normal(n)``, read-only, cached for integer seeds.
+
+    A study simulates many loops with the same seed and length; drawing the noise again
+    each time cost about a tenth of a compiled run. The few most recent draws are kept.
+    """
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):
+        return np.random.default_rng(seed).standard_normal(n)
+    key = (int(seed), int(n))
+    noise = _NOISE_CACHE.get(key)
+    if noise is None:
+        noise = np.random.default_rng(key[0]).standard_normal(n)
+        noise.setflags(write=False)
+        _NOISE_CACHE[key] = noise
+        while len(_NOISE_CACHE) > _NOISE_CACHE_SIZE:
+            _NOISE_CACHE.popitem(last=False)
+    else:
+        _NOISE_CACHE.move_to_end(key)
+    return noise
 
 
 def _run_compiled(
@@ -239,13 +271,15 @@ def _run_compiled(
     fb_fun = fb.casadi_function()
     runner = _compiled_runner(stage, fb_fun)
     n = trajectory.n_samples
-    rng = np.random.default_rng(stage.seed if seed is None else seed)
-    w = np.column_stack([trajectory.r, u_ff, rng.standard_normal(n)])
+    w = np.empty((n, 3))
+    w[:, 0] = trajectory.r
+    w[:, 1] = u_ff
+    w[:, 2] = _unit_noise(stage.seed if seed is None else seed, n)
     xc0 = np.zeros(fb_fun.size1_in(0))
     if hasattr(fb, "state"):
         xc0[:] = np.asarray(fb.state, dtype=float)
     x0 = np.concatenate([stage.x0, xc0, [y_initial_um]])
-    p = np.concatenate([stage.params.vector(), np.asarray(fb.params_vector(), dtype=float)])
+    p = np.concatenate([stage._p, np.asarray(fb.params_vector(), dtype=float)])
     out, _ = runner.run(x0, w, p)
     return out[:, 0], out[:, 1], out[:, 2], out[:, 3], int(out[:, 4].sum())
 

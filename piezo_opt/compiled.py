@@ -3,14 +3,21 @@
 A simulation of N samples is a recursion ``x[k+1], out[k] = step(x[k], w[k], p)``. This
 module turns a ``casadi.Function`` of that shape into a fast whole-run evaluator:
 
-* the step is wrapped in ``Function.mapaccum`` over a fixed *chunk* of samples, so one
-  compiled object serves signals of any length (the last chunk is padded and trimmed);
-* the chunk function is generated as C, compiled with the system C compiler (``-O3``) into a
-  shared object cached on disk by the hash of its source, and loaded with
-  ``casadi.external``; without a compiler (or if the build fails) the expanded SX function
-  runs in CasADi's virtual machine instead, with a warning;
-* data move through ``Function.buffer`` views of numpy arrays, avoiding the slow conversion
-  of large ``DM`` matrices.
+* with a C compiler, the step is generated as C and a loop over the whole record is
+  appended to the same source (:func:`compile_record`): one call runs all N samples, the
+  step inlined into the loop, the state double-buffered on the stack and the parameters
+  copied once. The shared object (``-O3``) is cached on disk by the hash of its source and
+  loaded with ``ctypes``;
+* without a compiler (or if the build fails) the step is wrapped in ``Function.mapaccum``
+  over a fixed *chunk* of samples and runs in CasADi's virtual machine, with a warning;
+  data move through ``Function.buffer`` views of numpy arrays, avoiding the slow
+  conversion of large ``DM`` matrices.
+
+Generated code calls ``fmin``/``fmax`` through CasADi's helpers; :func:`compile_function`
+replaces their bodies by inline comparisons that give the same bits as the C library for
+every input (signed zeros and NaN included) and builds with
+``-fno-semantic-interposition``, so the compiler inlines them instead of calling through
+the PLT (a play operator is one ``fmax`` and one ``fmin``).
 
 The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``.
 
@@ -22,6 +29,7 @@ filled on first use.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import shutil
@@ -39,14 +47,25 @@ import numpy as np
 __all__ = [
     "ChunkedMap",
     "ChunkedRunner",
+    "RecordLoop",
     "StepEvaluator",
     "cache_dir",
     "compile_function",
+    "compile_record",
+    "generated_source",
     "memoize",
     "process_cache",
 ]
 
-_CFLAGS = ("-O3", "-fPIC", "-shared")
+_CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-semantic-interposition")
+
+#: CasADi's ``fmin``/``fmax`` helpers call the C library; these bodies give the same bits
+#: for every pair of doubles (equal values, signed zeros included, return ``x``; a NaN
+#: argument returns the other one) and compile to an inline compare-and-select.
+_INLINE_MINMAX = (
+    (b"return fmax(x, y);", b"return (x >= y || y != y) ? x : y;"),
+    (b"return fmin(x, y);", b"return (x <= y || y != y) ? x : y;"),
+)
 
 
 def cache_dir() -> Path:
@@ -104,6 +123,60 @@ def _c_compiler() -> str | None:
     return None
 
 
+def generated_source(fun: ca.Function) -> bytes:
+    """Return the C source CasADi generates for ``fun``, ``fmin``/``fmax`` made inline.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        Function to generate (SX functions give the leanest code).
+
+    Returns
+    -------
+    bytes
+        The source of one translation unit exporting ``fun.name()`` with CasADi's calling
+        convention.
+    """
+    name = fun.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(fun)
+        gen.generate(tmp + os.sep)
+        source = Path(tmp, f"{name}.c").read_bytes()
+    for old, new in _INLINE_MINMAX:
+        source = source.replace(old, new)
+    return source
+
+
+def _shared_object(name: str, source: bytes) -> Path | None:
+    """Return the cached shared object of ``source``, building it first if needed.
+
+    None when there is no C compiler or the build fails (a ``RuntimeWarning`` says why).
+    """
+    cc = _c_compiler()
+    if cc is None:
+        warnings.warn(
+            "no C compiler found (gcc/cc, or $CC): running the CasADi virtual machine, "
+            "which is several times slower",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    digest = hashlib.sha256(source + " ".join((cc, *_CFLAGS)).encode()).hexdigest()[:16]
+    so_path = cache_dir() / f"{name}_{digest}.so"
+    if not so_path.exists():
+        try:
+            _build_shared_object(cc, name, source, so_path)
+        except (OSError, subprocess.CalledProcessError) as exc:
+            warnings.warn(
+                f"compiling {name!r} failed ({exc}); running the CasADi virtual machine",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return None
+    return so_path
+
+
 def compile_function(fun: ca.Function, *, use_compiler: bool = True) -> ca.Function:
     """Compile a CasADi function to a shared object and load it back.
 
@@ -123,35 +196,103 @@ def compile_function(fun: ca.Function, *, use_compiler: bool = True) -> ca.Funct
     """
     if not use_compiler:
         return fun
-    cc = _c_compiler()
-    if cc is None:
-        warnings.warn(
-            "no C compiler found (gcc/cc, or $CC): running the CasADi virtual machine, "
-            "which is several times slower",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        return fun
-    name = fun.name()
-    with tempfile.TemporaryDirectory() as tmp:
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fun)
-        gen.generate(tmp + os.sep)
-        source = Path(tmp, f"{name}.c").read_bytes()
-    digest = hashlib.sha256(source + " ".join((cc, *_CFLAGS)).encode()).hexdigest()[:16]
-    folder = cache_dir()
-    so_path = folder / f"{name}_{digest}.so"
-    if not so_path.exists():
-        try:
-            _build_shared_object(cc, name, source, so_path)
-        except (OSError, subprocess.CalledProcessError) as exc:
-            warnings.warn(
-                f"compiling {name!r} failed ({exc}); running the CasADi virtual machine",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            return fun
-    return ca.external(name, str(so_path))
+    so_path = _shared_object(fun.name(), generated_source(fun))
+    return fun if so_path is None else ca.external(fun.name(), str(so_path))
+
+
+_RECORD_LOOP = """
+/* Whole-record driver: x[k+1], out[k] = {name}(x[k], w[k], p) for k = 0 .. n-1. */
+CASADI_SYMBOL_EXPORT int {name}_record(const casadi_real* x0, const casadi_real* w,
+    const casadi_real* p, casadi_int n, casadi_real* out, casadi_real* x_final) {{
+  casadi_real xa[{nx}], xb[{nx}], pl[{np}], wk[{sz_w}];
+  casadi_real *xc = xa, *xn = xb, *t;
+  const casadi_real* arg[{sz_arg}];
+  casadi_real* res[{sz_res}];
+  casadi_int iw[{sz_iw}];
+  casadi_int i, k;
+  for (i = 0; i < {np_used}; ++i) pl[i] = p[i];
+  for (i = 0; i < {nx}; ++i) xa[i] = x0[i];
+  for (k = 0; k < n; ++k) {{
+    arg[0] = xc;
+    arg[1] = w + k * {nw};
+    arg[2] = pl;
+    res[0] = xn;
+    res[1] = out + k * {nout};
+    if ({name}(arg, res, iw, wk, 0)) return 1;
+    t = xc;
+    xc = xn;
+    xn = t;
+  }}
+  for (i = 0; i < {nx}; ++i) x_final[i] = xc[i];
+  return 0;
+}}
+"""
+
+
+class RecordLoop:
+    """A compiled loop that runs a step ``(x, w, p) -> (x_next, out)`` over a whole record.
+
+    Built by :func:`compile_record`; one call runs every sample in C.
+
+    Parameters
+    ----------
+    so_path : pathlib.Path
+        Shared object holding ``<name>_record``.
+    name : str
+        Name of the step function.
+    sizes : tuple of int
+        ``(nx, nw, np, nout)`` of the step.
+    """
+
+    def __init__(self, so_path: Path, name: str, sizes: tuple[int, int, int, int]) -> None:
+        self.so_path = so_path
+        self.nx, self.nw, self.np_, self.nout = sizes
+        self._lib = ctypes.CDLL(str(so_path))
+        fn = getattr(self._lib, f"{name}_record")
+        dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+        fn.argtypes = [dbl, dbl, dbl, ctypes.c_longlong, dbl, dbl]
+        fn.restype = ctypes.c_int
+        self._fn = fn
+
+    def __call__(
+        self, x0: np.ndarray, w: np.ndarray, p: np.ndarray, out: np.ndarray, x_final: np.ndarray
+    ) -> None:
+        """Run the loop: ``w`` (N, nw) and ``out`` (N, nout) C-contiguous float64, in place."""
+        if self._fn(x0, w, p, w.shape[0], out, x_final) != 0:
+            raise RuntimeError("the compiled record loop reported an evaluation error")
+
+
+def compile_record(step: ca.Function) -> RecordLoop | None:
+    """Compile ``step`` with a C loop over a whole record appended to its source.
+
+    Parameters
+    ----------
+    step : casadi.Function
+        Step ``(x[nx], w[nw], p[np]) -> (x_next[nx], out[nout])``.
+
+    Returns
+    -------
+    RecordLoop or None
+        The loaded loop, or None without a C compiler or when the build fails (a
+        ``RuntimeWarning`` says why).
+    """
+    name = step.name()
+    sizes = (step.size1_in(0), step.size1_in(1), step.size1_in(2), step.size1_out(1))
+    nx, nw, np_, nout = sizes
+    loop = _RECORD_LOOP.format(
+        name=name,
+        nx=max(nx, 1),
+        nw=nw,
+        np=max(np_, 1),
+        np_used=np_,
+        nout=nout,
+        sz_w=max(step.sz_w(), 1),
+        sz_arg=max(step.sz_arg(), 3),
+        sz_res=max(step.sz_res(), 2),
+        sz_iw=max(step.sz_iw(), 1),
+    )
+    so_path = _shared_object(f"{name}_record", generated_source(step) + loop.encode())
+    return None if so_path is None else RecordLoop(so_path, name, sizes)
 
 
 def _build_shared_object(cc: str, name: str, source: bytes, so_path: Path) -> None:
@@ -217,14 +358,19 @@ class StepEvaluator:
 
 
 class ChunkedRunner:
-    """Run a step function over a whole signal with a compiled ``mapaccum``.
+    """Run a step function over a whole signal: a compiled record loop, else ``mapaccum``.
+
+    With a C compiler the whole record runs in one call of a :class:`RecordLoop`; without
+    one (or with ``use_compiler=False``) the step is wrapped in ``Function.mapaccum`` over
+    ``chunk`` samples and evaluated chunk by chunk in CasADi's virtual machine. Both give
+    the same numbers.
 
     Parameters
     ----------
     step : casadi.Function
         Step function ``(x[nx], w[nw], p[np]) -> (x_next[nx], out[nout])``.
     chunk : int, default 1000
-        Samples per compiled ``mapaccum`` call.
+        Samples per ``mapaccum`` call of the virtual-machine path.
     use_compiler : bool, default True
         Compile to C when a compiler is present (else the CasADi virtual machine).
 
@@ -238,15 +384,16 @@ class ChunkedRunner:
         self.nw = step.size1_in(1)
         self.np_ = step.size1_in(2)
         self.nout = step.size1_out(1)
-        acc = step.mapaccum(f"{step.name()}_x{self.chunk}", self.chunk)
-        self.compiled = compile_function(acc, use_compiler=use_compiler)
-        self.is_compiled = self.compiled.is_a("External")
-        self._x0 = np.zeros(self.nx)
-        self._w = np.zeros((self.chunk, self.nw))
-        self._p = np.zeros((self.chunk, self.np_))
-        self._xs = np.zeros((self.chunk, self.nx))
-        self._out = np.zeros((self.chunk, self.nout))
-        self._bufs = _bind(self.compiled, [self._x0, self._w, self._p], [self._xs, self._out])
+        self.record = compile_record(step) if use_compiler else None
+        self.is_compiled = self.record is not None
+        if self.record is None:
+            acc = step.mapaccum(f"{step.name()}_x{self.chunk}", self.chunk)
+            self._x0 = np.zeros(self.nx)
+            self._w = np.zeros((self.chunk, self.nw))
+            self._p = np.zeros((self.chunk, self.np_))
+            self._xs = np.zeros((self.chunk, self.nx))
+            self._out = np.zeros((self.chunk, self.nout))
+            self._bufs = _bind(acc, [self._x0, self._w, self._p], [self._xs, self._out])
 
     def run(self, x0: np.ndarray, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Run the recursion over all rows of ``w``.
@@ -268,13 +415,24 @@ class ChunkedRunner:
             State after the last sample.
 
         """
-        w = np.asarray(w, dtype=float)
+        w = np.ascontiguousarray(w, dtype=float)
         n = w.shape[0]
         if w.ndim != 2 or w.shape[1] != self.nw:
             raise ValueError(f"w must have shape (N, {self.nw}), got {w.shape}")
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        p = np.ascontiguousarray(p, dtype=float)
+        if x0.shape != (self.nx,) or p.shape != (self.np_,):
+            raise ValueError(
+                f"x0 and p must have shapes ({self.nx},) and ({self.np_},), "
+                f"got {x0.shape} and {p.shape}"
+            )
         out = np.empty((n, self.nout))
+        if self.record is not None:
+            x_final = np.empty(self.nx)
+            self.record(x0, w, p, out, x_final)
+            return out, x_final
         self._x0[:] = x0
-        self._p[:] = np.asarray(p, dtype=float)[None, :]
+        self._p[:] = p[None, :]
         x_final = self._x0.copy()
         for start in range(0, n, self.chunk):
             stop = min(start + self.chunk, n)

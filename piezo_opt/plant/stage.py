@@ -206,12 +206,13 @@ class StageParams:
                 [self.u_min_v, self.u_max_v, self.fs_hz],
                 [first_order_pole(self.amplifier_bandwidth_hz, self.fs_hz)],
                 [first_order_pole(self.rate_filter_hz, self.fs_hz)],
-                [self.rate_gain, self.rate_scale_v_per_s],
+                [self.rate_gain, 1.0 / self.rate_scale_v_per_s],
                 self.play_thresholds_v,
                 self.play_weights,
                 self.deadzone_thresholds_v,
                 self.deadzone_weights,
                 [self.output_gain_um, self.gamma0(), self.creep_gamma],
+                [1.0 / (1.0 + len(self.creep_time_constants_s) * self.creep_gamma)],
                 first_order_pole(1.0 / (2.0 * np.pi * tau), self.fs_hz),
                 a_m.ravel(),
                 b_m,
@@ -230,7 +231,7 @@ def _param_layout(structure: tuple[int, int, int]) -> list[tuple[str, int]]:
         ("a_amp", 1),
         ("a_rate", 1),
         ("rate_gain", 1),
-        ("rate_scale", 1),
+        ("inv_rate_scale", 1),
         ("r", n_play),
         ("w", n_play),
         ("d", n_dz),
@@ -238,6 +239,7 @@ def _param_layout(structure: tuple[int, int, int]) -> list[tuple[str, int]]:
         ("k_out", 1),
         ("gamma0", 1),
         ("gamma", 1),
+        ("inv_creep_norm", 1),
         ("a_creep", n_creep),
         ("a_mode", 4),
         ("b_mode", 2),
@@ -259,6 +261,28 @@ def _state_size(structure: tuple[int, int, int]) -> int:
     return 2 + n_play + n_creep + 2
 
 
+def tanh_nonnegative(x: ca.SX) -> ca.SX:
+    """Return tanh(x) for x ≥ 0 as ``(1 − e) / (1 + e)`` with ``e = exp(−2x)``.
+
+    Agrees with ``tanh`` to a few 1e-16 in absolute terms (the rate widening adds
+    ``rate_gain · tanh`` to 1, so the absolute error is what counts) and compiles to one
+    ``exp`` and one division, which on the simulation's dependency chain is about half the
+    time of the C library's ``tanh``.
+
+    Parameters
+    ----------
+    x : casadi.SX
+        Argument, ≥ 0 (dimensionless).
+
+    Returns
+    -------
+    casadi.SX
+        tanh(x) in [0, 1).
+    """
+    e = ca.exp(-2 * x)
+    return (1 - e) / (1 + e)
+
+
 def _stage_update(x: ca.SX, u: ca.SX, p: ca.SX, structure: tuple[int, int, int]) -> ca.SX:
     """Symbolic state update for a saturated input ``u`` (V); returns the next state."""
     n_play, _, n_creep = structure
@@ -269,12 +293,14 @@ def _stage_update(x: ca.SX, u: ca.SX, p: ca.SX, structure: tuple[int, int, int])
     m = x[2 + n_play + n_creep :]
     v_next = q["a_amp"] * v + (1 - q["a_amp"]) * u
     rate_next = q["a_rate"] * v_rate + (1 - q["a_rate"]) * (v_next - v) * q["fs"]
-    widen = 1 + q["rate_gain"] * ca.tanh(ca.fabs(rate_next) / q["rate_scale"])
+    widen = 1 + q["rate_gain"] * tanh_nonnegative(ca.fabs(rate_next) * q["inv_rate_scale"])
     z_next = play_update(z, v_next, q["r"] * widen)
     gamma = deadzone_superposition(ca.dot(q["w"], z_next), q["d"], q["ws"])
     x_h = q["k_out"] * (gamma - q["gamma0"])
     c_next = q["a_creep"] * c + (1 - q["a_creep"]) * x_h
-    x_c = (x_h + q["gamma"] * ca.sum1(c_next)) / (1 + n_creep * q["gamma"])
+    # reciprocals of parameters come with the parameter vector: a division on the
+    # sample-to-sample dependency chain costs more than the whole creep chain
+    x_c = (x_h + q["gamma"] * ca.sum1(c_next)) * q["inv_creep_norm"]
     a_m = ca.reshape(q["a_mode"], 2, 2).T
     m_next = ca.mtimes(a_m, m) + q["b_mode"] * x_c
     return ca.vertcat(v_next, rate_next, z_next, c_next, m_next)
