@@ -345,6 +345,6 @@ def test_a_pool_that_breaks_between_two_submissions_keeps_the_case_queued():
             return object()
 
     queue, pending = deque(CASES[:3]), {}
-    assert _submit(BreaksOnSecondSubmit(), sweep_cases.toy_rows, queue, pending, 2) is True
+    assert _submit(BreaksOnSecondSubmit(), queue, pending, 2) is True
     assert list(pending.values()) == [CASES[0]]
     assert list(queue) == list(CASES[1:3])  # the case not submitted is first again

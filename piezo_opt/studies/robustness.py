@@ -87,6 +87,7 @@ __all__ = [
     "learning_verdict",
     "markdown_summary",
     "nominal_bundle",
+    "robustness_sweep",
     "run_robustness",
     "stage_cases",
     "summarise",
@@ -886,6 +887,57 @@ def _markdown_confusion(c: dict) -> list[str]:
 
 
 # -- the study -------------------------------------------------------------------------------
+def robustness_sweep(
+    bundle: NominalBundle,
+    config: RobustnessConfig,
+    journal_path: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: Any = None,
+    resume: bool = False,
+    progress: Callable[[int, int, str, str], None] | None = None,
+) -> SweepResult:
+    """Evaluate the bundle on every drawn stage with the sweep runner, journalled.
+
+    Maps :func:`evaluate_stage` over :func:`stage_cases` with
+    :func:`~piezo_opt.sweep.runner.run_sweep`; the journal's configuration is the study's
+    settings, the bundle's fingerprint and the code's, so a resumed sweep uses the same
+    controllers and code.
+
+    Parameters
+    ----------
+    bundle : NominalBundle
+        The nominal controllers (:func:`nominal_bundle`).
+    config : RobustnessConfig
+        Study settings.
+    journal_path : str or pathlib.Path
+        The sweep's journal.
+    workers, scheduler, resume, progress
+        As in :func:`~piezo_opt.sweep.runner.run_sweep`.
+
+    Returns
+    -------
+    SweepResult
+        All rows, counts and wall time (s).
+    """
+    sweep_config = {
+        "study": "robustness",
+        **config.to_dict(),
+        "controllers": bundle.fingerprint(),
+        "code": code_fingerprint(),
+    }
+    return run_sweep(
+        functools.partial(evaluate_stage, bundle=bundle, config=config),
+        stage_cases(config),
+        journal_path,
+        workers=workers,
+        scheduler=scheduler,
+        resume=resume,
+        config=sweep_config,
+        progress=progress,
+    )
+
+
 def run_robustness(
     out_dir: str | Path,
     config: RobustnessConfig | None = None,
@@ -927,21 +979,13 @@ def run_robustness(
     config = RobustnessConfig() if config is None else config
     out = Path(out_dir)
     bundle = nominal_bundle(config, progress=say)
-    sweep_config = {
-        "study": "robustness",
-        **config.to_dict(),
-        "controllers": bundle.fingerprint(),
-        "code": code_fingerprint(),
-    }
-    func = functools.partial(evaluate_stage, bundle=bundle, config=config)
-    result = run_sweep(
-        func,
-        stage_cases(config),
+    result = robustness_sweep(
+        bundle,
+        config,
         out / "robustness_journal.jsonl",
         workers=workers,
         scheduler=scheduler,
         resume=resume,
-        config=sweep_config,
         progress=progress,
     )
     result.write_csv(out / "robustness.csv")

@@ -212,6 +212,10 @@ _Func = Callable[[Case], list[dict[str, Any]]]
 def _run_local(func: _Func, todo: list[Case], workers: int, on_done: _OnDone) -> None:
     """Run the cases in this process (``workers == 1``) or in a pool of spawned processes.
 
+    A pool's workers receive ``func`` once, when they start (:func:`_init_worker`), and
+    then only the cases; each worker keeps one case queued behind the running one, so it
+    starts the next case without waiting for this process to journal the last.
+
     When a worker process dies (a signal, a crash in compiled code) the pool breaks: the
     cases that were in it are run again one at a time, each alone in a new one-process
     pool, so that only the case that kills its worker again is recorded as failed; then a
@@ -223,25 +227,58 @@ def _run_local(func: _Func, todo: list[Case], workers: int, on_done: _OnDone) ->
         return
     order = {case.case_id: i for i, case in enumerate(todo)}
     queue = deque(todo)
+    func_bytes = pickle.dumps(func)
     while queue:
-        for case in _run_pool(func, queue, workers, on_done, order):
-            _run_alone(func, case, on_done)
+        for case in _run_pool(func_bytes, queue, workers, on_done, order):
+            _run_alone(func_bytes, case, on_done)
 
 
-def _new_pool(workers: int) -> ProcessPoolExecutor:
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+#: The sweep function of this worker process: its pickle (set when the worker starts) and,
+#: after the first case, the function itself.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(func_bytes: bytes) -> None:
+    """Keep the pickled sweep function in this worker process (sent once per worker)."""
+    _WORKER.clear()
+    _WORKER["func_bytes"] = func_bytes
+
+
+def _run_worker_case(case: Case) -> _Entry:
+    """Run one case in a pool worker with the function it was started with.
+
+    The function is unpickled on the first case, so a module that cannot be imported in
+    the worker raises here, in the case's future, and is reported as such.
+    """
+    func = _WORKER.get("func")
+    if func is None:
+        func = _WORKER["func"] = pickle.loads(_WORKER["func_bytes"])
+    return _run_case(func, case)
+
+
+def _new_pool(func_bytes: bytes, workers: int) -> ProcessPoolExecutor:
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(func_bytes,),
+    )
 
 
 def _run_pool(
-    func: _Func, queue: deque[Case], workers: int, on_done: _OnDone, order: dict[str, int]
+    func_bytes: bytes,
+    queue: deque[Case],
+    workers: int,
+    on_done: _OnDone,
+    order: dict[str, int],
 ) -> list[Case]:
-    """Run queued cases in a pool, ``workers`` at a time; return those lost if it breaks."""
-    pool = _new_pool(workers)
+    """Run queued cases in a pool, two per worker in flight; return those lost if it breaks."""
+    pool = _new_pool(func_bytes, workers)
     pending: dict[Any, Case] = {}
     lost: list[Case] = []
     try:
         while (queue or pending) and not lost:
-            broken = _submit(pool, func, queue, pending, workers)
+            broken = _submit(pool, queue, pending, 2 * workers)
             if broken and not pending:
                 raise RuntimeError("the process pool broke before any case ran in it")
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -266,31 +303,30 @@ def _run_pool(
 
 def _submit(
     pool: ProcessPoolExecutor,
-    func: _Func,
     queue: deque[Case],
     pending: dict[Any, Case],
-    workers: int,
+    depth: int,
 ) -> bool:
-    """Submit queued cases until ``workers`` are in flight; return True if the pool broke.
+    """Submit queued cases until ``depth`` are in flight; return True if the pool broke.
 
     The pool can break between two submissions (a worker died after the last wait): the
     case that could not be submitted goes back to the front of the queue.
     """
-    while queue and len(pending) < workers:
+    while queue and len(pending) < depth:
         case = queue.popleft()
         try:
-            pending[pool.submit(_run_case, func, case)] = case
+            pending[pool.submit(_run_worker_case, case)] = case
         except BrokenProcessPool:
             queue.appendleft(case)
             return True
     return False
 
 
-def _run_alone(func: _Func, case: Case, on_done: _OnDone) -> None:
+def _run_alone(func_bytes: bytes, case: Case, on_done: _OnDone) -> None:
     """Run one case alone in a new one-process pool; a dead worker fails the case."""
-    pool = _new_pool(1)
+    pool = _new_pool(func_bytes, 1)
     try:
-        entry = pool.submit(_run_case, func, case).result()
+        entry = pool.submit(_run_worker_case, case).result()
     except BrokenProcessPool:
         entry = _failed_entry(
             case,
