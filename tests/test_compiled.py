@@ -1,0 +1,150 @@
+"""The compiled record loop against the reference paths, to round-off."""
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from piezo_opt.closed_loop import _closed_loop_step, _unit_noise, simulate
+from piezo_opt.compiled import ChunkedRunner, compile_function
+from piezo_opt.control.pid import DiscretePID, PIDGains
+from piezo_opt.plant.dynamics import first_order_pole, mode_zoh
+from piezo_opt.plant.stage import PiezoStage, StageParams, tanh_nonnegative
+from piezo_opt.signals import trajectories
+
+
+@pytest.fixture(scope="module")
+def loop():
+    """A closed-loop step (stage + PI), its x0, p and a 100 Hz record with noise."""
+    stage = PiezoStage(seed=0)
+    pid = DiscretePID(PIDGains(kp=0.02, ki=400.0, fs_hz=stage.fs))
+    fb_fun = pid.casadi_function()
+    step = _closed_loop_step(stage, fb_fun)
+    traj = trajectories.sine(100.0, n_periods=3, fs_hz=stage.fs)
+    n = traj.n_samples
+    w = np.column_stack([traj.r, np.full(n, 1.0), np.random.default_rng(3).standard_normal(n)])
+    x0 = np.concatenate([stage.x0, np.zeros(fb_fun.size1_in(0)), [0.0]])
+    p = np.concatenate([stage.params.vector(), pid.params_vector()])
+    return step, x0, w, p
+
+
+def test_record_loop_matches_the_virtual_machine(loop):
+    step, x0, w, p = loop
+    compiled = ChunkedRunner(step)
+    assert compiled.is_compiled
+    vm = ChunkedRunner(step, chunk=250, use_compiler=False)
+    assert not vm.is_compiled
+    out_c, xf_c = compiled.run(x0, w, p)
+    out_v, xf_v = vm.run(x0, w, p)
+    np.testing.assert_allclose(out_c, out_v, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(xf_c, xf_v, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [0, 1, 249, 251])
+def test_record_loop_any_length_and_state_carry(loop, n):
+    """Lengths around a chunk; two halves run back to back give the whole run."""
+    step, x0, w, p = loop
+    compiled, vm = ChunkedRunner(step), ChunkedRunner(step, chunk=250, use_compiler=False)
+    out_c, xf_c = compiled.run(x0, w[:n], p)
+    out_v, xf_v = vm.run(x0, w[:n], p)
+    assert out_c.shape == (n, 5)
+    np.testing.assert_allclose(out_c, out_v, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(xf_c, xf_v, rtol=0, atol=1e-12)
+    half = n // 2
+    first, x_mid = compiled.run(x0, w[:half], p)
+    second, x_end = compiled.run(x_mid, w[half:n], p)
+    np.testing.assert_array_equal(np.vstack([first, second]), out_c)
+    np.testing.assert_array_equal(x_end, xf_c)
+
+
+def test_record_loop_rejects_bad_shapes(loop):
+    step, x0, w, p = loop
+    runner = ChunkedRunner(step)
+    with pytest.raises(ValueError, match="w must have shape"):
+        runner.run(x0, w[:, :2], p)
+    with pytest.raises(ValueError, match="x0 and p must have shapes"):
+        runner.run(x0[:-1], w, p)
+
+
+def test_inline_fmin_fmax_give_the_c_library_bits():
+    """Signed zeros, NaN and infinities: the compiled helpers return what the VM returns."""
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    fun = ca.Function("minmax_bits", [x, y], [ca.fmax(x, y), ca.fmin(x, y)])
+    compiled = compile_function(fun)
+    assert compiled.is_a("External")
+    values = [-0.0, 0.0, 1.0, -1.0, math.nan, math.inf, -math.inf, 1e-300]
+    for a in values:
+        for b in values:
+            got = [float(v) for v in compiled(a, b)]
+            ref = [float(v) for v in fun(a, b)]
+            for g, r in zip(got, ref, strict=True):
+                assert (math.isnan(g) and math.isnan(r)) or (
+                    g == r and math.copysign(1, g) == math.copysign(1, r)
+                ), (a, b, got, ref)
+
+
+def test_tanh_exp_form_agrees_with_tanh():
+    x = ca.SX.sym("x")
+    fun = ca.Function("tanh_exp_form", [x], [tanh_nonnegative(x)])
+    grid = np.concatenate([[0.0, 1e-300, 1e-12], np.linspace(0.0, 2.0, 2001), [5.0, 20.0, 400.0]])
+    got = np.array([float(fun(v)) for v in grid])
+    np.testing.assert_allclose(got, np.tanh(grid), rtol=0, atol=4e-16)
+
+
+def _numpy_stage(prm: StageParams, u: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Measured position (µm) after each sample, straight from the module docstring's chain.
+
+    The formulas of ``piezo_opt.plant.stage`` with ``tanh`` and the divisions as written
+    there (the compiled model multiplies by reciprocals and uses the exp form of tanh).
+    """
+    r, wts = np.asarray(prm.play_thresholds_v), np.asarray(prm.play_weights)
+    d, ws = np.asarray(prm.deadzone_thresholds_v), np.asarray(prm.deadzone_weights)
+    tau = np.asarray(prm.creep_time_constants_s)
+    a_amp = first_order_pole(prm.amplifier_bandwidth_hz, prm.fs_hz)
+    a_rate = first_order_pole(prm.rate_filter_hz, prm.fs_hz)
+    a_c = first_order_pole(1.0 / (2.0 * np.pi * tau), prm.fs_hz)
+    a_m, b_m = mode_zoh(prm.mode_freq_hz, prm.mode_damping, prm.fs_hz)
+    v, rate, z, c, m = 0.0, 0.0, r.copy(), np.zeros(tau.size), np.zeros(2)
+    y = np.empty(u.size)
+    for k, uk in enumerate(np.clip(u, prm.u_min_v, prm.u_max_v)):
+        v_next = a_amp * v + (1 - a_amp) * uk
+        rate = a_rate * rate + (1 - a_rate) * (v_next - v) * prm.fs_hz
+        v = v_next
+        widen = 1 + prm.rate_gain * np.tanh(abs(rate) / prm.rate_scale_v_per_s)
+        z = np.maximum(v - r * widen, np.minimum(v + r * widen, z))
+        gamma = float(np.dot(ws, np.maximum(np.dot(wts, z) - d, 0.0)))
+        x_h = prm.output_gain_um * (gamma - prm.gamma0())
+        c = a_c * c + (1 - a_c) * x_h
+        x_c = (x_h + prm.creep_gamma * c.sum()) / (1 + tau.size * prm.creep_gamma)
+        m = a_m @ m + b_m * x_c
+        y[k] = m[0] + prm.sensor_noise_um * noise[k]
+    return y
+
+
+def test_compiled_stage_matches_the_numpy_formulas_to_round_off():
+    stage = PiezoStage(seed=5)
+    t = np.arange(3000) / stage.fs
+    u = 5.0 + 5.5 * np.sin(2 * np.pi * 150.0 * t) * np.minimum(1.0, 40.0 * t)
+    res = stage.simulate(u, seed=5)
+    ref = _numpy_stage(stage.params, u, np.random.default_rng(5).standard_normal(u.size))
+    assert res.n_saturated > 0  # the range is exercised
+    np.testing.assert_allclose(res.y_um, ref, rtol=0, atol=1e-9)
+
+
+def test_noise_is_cached_only_for_integer_seeds():
+    a, b = _unit_noise(7, 100), _unit_noise(7, 100)
+    assert a is b and not a.flags.writeable
+    np.testing.assert_array_equal(a, np.random.default_rng(7).standard_normal(100))
+    assert not np.array_equal(_unit_noise(None, 100), _unit_noise(None, 100))
+
+
+def test_simulate_is_repeatable_with_the_cached_noise():
+    stage = PiezoStage(seed=2)
+    traj = trajectories.sine(50.0, n_periods=2, fs_hz=stage.fs)
+    pid = DiscretePID(PIDGains(kp=0.02, ki=400.0, fs_hz=stage.fs))
+    first = simulate(stage, traj, feedback=pid)
+    again = simulate(stage, traj, feedback=pid)
+    step = simulate(stage, traj, feedback=pid, path="step")
+    np.testing.assert_array_equal(first.y, again.y)
+    np.testing.assert_allclose(first.y, step.y, rtol=0, atol=1e-12)
