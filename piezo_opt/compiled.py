@@ -17,7 +17,10 @@ Generated code calls ``fmin``/``fmax`` through CasADi's helpers; :func:`compile_
 replaces their bodies by inline comparisons that give the same bits as the C library for
 every input (signed zeros and NaN included) and builds with
 ``-fno-semantic-interposition``, so the compiler inlines them instead of calling through
-the PLT (a play operator is one ``fmax`` and one ``fmin``).
+the PLT (a play operator is one ``fmax`` and one ``fmin``), and with ``-fno-math-errno``
+(``sqrt`` inline; no math function sets ``errno``, which nothing here reads). Neither
+changes a result bit; there is no ``-ffast-math`` and no ``-march``, so the objects give
+the same numbers on every x86-64 machine.
 
 The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``.
 
@@ -57,7 +60,7 @@ __all__ = [
     "process_cache",
 ]
 
-_CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-semantic-interposition")
+_CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-semantic-interposition", "-fno-math-errno")
 
 #: CasADi's ``fmin``/``fmax`` helpers call the C library; these bodies give the same bits
 #: for every pair of doubles (equal values, signed zeros included, return ``x``; a NaN
