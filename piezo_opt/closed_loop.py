@@ -7,8 +7,9 @@ applies it for one sample. Every controller of a study is a feedforward signal p
 optional feedback block run through this one function, so their numbers are comparable.
 
 On the built-in :class:`~piezo_opt.plant.stage.PiezoStage` the whole loop (feedforward signal,
-feedback law and stage) runs as one compiled CasADi ``mapaccum``; any other Plant runs in a
-Python step loop. Both give the same numbers on the built-in stage.
+feedback law and stage) runs in one call of a compiled record loop
+(:class:`~piezo_opt.compiled.RecordLoop`); any other Plant runs in a Python step loop. Both
+give the same numbers on the built-in stage.
 """
 
 from __future__ import annotations

@@ -545,7 +545,7 @@ class PiezoStage:
         """Run the stage open loop over a whole control signal.
 
         Gives exactly what ``reset(seed)`` followed by ``step(u[k])`` for every k returns,
-        at a fraction of the cost (compiled ``mapaccum``). The stage's own stepping state
+        at a fraction of the cost (one compiled record loop). The stage's own stepping state
         is not touched.
 
         Parameters
