@@ -206,12 +206,12 @@ def compile_function(fun: ca.Function, *, use_compiler: bool = True) -> ca.Funct
 _RECORD_LOOP = """
 /* Whole-record driver: x[k+1], out[k] = {name}(x[k], w[k], p) for k = 0 .. n-1. */
 CASADI_SYMBOL_EXPORT int {name}_record(const casadi_real* x0, const casadi_real* w,
-    const casadi_real* p, casadi_int n, casadi_real* out, casadi_real* x_final) {{
-  casadi_real xa[{nx}], xb[{nx}], pl[{np}], wk[{sz_w}];
+    const casadi_real* p, casadi_int n, casadi_real* out, casadi_real* x_final,
+    casadi_int* iw, casadi_real* wk) {{
+  casadi_real xa[{nx}], xb[{nx}], pl[{np}];
   casadi_real *xc = xa, *xn = xb, *t;
   const casadi_real* arg[{sz_arg}];
   casadi_real* res[{sz_res}];
-  casadi_int iw[{sz_iw}];
   casadi_int i, k;
   for (i = 0; i < {np_used}; ++i) pl[i] = p[i];
   for (i = 0; i < {nx}; ++i) xa[i] = x0[i];
@@ -245,23 +245,31 @@ class RecordLoop:
         Name of the step function.
     sizes : tuple of int
         ``(nx, nw, np, nout)`` of the step.
+    work : tuple of int
+        ``(sz_iw, sz_w)``: integer and real work entries of the step.
     """
 
-    def __init__(self, so_path: Path, name: str, sizes: tuple[int, int, int, int]) -> None:
+    def __init__(
+        self, so_path: Path, name: str, sizes: tuple[int, int, int, int], work: tuple[int, int]
+    ) -> None:
         self.so_path = so_path
         self.nx, self.nw, self.np_, self.nout = sizes
         self._lib = ctypes.CDLL(str(so_path))
         fn = getattr(self._lib, f"{name}_record")
         dbl = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-        fn.argtypes = [dbl, dbl, dbl, ctypes.c_longlong, dbl, dbl]
+        ints = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+        fn.argtypes = [dbl, dbl, dbl, ctypes.c_longlong, dbl, dbl, ints, dbl]
         fn.restype = ctypes.c_int
         self._fn = fn
+        # the step's work arrays live here, not on the C stack (MX steps can need many)
+        self._iw = np.zeros(max(work[0], 1), dtype=np.int64)
+        self._wk = np.zeros(max(work[1], 1))
 
     def __call__(
         self, x0: np.ndarray, w: np.ndarray, p: np.ndarray, out: np.ndarray, x_final: np.ndarray
     ) -> None:
         """Run the loop: ``w`` (N, nw) and ``out`` (N, nout) C-contiguous float64, in place."""
-        if self._fn(x0, w, p, w.shape[0], out, x_final) != 0:
+        if self._fn(x0, w, p, w.shape[0], out, x_final, self._iw, self._wk) != 0:
             raise RuntimeError("the compiled record loop reported an evaluation error")
 
 
@@ -289,13 +297,12 @@ def compile_record(step: ca.Function) -> RecordLoop | None:
         np=max(np_, 1),
         np_used=np_,
         nout=nout,
-        sz_w=max(step.sz_w(), 1),
         sz_arg=max(step.sz_arg(), 3),
         sz_res=max(step.sz_res(), 2),
-        sz_iw=max(step.sz_iw(), 1),
     )
     so_path = _shared_object(f"{name}_record", generated_source(step) + loop.encode())
-    return None if so_path is None else RecordLoop(so_path, name, sizes)
+    work = (step.sz_iw(), step.sz_w())
+    return None if so_path is None else RecordLoop(so_path, name, sizes, work)
 
 
 def _build_shared_object(cc: str, name: str, source: bytes, so_path: Path) -> None:

@@ -148,3 +148,20 @@ def test_simulate_is_repeatable_with_the_cached_noise():
     step = simulate(stage, traj, feedback=pid, path="step")
     np.testing.assert_array_equal(first.y, again.y)
     np.testing.assert_allclose(first.y, step.y, rtol=0, atol=1e-12)
+
+
+def test_record_loop_of_an_mx_step_with_work_arrays():
+    """An MX step (work arrays, sub-functions) runs the same compiled as in the VM."""
+    x, w, p = ca.MX.sym("x", 3), ca.MX.sym("w", 2), ca.MX.sym("p", 9)
+    a = ca.reshape(p, 3, 3)
+    inner = ca.Function("inner", [x], [ca.sin(x) * 0.5])
+    x_next = ca.mtimes(a, inner(x)) + ca.vertcat(w, ca.fmax(w[0], w[1]))
+    step = ca.Function("mx_record_step", [x, w, p], [x_next, ca.vertcat(ca.sum1(x), x[0] * w[1])])
+    assert step.sz_w() > 0
+    rng = np.random.default_rng(0)
+    pv = 0.4 * rng.standard_normal(9)
+    wv = rng.standard_normal((300, 2))
+    out_c, xf_c = ChunkedRunner(step).run(np.ones(3), wv, pv)
+    out_v, xf_v = ChunkedRunner(step, chunk=64, use_compiler=False).run(np.ones(3), wv, pv)
+    np.testing.assert_allclose(out_c, out_v, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(xf_c, xf_v, rtol=0, atol=1e-12)
