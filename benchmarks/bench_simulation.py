@@ -14,8 +14,10 @@ Paths, all on the same step function and measured in the same run:
 
 The profile splits a ``simulate`` call into the record loop (C), the Python and numpy
 around it, and shows what the noise draw costs when it is not cached; inside the loop, the
-stage alone (open loop) against stage + controller, and the step with the C library's
-``tanh`` in place of its exp form (:func:`piezo_opt.plant.stage.tanh_nonnegative`).
+stage alone (open loop) against stage + controller, the step with the C library's ``tanh``
+in place of its exp form (:func:`piezo_opt.plant.stage.tanh_nonnegative`), and the step
+with CasADi's ``fmin``/``fmax`` helpers calling the C library (through the PLT) instead of
+inline.
 Targets: ``simulate`` ≥ 10,000,000 samples/s and ≥ 100× the step path.
 """
 
@@ -31,6 +33,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from piezo_opt import compiled as compiled_module
 from piezo_opt.closed_loop import _closed_loop_step, _compiled_runner, simulate
 from piezo_opt.compiled import ChunkedRunner, _bind, compile_function
 from piezo_opt.control.design import design_for_stage
@@ -103,6 +106,16 @@ def _libm_tanh_runner(fb_fun: ca.Function) -> ChunkedRunner:
         stage_module.tanh_nonnegative = exp_form
 
 
+def _libm_minmax_runner(step: ca.Function) -> ChunkedRunner:
+    """The closed-loop record loop with CasADi's ``fmin``/``fmax`` calling the C library."""
+    inline = compiled_module._INLINE_MINMAX
+    compiled_module._INLINE_MINMAX = ()
+    try:
+        return ChunkedRunner(step)
+    finally:
+        compiled_module._INLINE_MINMAX = inline
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=15)
@@ -129,7 +142,9 @@ def main() -> None:
     agreement = float(np.max(np.abs(out_ref - out_new)))
     stage_runner = ChunkedRunner(stage_step_function(stage.params.structure))
     w_stage = np.column_stack([res.u, w[:, 2]])
+    p_stage = stage.params.vector()
     tanh_runner = _libm_tanh_runner(fb_fun)
+    minmax_runner = _libm_minmax_runner(step)
 
     rep = args.repeat
     few = max(2, rep // 5)
@@ -144,9 +159,10 @@ def main() -> None:
             _time(lambda: np.random.default_rng(0).standard_normal(n), rep), n
         ),
         "stage alone (C loop)": _row(
-            _time(lambda: stage_runner.run(stage.x0, w_stage, stage.params.vector()), rep), n
+            _time(lambda: stage_runner.run(stage.x0, w_stage, p_stage), rep), n
         ),
         "loop with libm tanh (C)": _row(_time(lambda: tanh_runner.run(x0, w, p), rep), n),
+        "loop, fmin/fmax via PLT (C)": _row(_time(lambda: minmax_runner.run(x0, w, p), rep), n),
     }
     sim = paths["simulate"]
     python_s = sim["best_s"] - profile["record loop (C)"]["best_s"]
@@ -189,9 +205,9 @@ def main() -> None:
             f"{row['samples_per_s']:>12.3g} {row['ns_per_sample']:>10.0f}"
         )
     print("\nwhere the time goes (best of the repeats)")
-    print(f"{'part':<26} {'ms':>8} {'ns/sample':>10}")
+    print(f"{'part':<28} {'ms':>8} {'ns/sample':>10}")
     for part, row in profile.items():
-        print(f"{part:<26} {1e3 * row['best_s']:>8.3f} {row['ns_per_sample']:>10.1f}")
+        print(f"{part:<28} {1e3 * row['best_s']:>8.3f} {row['ns_per_sample']:>10.1f}")
     t = result["targets"]
     print(
         f"\nsimulate: {sim['samples_per_s']:.3g} samples/s (target >= {TARGET_SAMPLES_PER_S:.0e}: "
