@@ -348,3 +348,16 @@ def test_a_pool_that_breaks_between_two_submissions_keeps_the_case_queued():
     assert _submit(BreaksOnSecondSubmit(), queue, pending, 2) is True
     assert list(pending.values()) == [CASES[0]]
     assert list(queue) == list(CASES[1:3])  # the case not submitted is first again
+
+
+def test_a_function_the_workers_cannot_import_raises_a_clear_error(tmp_path, monkeypatch):
+    """The workers unpickle the function on their first case: an import error there is a
+    RuntimeError naming the case, and the journal keeps what finished."""
+    import sys
+    import types
+
+    module = types.ModuleType("sweep_cases_only_here")
+    exec("def rows(case):\n    return [{'x': 1.0}]\n", module.__dict__)
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    with pytest.raises(RuntimeError, match="could not run on a worker process"):
+        run_sweep(module.rows, CASES[:3], tmp_path / "j.jsonl", workers=2)
