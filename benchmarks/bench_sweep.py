@@ -8,17 +8,21 @@ nominal bundle is built once and shared by both runs, which go through the study
 sweep (:func:`piezo_opt.studies.robustness.robustness_sweep`). The 1-worker run is the
 reference. Checks that both tables are byte-identical. Targets (200 units): ≤ 300 s on 2
 workers and a speed-up ≥ 1.8×; with fewer units the 200-unit time is projected linearly
-and labelled as a projection. The machine's load average is printed: on a shared machine
-other processes take cores from the workers.
+and labelled as a projection. On a shared machine other processes take cores from the
+workers: the load average is printed, and before and after the sweeps the speed-up that N
+processes get on a fixed CPU-bound task (:func:`machine_speedup`), the ceiling of the
+sweep's own speed-up at that time.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import platform
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from piezo_opt.blas import single_threaded_blas
@@ -28,6 +32,30 @@ from piezo_opt.studies.robustness import RobustnessConfig, nominal_bundle, robus
 TARGET_UNITS = 200
 TARGET_WALL_S = 300.0
 TARGET_SPEEDUP = 1.8
+
+
+def _spin(n: int) -> float:
+    """A fixed CPU-bound task (pure Python arithmetic); returns its own wall time (s)."""
+    t0 = time.perf_counter()
+    x = 0.0
+    for i in range(n):
+        x = (x + i * 1e-9) * 0.999999
+    return time.perf_counter() - t0
+
+
+def machine_speedup(workers: int, n: int = 20_000_000) -> dict[str, float]:
+    """How much ``workers`` processes gain on this machine now: the ceiling of a sweep.
+
+    Runs the same task once alone and once in each of ``workers`` processes at the same
+    time (spawned, started before the timing); ``speedup = workers · t_alone / t_together``
+    is ``workers`` on idle cores and less when other processes hold some.
+    """
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        list(pool.map(_spin, [1000] * workers))  # start the processes
+        alone = pool.submit(_spin, n).result()
+        together = max(pool.map(_spin, [n] * workers))
+    return {"alone_s": alone, "together_s": together, "speedup": workers * alone / together}
 
 
 def _run(bundle, config, workers: int, folder: Path) -> tuple[float, bytes, int]:
@@ -55,6 +83,7 @@ def main() -> None:
     bundle_s = time.perf_counter() - t0
     runs = {}
     tables = {}
+    ceiling = [machine_speedup(args.workers)]
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, args.workers):
             folder = Path(tmp, f"w{workers}")
@@ -66,6 +95,7 @@ def main() -> None:
                 "load_average_after": os.getloadavg()[0],
             }
             tables[workers] = csv
+    ceiling.append(machine_speedup(args.workers))
     ref, par = runs[1], runs[args.workers]
     speedup = ref["wall_s"] / par["wall_s"]
     projected = par["wall_s"] * TARGET_UNITS / args.units
@@ -79,6 +109,7 @@ def main() -> None:
         },
         "runs": {str(k): v for k, v in runs.items()},
         "speedup": speedup,
+        "machine_speedup_before_after": ceiling,
         "tables_byte_identical": identical,
         "wall_200_units_s": projected,
         "wall_200_units_measured": measured,
@@ -106,6 +137,10 @@ def main() -> None:
             f"{w:>8} {row['wall_s']:>10.1f} {row['s_per_unit']:>8.2f} "
             f"{ref['wall_s'] / row['wall_s']:>8.2f}x {row['load_average_after']:>11.2f}"
         )
+    print(
+        f"machine speed-up of {args.workers} processes on a fixed CPU task (the ceiling), "
+        f"before / after the sweeps: {ceiling[0]['speedup']:.2f}x / {ceiling[1]['speedup']:.2f}x"
+    )
     t = result["targets"]
     label = "measured" if measured else "projected from this run"
     print(
