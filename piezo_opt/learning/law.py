@@ -345,6 +345,33 @@ def gradient_function(n_hidden: int = 15) -> ca.Function:
     )
 
 
+def _law_function(
+    name: str,
+    n_hidden: int,
+    width_bounds: Sequence[float],
+    output_bounds: Sequence[float],
+    step: Any,
+) -> ca.Function:
+    """Build the per-sample law as an SX function, its guarded or unguarded ``step`` last."""
+    j = _check_hidden(n_hidden)
+    _check_bounds(width_bounds, output_bounds)
+    theta = ca.SX.sym("theta", 6 * j)
+    x = ca.SX.sym("x", N_FEATURES)
+    u = ca.SX.sym("u")
+    eta = ca.SX.sym("eta", 3)
+    lam = ca.SX.sym("lam", 3)
+    delta, u_n = _sample_step(theta, x, u, eta, lam, j)
+    ok_in = _all_finite(x, u, eta, lam)
+    theta_next, status = step(theta, delta, ok_in, u_n, j, width_bounds)
+    return ca.Function(
+        name,
+        [theta, x, u, eta, lam],
+        [theta_next, _saturate(u_n, output_bounds), status],
+        ["theta", "x", "u", "eta", "lam"],
+        ["theta_next", "u_n", "status"],
+    )
+
+
 def update_law(
     n_hidden: int = 15,
     *,
@@ -376,23 +403,7 @@ def update_law(
         or U_n), and
         ``theta_next`` equals ``theta`` bit for bit unless ``status`` is 0.
     """
-    j = _check_hidden(n_hidden)
-    _check_bounds(width_bounds, output_bounds)
-    theta = ca.SX.sym("theta", 6 * j)
-    x = ca.SX.sym("x", N_FEATURES)
-    u = ca.SX.sym("u")
-    eta = ca.SX.sym("eta", 3)
-    lam = ca.SX.sym("lam", 3)
-    delta, u_n = _sample_step(theta, x, u, eta, lam, j)
-    ok_in = _all_finite(x, u, eta, lam)
-    theta_next, status = _step(theta, delta, ok_in, u_n, j, width_bounds)
-    return ca.Function(
-        name,
-        [theta, x, u, eta, lam],
-        [theta_next, _saturate(u_n, output_bounds), status],
-        ["theta", "x", "u", "eta", "lam"],
-        ["theta_next", "u_n", "status"],
-    )
+    return _law_function(name, n_hidden, width_bounds, output_bounds, _step)
 
 
 def unguarded_update_law(
@@ -429,23 +440,7 @@ def unguarded_update_law(
         :func:`update_law`; where ``status`` is 0 all outputs equal :func:`update_law`'s
         bit for bit.
     """
-    j = _check_hidden(n_hidden)
-    _check_bounds(width_bounds, output_bounds)
-    theta = ca.SX.sym("theta", 6 * j)
-    x = ca.SX.sym("x", N_FEATURES)
-    u = ca.SX.sym("u")
-    eta = ca.SX.sym("eta", 3)
-    lam = ca.SX.sym("lam", 3)
-    delta, u_n = _sample_step(theta, x, u, eta, lam, j)
-    ok_in = _all_finite(x, u, eta, lam)
-    theta_next, status = _unguarded_step(theta, delta, ok_in, u_n, j, width_bounds)
-    return ca.Function(
-        name,
-        [theta, x, u, eta, lam],
-        [theta_next, _saturate(u_n, output_bounds), status],
-        ["theta", "x", "u", "eta", "lam"],
-        ["theta_next", "u_n", "status"],
-    )
+    return _law_function(name, n_hidden, width_bounds, output_bounds, _unguarded_step)
 
 
 def _sample_kernel(n_hidden: int) -> ca.Function:
