@@ -5,15 +5,28 @@ The one place for the constants the studies and the defaults share.
 
 from __future__ import annotations
 
+import math
+
 __all__ = [
     "PAPER_TABLE3",
     "REFERENCE_RANGE_UM",
     "TABLE3_FREQS_HZ",
     "U_RANGE_V",
+    "table3_periods",
 ]
 
 #: Reference frequencies of the paper's Table III and Figs. 3–7 (Hz).
 TABLE3_FREQS_HZ: tuple[float, ...] = (1.0, 10.0, 50.0, 100.0)
+
+
+def table3_periods(freq_hz: float) -> int:
+    """Periods of a Table III sine at ``freq_hz`` (Hz): the fewest whole ones, ≥ 2, covering 0.1 s.
+
+    This repository's rule for the length of a Table III reference (the paper does not state
+    one); the generalisation study uses it for its references too.
+    """
+    return max(2, math.ceil(0.1 * freq_hz - 1e-9))
+
 
 #: Control input range of the paper's stage (V): the default wherever a plant does not say.
 U_RANGE_V: tuple[float, float] = (0.0, 10.0)

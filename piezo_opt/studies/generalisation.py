@@ -20,7 +20,6 @@ line of the last period only (:func:`~piezo_opt.signals.trajectories.central_lin
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -29,7 +28,7 @@ import numpy as np
 
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
-from piezo_opt.paper import TABLE3_FREQS_HZ
+from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.protocol import Plant, reference_range_um
 from piezo_opt.signals import trajectories
 from piezo_opt.signals.trajectories import Trajectory
@@ -99,11 +98,6 @@ class UnseenCase:
     window: np.ndarray
     periods_per_cycle: int
     note: str
-
-
-def _table3_rule(freq_hz: float) -> int:
-    """Whole periods at ``freq_hz`` (Hz): at least 2, covering 0.1 s (the Table III rule)."""
-    return max(2, math.ceil(0.1 * freq_hz - 1e-9))
 
 
 def mid_frequency(freqs_hz: Sequence[float]) -> float:
@@ -223,7 +217,7 @@ def unseen_trajectories(
     skipped : dict
         ``{key: reason}`` of variants that do not fit the reference range.
     """
-    periods = periods or _table3_rule
+    periods = periods or table3_periods
     fs = plant.fs
     lo, hi = reference_range_um(plant)
     a0, centre = 0.5 * (hi - lo), 0.5 * (lo + hi)
@@ -231,7 +225,8 @@ def unseen_trajectories(
     full = f"{lo:.3g}–{hi:.3g} µm"
     trained = {float(f) for f in freqs_hz}
     sine_freqs = [f for f in UNSEEN_SINE_FREQS_HZ if f not in trained]
-    variants, skipped = sine_variants(plant, mid_frequency(freqs_hz))
+    f_mid = mid_frequency(freqs_hz)
+    variants, skipped = sine_variants(plant, f_mid)
     rates = list(RASTER_LINE_RATES_HZ)
     if quick:
         sine_freqs = [f for f in sine_freqs if f == max(sine_freqs)]
@@ -251,7 +246,6 @@ def unseen_trajectories(
                 full,
             )
         )
-    f_mid = mid_frequency(freqs_hz)
     for key, offset, amp, note in variants:
         cases.append(
             _periodic_case(

@@ -53,7 +53,7 @@ from piezo_opt.learning.refined import (
     held_out_tracking,
     refined_training_data,
 )
-from piezo_opt.paper import PAPER_TABLE3, REFERENCE_RANGE_UM, TABLE3_FREQS_HZ
+from piezo_opt.paper import PAPER_TABLE3, REFERENCE_RANGE_UM, TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v, reference_range_um
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_learning_curve
@@ -327,11 +327,6 @@ def _settled_periods(loop: dict[str, Any], freq_hz: float, at_least: int) -> int
     if settling_s <= 0.0:
         return int(at_least)
     return max(int(at_least), math.ceil((2.0 * settling_s + 1.0 / freq_hz) * freq_hz - 1e-9))
-
-
-def table3_periods(freq_hz: float) -> int:
-    """Periods of a Table III sine: the fewest whole periods, at least 2, covering 0.1 s."""
-    return max(2, math.ceil(0.1 * freq_hz - 1e-9))
 
 
 def reference_polynomial(plant: Plant, period_s: float, n_periods: int) -> trajectories.Trajectory:
