@@ -15,3 +15,22 @@ def quick_context():
     from piezo_opt.studies.reproduce import prepare
 
     return prepare(seed=0, quick=True)
+
+
+@pytest.fixture(scope="session")
+def stage_loop():
+    """The built-in stage at seed 0 and its default loop design (modules may override it)."""
+    from piezo_opt.control.design import design_for_stage
+    from piezo_opt.plant.stage import PiezoStage
+
+    stage = PiezoStage(seed=0)
+    return stage, design_for_stage(stage)
+
+
+@pytest.fixture(scope="session")
+def sine100(stage_loop):
+    """Five periods of the 100 Hz Table III sine at the stage's sample rate."""
+    from piezo_opt.signals import trajectories
+
+    stage, _ = stage_loop
+    return trajectories.sine(100.0, n_periods=5, fs_hz=stage.fs)

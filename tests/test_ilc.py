@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from piezo_opt.closed_loop import simulate
-from piezo_opt.control.design import design_for_stage, stage_model_set
+from piezo_opt.control.design import stage_model_set
 from piezo_opt.learning import PeriodicILC, RunToRunLearner, filter_for_trajectory
 from piezo_opt.learning.ilc import (
     filtered_target,
@@ -25,18 +25,6 @@ from piezo_opt.learning.ilc import (
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
-
-
-@pytest.fixture(scope="module")
-def stage_loop():
-    stage = PiezoStage(seed=0)
-    return stage, design_for_stage(stage)
-
-
-@pytest.fixture(scope="module")
-def sine100(stage_loop):
-    stage, _ = stage_loop
-    return trajectories.sine(100.0, n_periods=5, fs_hz=stage.fs)
 
 
 def _monotone(e: np.ndarray, factor: float = 1.02) -> bool:

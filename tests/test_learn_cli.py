@@ -16,7 +16,6 @@ import pytest
 
 from piezo_opt.cli import main
 from piezo_opt.closed_loop import simulate
-from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.pid import controller_tf
 from piezo_opt.io import RecordedRun, read_run_csv, write_run_csv
 from piezo_opt.learning import RunToRunLearner
@@ -29,22 +28,8 @@ from piezo_opt.learning.recorded import (
     record_learn_play,
     reference_period,
 )
-from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.signals import trajectories
 
 N_RUNS = 5
-
-
-@pytest.fixture(scope="module")
-def stage_loop():
-    stage = PiezoStage(seed=0)
-    return stage, design_for_stage(stage)
-
-
-@pytest.fixture(scope="module")
-def sine100(stage_loop):
-    stage, _ = stage_loop
-    return trajectories.sine(100.0, n_periods=5, fs_hz=stage.fs)
 
 
 @pytest.fixture(scope="module")
