@@ -10,6 +10,7 @@ from piezo_opt.training.dataset import (
     dataset_from_runs,
     learning_samples,
     output_features,
+    period_phases,
     training_runs,
 )
 
@@ -128,3 +129,13 @@ def test_run_dataset_keeps_the_learning_samples(runs):
     idx = learning_samples(res.trajectory, 1, 1500)
     np.testing.assert_array_equal(data.X, res.trajectory.features()[idx])
     np.testing.assert_array_equal(data.U, res.u[idx])
+
+
+def test_period_phases_weight_every_phase_alike():
+    long = period_phases(1000, 300)  # every 4th sample of a long period
+    assert np.array_equal(long, np.arange(0, 1000, 4))
+    short = period_phases(100, 350)  # a short period repeated whole
+    assert short.size == 300 and np.array_equal(np.bincount(short), np.full(100, 3))
+    assert np.array_equal(period_phases(5, 5), np.arange(5))
+    with pytest.raises(ValueError, match="n_samples"):
+        period_phases(10, 0)

@@ -203,6 +203,33 @@ def test_unseen_trajectories(quick):
     assert raster.window.sum() == pytest.approx(0.8 * period_samples(raster.trajectory), abs=2)
 
 
+def test_check_set_is_disjoint_from_the_design_set_and_the_training():
+    stage = PiezoStage(seed=0)
+    check, skipped = gen.check_trajectories(stage)
+    design, _ = gen.unseen_trajectories(stage)
+    keys = [c.key for c in check]
+    assert not set(keys) & {c.key for c in design}
+    assert keys == [
+        "sine 5 Hz",
+        "sine 20 Hz",
+        "sine 80 Hz",
+        "sine 20 Hz, amplitude ×0.75, offset -25 %",
+        "sine 20 Hz, amplitude ×0.75",
+        "sine 20 Hz, amplitude ×0.75, offset +25 %",
+        "sine 10 Hz, amplitude ×0.25",
+        "polynomial T = 0.05 s",
+        "raster 25 Hz lines",
+    ]
+    assert skipped == {}
+    lo, hi = 10.0, 90.0
+    for case in check:
+        r = case.trajectory.r
+        assert r.min() >= lo - 1e-9 and r.max() <= hi + 1e-9, case.key
+        assert case.window.any()
+    quarter = check[6].trajectory.r
+    assert quarter.max() - quarter.min() == pytest.approx(20.0, rel=1e-3)
+
+
 def test_unseen_trajectories_leave_out_the_trained_frequencies():
     cases, _ = gen.unseen_trajectories(PiezoStage(seed=0), freqs_hz=(3.0, 100.0))
     keys = [c.key for c in cases]
@@ -232,17 +259,21 @@ def test_generalisation_on_the_quick_context(quick_context):
         assert cells["ILC+FB"] == cells["PID"]
         assert cells[gen.ILC_LEARNED]["e_rms_um"] < cells["PID"]["e_rms_um"]
         offline = cells["OfflineRBFNN+FB"]["e_rms_um"]
+        memory = cells[gen.MEMORY_ROW]["e_rms_um"]
         assert e["verdicts"] == {
             "offline_le_iff_fb": offline <= cells["IFF+FB"]["e_rms_um"],
             "offline_le_half_pid": offline <= 0.5 * cells["PID"]["e_rms_um"],
+            "memory_le_iff_fb": memory <= cells["IFF+FB"]["e_rms_um"],
+            "memory_le_half_pid": memory <= 0.5 * cells["PID"]["e_rms_um"],
         }
-    assert m["targets"]["offline_le_iff_fb"] == all(
-        e["verdicts"]["offline_le_iff_fb"] for e in m["trajectories"].values()
-    )
+    for name in ("offline_le_iff_fb", "memory_le_iff_fb", "memory_le_half_pid"):
+        assert m["targets"][name] == all(e["verdicts"][name] for e in m["trajectories"].values())
     table = gen.markdown_generalisation(m)
     assert "ILC+FB after 2 runs" in table and "| raster 50 Hz lines |" in table
+    assert "Memory ≤ IFF+FB" in table
     text = gen.format_generalisation(m)
     assert "targets: OfflineRBFNN+FB ≤ IFF+FB" in text and "not run: sine 50 Hz" in text
+    assert f"targets: {gen.MEMORY_ROW} ≤ IFF+FB" in text
     with pytest.raises(ValueError, match="n_runs must be a positive integer"):
         gen.evaluate_unseen(quick_context, [], n_runs=0)
 
@@ -286,3 +317,4 @@ def test_tables_show_verdicts_saturation_and_what_was_not_run():
     assert "NOT met" not in text and "every trajectory met" in text
     table = gen.markdown_generalisation(m)
     assert "| a | 1.0000 | 1.0000 | 0.4000 | 1.0000 | n/a | yes | yes |" in table
+    assert gen.MEMORY_ROW not in table and "Memory ≤" not in table  # no memory row: no column

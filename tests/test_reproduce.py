@@ -54,6 +54,7 @@ CONTROLLERS = (
     "IFF+FB",
     "OfflineRBFNN+FB",
     "OfflineRBFNN(4-15-1)+FB",
+    "OfflineMemoryFF+FB",
     "ILC+FB",
     "OnlineRBFNN+FB",
 )
@@ -118,6 +119,15 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
         assert curve[-1] < 0.1 * curve[0], f
     assert tr["paper_network"]["n_hidden"] == 15
     assert "leave-one-frequency-out" in report
+    # the memory feedforward: residual size chosen by the held-out frequency in closed loop
+    mem = tr["memory_network"]
+    sel = mem["selection"]
+    assert sel["criterion"] == "closed-loop" and sel["held_out_names"] == ["10"]
+    assert sel["candidates"] == [0, 7] and mem["n_hidden"] in (0, 7)
+    assert mem["n_hidden"] == sel["candidates"][sel["scores"].index(min(sel["scores"]))]
+    assert all(0 < e for row in sel["held_out_e_rms_um"] for e in row)
+    assert mem["n_tail_coefficients"] == 7 + 3 * len(mem["thresholds_um"])
+    assert "Memory feedforward (OfflineMemoryFF+FB" in report
     # the filtered learners improve at 100 Hz; the paper's target is reported beside them
     for key in ("online_100hz", "online_100hz_from_pid_only", "ilc_100hz"):
         runs = [r["e_rms_um"] for r in m[key].values()]
@@ -134,10 +144,16 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
             "PID",
             "IFF+FB",
             "OfflineRBFNN+FB",
+            "OfflineMemoryFF+FB",
             "ILC+FB",
             "ILC+FB learned",
         }
-        assert set(e["verdicts"]) == {"offline_le_iff_fb", "offline_le_half_pid"}
+        assert set(e["verdicts"]) == {
+            "offline_le_iff_fb",
+            "offline_le_half_pid",
+            "memory_le_iff_fb",
+            "memory_le_half_pid",
+        }
     assert "## Generalisation" in report and "| raster 50 Hz lines |" in report
 
 

@@ -12,7 +12,6 @@ it was not trained on: fitted without one trajectory's samples, run once on it w
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, period_samples
 from piezo_opt.rbf.network import RBFNetwork
-from piezo_opt.training.dataset import FEATURE_SOURCES, Dataset
+from piezo_opt.training.dataset import FEATURE_SOURCES, Dataset, period_phases
 from piezo_opt.validation import positive_int
 
 __all__ = [
@@ -93,15 +92,11 @@ class RefinedData:
 def _equal_share(data: Dataset, n: int, n_period: int, group: int) -> Dataset:
     """About ``n`` samples of one trajectory, every phase of its period weighted the same.
 
-    From the last period of ``data``: every ``ceil(N/n)``-th sample when a period of N samples
-    is longer than ``n``, else the period repeated ``n // N`` times (as
-    :func:`~piezo_opt.training.dataset.learning_samples`: an uneven pick would alias what the
-    network cannot carry into what it can).
+    The last period of ``data`` picked by :func:`~piezo_opt.training.dataset.period_phases`.
     """
     m = data.n_samples
-    last = np.arange(max(0, m - n_period), m)
-    stride = math.ceil(last.size / n) if last.size > n else 1
-    idx = np.tile(last[::stride], max(1, n // last.size))
+    n_last = min(n_period, m)
+    idx = m - n_last + period_phases(n_last, n)
     return Dataset(data.X[idx], data.U[idx], data.features, 1, np.full(idx.size, group))
 
 

@@ -8,14 +8,17 @@ training (:func:`unseen_trajectories`), beside the other controllers:
 * ``IFF+FB`` — the identified inverse MPI feedforward with the PID (its model never saw these
   references either);
 * ``OfflineRBFNN+FB`` — the offline network as feedforward with the PID;
+* ``OfflineMemoryFF+FB`` — the memory feedforward (:mod:`piezo_opt.rbf.memory`: a linear
+  tail over play operators of the reference plus a residual network), when the study has one;
 * ``ILC+FB`` — plain periodic ILC (:class:`~piezo_opt.learning.ilc.PeriodicILC`): at run 1 it
   has never run the reference, its feedforward is zero and it *is* the PID (reported as such);
   after ``n_runs`` runs of learning on the reference it shows what learning on it reaches.
 
-The targets (docs/design.md §9): on every unseen trajectory OfflineRBFNN+FB's e_rms is at most
-IFF+FB's and at most half the PID's. Metrics are over the last period (the last supercycle of a
-period that is not a whole number of samples); on a raster scan over the central 80 % of each
-line of the last period only (:func:`~piezo_opt.signals.trajectories.central_line_mask`).
+The targets (docs/design.md §9): on every unseen trajectory the offline feedforward's e_rms is
+at most IFF+FB's and at most half the PID's; each offline row gets its verdicts. Metrics are
+over the last period (the last supercycle of a period that is not a whole number of samples);
+on a raster scan over the central 80 % of each line of the last period only
+(:func:`~piezo_opt.signals.trajectories.central_line_mask`).
 """
 
 from __future__ import annotations
@@ -35,12 +38,17 @@ from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
     "AMPLITUDE_SCALES",
+    "CHECK_POLYNOMIAL_PERIOD_S",
+    "CHECK_RASTER_LINE_RATE_HZ",
+    "CHECK_SINE_FREQS_HZ",
     "CONTROLLERS",
     "LINE_FRACTION",
+    "MEMORY_ROW",
     "OFFSET_SHIFTS",
     "RASTER_LINE_RATES_HZ",
     "UNSEEN_SINE_FREQS_HZ",
     "UnseenCase",
+    "check_trajectories",
     "evaluate_unseen",
     "format_generalisation",
     "markdown_generalisation",
@@ -64,11 +72,35 @@ AMPLITUDE_SCALES: tuple[float, ...] = (0.5, 1.5)
 #: amplitude.
 OFFSET_SHIFTS: tuple[float, ...] = (-0.5, 0.0, 0.5)
 
+#: Sine frequencies (Hz) of :func:`check_trajectories`.
+CHECK_SINE_FREQS_HZ: tuple[float, ...] = (5.0, 20.0, 80.0)
+
+#: Period (s) of the polynomial profile of :func:`check_trajectories`.
+CHECK_POLYNOMIAL_PERIOD_S = 0.05
+
+#: Raster line rate (Hz) of :func:`check_trajectories`.
+CHECK_RASTER_LINE_RATE_HZ = 25.0
+
 #: Scored fraction of each raster line (the turnarounds are left out).
 LINE_FRACTION = 0.8
 
-#: Controllers of the table, in order; ``ILC+FB`` is at run 1, the learned ILC is its own row.
-CONTROLLERS: tuple[str, ...] = ("PID", "IFF+FB", "OfflineRBFNN+FB", "ILC+FB")
+#: Row of the memory feedforward (:mod:`piezo_opt.rbf.memory`).
+MEMORY_ROW = "OfflineMemoryFF+FB"
+
+#: Controllers of the table, in order; ``ILC+FB`` is at run 1, the learned ILC is its own row;
+#: :data:`MEMORY_ROW` runs when the study context has a memory feedforward.
+CONTROLLERS: tuple[str, ...] = ("PID", "IFF+FB", "OfflineRBFNN+FB", MEMORY_ROW, "ILC+FB")
+
+#: The offline rows judged by the targets: verdict prefix → row.
+OFFLINE_ROWS: dict[str, str] = {"offline": "OfflineRBFNN+FB", "memory": MEMORY_ROW}
+
+#: Headers of the verdicts in the tables.
+_VERDICT_HEADERS = {
+    "offline_le_iff_fb": "Offline ≤ IFF+FB",
+    "offline_le_half_pid": "Offline ≤ ½ PID",
+    "memory_le_iff_fb": "Memory ≤ IFF+FB",
+    "memory_le_half_pid": "Memory ≤ ½ PID",
+}
 
 #: Key of the ILC+FB run after learning on the trajectory.
 ILC_LEARNED = "ILC+FB learned"
@@ -295,6 +327,105 @@ def unseen_trajectories(
     return cases, skipped
 
 
+def check_trajectories(
+    plant: Plant,
+    *,
+    periods: Callable[[float], int] | None = None,
+) -> tuple[list[UnseenCase], dict[str, str]]:
+    """Return a second set of unseen references, for a check no design choice has seen.
+
+    The memory feedforward's basis (:mod:`piezo_opt.rbf.memory`) was chosen while looking at
+    :func:`unseen_trajectories`; this set was fixed before anything was measured on it and
+    is used to choose nothing:
+
+    * sines at :data:`CHECK_SINE_FREQS_HZ` over the reference range;
+    * the 20 Hz sine at amplitude ×0.75 with the offset moved by −25, 0 and +25 % of Table
+      III's amplitude; the 10 Hz sine at amplitude ×0.25, centred;
+    * the 4th-order polynomial profile of period :data:`CHECK_POLYNOMIAL_PERIOD_S`;
+    * a raster scan at :data:`CHECK_RASTER_LINE_RATE_HZ` lines (central 80 % of each line).
+
+    Parameters
+    ----------
+    plant : Plant
+        The plant (its ``fs`` and ``reference_range_um``).
+    periods : callable, optional
+        As :func:`unseen_trajectories`.
+
+    Returns
+    -------
+    cases : list of UnseenCase
+        The references, in the order above.
+    skipped : dict
+        ``{key: reason}`` of variants that do not fit the reference range.
+    """
+    periods = periods or table3_periods
+    fs = plant.fs
+    lo, hi = reference_range_um(plant)
+    a0, centre = 0.5 * (hi - lo), 0.5 * (lo + hi)
+    rng = (lo, hi)
+    full = f"{lo:.3g}–{hi:.3g} µm"
+    cases = [
+        _periodic_case(
+            f"sine {f:g} Hz",
+            lambda n, f=f: trajectories.sine(
+                f, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
+            ),
+            1.0 / f,
+            fs,
+            periods,
+            full,
+        )
+        for f in CHECK_SINE_FREQS_HZ
+    ]
+    v20, skipped = sine_variants(
+        plant, 20.0, amplitude_scales=(0.75,), offset_shifts=(-0.25, 0.0, 0.25)
+    )
+    v10, skipped10 = sine_variants(plant, 10.0, amplitude_scales=(0.25,), offset_shifts=(0.0,))
+    skipped.update(skipped10)
+    for f, variants in ((20.0, v20), (10.0, v10)):
+        for key, offset, amp, note in variants:
+            cases.append(
+                _periodic_case(
+                    key,
+                    lambda n, f=f, o=offset, a=amp: trajectories.sine(
+                        f, offset_um=o, amplitude_um=a, n_periods=n, fs_hz=fs, stroke_um=rng
+                    ),
+                    1.0 / f,
+                    fs,
+                    periods,
+                    note,
+                )
+            )
+    t_poly = CHECK_POLYNOMIAL_PERIOD_S
+    cases.append(
+        _periodic_case(
+            f"polynomial T = {t_poly:g} s",
+            lambda n: trajectories.polynomial(
+                period_s=t_poly, low_um=lo, high_um=hi, n_periods=n, fs_hz=fs, stroke_um=rng
+            ),
+            t_poly,
+            fs,
+            periods,
+            f"4th-order profile of Fig. 9, {full}",
+        )
+    )
+    rate = CHECK_RASTER_LINE_RATE_HZ
+    cases.append(
+        _periodic_case(
+            f"raster {rate:g} Hz lines",
+            lambda n: trajectories.raster(
+                rate, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
+            ),
+            1.0 / rate,
+            fs,
+            periods,
+            f"{full}, error over the central {LINE_FRACTION:.0%} of each line",
+            lines=True,
+        )
+    )
+    return cases, skipped
+
+
 def _cell(result: TrackingResult) -> dict[str, float]:
     return {
         "e_rms_um": result.e_rms_um,
@@ -355,6 +486,8 @@ def evaluate_unseen(
             "IFF+FB": _cell(track(ctx.baselines.iff_fb.feedforward(traj))),
             "OfflineRBFNN+FB": _cell(track(ctx.network)),
         }
+        if getattr(ctx, "memory_network", None) is not None:
+            cells[MEMORY_ROW] = _cell(track(ctx.memory_network))
         cells["ILC+FB"] = dict(cells["PID"])  # run 1: no feedforward yet, the PID alone
         entry: dict[str, Any] = {
             "note": case.note,
@@ -369,17 +502,11 @@ def evaluate_unseen(
         except ValueError as exc:
             cells[ILC_LEARNED] = None
             entry["ilc_note"] = f"n/a: {exc}"
-        offline, pid = cells["OfflineRBFNN+FB"]["e_rms_um"], cells["PID"]["e_rms_um"]
         entry["controllers"] = cells
-        entry["verdicts"] = {
-            "offline_le_iff_fb": bool(offline <= cells["IFF+FB"]["e_rms_um"]),
-            "offline_le_half_pid": bool(offline <= 0.5 * pid),
-        }
+        entry["verdicts"] = _verdicts(cells)
         out[case.key] = entry
-    targets = {
-        name: all(e["verdicts"][name] for e in out.values())
-        for name in ("offline_le_iff_fb", "offline_le_half_pid")
-    }
+    names = [n for n in _VERDICT_HEADERS if out and all(n in e["verdicts"] for e in out.values())]
+    targets = {name: all(e["verdicts"][name] for e in out.values()) for name in names}
     return {
         "trajectories": out,
         "targets": targets,
@@ -389,6 +516,18 @@ def evaluate_unseen(
     }
 
 
+def _verdicts(cells: dict[str, Any]) -> dict[str, bool]:
+    """``<prefix>_le_iff_fb`` and ``<prefix>_le_half_pid`` of each offline row present."""
+    iff, pid = cells["IFF+FB"]["e_rms_um"], cells["PID"]["e_rms_um"]
+    out = {}
+    for prefix, row in OFFLINE_ROWS.items():
+        if row in cells:
+            e = cells[row]["e_rms_um"]
+            out[f"{prefix}_le_iff_fb"] = bool(e <= iff)
+            out[f"{prefix}_le_half_pid"] = bool(e <= 0.5 * pid)
+    return out
+
+
 def _rms(cell: dict[str, float] | None) -> str:
     return "n/a" if cell is None else f"{cell['e_rms_um']:.4f}"
 
@@ -396,41 +535,48 @@ def _rms(cell: dict[str, float] | None) -> str:
 def _columns(metrics: dict[str, Any]) -> list[tuple[str, str]]:
     """``(key, header)`` of the table's controller columns."""
     runs = metrics["ilc_runs"]
-    return [(c, c + (" (run 1)" if c == "ILC+FB" else "")) for c in CONTROLLERS] + [
+    present = [
+        c
+        for c in CONTROLLERS
+        if all(c in e["controllers"] for e in metrics["trajectories"].values())
+    ]
+    return [(c, c + (" (run 1)" if c == "ILC+FB" else "")) for c in present] + [
         (ILC_LEARNED, f"ILC+FB after {runs} runs")
     ]
 
 
+def _verdict_names(metrics: dict[str, Any]) -> list[str]:
+    """Return the verdicts every trajectory of the table has, in header order."""
+    entries = list(metrics["trajectories"].values())
+    return [n for n in _VERDICT_HEADERS if entries and all(n in e["verdicts"] for e in entries)]
+
+
 def markdown_generalisation(metrics: dict[str, Any]) -> str:
     """Return the generalisation table as Markdown: e_rms (µm), the targets' verdicts."""
-    cols = _columns(metrics)
+    cols, verdicts = _columns(metrics), _verdict_names(metrics)
     lines = [
-        "| trajectory | " + " | ".join(h for _, h in cols) + " | Offline ≤ IFF+FB | "
-        "Offline ≤ ½ PID |",
-        "|---|" + "---:|" * len(cols) + ":-:|:-:|",
+        "| trajectory | "
+        + " | ".join([h for _, h in cols] + [_VERDICT_HEADERS[n] for n in verdicts])
+        + " |",
+        "|---|" + "---:|" * len(cols) + ":-:|" * len(verdicts),
     ]
     for key, e in metrics["trajectories"].items():
         cells = [_rms(e["controllers"][c]) for c, _ in cols]
-        v = e["verdicts"]
-        marks = ["yes" if v[n] else "**no**" for n in ("offline_le_iff_fb", "offline_le_half_pid")]
+        marks = ["yes" if e["verdicts"][n] else "**no**" for n in verdicts]
         lines.append(f"| {key} | " + " | ".join(cells + marks) + " |")
     return "\n".join(lines)
 
 
 def format_generalisation(metrics: dict[str, Any]) -> str:
     """Return the generalisation table as plain text, with the targets met / NOT met."""
-    cols = _columns(metrics)
+    cols, verdicts = _columns(metrics), _verdict_names(metrics)
     width = max(len(k) for k in metrics["trajectories"]) if metrics["trajectories"] else 10
     head = f"{'trajectory':<{width}} " + " ".join(f"{h:>22}" for _, h in cols)
-    lines = [head + f" {'Offl ≤ IFF+FB':>14} {'Offl ≤ ½ PID':>13}"]
+    lines = [head + "".join(f" {_VERDICT_HEADERS[n]:>16}" for n in verdicts)]
     for key, e in metrics["trajectories"].items():
         cells = " ".join(f"{_rms(e['controllers'][c]):>22}" for c, _ in cols)
-        v = e["verdicts"]
-        marks = [
-            f"{'met' if v['offline_le_iff_fb'] else 'NOT met':>14}",
-            f"{'met' if v['offline_le_half_pid'] else 'NOT met':>13}",
-        ]
-        lines.append(f"{key:<{width}} {cells} " + " ".join(marks))
+        marks = "".join(f" {'met' if e['verdicts'][n] else 'NOT met':>16}" for n in verdicts)
+        lines.append(f"{key:<{width}} {cells}{marks}")
     lines.append("(e_rms in µm at run 1 except the learned ILC; raster: central lines only)")
     for key, e in metrics["trajectories"].items():
         if "ilc_note" in e:
@@ -445,9 +591,11 @@ def format_generalisation(metrics: dict[str, Any]) -> str:
     for key, reason in metrics["skipped"].items():
         lines.append(f"not run: {key}: {reason}")
     t = metrics["targets"]
-    lines.append(
-        "targets: OfflineRBFNN+FB ≤ IFF+FB on every trajectory "
-        f"{'met' if t['offline_le_iff_fb'] else 'NOT met'}; ≤ 0.5 × PID on every trajectory "
-        f"{'met' if t['offline_le_half_pid'] else 'NOT met'}"
-    )
+    for prefix, row in OFFLINE_ROWS.items():
+        if f"{prefix}_le_iff_fb" in t:
+            lines.append(
+                f"targets: {row} ≤ IFF+FB on every trajectory "
+                f"{'met' if t[f'{prefix}_le_iff_fb'] else 'NOT met'}; ≤ 0.5 × PID on every "
+                f"trajectory {'met' if t[f'{prefix}_le_half_pid'] else 'NOT met'}"
+            )
     return "\n".join(lines)

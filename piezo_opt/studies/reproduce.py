@@ -58,9 +58,12 @@ from piezo_opt.plant.protocol import Plant, as_plant, input_range_v, reference_r
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
+from piezo_opt.rbf.memory import MEMORY_CANDIDATES, MemoryRBFNetwork, select_memory_capacity
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.generalisation import (
+    MEMORY_ROW,
+    check_trajectories,
     evaluate_unseen,
     markdown_generalisation,
     unseen_trajectories,
@@ -184,6 +187,9 @@ class ReproduceSettings:
         Learning epochs per online run.
     online_periods : int
         Periods of the trajectories of Figs. 8 and 9.
+    memory_candidates : tuple of int
+        Residual node counts of the memory feedforward's cross-validation (0: its tail
+        alone; :func:`~piezo_opt.rbf.memory.select_memory_capacity`).
     online_hidden : tuple of int
         Candidate node counts of the network online learning re-fits on a trajectory
         (filtered target; the learner keeps the one whose least-squares fit costs the least
@@ -202,6 +208,7 @@ class ReproduceSettings:
     cv_samples_per_freq: int = 250
     cv_max_iter: int = 60
     paper_hidden: int = 15
+    memory_candidates: tuple[int, ...] = MEMORY_CANDIDATES
     online_runs: int = 10
     online_epochs: int = 300
     online_periods: int = 5
@@ -221,6 +228,7 @@ QUICK = ReproduceSettings(
     capacity_candidates=(7, 15),
     cv_samples_per_freq=100,
     cv_max_iter=20,
+    memory_candidates=(0, 7),
     online_runs=4,
     online_epochs=100,
     online_periods=3,
@@ -261,6 +269,10 @@ class StudyContext:
     paper_network : RBFNetwork or None
         The paper's size (``settings.paper_hidden`` nodes) fitted to the same data; the
         chosen ``network`` itself when the selection chose that size and scaling.
+    memory_network : MemoryRBFNetwork or None
+        The memory feedforward (a linear tail over play operators of the reference plus a
+        residual network of the size chosen by held-out closed-loop error) fitted to the
+        same refined feedforward (:mod:`piezo_opt.rbf.memory`).
     """
 
     plant: Plant
@@ -275,6 +287,7 @@ class StudyContext:
     learning_models: list[Any] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     paper_network: RBFNetwork | None = None
+    memory_network: MemoryRBFNetwork | None = None
 
     def pid(self) -> Any:
         """Return a fresh instance of the designed feedback controller."""
@@ -406,7 +419,7 @@ def prepare(
     )
     _say(progress, "identifying the loop for the learning filter")
     learning_models = identified_loop_models(plant, seed=seed)
-    training, net, paper_net = _offline_network(
+    training, net, paper_net, memory_net = _offline_network(
         plant, design, learning_models, loop, freqs_hz, settings, seed, progress
     )
     return StudyContext(
@@ -422,6 +435,7 @@ def prepare(
         learning_models,
         warnings,
         paper_net,
+        memory_net,
     )
 
 
@@ -434,7 +448,7 @@ def _offline_network(
     settings: ReproduceSettings,
     seed: int,
     progress: Progress | None,
-) -> tuple[dict[str, Any], RBFNetwork, RBFNetwork]:
+) -> tuple[dict[str, Any], RBFNetwork, RBFNetwork, MemoryRBFNetwork | None]:
     """Refine the training data, choose the capacity, fit the chosen and the paper's network.
 
     The training trajectories are the Table III sines (as Table III runs them); the
@@ -450,6 +464,8 @@ def _offline_network(
         The training report of ``metrics.json``.
     network, paper_network : RBFNetwork
         The chosen network and the paper's size (the same object if the choice is that).
+    memory_network : MemoryRBFNetwork or None
+        The memory feedforward (:func:`_memory_network`); None with one training frequency.
     """
     t0 = time.perf_counter()
     trajs = [
@@ -500,6 +516,9 @@ def _offline_network(
         paper = RBFNetwork(settings.paper_hidden, seed=seed, max_iter=settings.max_iter)
         paper.fit(data.X, data.U)
         _say(progress, "  " + paper.fit_report_.summary())
+    memory, memory_report = _memory_network(
+        plant, design, refined, trajs, names, data, settings, seed, progress
+    )
     training = {
         "n_samples": data.n_samples,
         "features": data.features,
@@ -509,9 +528,75 @@ def _offline_network(
         "refined_data": refined.to_dict(),
         "capacity": capacity,
         "paper_network": {"n_hidden": paper.n_hidden, **paper.fit_report_.to_dict()},
+        "memory_network": memory_report,
         "wall_time_total_s": time.perf_counter() - t0,
     }
-    return training, net, paper
+    return training, net, paper, memory
+
+
+def _memory_network(
+    plant: Plant,
+    design: FeedbackDesign,
+    refined: Any,
+    trajs: list[trajectories.Trajectory],
+    names: list[str],
+    data: Dataset,
+    settings: ReproduceSettings,
+    seed: int,
+    progress: Progress | None,
+) -> tuple[MemoryRBFNetwork | None, dict[str, Any]]:
+    """Fit the memory feedforward to the refined tables, its residual size cross-validated.
+
+    The folds hold out the same frequencies as the network's capacity selection (the
+    interior ones); each fold's model (tail and residual network fitted without that
+    frequency) tracks it once with the PID, and the residual size of the lowest geometric
+    mean e_rms wins.
+    """
+    t0 = time.perf_counter()
+    if len(trajs) < 2:
+        _say(progress, "  one training frequency: no memory feedforward (nothing to hold out)")
+        return None, {"reason": "one training frequency: nothing to hold out"}
+    interior = interior_groups(data.X, np.asarray(names)[data.groups])
+    held = [names.index(h) for h in interior] if interior else list(range(len(trajs)))
+    _say(
+        progress,
+        "fitting the memory feedforward (linear tail over play operators + residual network): "
+        f"residual sizes {', '.join(map(str, settings.memory_candidates))}, holding out "
+        f"{', '.join(names[i] for i in held)} Hz in closed loop",
+    )
+
+    def track(model: MemoryRBFNetwork, g: int) -> float:
+        return simulate(plant, trajs[g], model, design.controller(), seed=seed).e_rms_um
+
+    sel = select_memory_capacity(
+        trajs,
+        refined.feedforward_v,
+        held_out=held,
+        candidates=settings.memory_candidates,
+        track=track,
+        samples_per_trajectory=settings.cv_samples_per_freq,
+        max_iter=settings.cv_max_iter,
+        seed=seed,
+    )
+    j = sel.best_n_hidden
+    scores = ", ".join(
+        f"J={c}: {v:.3g} µm" for c, v in zip(sel.candidates, sel.scores(), strict=True)
+    )
+    _say(progress, f"  held-out e_rms (geometric mean) {scores}; chosen J = {j}")
+    model = MemoryRBFNetwork(
+        j, samples_per_trajectory=settings.samples_per_freq, max_iter=settings.max_iter, seed=seed
+    ).fit(trajs, refined.feedforward_v)
+    summary = "tail only" if model.fit_report_ is None else model.fit_report_.summary()
+    _say(progress, f"  memory feedforward: {len(model.tail_.coef)} tail coefficients, {summary}")
+    report = {
+        "n_hidden": j,
+        "thresholds_um": list(model.tail_.thresholds_um),
+        "n_tail_coefficients": len(model.tail_.coef),
+        "selection": {**sel.to_dict(), "held_out_names": [names[i] for i in held]},
+        "fit_report": None if model.fit_report_ is None else model.fit_report_.to_dict(),
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    return model, report
 
 
 def _choose_capacity(
@@ -718,6 +803,15 @@ def table3(
             if ctx.paper_network is not None
             else {}
         ),
+        **(
+            {
+                MEMORY_ROW: lambda tr: simulate(
+                    plant, tr, ctx.memory_network, ctx.pid(), seed=ctx.seed
+                )
+            }
+            if ctx.memory_network is not None
+            else {}
+        ),
         **(extra or {}),
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
@@ -733,6 +827,7 @@ def generalisation_study(
     freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     *,
     n_runs: int | None = None,
+    check: bool = False,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Track references the offline network never saw, at run 1, with every controller.
@@ -751,6 +846,9 @@ def generalisation_study(
         The training (Table III) frequencies (Hz): the sine variants run at their median.
     n_runs : int, optional
         ILC runs per reference.
+    check : bool, default False
+        Run the second set, :func:`~piezo_opt.studies.generalisation.check_trajectories`,
+        instead (``freqs_hz`` and quick mode do not change it).
     progress : callable, optional
         Receives one line per reference.
 
@@ -759,12 +857,16 @@ def generalisation_study(
     dict
         The metrics (``trajectories``, ``targets``, ``ilc_runs``, ``skipped``).
     """
-    cases, skipped = unseen_trajectories(
-        ctx.plant,
-        freqs_hz=freqs_hz,
-        periods=lambda f: settled_periods(ctx, f, table3_periods(f)),
-        quick=ctx.quick,
-    )
+
+    def periods(f: float) -> int:
+        return settled_periods(ctx, f, table3_periods(f))
+
+    if check:
+        cases, skipped = check_trajectories(ctx.plant, periods=periods)
+    else:
+        cases, skipped = unseen_trajectories(
+            ctx.plant, freqs_hz=freqs_hz, periods=periods, quick=ctx.quick
+        )
     runs = ctx.settings.online_runs if n_runs is None else n_runs
     _say(progress, f"generalisation: {len(cases)} unseen references (ILC+FB: {runs} runs)")
     return evaluate_unseen(ctx, cases, n_runs=runs, skipped=skipped, progress=progress)
@@ -859,6 +961,7 @@ def write_report(
         f"{ctx.network.fit_report_.summary()}.",
         "",
         *_capacity_lines(ctx.training),
+        *_memory_lines(ctx.training),
         "## Table III (metrics over the last period; true position where the plant knows it)",
         "",
         "The paper's numbers come from its own stage model, which differs from this one; they "
@@ -899,7 +1002,8 @@ def _generalisation_lines(metrics: dict[str, Any]) -> list[str]:
         "Over the last period (the last supercycle where a period is not a whole number of "
         f"samples); raster scans over the central {gen['line_fraction']:.0%} of each line. "
         "ILC+FB at run 1 is the PID by definition; after learning on the reference it shows "
-        "what learning reaches. Targets: OfflineRBFNN+FB ≤ IFF+FB and ≤ ½ PID.",
+        f"what learning reaches. Targets: OfflineRBFNN+FB (and {MEMORY_ROW}, the memory "
+        "feedforward) ≤ IFF+FB and ≤ ½ PID.",
         "",
         markdown_generalisation(gen),
         "",
@@ -961,6 +1065,37 @@ def _capacity_lines(training: dict[str, Any]) -> list[str]:
         "",
     ]
     return lines
+
+
+def _memory_lines(training: dict[str, Any]) -> list[str]:
+    """Markdown of the memory feedforward: its tail and the selection of its residual."""
+    mem = training.get("memory_network")
+    if not mem or "selection" not in mem:
+        return []
+    sel = mem["selection"]
+    names = sel["held_out_names"]
+    lines = [
+        f"Memory feedforward ({MEMORY_ROW}, docs/design.md §9): a linear tail of "
+        f"{mem['n_tail_coefficients']} coefficients over r, v, a, jerk, ρ², ρ³ and play "
+        "operators of the reference (thresholds "
+        + ", ".join(f"{h:.3g}" for h in mem["thresholds_um"])
+        + " µm) plus a residual network of J nodes, J chosen by the closed-loop error of "
+        "each held-out frequency at run 1 with the PID (tail and residual fitted without it; "
+        f"geometric mean over the folds): J = {mem['n_hidden']}"
+        + (" (the tail alone)." if mem["n_hidden"] == 0 else "."),
+        "",
+        "| residual J | geometric mean e_rms µm | "
+        + " | ".join(f"held out {f} Hz µm" for f in names)
+        + " | mean held-out V² |",
+        "|---:|---:|" + "---:|" * len(names) + "---:|",
+    ]
+    rows = sel["held_out_e_rms_um"] or [[None] * len(names)] * len(sel["candidates"])
+    for j, score, folds, v2 in zip(
+        sel["candidates"], sel["scores"], rows, sel["val_sse_per_sample_mean_v2"], strict=True
+    ):
+        cells = " | ".join(_num(e) for e in folds)
+        lines.append(f"| {j} | {_num(score)} | {cells} | {_num(v2)} |")
+    return [*lines, ""]
 
 
 def _num(v: float | None) -> str:

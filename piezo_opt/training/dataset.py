@@ -24,6 +24,7 @@ from piezo_opt.paper import REFERENCE_RANGE_UM, TABLE3_FREQS_HZ
 from piezo_opt.rbf.core import check_features, check_targets
 from piezo_opt.sampling import SampleClock
 from piezo_opt.signals import trajectories
+from piezo_opt.validation import positive_int
 
 __all__ = [
     "FEATURE_SOURCES",
@@ -31,6 +32,7 @@ __all__ = [
     "dataset_from_runs",
     "learning_samples",
     "output_features",
+    "period_phases",
     "training_runs",
 ]
 
@@ -93,6 +95,26 @@ def learning_samples(
             return idx[-(max_samples // n) * n :]
         return idx[-n:][:: math.ceil(n / max_samples)]
     return idx[np.linspace(0, idx.size - 1, max_samples).round().astype(int)]
+
+
+def period_phases(n_period: int, n_samples: int) -> np.ndarray:
+    """Return indices into one period of ``n_period`` samples, every phase weighted the same.
+
+    Every ``ceil(N / n_samples)``-th sample when the period (N samples) is longer than
+    ``n_samples``, else the whole period repeated ``n_samples // N`` times: about
+    ``n_samples`` indices in all (as :func:`learning_samples`, an uneven pick would alias what
+    a network cannot carry into what it can).
+
+    Raises
+    ------
+    ValueError
+        If either count is < 1.
+    """
+    n = positive_int("n_period", n_period)
+    k = positive_int("n_samples", n_samples)
+    if n > k:
+        return np.arange(n)[:: math.ceil(n / k)]
+    return np.tile(np.arange(n), k // n)
 
 
 def output_features(y_um: np.ndarray, fs_hz: float, filter_hz: float) -> np.ndarray:
