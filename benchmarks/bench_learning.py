@@ -8,16 +8,17 @@ Workload: the built-in stage at seed 0 with its default loop and the offline net
 Table III frequency (the sine of :func:`~piezo_opt.signals.trajectories.sine`, whole periods
 covering 0.1 s) every learner runs ``--runs`` runs and the table gives the run after them:
 ILC+FB (:class:`~piezo_opt.learning.ilc.PeriodicILC`), OnlineRBFNN+FB with the filtered target
-from the offline network (``init='refit'``, as in ``reproduce``) and with the paper's target
-(Algorithm 2), beside PID, IFF+FB and OfflineRBFNN+FB. Then the 100 Hz curves (5 periods)
-on the nominal stage and on stages whose mode is 10 % below and above the nominal, with the
-learning filter identified on each stage (the default: ``identified_loop_models``) and, to show
-why it is per unit, with the filter identified on the nominal stage; and the unknown trajectory
-(4th-order polynomial, period 0.02 s). Targets of issue "learning that converges": Online ≤
-IFF+FB at every frequency; 100 Hz ≤ 0.20 µm within 10 runs, each run ≤ 1.02 × the previous
-(stretch 0.10 µm, also at ±10 %); unknown trajectory ≤ 0.5 µm; and the offline network
-(refined data, capacity by cross-validation) ≤ IFF+FB at 1, 10 and 50 Hz, with the paper's
-4-15-1 on the same data as its own row.
+from the memory feedforward's tail (as in ``reproduce``) and with the paper's target
+(Algorithm 2), beside PID, IFF+FB, OfflineRBFNN+FB and OfflineMemoryFF+FB (the memory
+feedforward, docs/design.md §9). Then the 100 Hz curves (5 periods) on the nominal stage and
+on stages whose mode is 10 % below and above the nominal, with the learning filter identified
+on each stage (the default: ``identified_loop_models``) and, to show why it is per unit, with
+the filter identified on the nominal stage; and the unknown trajectory (4th-order polynomial,
+period 0.02 s). Targets of issue "learning that converges": Online ≤ IFF+FB at every
+frequency; 100 Hz ≤ 0.20 µm within 10 runs, each run ≤ 1.02 × the previous (stretch
+0.10 µm, also at ±10 %); unknown trajectory ≤ 0.5 µm; the offline network (refined data,
+capacity by cross-validation) ≤ IFF+FB at 1, 10 and 50 Hz, with the paper's 4-15-1 on the
+same data as its own row; and the memory feedforward ≤ IFF+FB at every frequency.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.reproduce import (
+    MEMORY_ROW,
     PAPER_NETWORK_ROW,
     learning_filter,
     online_learning,
@@ -60,6 +62,7 @@ def _table3(ctx, runs: int) -> dict:
             PAPER_NETWORK_ROW: simulate(
                 ctx.plant, traj, ctx.paper_network, ctx.pid(), seed=0
             ).e_rms_um,
+            MEMORY_ROW: simulate(ctx.plant, traj, ctx.memory_network, ctx.pid(), seed=0).e_rms_um,
         }
         ilc = PeriodicILC(runs, learning_filter=filt)
         ilc.run(ctx.plant, traj, ctx.pid(), seed=0)
@@ -68,7 +71,7 @@ def _table3(ctx, runs: int) -> dict:
             _, learner = online_learning(
                 ctx, traj, n_runs=runs, target=target, learning_filter=filt
             )
-            res = simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=0)
+            res = simulate(ctx.plant, traj, learner.feedforward_, ctx.pid(), seed=0)
             row[name] = res.e_rms_um
         row["gamma"], row["q_cutoff_hz"] = filt.gamma, filt.q_cutoff_hz
         row["max_contraction"] = rep["max_contraction"]
@@ -133,6 +136,7 @@ def main() -> None:
         "IFF+FB",
         "OfflineRBFNN+FB",
         PAPER_NETWORK_ROW,
+        MEMORY_ROW,
         "ILC+FB",
         "OnlineRBFNN+FB",
         "Online, paper target",
@@ -155,12 +159,15 @@ def main() -> None:
     }
     print(
         f"\noffline network: {ctx.network.n_hidden} nodes, {ctx.network.compress} scaling "
-        f"(chosen by cross-validation); prepare {prepare_s:.1f} s"
+        f"(chosen by cross-validation); memory feedforward: residual J = "
+        f"{ctx.memory_network.n_hidden} (online learning starts from its tail); "
+        f"prepare {prepare_s:.1f} s"
     )
     online_le_iff = all(r["OnlineRBFNN+FB"] <= r["IFF+FB"] for r in table.values())
     nominal = curves["nominal"]["OnlineRBFNN+FB, own filter"]
     targets = {
         "offline_le_iff_fb_1_10_50hz": all(offline_le_iff.values()),
+        "memory_le_iff_fb_all_freqs": all(r[MEMORY_ROW] <= r["IFF+FB"] for r in table.values()),
         "online_le_iff_fb_all_freqs": online_le_iff,
         "online_100hz_le_0p20_um": min(nominal) <= 0.20,
         "online_100hz_monotone_1p02": _max_ratio(nominal) <= 1.02,
@@ -187,6 +194,7 @@ def main() -> None:
                 "compress": ctx.network.compress,
                 "capacity": ctx.training["capacity"],
             },
+            "memory_network": ctx.training["memory_network"],
             "prepare_wall_time_s": prepare_s,
             "wall_time_s": wall,
         },

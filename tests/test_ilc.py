@@ -24,6 +24,7 @@ from piezo_opt.learning.ilc import (
 )
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.rbf.memory import MemoryRBFNetwork, MemoryTail
 from piezo_opt.signals import trajectories
 
 
@@ -189,3 +190,46 @@ def test_candidates_larger_than_a_period_are_left_out(stage_loop):
     assert set(curve.settings["hidden_choice"]["predicted_e_rms_um"]) == {"15"}
     with pytest.raises(ValueError, match="fits a period of 20 samples"):
         RunToRunLearner((30, 60), n_runs=2, seed=0).run(stage, short, design.controller())
+
+
+def _static_tail(stage, traj):
+    """A memory tail that is the stage's mean static inverse, u = r / slope (V)."""
+    slope = stage.stroke_um() / (stage.params.u_max_v - stage.params.u_min_v)
+    coef = np.zeros(7 + 3 * 2)
+    coef[1] = 1.0 / slope
+    return MemoryTail((2.0, 8.0), 50.0, 40.0, float(np.max(np.abs(traj.v))), tuple(coef))
+
+
+def test_learning_on_a_base_feedforward_learns_what_it_leaves(stage_loop, sine100):
+    stage, design = stage_loop
+    tail = _static_tail(stage, sine100)
+    learner = RunToRunLearner(n_hidden=15, base=tail, n_runs=4, seed=0)
+    curve = learner.run(stage, sine100, design.controller(), seed=0)
+    e = curve.e_rms_um
+    # run 1 plays the base alone, saturated to the stage's input range
+    lo, hi = stage.u_range_v
+    alone = simulate(
+        stage, sine100, np.clip(tail.predict(sine100), lo, hi), design.controller(), seed=0
+    )
+    assert e[0] == pytest.approx(alone.e_rms_um, rel=1e-12)
+    assert e[-1] < 0.5 * e[0]
+    # the residual network's bounds are symmetric; the session's feedforward adds the base
+    assert learner.network_.output_bounds == (-10.0, 10.0)
+    ff = learner.feedforward_
+    assert isinstance(ff, MemoryRBFNetwork) and ff.tail_ is tail and ff.network_ is learner.network_
+    by_hand = np.clip(tail.predict(sine100) + learner.network_.predict(sine100.features()), lo, hi)
+    np.testing.assert_allclose(ff.feedforward(sine100), by_hand, rtol=0, atol=1e-12)
+    assert learner.get_params()["base"] == tail.to_dict()
+
+
+def test_a_base_needs_the_filtered_target_and_no_start_network(stage_loop, sine100):
+    stage, design = stage_loop
+    tail = _static_tail(stage, sine100)
+    with pytest.raises(ValueError, match="base"):
+        RunToRunLearner(base=tail, target="paper").run(stage, sine100, design.controller())
+    net = RunToRunLearner(n_hidden=5, n_runs=2, seed=0)
+    net.run(stage, sine100, design.controller(), seed=0)
+    with pytest.raises(ValueError, match="no start network"):
+        RunToRunLearner(base=tail, network=net.network_).run(stage, sine100, design.controller())
+    with pytest.raises(TypeError, match="MemoryTail"):
+        RunToRunLearner(base="tail").run(stage, sine100, design.controller())

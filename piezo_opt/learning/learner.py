@@ -43,6 +43,7 @@ from piezo_opt.rbf.core import (
     theta_slices,
     unpack_theta,
 )
+from piezo_opt.rbf.memory import MemoryRBFNetwork, MemoryTail
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.dataset import Dataset
@@ -174,6 +175,8 @@ class _SessionState:
     u_range_v: tuple[float, float] | None = None
     last_target: np.ndarray | None = None
     hidden_choice: dict[str, Any] | None = None
+    base_u: np.ndarray | None = None
+    base_features: np.ndarray | None = None
 
 
 class RunToRunLearner:
@@ -273,6 +276,11 @@ class RunToRunLearner:
         at 1 Hz 'linear' also lowers e_max (0.06 → 0.01 µm) where the others raise it.
     filter_hz : float, default 1000
         Low-pass corner for output features (Hz).
+    base : MemoryTail, optional
+        A fixed feedforward the network adds to (target 'filtered', no start ``network``):
+        every run plays ``base + U_n`` (saturated to the plant's input range) and the network
+        learns the target minus ``base``, with output bounds ±(hi − lo) of ``output_bounds``
+        by default (docs/design.md §9). Run 1 plays ``base`` alone.
     seed : int, default 0
         Seed of the initialisation.
 
@@ -280,7 +288,10 @@ class RunToRunLearner:
     ----------
     network_ : RBFNetwork or None
         The network after the session (the best run's if learning diverged); None when
-        there was neither a start network nor a learning run.
+        there was neither a start network nor a learning run. With ``base`` the residual.
+    feedforward_ : RBFNetwork, MemoryRBFNetwork or None
+        What the session's feedforward is: ``network_``, or with ``base`` the
+        :class:`~piezo_opt.rbf.memory.MemoryRBFNetwork` of ``base`` and ``network_``.
     curve_ : LearningCurve
         The learning curve of the last session.
     last_result_ : TrackingResult
@@ -312,6 +323,7 @@ class RunToRunLearner:
         output_bounds: Sequence[float] | None = None,
         compress: str = "linear",
         filter_hz: float = 1000.0,
+        base: MemoryTail | None = None,
         seed: int = 0,
     ) -> None:
         self.n_hidden = n_hidden
@@ -336,6 +348,7 @@ class RunToRunLearner:
         self.output_bounds = output_bounds
         self.compress = compress
         self.filter_hz = filter_hz
+        self.base = base
         self.seed = seed
 
     # -- settings ---------------------------------------------------------------------------
@@ -363,6 +376,7 @@ class RunToRunLearner:
             "output_bounds": list(self._output_bounds()),
             "compress": self.compress,
             "filter_hz": float(self.filter_hz),
+            "base": None if self.base is None else self.base.to_dict(),
             "seed": int(self.seed),
         }
 
@@ -396,6 +410,9 @@ class RunToRunLearner:
             return tuple(float(v) for v in self.output_bounds)
         if self.network is not None:
             return tuple(float(v) for v in self.network.output_bounds)
+        if self.base is not None:
+            lo, hi = DEFAULT_OUTPUT_BOUNDS
+            return (lo - hi, hi - lo)
         return DEFAULT_OUTPUT_BOUNDS
 
     def _check(self) -> None:
@@ -423,6 +440,14 @@ class RunToRunLearner:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         if self.init == "refit" and self.network is None:
             raise ValueError("init='refit' re-fits a start network: pass network=")
+        if self.base is not None:
+            if not isinstance(self.base, MemoryTail):
+                raise TypeError(f"base must be a MemoryTail, got {type(self.base).__name__}")
+            if self.target != "filtered" or self.network is not None:
+                raise ValueError(
+                    "base (a fixed feedforward under the network) needs target='filtered' "
+                    "and no start network"
+                )
         if self.features not in ("reference", "output"):
             raise ValueError(f"features must be 'reference' or 'output', got {self.features!r}")
         for name in ("epochs", "n_runs", "samples_per_run"):
@@ -488,13 +513,13 @@ class RunToRunLearner:
             state.u_range_v = input_range_v(plant)
         records: list[RunRecord] = []
         for k in range(1, self.n_runs + 1):
-            ff = None if state.theta is None else self._make_network(state.theta, state.scaler)
-            res = simulate(plant, trajectory, ff, feedback, seed=seed)
+            res = simulate(plant, trajectory, self._run_feedforward(state), feedback, seed=seed)
             records.append(self._after_run(state, res, k))
             self.last_result_ = res
         if state.triggered is None:
             state.reason = "not_triggered"
         self.network_ = self._final_network(state)
+        self.feedforward_ = self._combined(self.network_)
         self.curve_ = LearningCurve(
             runs=tuple(records),
             trajectory=getattr(trajectory, "name", ""),
@@ -595,6 +620,21 @@ class RunToRunLearner:
         return settings
 
     # -- the session's steps -------------------------------------------------------------------
+    def _run_feedforward(self, state: _SessionState) -> Any:
+        """Feedforward of the next run: the network, or ``base`` plus it (V)."""
+        net = None if state.theta is None else self._make_network(state.theta, state.scaler)
+        if state.base_u is None:
+            return net
+        lo, hi = state.u_range_v or U_RANGE_V
+        u = state.base_u if net is None else state.base_u + net.predict(state.base_features)
+        return np.clip(u, lo, hi)
+
+    def _combined(self, network: RBFNetwork | None) -> Any:
+        """Return the session's feedforward: ``network``, or the memory model of ``base`` and it."""
+        if self.base is None:
+            return network
+        return MemoryRBFNetwork.from_parts(self.base, network, output_bounds=U_RANGE_V)
+
     def _start(self, trajectory: Any) -> _SessionState:
         """State before run 1: the start network's θ and scaling, or none yet."""
         if self.network is not None:
@@ -604,6 +644,7 @@ class RunToRunLearner:
             scaler = None if self.features == "output" else self._scaler(trajectory.features())
             theta = None
         active = self.trigger_um is None
+        base_u = None if self.base is None else self.base.predict(trajectory)
         return _SessionState(
             scaler=scaler,
             theta=theta,
@@ -612,6 +653,8 @@ class RunToRunLearner:
             triggered=1 if active else None,
             best=(math.inf, 0, theta, scaler),
             refit_pending=self.network is not None and self.init == "refit",
+            base_u=base_u,
+            base_features=None if base_u is None else trajectory.features(),
         )
 
     def _after_run(self, state: _SessionState, res: Any, k: int) -> RunRecord:
@@ -691,10 +734,13 @@ class RunToRunLearner:
             )
         candidates = fitting
         thetas, errors = {}, {}
+        learned = state.last_target
+        if state.base_u is not None:
+            learned = learned - state.base_u[-n:]
         for j in candidates:
             theta = self._initial_theta(x, u, j, state.rng)
             c, b, w = unpack_theta(theta, j)
-            resid = state.last_target - rbf_forward(x_period, c, b, w)
+            resid = learned - rbf_forward(x_period, c, b, w)
             moved = np.fft.irfft(ps * np.fft.rfft(resid), n=n)
             thetas[j], errors[j] = theta, float(np.sqrt(np.mean(moved**2)))
         best = min(errors.values())
@@ -723,6 +769,8 @@ class RunToRunLearner:
             nxt = filtered_target(state.filter, res, u_range_v=state.u_range_v)
             state.last_target = nxt
             u_v = tile_period(nxt, res.u.size)
+            if state.base_u is not None:
+                u_v = u_v - state.base_u
         return Dataset.from_result(
             res,
             u_v=u_v,

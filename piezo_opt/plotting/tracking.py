@@ -28,6 +28,8 @@ CONTROLLER_COLORS: dict[str, str] = {
     "IFF": "#E69F00",
     "IFF+FB": "#009E73",
     "OfflineRBFNN+FB": "#D55E00",
+    "OfflineRBFNN(4-15-1)+FB": "#F0A070",
+    "OfflineMemoryFF+FB": "#882255",
     "ILC+FB": "#555555",
     "OnlineRBFNN+FB": "#CC79A7",
     "Online from PID only": "#56B4E9",

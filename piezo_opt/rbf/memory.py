@@ -643,6 +643,35 @@ class MemoryRBFNetwork:
         self.fit_report_ = None if net is None else net.fit_report_
         return self
 
+    @classmethod
+    def from_parts(
+        cls,
+        tail: MemoryTail,
+        network: RBFNetwork | None,
+        *,
+        output_bounds: tuple[float, float] = U_RANGE_V,
+    ) -> MemoryRBFNetwork:
+        """Build a fitted model from a tail and a fitted residual network (or None).
+
+        E.g. a tail fitted offline and a residual network learned online on a trajectory
+        (:class:`~piezo_opt.learning.learner.RunToRunLearner` with ``base``).
+        """
+        if not isinstance(tail, MemoryTail):
+            raise TypeError(f"tail must be a MemoryTail, got {type(tail).__name__}")
+        if network is not None and not isinstance(network, RBFNetwork):
+            raise TypeError(f"network must be an RBFNetwork or None, got {type(network).__name__}")
+        span = 2.0 * tail.half_range_um
+        model = cls(
+            0 if network is None else int(network.n_hidden),
+            compress="asinh" if network is None else network.compress,
+            memory_fractions=tuple(h / span for h in tail.thresholds_um),
+            output_bounds=output_bounds,
+        )
+        model._residual_network()  # validates the bounds
+        model.tail_, model.network_ = tail, network
+        model.fit_report_ = None if network is None else getattr(network, "fit_report_", None)
+        return model
+
     def _check_fitted(self) -> None:
         if not hasattr(self, "tail_"):
             raise NotFittedError(

@@ -232,7 +232,7 @@ QUICK = ReproduceSettings(
     online_runs=4,
     online_epochs=100,
     online_periods=3,
-    online_hidden=(15, 30),
+    online_hidden=(15, 60),
 )
 
 
@@ -1265,7 +1265,7 @@ def _online_then_track(
         _, learner = online_learning(
             ctx, traj, n_runs=ctx.settings.online_runs, learning_filter=_for_period(filters, traj)
         )
-        return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
+        return simulate(ctx.plant, traj, learner.feedforward_, ctx.pid(), seed=ctx.seed)
 
     return run
 
@@ -1284,32 +1284,42 @@ def online_learning(
     from_offline: bool = True,
     target: str = "filtered",
     learning_filter: LearningFilter | None = None,
+    memory: bool | None = None,
 ) -> tuple[Any, Any]:
     """Run-to-run learning on one trajectory.
 
-    Starts from the offline network (``from_offline``) or, as in the paper's Algorithm 2,
+    Starts from the offline feedforward (``from_offline``) or, as in the paper's Algorithm 2,
     from feedback only with a network initialised on the first run's data. With the
     ``'filtered'`` target (docs/design.md §8) the network learns ``Q·(u_ff + L·e)`` plus the
-    DC of ``u_fb``, the learning filter designed over the loop identified on the plant, and
-    a start from the offline network re-places ``settings.online_hidden`` nodes on the
-    trajectory at the first learning run (``init='refit'``); ``'paper'`` learns the total
-    control as Algorithm 2 writes it and refines the offline network as it is.
+    DC of ``u_fb``, the learning filter designed over the loop identified on the plant. The
+    offline start is then the memory feedforward's tail when the study has one
+    (``memory``, default: if it does): run 1 plays the tail, and the network learns what it
+    leaves, ``settings.online_hidden`` nodes placed on the trajectory at the first learning
+    run (docs/design.md §9); else the offline network, whose nodes are re-placed the same way
+    (``init='refit'``). ``'paper'`` learns the total control as Algorithm 2 writes it and
+    refines the offline network as it is.
 
     Returns
     -------
     curve : LearningCurve
         e_max, e_rms (µm) per run.
     learner : RunToRunLearner
-        The learner (``network_``, ``last_result_``).
+        The learner (``feedforward_``, ``network_``, ``last_result_``).
     """
-    refit = from_offline and target == "filtered"
+    if memory is None:
+        memory = ctx.memory_network is not None
+    if memory and ctx.memory_network is None:
+        raise ValueError("memory=True needs a study context with a memory feedforward")
+    base = ctx.memory_network.tail_ if memory and from_offline and target == "filtered" else None
+    refit = from_offline and target == "filtered" and base is None
     learner = RunToRunLearner(
         # the paper's learner keeps the offline network's size
         n_hidden=ctx.settings.online_hidden if target == "filtered" else ctx.network.n_hidden,
         target=target,
         loop_models=ctx.learning_models or ctx.models or None,
         learning_filter=learning_filter,
-        network=ctx.network if from_offline else None,
+        network=ctx.network if from_offline and base is None else None,
+        base=base,
         init="refit" if refit else "least-squares",
         n_runs=n_runs,
         trigger_um=trigger_um,
@@ -1346,6 +1356,8 @@ class _OnlineStudies:
     offline_sine: TrackingResult
     offline_poly: TrackingResult
     final_poly: TrackingResult
+    memory_sine: TrackingResult | None = None
+    memory_poly: TrackingResult | None = None
 
 
 def _online_studies(
@@ -1389,6 +1401,10 @@ def _online_studies(
         plant, poly_period_s, settled_periods(ctx, 1.0 / poly_period_s, n_periods)
     )
     offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
+    memory_sine = memory_poly = None
+    if ctx.memory_network is not None:
+        memory_sine = simulate(plant, sine, ctx.memory_network, ctx.pid(), seed=ctx.seed)
+        memory_poly = simulate(plant, poly, ctx.memory_network, ctx.pid(), seed=ctx.seed)
     trigger = float(trigger_um)
     curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
 
@@ -1400,6 +1416,15 @@ def _online_studies(
         "learning_filter": _filter_summary(filt, report),
         "offline_only_sine": metrics_of(offline_sine),
         "offline_only_polynomial": metrics_of(offline_poly),
+        "online_start": "memory tail" if memory_poly is not None else "offline network",
+        **(
+            {
+                "memory_only_sine": metrics_of(memory_sine),
+                "memory_only_polynomial": metrics_of(memory_poly),
+            }
+            if memory_poly is not None
+            else {}
+        ),
         "unknown_trajectory_trigger_um": trigger,
         "unknown_trajectory_triggered_at_run": curve_poly.triggered_at_run,
         "unknown_trajectory_learning_filter": learner_poly.curve_.settings.get(
@@ -1410,7 +1435,23 @@ def _online_studies(
             "polynomial": curve_poly.stop_reason,
         },
     }
-    return _OnlineStudies(freq_hz, metrics, offline_sine, offline_poly, learner_poly.last_result_)
+    return _OnlineStudies(
+        freq_hz,
+        metrics,
+        offline_sine,
+        offline_poly,
+        learner_poly.last_result_,
+        memory_sine,
+        memory_poly,
+    )
+
+
+def _offline_levels(network: TrackingResult, memory: TrackingResult | None) -> dict[str, float]:
+    """Return the reference levels (e_rms, µm) of the offline feedforwards in a figure."""
+    levels = {"OfflineRBFNN+FB": network.e_rms_um}
+    if memory is not None:
+        levels[MEMORY_ROW] = memory.e_rms_um
+    return levels
 
 
 def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
@@ -1432,7 +1473,7 @@ def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
                 "ILC+FB": metrics["ilc_100hz"].values(),
             },
             title=f"Online learning at {online.freq_hz:g} Hz (solid: filtered target)",
-            reference_levels={"OfflineRBFNN+FB": online.offline_sine.e_rms_um},
+            reference_levels=_offline_levels(online.offline_sine, online.memory_sine),
             dashed=paper,
         ),
         out / names[0],
@@ -1441,14 +1482,17 @@ def _online_figures(out: Path, online: _OnlineStudies) -> list[str]:
         plot_learning_curve(
             {"OnlineRBFNN+FB": metrics["unknown_trajectory"].values()},
             title="Unknown trajectory (4th-order polynomial profile)",
-            reference_levels={"OfflineRBFNN+FB": online.offline_poly.e_rms_um},
+            reference_levels=_offline_levels(online.offline_poly, online.memory_poly),
         ),
         out / names[1],
     )
+    runs = [("OfflineRBFNN+FB", online.offline_poly)]
+    if online.memory_poly is not None:
+        runs.append((MEMORY_ROW, online.memory_poly))
     save_figure(
         plot_tracking(
-            [("OfflineRBFNN+FB", online.offline_poly), ("OnlineRBFNN+FB", online.final_poly)],
-            title="Unknown trajectory: offline network vs. after online learning",
+            [*runs, ("OnlineRBFNN+FB", online.final_poly)],
+            title="Unknown trajectory: offline feedforward vs. after online learning",
         ),
         out / names[2],
     )
