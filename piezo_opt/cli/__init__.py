@@ -12,6 +12,9 @@ train
 learn
     One run-to-run learning step from a run recorded with the user's own controller: the
     next network and the next feedforward table of one period.
+memory
+    The memory feedforward: ``memory fit`` to feedforward tables, ``memory play`` on one
+    period of another reference.
 codegen
     Export the online update law and the feedforward as C code for an embedded controller.
 identify
@@ -46,6 +49,7 @@ from piezo_opt.cli import (
     design_pid,
     identify,
     learn,
+    memory,
     reproduce,
     simulate,
     sweep,
@@ -66,6 +70,7 @@ COMMANDS = (
     identify,
     train,
     learn,
+    memory,
     codegen,
     reproduce,
     sweep,

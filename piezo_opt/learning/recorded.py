@@ -45,6 +45,7 @@ __all__ = [
     "LearningLoop",
     "LearningStep",
     "learn_from_recorded",
+    "periodic_features",
     "periodic_run",
     "play_table",
     "read_feedforward_csv",
@@ -381,8 +382,14 @@ def _smallest_period(r: np.ndarray, tol: float) -> int | None:
     return None
 
 
-def _periodic_features(r_period: np.ndarray, fs_hz: float, band_hz: float | None) -> np.ndarray:
-    """[r, v, a, jerk] of one period by spectral differentiation (µm, µm/s, µm/s², µm/s³)."""
+def periodic_features(
+    r_period: np.ndarray, fs_hz: float, band_hz: float | None = None
+) -> np.ndarray:
+    """Return [r, v, a, jerk] of one period by spectral differentiation (µm, µm/s, µm/s², µm/s³).
+
+    ``r_period`` (µm) is one period of a periodic reference sampled at ``fs_hz`` (Hz); only
+    its harmonics up to ``band_hz`` (Hz, default all below Nyquist) are differentiated.
+    """
     n = r_period.size
     spec = np.fft.rfft(r_period)
     freqs = np.fft.rfftfreq(n, 1.0 / fs_hz)
@@ -431,7 +438,7 @@ def periodic_run(
     n = reference_period(run.r_um, fs, period_s=period_s, name=run.name)
     size = run.r_um.size
     k0 = (size // n - 1) * n  # a whole period starting at a multiple of n
-    feats = _periodic_features(run.r_um[k0 : k0 + n], fs, band_hz)
+    feats = periodic_features(run.r_um[k0 : k0 + n], fs, band_hz)
     tiled = feats[np.arange(size) % n]
     traj = Trajectory(
         t=np.arange(size) / fs,
