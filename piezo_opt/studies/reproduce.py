@@ -12,12 +12,16 @@ Every controller is a feedforward plus the designed feedback loop, run through
   scaling chosen by cross-validation on held-out trajectories
   (:func:`~piezo_opt.training.selection.select_capacity`), with the PID;
 * ``OfflineRBFNN(4-15-1)+FB`` — the paper's 15-node size fitted to the same data, with the PID;
-* ``OnlineRBFNN+FB`` — the same network refined run to run (Algorithm 2, 10 runs; 4 in
-  quick mode) on each trajectory, then run once more with the best network, with the PID.
+* ``OfflineMemoryFF+FB`` — the memory feedforward (:mod:`piezo_opt.rbf.memory`: a linear tail
+  over play operators of the reference plus a residual network, its size chosen by the
+  held-out closed-loop error) fitted to the same data, with the PID;
+* ``OnlineRBFNN+FB`` — a network learned run to run (filtered target, 10 runs; 4 in quick
+  mode) on each trajectory on top of the memory feedforward's tail (else from the offline
+  network), then run once more, with the PID.
 
 The generalisation study (:mod:`~piezo_opt.studies.generalisation`) runs PID, IFF+FB,
-OfflineRBFNN+FB and ILC+FB at run 1 on references absent from the training, and ILC+FB after
-learning on them.
+OfflineRBFNN+FB, OfflineMemoryFF+FB and ILC+FB at run 1 on references absent from the
+training, and ILC+FB after learning on them.
 
 On a user plant the baselines are identified on it, the PID is designed from linear models
 identified on it and the network is trained on its data: nothing uses the built-in stage's
