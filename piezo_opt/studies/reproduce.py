@@ -979,7 +979,7 @@ def write_report(
         metrics,
         "Online learning at the highest frequency (Fig. 8), e_rms (µm)",
         {
-            "online_100hz": "filtered, from offline",
+            "online_100hz": "filtered, from the offline feedforward",
             "online_100hz_from_pid_only": "filtered, from PID only",
             "online_100hz_paper": "paper target, from offline",
             "online_100hz_paper_from_pid_only": "paper target, from PID only",
