@@ -62,18 +62,20 @@ class RBFNetwork:
         λ of eq. 15, one value or one per group (C, b, w).
     compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
         Feature compression (see :class:`FeatureScaler`); 'linear' is the paper's scaling.
-    method : {'full', 'varpro'}, default 'full'
-        How IPOPT solves the NLP. 'full': IPOPT over all of θ. 'varpro' (variable
-        projection, opt-in: it extrapolates worse, docs/design.md §7): the output is linear in
-        the weights, so for given centres and widths they are solved exactly (ridge least
-        squares) and IPOPT optimises only the centres and widths, with the Hessian of that
-        reduced problem (Gauss–Newton where the exact one is indefinite); if the result
-        violates ``output_bounds`` on some training sample, the full-space NLP with the
-        output constraints follows from it.
-        'full': IPOPT over all of θ with the output constraints and ``hessian``.
+    method : {'full', 'varpro', 'lm'}, default 'full'
+        How the NLP is solved. 'full': IPOPT over all of θ with the output constraints and
+        ``hessian``. 'varpro' (variable projection, opt-in: it extrapolates worse,
+        docs/design.md §7): the output is linear in the weights, so for given centres and
+        widths they are solved exactly (ridge least squares) and IPOPT optimises only the
+        centres and widths, with the Hessian of that reduced problem (Gauss–Newton where the
+        exact one is indefinite). 'lm' (opt-in): the same reduced problem solved by
+        Levenberg–Marquardt with its exact Jacobian, the fastest to a low SSE
+        (docs/design.md §7). With 'varpro' and 'lm', if the result violates
+        ``output_bounds`` on some training sample, the full-space NLP with the output
+        constraints follows from it.
     continuation_samples : int, default 3000
-        With 'varpro' and more than twice this many samples, the centres and widths are
-        first fitted on a seeded random subset of this many samples (a cheap start), then
+        With 'varpro' or 'lm' and more than twice this many samples, the centres and widths
+        are first fitted on a seeded random subset of this many samples (a cheap start), then
         on all of them; 0 turns this off.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT in the full-space NLP. Default 'least-squares': the exact
@@ -82,8 +84,8 @@ class RBFNetwork:
         keeps only JᵀJ (damped); 'exact' lets CasADi differentiate the whole objective
         (about a second per iteration at N = 20,000); 'limited-memory' is IPOPT's L-BFGS.
     max_iter : int, default 500
-        IPOPT iteration limit of each solve (the continuation's subset, the full set, each
-        refinement round).
+        Iteration limit of each solve (IPOPT, or Levenberg–Marquardt counting rejected
+        steps; the continuation's subset, the full set, each refinement round).
     tol : float, default 1e-8
         IPOPT convergence tolerance.
     constraint_samples : int, default 200

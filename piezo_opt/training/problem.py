@@ -46,8 +46,9 @@ __all__ = [
 HESSIANS = ("least-squares", "gauss-newton", "exact", "limited-memory")
 
 
-#: Solve methods of the offline fit: the weights projected out, or all of θ at once.
-METHODS = ("varpro", "full")
+#: Solve methods of the offline fit: all of θ at once, or the weights projected out and the
+#: centres and widths solved by IPOPT ('varpro') or by Levenberg–Marquardt ('lm').
+METHODS = ("full", "varpro", "lm")
 
 
 @dataclass(frozen=True)
@@ -67,16 +68,18 @@ class FitSettings:
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT in the full-space solve (see
         :class:`~piezo_opt.rbf.network.RBFNetwork`).
-    method : {'full', 'varpro'}
+    method : {'full', 'varpro', 'lm'}
         'full' (default): IPOPT over all of θ. 'varpro': IPOPT over the centres and widths
         with the weights solved exactly for each (variable projection, see
         :class:`_ProjectedState`), then the full-space NLP only if the output bounds are
         violated — faster to a low SSE, but at λ = 1e-6 its weights grow large and partly
-        cancel, and the network extrapolates worse (docs/design.md §7).
+        cancel, and the network extrapolates worse (docs/design.md §7). 'lm': the same
+        reduced problem solved by Levenberg–Marquardt with its exact Jacobian
+        (:class:`_ReducedLeastSquares`), the same fallback.
     continuation_samples : int
-        With 'varpro' and more than twice this many samples, the reduced problem is first
-        solved on a seeded random subset of this many samples and the full set is solved
-        from its result (0: no continuation).
+        With 'varpro' or 'lm' and more than twice this many samples, the reduced problem is
+        first solved on a seeded random subset of this many samples and the full set is
+        solved from its result (0: no continuation).
     max_iter : int
         IPOPT iteration limit of each solve.
     tol : float
@@ -676,6 +679,114 @@ class _ProjectedState:
         return self.grad
 
 
+class _ReducedLeastSquares:
+    """The reduced problem of variable projection as a least-squares problem in p = (C, b).
+
+    For the Levenberg–Marquardt solve (``method='lm'``). With the weights eliminated,
+    w = w*(p) = argmin_w f(p, w) (ridge least squares: (HᵀH + diag λ_w) w = HᵀU, H the
+    N×J node outputs), the reduced objective is φ(p) = ½‖r(p)‖² with the augmented residual
+    ``r = [e; √λ_w w*; √λ_p p]`` (V; e = U − H w*), equal to the objective of eq. 15.
+    Its exact Jacobian (Golub–Pereyra, by implicit differentiation of the normal
+    equations) is::
+
+        ∂w*/∂p = (HᵀH + diag λ_w)⁻¹ (B − Hᵀ A),   ∂e/∂p = −(A + H ∂w*/∂p)
+
+    with A = ∂(H w)/∂p at fixed w (N×5J) and B_j = Σ_k e_k ∂H_kj/∂p (row j nonzero only
+    in node j's five entries), from the hand-written derivatives of eq. 3
+    (∂h/∂C_ji = h D_i / b_j², ∂h/∂b_j = h ‖D‖² / b_j³, D = x − C_j). Everything is numpy
+    on the whole data set; :meth:`evaluate` keeps the pieces at p for :meth:`jacobian`.
+    """
+
+    def __init__(self, x: np.ndarray, u: np.ndarray, lam_diag: np.ndarray) -> None:
+        self.x = np.ascontiguousarray(x, dtype=float)
+        self._x2 = np.einsum("nk,nk->n", self.x, self.x)
+        self.u = np.asarray(u, dtype=float)
+        self.n_hidden = lam_diag.size // 6
+        j = self.n_hidden
+        self.lam_p = lam_diag[: 5 * j]
+        self.lam_w = lam_diag[5 * j :]
+        #: Entries of p = (C, b): 5J.
+        self.size = 5 * j
+        # θ position t of p's entries ← column order[t] of the feature-major Jacobian
+        nodes, feats = np.divmod(np.arange(N_FEATURES * j), N_FEATURES)
+        self._order = np.concatenate([feats * j + nodes, np.arange(N_FEATURES * j, 5 * j)])
+        self._at: tuple[np.ndarray, ...] | None = None
+
+    def evaluate(self, p: np.ndarray) -> float:
+        """φ(p) = ½ Σ e² + ½ Σ λ θ² at θ = (p, w*(p)) (V²); keeps the pieces at p."""
+        j = self.n_hidden
+        c = p[: N_FEATURES * j].reshape(j, N_FEATURES)
+        b = p[N_FEATURES * j :]
+        # ‖x − C_j‖² = ‖x‖² − 2 x·C_j + ‖C_j‖² by one GEMM (≥ 0 against rounding)
+        d2 = self._x2[:, None] - 2.0 * (self.x @ c.T) + np.einsum("jk,jk->j", c, c)
+        np.maximum(d2, 0.0, out=d2)
+        ib2 = 1.0 / (b * b)
+        h = np.exp(-0.5 * ib2 * d2)
+        gram = dsyrk(1.0, h.T, trans=0, lower=0)
+        gram[np.diag_indices(j)] += self.lam_w + 1e-14 * max(float(np.trace(gram)), 1.0)
+        try:
+            factor = cho_factor(gram, lower=False, check_finite=False)
+        except np.linalg.LinAlgError:
+            factor = None
+        w = self._solve_gram(factor, gram, h.T @ self.u)
+        e = self.u - h @ w
+        f = 0.5 * (float(e @ e) + float(self.lam_w @ (w * w)) + float(self.lam_p @ (p * p)))
+        self._at = (np.array(p, dtype=float), c, b, ib2, d2, h, gram, factor, w, e)
+        return f
+
+    @staticmethod
+    def _solve_gram(factor: Any, gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Solve (HᵀH + diag λ_w) z = rhs: Cholesky, or least squares if not definite."""
+        if factor is not None:
+            return cho_solve(factor, rhs, check_finite=False)
+        return np.linalg.lstsq(np.triu(gram) + np.triu(gram, 1).T, rhs, rcond=None)[0]
+
+    def theta(self) -> np.ndarray:
+        """θ = (p, w*(p)) at the last evaluated p (a new array)."""
+        if self._at is None:
+            raise RuntimeError("evaluate(p) first")
+        return np.concatenate([self._at[0], self._at[8]])
+
+    def jacobian(self) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient ∇φ (5J) and Gauss–Newton matrix JᵣᵀJᵣ (5J×5J) at the last evaluated p.
+
+        Jᵣ is the exact Jacobian of the augmented residual r (class notes).
+        """
+        if self._at is None:
+            raise RuntimeError("evaluate(p) first")
+        p, c, b, ib2, d2, h, gram, factor, w, e = self._at
+        j, n = self.n_hidden, self.x.shape[0]
+        nc = N_FEATURES * j
+        hw = h * (w * ib2)
+        eh = h * (e[:, None] * ib2)
+        # A = ∂(H w)/∂p at fixed w, its C columns feature-major (feature i, node j: i J + j;
+        # contiguous blocks), permuted to θ's row-major order at the end
+        a = np.empty((n, 5 * j))
+        for i in range(N_FEATURES):
+            np.multiply(hw, self.x[:, i : i + 1] - c[:, i], out=a[:, i * j : (i + 1) * j])
+        np.multiply(hw, d2 * (1.0 / b), out=a[:, nc:])
+        # B_j = Σ_k e_k ∂H_kj/∂p: Σ_k eh_kj (x_ki − C_ji) and Σ_k eh_kj ‖D_kj‖² / b_j
+        bmat = np.zeros((j, 5 * j))
+        rows = np.arange(j)
+        bc = (self.x.T @ eh).T - c * eh.sum(axis=0)[:, None]
+        bmat[rows[:, None], j * np.arange(N_FEATURES) + rows[:, None]] = bc
+        bmat[rows, nc + rows] = np.einsum("nj,nj->j", eh, d2) / b
+        s_mat = h.T @ a
+        dw = self._solve_gram(factor, gram, bmat - s_mat)
+        # JᵣᵀJᵣ = (A + H ∂w*/∂p)ᵀ(A + H ∂w*/∂p) + ∂w*ᵀ diag λ_w ∂w*, expanded so that the
+        # N×5J product H ∂w*/∂p is never formed (gram = HᵀH + diag λ_w)
+        m = dsyrk(1.0, a.T, trans=0, lower=0)
+        cross = s_mat.T @ dw
+        m += cross + cross.T + dw.T @ ((np.triu(gram) + np.triu(gram, 1).T) @ dw)
+        m = np.triu(m) + np.triu(m, 1).T  # exactly symmetric
+        order = self._order
+        m = m[np.ix_(order, order)]
+        m[np.diag_indices(5 * j)] += self.lam_p
+        # ∇φ = ∂f/∂p (∂f/∂w = 0 at w*) = −Aᵀe + λ_p p
+        grad = self.lam_p * p - (a.T @ e)[order]
+        return grad, m
+
+
 class _ProjectedHessian(ca.Callback):
     """IPOPT Hessian of the reduced problem (no constraints), upper triangle.
 
@@ -978,6 +1089,27 @@ class FitProblem:
     def least_squares_state(self, with_hessian: bool) -> _LeastSquaresState:
         """Shared objective, gradient and Hessian pieces for the IPOPT callbacks."""
         return _LeastSquaresState(self.residuals, self.lam_diag, with_hessian)
+
+    def reduced_least_squares(self) -> _ReducedLeastSquares:
+        """Return the reduced problem over p = (C, b) as least squares (Levenberg–Marquardt)."""
+        return _ReducedLeastSquares(self.x, self.u, self.lam_diag)
+
+    def reduced_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds (lbx, ubx) on p = (C, b) of the Levenberg–Marquardt solve.
+
+        The widths keep ``width_bounds``; each centre coordinate is kept within the data's
+        range widened by 5 b_max on either side, where a node's output on the data is at
+        most exp(−12.5) ≈ 4e-6 of its weight: the bound only stops a node whose outputs
+        vanish on the data (the objective is flat along its centre) from drifting away,
+        and never binds a node that still shapes the fit.
+        """
+        lbx, ubx = self.theta_bounds()
+        j = self.n_hidden
+        reach = 5.0 * self.width_bounds[1]
+        lbx, ubx = lbx[: 5 * j].copy(), ubx[: 5 * j].copy()
+        lbx[: N_FEATURES * j] = np.tile(self.x.min(axis=0) - reach, j)
+        ubx[: N_FEATURES * j] = np.tile(self.x.max(axis=0) + reach, j)
+        return lbx, ubx
 
     def projected_state(self) -> _ProjectedState:
         """Shared pieces of the reduced (variable projection) problem over p = (C, b)."""

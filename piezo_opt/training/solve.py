@@ -83,6 +83,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from piezo_opt.blas import single_threaded_blas
 from piezo_opt.rbf.core import N_FEATURES, theta_slices
@@ -141,6 +142,25 @@ _CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level", SETTLED_ST
 
 #: ``FitReport.hessian`` of a variable projection fit.
 REDUCED_HESSIAN = "reduced"
+
+
+#: ``FitReport.solver`` and ``FitReport.hessian`` of a Levenberg–Marquardt fit
+#: (``method='lm'``): the Gauss–Newton matrix of the reduced problem, damped.
+LM_SOLVER = "levenberg-marquardt"
+LM_HESSIAN = "reduced-gauss-newton"
+
+
+#: Levenberg–Marquardt of the reduced problem: the start of the damping μ (relative to the
+#: squared scaling D², the largest column norms of the reduced Jacobian seen so far, as in
+#: MINPACK), the gain ratio below which a step is rejected, and the μ beyond which the solve
+#: stops because no step decreases the objective any more (:data:`SETTLED_STATUS`).
+_LM_DAMPING = (1e-3, 1e-4, 1e12)
+
+
+#: The settle rules of the Levenberg–Marquardt solve on the full set (fall of at most 1e-6
+#: relative over 25 accepted steps) and on the continuation's subset (1e-4).
+_LM_SETTLE = (25, 1e-6)
+_LM_SETTLE_SUBSET = (25, 1e-4)
 
 
 #: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
@@ -263,7 +283,7 @@ class FitReport:
                 f", feasibility step {self.feasibility_step} (bound violation "
                 f"{self.violation_before_step_v:.2g} V before)"
             )
-        how = {"full": self.hessian, "varpro": "varpro"}.get(
+        how = {"full": self.hessian, "varpro": "varpro", "lm": "reduced problem"}.get(
             self.method, f"{self.method}, {self.hessian}"
         )
         return (
@@ -668,6 +688,102 @@ def _solve_projected(
     )
 
 
+def _solve_lm(
+    problem: FitProblem,
+    settings: FitSettings,
+    theta0: np.ndarray,
+    monitor: _FitMonitor,
+    settle: tuple[int, float] = _LM_SETTLE,
+) -> _SolveResult:
+    """One Levenberg–Marquardt solve of the reduced problem over p = (C, b).
+
+    The residual and its exact Jacobian are those of
+    :class:`~piezo_opt.training.problem._ReducedLeastSquares` (the weights solved exactly
+    for each p). Each iteration solves ``(JᵣᵀJᵣ + μ D²) δ = −∇φ`` on the free entries of p
+    (those not at a bound with the gradient pushing outwards; the others stay), clips
+    p + δ into :meth:`FitProblem.reduced_bounds` and accepts the step if φ fell by at least
+    1e-4 of the decrease the Gauss–Newton model predicts. D holds the largest column norms
+    of Jᵣ seen so far (MINPACK's scaling: the widths and centres of nodes of very
+    different weight get steps of comparable effect); μ shrinks after a good step (by
+    max(1/3, 1 − (2ρ − 1)³), ρ the gain ratio) and doubles, then quadruples, … after a
+    rejected one (Nielsen). The solve stops once φ fell by at most rel·φ over the last
+    ``window`` accepted steps (``settle`` = (window, rel); status :data:`SETTLED_STATUS`),
+    when no step decreases φ any more (μ > 1e12, also settled), when the projected gradient
+    is below ``settings.tol``·max(1, φ) (``Solve_Succeeded``) or after ``settings.max_iter``
+    iterations, rejected steps included (``Maximum_Iterations_Exceeded``). Every iteration
+    goes to ``monitor`` (θ = (p, w*), the objective φ), which may stop the solve
+    (``User_Requested_Stop``). Deterministic: no randomness, single-threaded BLAS.
+    """
+    mu0, accept, mu_max = _LM_DAMPING
+    ls = problem.reduced_least_squares()
+    lbx, ubx = problem.reduced_bounds()
+    p = np.clip(theta0[: ls.size], lbx, ubx)
+    f = ls.evaluate(p)
+    theta = ls.theta()
+    grad, m = ls.jacobian()
+    scale2 = np.diag(m).copy()
+    mu, nu = mu0, 2.0
+    window, rel = settle
+    accepted = [f]
+    status = "Maximum_Iterations_Exceeded"
+    empty = np.zeros(0)
+    k = 0
+    if not (math.isfinite(f) and np.all(np.isfinite(grad))):
+        status = "Invalid_Number_Detected"
+    elif monitor.iteration(k, theta, f, empty):
+        status = "User_Requested_Stop"
+    while status == "Maximum_Iterations_Exceeded" and k < settings.max_iter:
+        np.maximum(scale2, np.diag(m), out=scale2)
+        free = ~(((p <= lbx) & (grad > 0)) | ((p >= ubx) & (grad < 0)))
+        if np.max(np.abs(np.where(free, grad, 0.0))) <= settings.tol * max(1.0, f):
+            status = "Solve_Succeeded"
+            break
+        k += 1
+        d2 = np.maximum(scale2[free], 1e-12 * max(float(scale2.max()), 1e-300))
+        sys_mat = m[np.ix_(free, free)]
+        sys_mat[np.diag_indices(d2.size)] += mu * d2
+        try:
+            step = np.zeros_like(p)
+            step[free] = -cho_solve(cho_factor(sys_mat, check_finite=False), grad[free])
+        except np.linalg.LinAlgError:
+            step = None
+        if step is not None and np.all(np.isfinite(step)):
+            trial = np.clip(p + step, lbx, ubx)
+            s_ = trial - p
+            predicted = -(grad @ s_ + 0.5 * s_ @ (m @ s_))
+            f_trial = ls.evaluate(trial)
+            good = predicted > 0 and math.isfinite(f_trial) and f - f_trial >= accept * predicted
+        else:
+            good = False
+        if good:
+            rho = (f - f_trial) / predicted
+            p, f = trial, f_trial
+            theta = ls.theta()
+            grad, m = ls.jacobian()
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            accepted.append(f)
+            if len(accepted) > window and accepted[-window - 1] - f <= rel * abs(f):
+                status = SETTLED_STATUS
+        else:
+            mu *= nu
+            nu *= 2.0
+            if mu > mu_max:
+                status = SETTLED_STATUS
+        if monitor.iteration(k, theta, f, empty):
+            status = "User_Requested_Stop"
+    if monitor.error is not None:
+        raise monitor.error
+    return _SolveResult(
+        theta=theta,
+        status=status,
+        success=status in _USABLE_STATUS,
+        iterations=k,
+        lam_x=np.zeros(problem.n_theta),
+        lam_g=np.zeros(0),
+    )
+
+
 def _project(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
     """θ with the weights re-solved exactly on ``problem``'s data (centres, widths kept)."""
     lam_w = problem.lam_diag[5 * problem.n_hidden :]
@@ -745,7 +861,7 @@ def _start(
     if theta0 is not None:
         return problem.check_theta(theta0)
     rng = np.random.default_rng([int(settings.seed), start])
-    scales = _INIT_WIDTH_SCALES if settings.method == "varpro" else (1.0,)
+    scales = _INIT_WIDTH_SCALES if settings.method in ("varpro", "lm") else (1.0,)
     return initial_theta(
         problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng, width_scales=scales
     )
@@ -882,7 +998,8 @@ def _feasibility_step(
 def _continuation_subset(problem: FitProblem, settings: FitSettings) -> FitProblem | None:
     """Return the problem on the seeded continuation subset (None: no continuation)."""
     n_sub, n = settings.continuation_samples, problem.x.shape[0]
-    if settings.method != "varpro" or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
+    reduced = settings.method in ("varpro", "lm")
+    if not reduced or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
         return None
     rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
     idx = np.sort(rng.choice(n, n_sub, replace=False))
@@ -898,20 +1015,27 @@ def _solve_start(
 ) -> tuple[_SolveResult, int, int, str]:
     """Solve from one start θ by ``settings.method``.
 
-    'varpro': the reduced problem first (on the continuation subset ``sub`` first, if
-    given); if its θ violates the output bounds on some
-    sample, or IPOPT failed, the full-space NLP (with refinement) follows from that θ.
+    'varpro' and 'lm': the reduced problem first (by IPOPT or Levenberg–Marquardt; on the
+    continuation subset ``sub`` first, if given); if its θ violates the output bounds on
+    some sample, or the solve failed, the full-space NLP (with refinement) follows from that θ.
     Returns the last solve, the iterations over all solves, the constraint samples of the
     last solve and the method label of :class:`FitReport`.
     """
     iterations = 0
-    if settings.method == "varpro":
+    method = settings.method
+    if method in ("varpro", "lm"):
+        if method == "lm":
+            sub_solve = functools.partial(_solve_lm, settle=_LM_SETTLE_SUBSET)
+            full_solve = functools.partial(_solve_lm, settle=_LM_SETTLE)
+        else:
+            sub_solve = functools.partial(_solve_projected, settle=_SETTLE_SUBSET)
+            full_solve = functools.partial(_solve_projected, settle=_SETTLE)
         if sub is not None:
             n_sub = sub.x.shape[0]
-            res = _solve_projected(sub, settings, theta, monitor, _SETTLE_SUBSET)
+            res = sub_solve(sub, settings, theta, monitor)
             iterations += res.iterations
             if monitor.interrupted:
-                return replace(res, theta=_project(problem, res.theta)), iterations, 0, "varpro"
+                return replace(res, theta=_project(problem, res.theta)), iterations, 0, method
             monitor.forget_iterates()
             monitor.log(
                 f"continuation: {res.iterations} iterations ({res.status}) on {n_sub} of "
@@ -919,25 +1043,27 @@ def _solve_start(
             )
             if res.success:
                 theta = res.theta
-        res = _solve_projected(problem, settings, theta, monitor, _SETTLE)
+        res = full_solve(problem, settings, theta, monitor)
         iterations += res.iterations
         if monitor.interrupted:
-            return res, iterations, 0, "varpro"
+            return res, iterations, 0, method
         viol = problem.max_violation(res.theta)
         if res.success and viol <= _VIOLATION_TOL_V:
-            return res, iterations, 0, "varpro"
+            return res, iterations, 0, method
+        solver = "Levenberg–Marquardt" if method == "lm" else "IPOPT"
         why = (
             f"the output bounds are violated by up to {viol:.2g} V"
             if res.success
-            else f"IPOPT failed ({res.status})"
+            else f"{solver} failed ({res.status})"
         )
+        what = "Levenberg–Marquardt" if method == "lm" else "variable projection"
         monitor.log(
-            f"variable projection ({res.iterations} iterations, {res.status}): {why}; "
+            f"{what} ({res.iterations} iterations, {res.status}): {why}; "
             "solving the full-space NLP with the output constraints from its iterate"
         )
         theta = res.theta
     res, more, n_cons = _solve_and_refine(problem, settings, theta, monitor)
-    return res, iterations + more, n_cons, "full" if settings.method == "full" else "varpro+full"
+    return res, iterations + more, n_cons, "full" if method == "full" else f"{method}+full"
 
 
 def _fit_nlp(
@@ -1025,7 +1151,7 @@ def _report(
     sse = problem.sse(theta) if sse is None else sse
     max_viol = problem.max_violation(theta)
     return FitReport(
-        solver="ipopt",
+        solver=LM_SOLVER if method == "lm" else "ipopt",
         status=status,
         success=max_viol <= _VIOLATION_TOL_V,
         converged=converged,
@@ -1036,7 +1162,7 @@ def _report(
         wall_time_s=time.perf_counter() - t0,
         n_samples=int(problem.x.shape[0]),
         n_constraint_samples=int(n_cons),
-        hessian=REDUCED_HESSIAN if method == "varpro" else str(settings.hessian),
+        hessian={"varpro": REDUCED_HESSIAN, "lm": LM_HESSIAN}.get(method, str(settings.hessian)),
         feasibility_step=step,
         violation_before_step_v=violation_before,
         method=method,
