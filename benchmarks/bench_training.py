@@ -1,4 +1,4 @@
-"""Offline training speed: converged IPOPT fits against a long reference solve and gradient descent.
+"""Offline training speed: converged fits against a long reference solve and gradient descent.
 
 Run: ``python benchmarks/bench_training.py [--quick] [--gd-budget-s 120] [--out
 benchmarks/results]``; ``--reference`` (re)computes the long reference solves and stores them
@@ -6,8 +6,9 @@ in ``benchmarks/bench_training_reference.json`` (the main run reads them). Print
 writes ``bench_training.json``.
 
 Workload: the default training set, closed-loop runs of the built-in stage (seed 0) with the
-designed loop tracking the Table III sines at 1, 10, 50, 100 Hz (5,000 steady-state samples
-each, 20,000 in all), networks of J = 15 and J = 60 nodes, λ = 1e-6, seed 0.
+designed loop tracking the Table III sines at 1, 10, 50, 100 Hz (about 5,000 steady-state
+samples each, whole periods; 18,800 in all), networks of J = 15 and J = 60 nodes,
+λ = 1e-6, seed 0.
 
 Measured, in one run:
 
@@ -17,17 +18,19 @@ Measured, in one run:
   SSE within 1e-3 relative of its SSE, ``SSE ≤ (1 + 1e-3) SSE_ref``;
 * before: the full-space fit, the default (500 iterations; at J = 60
   ``--before-iter-60``, default 100);
-* after: the variable-projection fit (``method='varpro'``, with continuation; opt-in: it
-  extrapolates worse on the built-in stage, docs/design.md §7);
-  its wall time, status, SSE, and the time at which it first reached the target (from its
-  iteration history on the full set: 2f = SSE + λ‖θ‖² ≥ SSE, so the time is an upper
-  bound; the final SSE is exact);
+* varpro: the variable-projection fit by IPOPT (``method='varpro'``, with continuation;
+  opt-in: it extrapolates worse on the built-in stage, docs/design.md §7);
+* after: the same reduced problem by Levenberg–Marquardt (``method='lm'``, with
+  continuation; opt-in);
+  for each, its wall time, status, SSE, and the time at which it first reached the target
+  (from its iteration history on the full set: 2f = SSE + λ‖θ‖² ≥ SSE, so the time is an
+  upper bound; the final SSE is exact);
 * gradient descent (fixed step, default η) for a wall-time budget at J = 15; its final SSE
   is the GD target, and the ratio is GD's time over the wall time (initialisation included)
   of the shortest fit of that path whose SSE is at most the target (iteration limit 1, 2,
   4, … per solve);
-* the closed-loop e_max / e_rms (µm, true position, last period; noise seed 1) of the default
-  network (OfflineRBFNN+FB) next to PID only.
+* the closed-loop e_max / e_rms (µm, true position, last period; noise seed 1) of the J = 15
+  networks of every path (RBF+FB) next to PID only.
 
 Targets: converged (SSE within 1e-3 relative of the reference) in ≤ 10 s at J = 15 and
 ≤ 30 s at J = 60; ≥ 100× faster than gradient descent to GD's SSE.
@@ -144,12 +147,13 @@ def _confirm_time(
     return None
 
 
-def _closed_loop(stage: PiezoStage, pid: Any, net: RBFNetwork | None) -> dict[str, Any]:
+def _closed_loop(stage: PiezoStage, pid: Any, nets: dict[str, RBFNetwork | None]) -> dict[str, Any]:
+    """e_max / e_rms (µm) per Table III sine: PID only, then each network + the PID."""
     rows: dict[str, Any] = {}
     for f in FREQS_HZ:
         traj = trajectories.sine(f, fs_hz=stage.fs)
         row = {}
-        for label, ff in (("PID", None), ("OfflineRBFNN+FB", net)):
+        for label, ff in (("PID", None), *nets.items()):
             if label != "PID" and ff is None:
                 continue
             res = simulate(stage, traj, ff, pid, seed=1)
@@ -230,16 +234,19 @@ def main() -> None:
     print(f"gradient descent: {gd_rep.summary()}")
 
     rows = []
-    nets: dict[int, Any] = {}
+    nets: dict[str, Any] = {}
     for j in nodes:
         r = ref[str(j)]["report"]
         target = (1.0 + REL_TOL) * r["sse"]
         before_iter = 500 if j == 15 else args.before_iter_60
+        paths = {"before": "full", "varpro": "varpro", "after": "lm"}
         runs = {
             "before": _fit(X, U, n_hidden=j, method="full", max_iter=before_iter, seed=0),
-            "after": _fit(X, U, n_hidden=j, method="varpro", seed=0),
+            "varpro": _fit(X, U, n_hidden=j, method="varpro", seed=0),
+            "after": _fit(X, U, n_hidden=j, method="lm", seed=0),
         }
-        nets[j] = runs["after"]["net"]
+        if j == 15:
+            nets = {f"{m}+FB": runs[label]["net"] for label, m in paths.items()}
         for label, run in runs.items():
             rep = run["report"]
             error = f" [{run['error']}]" if run["error"] else ""
@@ -247,8 +254,7 @@ def main() -> None:
             t_ref = _time_to(run, target)
             conf = None
             if j == 15:
-                kw = {"method": "full"} if label == "before" else {}
-                conf = _confirm_time(X, U, gd_rep.sse, n_hidden=j, seed=0, **kw)
+                conf = _confirm_time(X, U, gd_rep.sse, n_hidden=j, seed=0, method=paths[label])
             t_gd = None if conf is None else conf["wall_s"]
             rows.append(
                 {
@@ -271,7 +277,7 @@ def main() -> None:
                 }
             )
 
-    loop = _closed_loop(stage, pid, nets.get(15))
+    loop = _closed_loop(stage, pid, nets)
 
     print()
     print(
@@ -310,6 +316,16 @@ def main() -> None:
         f"{'met' if speed_met else 'NOT met'} ({_fmt(after15['speedup_vs_gd'], '.1f')}×)"
     )
     for r in rows:
+        if r["path"] != "after":
+            continue
+        ref_s = ref[str(r["n_hidden"])]["wall_s"]
+        t = r["time_to_reference_s"]
+        ratio = "" if t is None else f", {ref_s / t:.0f}× faster"
+        print(
+            f"J = {r['n_hidden']}: after reached the reference SSE in {_fmt(t, '.1f')} s; the "
+            f"stored reference solve took {ref_s:.0f} s{ratio}"
+        )
+    for r in rows:
         if r["path"] == "after" and r["sse_rel_to_reference"] > REL_TOL:
             print(
                 f"J = {r['n_hidden']}: the reference solve found a lower SSE than the fast path "
@@ -321,7 +337,7 @@ def main() -> None:
                 f"({r['sse_v2']:.6g} vs {r['reference_sse_v2']:.6g} V²)"
             )
     print()
-    print("closed loop (J = 15 after), e_max / e_rms (µm), true position, last period:")
+    print("closed loop (J = 15 networks), e_max / e_rms (µm), true position, last period:")
     for f, row in loop.items():
         cells = "   ".join(
             f"{lab} {v['e_max_um']:.4g} / {v['e_rms_um']:.4g}" for lab, v in row.items()

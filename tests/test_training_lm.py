@@ -100,14 +100,20 @@ def test_lm_objective_never_increases_and_the_sse_falls(lm_fit, small):
     assert short.success and short.iterations == 5 and short.sse > net.fit_report_.sse
 
 
-def test_lm_is_deterministic_with_continuation(small):
-    X, U = small
-    fits = [
-        RBFNetwork(9, seed=0, method="lm", continuation_samples=150).fit(X, U) for _ in range(2)
-    ]
+def test_lm_is_deterministic_with_continuation():
+    X = random_features(2000, seed=6)
+    U = rbf_forward(FeatureScaler.from_data(X).transform(X), *known_network(9, widths=(0.6, 1.2)))
+    U = U + np.random.default_rng(6).normal(0.0, 0.01, U.size)
+    fits, messages = [], []
+    for _ in range(2):
+        net = RBFNetwork(9, seed=0, method="lm", continuation_samples=300)
+        fits.append(net.fit(X, U, log=messages.append))
+    # at least 100 samples per node: 900 of 2000
+    assert sum(m.startswith("continuation: ") and "on 900 of 2000" in m for m in messages) == 2
     np.testing.assert_array_equal(fits[0].theta_, fits[1].theta_)
     assert fits[0].fit_report_.sse == fits[1].fit_report_.sse
-    other = RBFNetwork(9, seed=1, method="lm", continuation_samples=150).fit(X, U)
+    assert fits[0].fit_report_.success and fits[0].fit_report_.method == "lm"
+    other = RBFNetwork(9, seed=1, method="lm", continuation_samples=300).fit(X, U)
     assert not np.array_equal(other.theta_, fits[0].theta_)
 
 

@@ -75,8 +75,8 @@ class RBFNetwork:
         constraints follows from it.
     continuation_samples : int, default 3000
         With 'varpro' or 'lm' and more than twice this many samples, the centres and widths
-        are first fitted on a seeded random subset of this many samples (a cheap start), then
-        on all of them; 0 turns this off.
+        are first fitted on a seeded random subset of this many samples (with 'lm' at least
+        100 per hidden node; a cheap start), then on all of them; 0 turns this off.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT in the full-space NLP. Default 'least-squares': the exact
         Lagrangian Hessian assembled from the problem's structure (JᵀJ of the residual

@@ -78,8 +78,9 @@ class FitSettings:
         (:class:`_ReducedLeastSquares`), the same fallback.
     continuation_samples : int
         With 'varpro' or 'lm' and more than twice this many samples, the reduced problem is
-        first solved on a seeded random subset of this many samples and the full set is
-        solved from its result (0: no continuation).
+        first solved on a seeded random subset of this many samples (with 'lm' at least
+        100 per hidden node) and the full set is solved from its result (0: no
+        continuation).
     max_iter : int
         IPOPT iteration limit of each solve.
     tol : float

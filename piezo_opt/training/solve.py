@@ -1,9 +1,10 @@
-"""Offline training of the RBF network: the IPOPT solve of the bounded NLP (paper §II-B).
+"""Offline training of the RBF network: the solve of the bounded NLP (paper §II-B).
 
 The problem (objective, width bounds, output bounds on a constraint set) is described in
 :mod:`piezo_opt.training.problem`; this module solves it.
 
-Methods. 'varpro' (default, variable projection): the output is linear in the weights, so
+Methods. 'full' (default): the full-space NLP over all of θ, as described below.
+'varpro' (variable projection, opt-in): the output is linear in the weights, so
 for given centres and widths p = (C, b) the weights are solved exactly (ridge least squares,
 w*(p)) and IPOPT solves the reduced NLP min_p f(p, w*(p)) with the width bounds, using the
 Hessian of the reduced problem (the Schur complement of the full-space Hessian where that is
@@ -19,7 +20,14 @@ bounds on some sample (the reduced problem has no output constraint), or IPOPT f
 full-space NLP below follows from its θ (``FitReport.method == 'varpro+full'``); a fit
 whose bounds hold is a KKT point of the full NLP with inactive output constraints (unless
 a centre sits on its bound).
-'full': the full-space NLP over all of θ, as described next.
+'lm' (opt-in): the same reduced problem as a least-squares problem in p, solved by
+Levenberg–Marquardt (:func:`_solve_lm`) with the exact Jacobian of the reduced residual
+(Golub–Pereyra, :class:`~piezo_opt.training.problem._ReducedLeastSquares`), MINPACK's column
+scaling, the width bounds kept by fixing the entries at a bound and clipping the step, and
+the centres bounded far out (5 b_max beyond the data). It uses the same initialisation,
+continuation (with a subset of at least 100 samples per node) and full-space fallback
+(``'lm+full'``) as 'varpro'. On the default training set it reaches a lower SSE than the
+full-space solve in seconds (docs/design.md §7).
 
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
 Hessians, IPOPT sees the objective through Python callbacks backed by compiled per-sample
@@ -157,10 +165,19 @@ LM_HESSIAN = "reduced-gauss-newton"
 _LM_DAMPING = (1e-3, 1e-4, 1e12)
 
 
-#: The settle rules of the Levenberg–Marquardt solve on the full set (fall of at most 1e-6
-#: relative over 25 accepted steps) and on the continuation's subset (1e-4).
-_LM_SETTLE = (25, 1e-6)
-_LM_SETTLE_SUBSET = (25, 1e-4)
+#: The settle rule of the Levenberg–Marquardt solves (the full set and the continuation's
+#: subset): stop once the objective fell by at most 1e-4 relative over the last 25 accepted
+#: steps. Beyond it the SSE creeps down by less than ~4e-6 relative per step along a flat
+#: valley (on the default set at J = 60, 1e-4 relative over the next 400 steps).
+_LM_SETTLE = (25, 1e-4)
+_LM_SETTLE_SUBSET = _LM_SETTLE
+
+
+#: Smallest continuation subset of the Levenberg–Marquardt fit per hidden node: a subset of
+#: fewer samples per node determines the 5J centres and widths poorly and leads the full
+#: set's solve into a worse valley (on the default set at J = 60, 3,000 samples: SSE
+#: 3.520 V² after 500 iterations; 6,000: 3.5137 V²).
+_LM_SUBSET_PER_NODE = 100
 
 
 #: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
@@ -996,8 +1013,13 @@ def _feasibility_step(
 
 
 def _continuation_subset(problem: FitProblem, settings: FitSettings) -> FitProblem | None:
-    """Return the problem on the seeded continuation subset (None: no continuation)."""
+    """Return the problem on the seeded continuation subset (None: no continuation).
+
+    With 'lm' the subset has at least :data:`_LM_SUBSET_PER_NODE` samples per node.
+    """
     n_sub, n = settings.continuation_samples, problem.x.shape[0]
+    if settings.method == "lm" and n_sub:
+        n_sub = max(n_sub, _LM_SUBSET_PER_NODE * problem.n_hidden)
     reduced = settings.method in ("varpro", "lm")
     if not reduced or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
         return None
