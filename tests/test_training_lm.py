@@ -183,3 +183,16 @@ def test_lm_rejects_bad_input(small):
     with pytest.raises(ValueError, match="theta0 must be"):
         settings = FitSettings(n_hidden=9, method="lm")
         fit_nlp(settings, FeatureScaler.from_data(X).transform(X), U, theta0=np.zeros(3))
+
+
+def test_lm_keeps_active_width_bounds(small):
+    # the truth's widths are 0.6–1.2: with b ≤ 0.5 the upper bound is active
+    X, U = small
+    net = RBFNetwork(9, seed=0, method="lm", width_bounds=(0.3, 0.5)).fit(X, U)
+    rep = net.fit_report_
+    assert rep.success and rep.method == "lm"
+    assert np.all(net.widths_ >= 0.3) and np.all(net.widths_ <= 0.5)
+    assert np.any(net.widths_ == 0.5)
+    short = RBFNetwork(9, seed=0, method="lm", width_bounds=(0.3, 0.5), max_iter=2).fit(X, U)
+    assert rep.sse < short.fit_report_.sse
+    _assert_feasible(net, X, U)

@@ -226,12 +226,14 @@ class FitReport:
     Attributes
     ----------
     solver : str
-        ``'ipopt'`` or ``'gradient-descent'``.
+        ``'ipopt'``, ``'levenberg-marquardt'`` (``method='lm'`` without the full-space
+        fallback) or ``'gradient-descent'``.
     status : str
-        Solver return status of the solve the model comes from, ``'Objective_Settled'``
-        (variable projection stopped because its objective fell by at most 1e-5 relative
-        over the last 25 iterations; counted as converged), or ``'interrupted'`` (Ctrl-C;
-        see :class:`FitInterrupted`).
+        Solver return status of the solve the model comes from (IPOPT's, or the same names
+        for Levenberg–Marquardt), ``'Objective_Settled'`` (variable projection stopped
+        because its objective fell by at most 1e-5 relative over the last 25 iterations,
+        1e-4 over 25 steps with ``method='lm'``; counted as converged), or
+        ``'interrupted'`` (Ctrl-C; see :class:`FitInterrupted`).
     success : bool
         True if the model is usable: the output bounds hold on every training sample (to
         1e-6 V, after the feasibility step if one was taken) and the fit was not
@@ -256,8 +258,9 @@ class FitReport:
     n_constraint_samples : int
         Samples carrying an explicit output constraint in the last solve.
     hessian : str
-        Hessian used: the ``hessian`` setting, or ``'reduced'`` for ``method='varpro'``
-        (the reduced problem's exact Hessian where positive definite, else Gauss–Newton).
+        Hessian used: the ``hessian`` setting, ``'reduced'`` for ``method='varpro'``
+        (the reduced problem's exact Hessian where positive definite, else Gauss–Newton),
+        or ``'reduced-gauss-newton'`` for ``method='lm'`` (JᵣᵀJᵣ of its exact Jacobian).
     feasibility_step : str or None
         ``'weights-qp'`` if the weights were re-solved as a QP with the output bounds on
         every sample (centres and widths fixed), because the bounds were still violated
@@ -267,9 +270,10 @@ class FitReport:
         without one.
     method : str
         How θ was solved: ``'varpro'`` (IPOPT over the centres and widths, the weights
-        solved exactly; the output bounds held without a constraint), ``'varpro+full'``
-        (then the full-space NLP with the output constraints, from that iterate) or
-        ``'full'`` (the full-space NLP only).
+        solved exactly; the output bounds held without a constraint), ``'lm'`` (the same
+        by Levenberg–Marquardt), ``'varpro+full'`` or ``'lm+full'`` (then the full-space
+        NLP with the output constraints, from that iterate) or ``'full'`` (the full-space
+        NLP only).
     """
 
     solver: str
