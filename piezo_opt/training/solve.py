@@ -1,9 +1,10 @@
-"""Offline training of the RBF network: the IPOPT solve of the bounded NLP (paper §II-B).
+"""Offline training of the RBF network: the solve of the bounded NLP (paper §II-B).
 
 The problem (objective, width bounds, output bounds on a constraint set) is described in
 :mod:`piezo_opt.training.problem`; this module solves it.
 
-Methods. 'varpro' (default, variable projection): the output is linear in the weights, so
+Methods. 'full' (default): the full-space NLP over all of θ, as described below.
+'varpro' (variable projection, opt-in): the output is linear in the weights, so
 for given centres and widths p = (C, b) the weights are solved exactly (ridge least squares,
 w*(p)) and IPOPT solves the reduced NLP min_p f(p, w*(p)) with the width bounds, using the
 Hessian of the reduced problem (the Schur complement of the full-space Hessian where that is
@@ -19,7 +20,14 @@ bounds on some sample (the reduced problem has no output constraint), or IPOPT f
 full-space NLP below follows from its θ (``FitReport.method == 'varpro+full'``); a fit
 whose bounds hold is a KKT point of the full NLP with inactive output constraints (unless
 a centre sits on its bound).
-'full': the full-space NLP over all of θ, as described next.
+'lm' (opt-in): the same reduced problem as a least-squares problem in p, solved by
+Levenberg–Marquardt (:func:`_solve_lm`) with the exact Jacobian of the reduced residual
+(Golub–Pereyra, :class:`~piezo_opt.training.problem._ReducedLeastSquares`), MINPACK's column
+scaling, the width bounds kept by fixing the entries at a bound and clipping the step, and
+the centres bounded far out (5 b_max beyond the data). It uses the same initialisation,
+continuation (with a subset of at least 100 samples per node) and full-space fallback
+(``'lm+full'``) as 'varpro'. On the default training set it reaches a lower SSE than the
+full-space solve in seconds (docs/design.md §7).
 
 Evaluation. With the 'least-squares' (default), 'gauss-newton' and 'limited-memory'
 Hessians, IPOPT sees the objective through Python callbacks backed by compiled per-sample
@@ -83,6 +91,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from piezo_opt.blas import single_threaded_blas
 from piezo_opt.rbf.core import N_FEATURES, theta_slices
@@ -143,6 +152,34 @@ _CONVERGED_STATUS = ("Solve_Succeeded", "Solved_To_Acceptable_Level", SETTLED_ST
 REDUCED_HESSIAN = "reduced"
 
 
+#: ``FitReport.solver`` and ``FitReport.hessian`` of a Levenberg–Marquardt fit
+#: (``method='lm'``): the Gauss–Newton matrix of the reduced problem, damped.
+LM_SOLVER = "levenberg-marquardt"
+LM_HESSIAN = "reduced-gauss-newton"
+
+
+#: Levenberg–Marquardt of the reduced problem: the start of the damping μ (relative to the
+#: squared scaling D², the largest column norms of the reduced Jacobian seen so far, as in
+#: MINPACK), the gain ratio below which a step is rejected, and the μ beyond which the solve
+#: stops because no step decreases the objective any more (:data:`SETTLED_STATUS`).
+_LM_DAMPING = (1e-3, 1e-4, 1e12)
+
+
+#: The settle rule of the Levenberg–Marquardt solves (the full set and the continuation's
+#: subset): stop once the objective fell by at most 1e-4 relative over the last 25 accepted
+#: steps. Beyond it the SSE creeps down by less than ~4e-6 relative per step along a flat
+#: valley (on the default set at J = 60, 1e-4 relative over the next 400 steps).
+_LM_SETTLE = (25, 1e-4)
+_LM_SETTLE_SUBSET = _LM_SETTLE
+
+
+#: Smallest continuation subset of the Levenberg–Marquardt fit per hidden node: a subset of
+#: fewer samples per node determines the 5J centres and widths poorly and leads the full
+#: set's solve into a worse valley (on the default set at J = 60, 3,000 samples: SSE
+#: 3.520 V² after 500 iterations; 6,000: 3.5137 V²).
+_LM_SUBSET_PER_NODE = 100
+
+
 #: IPOPT's acceptable-level stop of the reduced problem: 15 iterations in a row whose
 #: objective changes by less than 1e-8 · max(1, |f|) with the scaled optimality error below
 #: 1e-2 (``Solved_To_Acceptable_Level``). The flat valleys of the centres and widths
@@ -189,12 +226,14 @@ class FitReport:
     Attributes
     ----------
     solver : str
-        ``'ipopt'`` or ``'gradient-descent'``.
+        ``'ipopt'``, ``'levenberg-marquardt'`` (``method='lm'`` without the full-space
+        fallback) or ``'gradient-descent'``.
     status : str
-        Solver return status of the solve the model comes from, ``'Objective_Settled'``
-        (variable projection stopped because its objective fell by at most 1e-5 relative
-        over the last 25 iterations; counted as converged), or ``'interrupted'`` (Ctrl-C;
-        see :class:`FitInterrupted`).
+        Solver return status of the solve the model comes from (IPOPT's, or the same names
+        for Levenberg–Marquardt), ``'Objective_Settled'`` (variable projection stopped
+        because its objective fell by at most 1e-5 relative over the last 25 iterations,
+        1e-4 over 25 steps with ``method='lm'``; counted as converged), or
+        ``'interrupted'`` (Ctrl-C; see :class:`FitInterrupted`).
     success : bool
         True if the model is usable: the output bounds hold on every training sample (to
         1e-6 V, after the feasibility step if one was taken) and the fit was not
@@ -219,8 +258,9 @@ class FitReport:
     n_constraint_samples : int
         Samples carrying an explicit output constraint in the last solve.
     hessian : str
-        Hessian used: the ``hessian`` setting, or ``'reduced'`` for ``method='varpro'``
-        (the reduced problem's exact Hessian where positive definite, else Gauss–Newton).
+        Hessian used: the ``hessian`` setting, ``'reduced'`` for ``method='varpro'``
+        (the reduced problem's exact Hessian where positive definite, else Gauss–Newton),
+        or ``'reduced-gauss-newton'`` for ``method='lm'`` (JᵣᵀJᵣ of its exact Jacobian).
     feasibility_step : str or None
         ``'weights-qp'`` if the weights were re-solved as a QP with the output bounds on
         every sample (centres and widths fixed), because the bounds were still violated
@@ -230,9 +270,10 @@ class FitReport:
         without one.
     method : str
         How θ was solved: ``'varpro'`` (IPOPT over the centres and widths, the weights
-        solved exactly; the output bounds held without a constraint), ``'varpro+full'``
-        (then the full-space NLP with the output constraints, from that iterate) or
-        ``'full'`` (the full-space NLP only).
+        solved exactly; the output bounds held without a constraint), ``'lm'`` (the same
+        by Levenberg–Marquardt), ``'varpro+full'`` or ``'lm+full'`` (then the full-space
+        NLP with the output constraints, from that iterate) or ``'full'`` (the full-space
+        NLP only).
     """
 
     solver: str
@@ -263,7 +304,7 @@ class FitReport:
                 f", feasibility step {self.feasibility_step} (bound violation "
                 f"{self.violation_before_step_v:.2g} V before)"
             )
-        how = {"full": self.hessian, "varpro": "varpro"}.get(
+        how = {"full": self.hessian, "varpro": "varpro", "lm": "reduced problem"}.get(
             self.method, f"{self.method}, {self.hessian}"
         )
         return (
@@ -668,6 +709,102 @@ def _solve_projected(
     )
 
 
+def _solve_lm(
+    problem: FitProblem,
+    settings: FitSettings,
+    theta0: np.ndarray,
+    monitor: _FitMonitor,
+    settle: tuple[int, float] = _LM_SETTLE,
+) -> _SolveResult:
+    """One Levenberg–Marquardt solve of the reduced problem over p = (C, b).
+
+    The residual and its exact Jacobian are those of
+    :class:`~piezo_opt.training.problem._ReducedLeastSquares` (the weights solved exactly
+    for each p). Each iteration solves ``(JᵣᵀJᵣ + μ D²) δ = −∇φ`` on the free entries of p
+    (those not at a bound with the gradient pushing outwards; the others stay), clips
+    p + δ into :meth:`FitProblem.reduced_bounds` and accepts the step if φ fell by at least
+    1e-4 of the decrease the Gauss–Newton model predicts. D holds the largest column norms
+    of Jᵣ seen so far (MINPACK's scaling: the widths and centres of nodes of very
+    different weight get steps of comparable effect); μ shrinks after a good step (by
+    max(1/3, 1 − (2ρ − 1)³), ρ the gain ratio) and doubles, then quadruples, … after a
+    rejected one (Nielsen). The solve stops once φ fell by at most rel·φ over the last
+    ``window`` accepted steps (``settle`` = (window, rel); status :data:`SETTLED_STATUS`),
+    when no step decreases φ any more (μ > 1e12, also settled), when the projected gradient
+    is below ``settings.tol``·max(1, φ) (``Solve_Succeeded``) or after ``settings.max_iter``
+    iterations, rejected steps included (``Maximum_Iterations_Exceeded``). Every iteration
+    goes to ``monitor`` (θ = (p, w*), the objective φ), which may stop the solve
+    (``User_Requested_Stop``). Deterministic: no randomness, single-threaded BLAS.
+    """
+    mu0, accept, mu_max = _LM_DAMPING
+    ls = problem.reduced_least_squares()
+    lbx, ubx = problem.reduced_bounds()
+    p = np.clip(theta0[: ls.size], lbx, ubx)
+    f = ls.evaluate(p)
+    theta = ls.theta()
+    grad, m = ls.jacobian()
+    scale2 = np.diag(m).copy()
+    mu, nu = mu0, 2.0
+    window, rel = settle
+    accepted = [f]
+    status = "Maximum_Iterations_Exceeded"
+    empty = np.zeros(0)
+    k = 0
+    if not (math.isfinite(f) and np.all(np.isfinite(grad))):
+        status = "Invalid_Number_Detected"
+    elif monitor.iteration(k, theta, f, empty):
+        status = "User_Requested_Stop"
+    while status == "Maximum_Iterations_Exceeded" and k < settings.max_iter:
+        np.maximum(scale2, np.diag(m), out=scale2)
+        free = ~(((p <= lbx) & (grad > 0)) | ((p >= ubx) & (grad < 0)))
+        if np.max(np.abs(np.where(free, grad, 0.0))) <= settings.tol * max(1.0, f):
+            status = "Solve_Succeeded"
+            break
+        k += 1
+        d2 = np.maximum(scale2[free], 1e-12 * max(float(scale2.max()), 1e-300))
+        sys_mat = m[np.ix_(free, free)]
+        sys_mat[np.diag_indices(d2.size)] += mu * d2
+        try:
+            step = np.zeros_like(p)
+            step[free] = -cho_solve(cho_factor(sys_mat, check_finite=False), grad[free])
+        except np.linalg.LinAlgError:
+            step = None
+        if step is not None and np.all(np.isfinite(step)):
+            trial = np.clip(p + step, lbx, ubx)
+            s_ = trial - p
+            predicted = -(grad @ s_ + 0.5 * s_ @ (m @ s_))
+            f_trial = ls.evaluate(trial)
+            good = predicted > 0 and math.isfinite(f_trial) and f - f_trial >= accept * predicted
+        else:
+            good = False
+        if good:
+            rho = (f - f_trial) / predicted
+            p, f = trial, f_trial
+            theta = ls.theta()
+            grad, m = ls.jacobian()
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            accepted.append(f)
+            if len(accepted) > window and accepted[-window - 1] - f <= rel * abs(f):
+                status = SETTLED_STATUS
+        else:
+            mu *= nu
+            nu *= 2.0
+            if mu > mu_max:
+                status = SETTLED_STATUS
+        if monitor.iteration(k, theta, f, empty):
+            status = "User_Requested_Stop"
+    if monitor.error is not None:
+        raise monitor.error
+    return _SolveResult(
+        theta=theta,
+        status=status,
+        success=status in _USABLE_STATUS,
+        iterations=k,
+        lam_x=np.zeros(problem.n_theta),
+        lam_g=np.zeros(0),
+    )
+
+
 def _project(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
     """θ with the weights re-solved exactly on ``problem``'s data (centres, widths kept)."""
     lam_w = problem.lam_diag[5 * problem.n_hidden :]
@@ -745,7 +882,7 @@ def _start(
     if theta0 is not None:
         return problem.check_theta(theta0)
     rng = np.random.default_rng([int(settings.seed), start])
-    scales = _INIT_WIDTH_SCALES if settings.method == "varpro" else (1.0,)
+    scales = _INIT_WIDTH_SCALES if settings.method in ("varpro", "lm") else (1.0,)
     return initial_theta(
         problem.x, problem.u, problem.n_hidden, settings.width_bounds, rng, width_scales=scales
     )
@@ -880,9 +1017,15 @@ def _feasibility_step(
 
 
 def _continuation_subset(problem: FitProblem, settings: FitSettings) -> FitProblem | None:
-    """Return the problem on the seeded continuation subset (None: no continuation)."""
+    """Return the problem on the seeded continuation subset (None: no continuation).
+
+    With 'lm' the subset has at least :data:`_LM_SUBSET_PER_NODE` samples per node.
+    """
     n_sub, n = settings.continuation_samples, problem.x.shape[0]
-    if settings.method != "varpro" or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
+    if settings.method == "lm" and n_sub:
+        n_sub = max(n_sub, _LM_SUBSET_PER_NODE * problem.n_hidden)
+    reduced = settings.method in ("varpro", "lm")
+    if not reduced or not n_sub or n <= 2 * n_sub or n_sub < problem.n_hidden:
         return None
     rng = np.random.default_rng([int(settings.seed), _CONTINUATION_STREAM])
     idx = np.sort(rng.choice(n, n_sub, replace=False))
@@ -898,20 +1041,27 @@ def _solve_start(
 ) -> tuple[_SolveResult, int, int, str]:
     """Solve from one start θ by ``settings.method``.
 
-    'varpro': the reduced problem first (on the continuation subset ``sub`` first, if
-    given); if its θ violates the output bounds on some
-    sample, or IPOPT failed, the full-space NLP (with refinement) follows from that θ.
+    'varpro' and 'lm': the reduced problem first (by IPOPT or Levenberg–Marquardt; on the
+    continuation subset ``sub`` first, if given); if its θ violates the output bounds on
+    some sample, or the solve failed, the full-space NLP (with refinement) follows from that θ.
     Returns the last solve, the iterations over all solves, the constraint samples of the
     last solve and the method label of :class:`FitReport`.
     """
     iterations = 0
-    if settings.method == "varpro":
+    method = settings.method
+    if method in ("varpro", "lm"):
+        if method == "lm":
+            sub_solve = functools.partial(_solve_lm, settle=_LM_SETTLE_SUBSET)
+            full_solve = functools.partial(_solve_lm, settle=_LM_SETTLE)
+        else:
+            sub_solve = functools.partial(_solve_projected, settle=_SETTLE_SUBSET)
+            full_solve = functools.partial(_solve_projected, settle=_SETTLE)
         if sub is not None:
             n_sub = sub.x.shape[0]
-            res = _solve_projected(sub, settings, theta, monitor, _SETTLE_SUBSET)
+            res = sub_solve(sub, settings, theta, monitor)
             iterations += res.iterations
             if monitor.interrupted:
-                return replace(res, theta=_project(problem, res.theta)), iterations, 0, "varpro"
+                return replace(res, theta=_project(problem, res.theta)), iterations, 0, method
             monitor.forget_iterates()
             monitor.log(
                 f"continuation: {res.iterations} iterations ({res.status}) on {n_sub} of "
@@ -919,25 +1069,27 @@ def _solve_start(
             )
             if res.success:
                 theta = res.theta
-        res = _solve_projected(problem, settings, theta, monitor, _SETTLE)
+        res = full_solve(problem, settings, theta, monitor)
         iterations += res.iterations
         if monitor.interrupted:
-            return res, iterations, 0, "varpro"
+            return res, iterations, 0, method
         viol = problem.max_violation(res.theta)
         if res.success and viol <= _VIOLATION_TOL_V:
-            return res, iterations, 0, "varpro"
+            return res, iterations, 0, method
+        solver = "Levenberg–Marquardt" if method == "lm" else "IPOPT"
         why = (
             f"the output bounds are violated by up to {viol:.2g} V"
             if res.success
-            else f"IPOPT failed ({res.status})"
+            else f"{solver} failed ({res.status})"
         )
+        what = "Levenberg–Marquardt" if method == "lm" else "variable projection"
         monitor.log(
-            f"variable projection ({res.iterations} iterations, {res.status}): {why}; "
+            f"{what} ({res.iterations} iterations, {res.status}): {why}; "
             "solving the full-space NLP with the output constraints from its iterate"
         )
         theta = res.theta
     res, more, n_cons = _solve_and_refine(problem, settings, theta, monitor)
-    return res, iterations + more, n_cons, "full" if settings.method == "full" else "varpro+full"
+    return res, iterations + more, n_cons, "full" if method == "full" else f"{method}+full"
 
 
 def _fit_nlp(
@@ -1025,7 +1177,7 @@ def _report(
     sse = problem.sse(theta) if sse is None else sse
     max_viol = problem.max_violation(theta)
     return FitReport(
-        solver="ipopt",
+        solver=LM_SOLVER if method == "lm" else "ipopt",
         status=status,
         success=max_viol <= _VIOLATION_TOL_V,
         converged=converged,
@@ -1036,7 +1188,7 @@ def _report(
         wall_time_s=time.perf_counter() - t0,
         n_samples=int(problem.x.shape[0]),
         n_constraint_samples=int(n_cons),
-        hessian=REDUCED_HESSIAN if method == "varpro" else str(settings.hessian),
+        hessian={"varpro": REDUCED_HESSIAN, "lm": LM_HESSIAN}.get(method, str(settings.hessian)),
         feasibility_step=step,
         violation_before_step_v=violation_before,
         method=method,
