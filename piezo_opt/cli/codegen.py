@@ -1,4 +1,8 @@
-"""``piezo-opt codegen``: write (and optionally build) the C code of the learning law."""
+"""``piezo-opt codegen``: write (and optionally build) the C code of the learning law.
+
+With a memory model (``--model`` of kind ``memory_rbf_network``) also the C code of the
+memory feedforward.
+"""
 
 from __future__ import annotations
 
@@ -24,9 +28,15 @@ def _run(args: argparse.Namespace) -> int:
         print(f"piezo-opt codegen: error: {exc}", file=sys.stderr)
         return 2
     what = "trained model" if gen.has_model else "demo parameters"
+    memory = (
+        ""
+        if gen.memory is None
+        else f"; memory feedforward: {gen.memory['n_play']} play operators, "
+        f"{gen.memory['n_hidden']} residual nodes"
+    )
     print(
         f"wrote {len(gen.files)} files to {gen.out_dir} (J = {gen.n_hidden}, {gen.precision}, "
-        f"{what})" + (f"; built {lib}" if lib is not None else "")
+        f"{what}){memory}" + (f"; built {lib}" if lib is not None else "")
     )
     return 0
 
@@ -39,7 +49,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         description=(
             "Write C code (CasADi code generation) for the per-sample online update law "
             "and the network evaluation, with a Makefile, CMakeLists.txt, an example loop "
-            "and a README; with --model the trained parameters go into rbf_params.h."
+            "and a README; with --model the trained parameters go into rbf_params.h. A "
+            "memory model (MemoryRBFNetwork.save) also gives memory_feedforward.c/.h and "
+            "memory_params.h."
         ),
     )
     p.add_argument("--out", required=True, help="folder to write the code into")
@@ -47,7 +59,12 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         "--precision", choices=PRECISIONS, default="double", help="floating type (default double)"
     )
     p.add_argument("--hidden", type=positive_int, default=15, help="hidden nodes J without --model")
-    p.add_argument("--model", default=None, metavar="MODEL.json", help="trained RBFNetwork (JSON)")
+    p.add_argument(
+        "--model",
+        default=None,
+        metavar="MODEL.json",
+        help="trained RBFNetwork or MemoryRBFNetwork (JSON)",
+    )
     p.add_argument("--build", action="store_true", help="also run the build (make or gcc)")
     p.set_defaults(func=_run)
     return p

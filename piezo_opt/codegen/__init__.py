@@ -1,10 +1,18 @@
-"""C code of the online update law and the feedforward.
+"""C code of the online update law, the feedforward and the memory feedforward.
 
 Generate, build and load are separate steps (:func:`generate`, :func:`build`, :func:`load`).
 """
 
 from piezo_opt.codegen.builder import build
-from piezo_opt.codegen.generator import LIBRARY, PRECISIONS, GeneratedCode, generate, params_header
+from piezo_opt.codegen.generator import (
+    LIBRARY,
+    PRECISIONS,
+    GeneratedCode,
+    generate,
+    memory_feedforward_function,
+    memory_params_header,
+    params_header,
+)
 from piezo_opt.codegen.loader import LoadedCode, load
 
 __all__ = [
@@ -15,5 +23,7 @@ __all__ = [
     "build",
     "generate",
     "load",
+    "memory_feedforward_function",
+    "memory_params_header",
     "params_header",
 ]

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from piezo_opt.codegen.generator import (
     _FEEDFORWARD,
+    _MEMORY,
     _UPDATE,
     DEFAULT_CFLAGS,
     LIBRARY,
@@ -36,6 +37,9 @@ def build(
 ) -> Path:
     """Compile generated code into ``librbf.so`` and ``main_example``.
 
+    Code of a memory model also gives ``memory_example``, and ``librbf.so`` then holds
+    ``memory_feedforward`` too.
+
     Parameters
     ----------
     out_dir : str or os.PathLike
@@ -59,25 +63,20 @@ def build(
         If the build fails (the compiler's messages are in the text).
     """
     out = Path(out_dir)
-    _manifest(out)
+    manifest = _manifest(out)
     compiler = _compiler(cc)
     flags = list(cflags if cflags is not None else DEFAULT_CFLAGS)
     if use_make and shutil.which("make"):
         cmds = [["make", "-C", str(out), f"CC={compiler}", f"CFLAGS={' '.join(flags)}"]]
     else:
-        src = [str(out / f"{n}.c") for n in (_UPDATE, _FEEDFORWARD)]
-        cmds = [
-            [compiler, *flags, "-fPIC", "-shared", "-o", str(out / LIBRARY), *src, "-lm"],
-            [
-                compiler,
-                *flags,
-                "-o",
-                str(out / "main_example"),
-                str(out / "main_example.c"),
-                *src,
-                "-lm",
-            ],
-        ]
+        names = (_UPDATE, _FEEDFORWARD) + ((_MEMORY,) if manifest.get("memory") else ())
+        src = [str(out / f"{n}.c") for n in names]
+        examples = ["main_example"] + (["memory_example"] if manifest.get("memory") else [])
+        cmds = [[compiler, *flags, "-fPIC", "-shared", "-o", str(out / LIBRARY), *src, "-lm"]]
+        for exe in examples:
+            cmds.append(
+                [compiler, *flags, "-o", str(out / exe), str(out / f"{exe}.c"), *src, "-lm"]
+            )
     for cmd in cmds:
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=out)
         if proc.returncode != 0:

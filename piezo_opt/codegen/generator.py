@@ -32,6 +32,8 @@ neither the builder nor the loader.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -50,7 +52,8 @@ from piezo_opt.learning.law import (
     scaling_vector,
     unguarded_update_law,
 )
-from piezo_opt.rbf.core import N_FEATURES
+from piezo_opt.rbf.core import N_FEATURES, rbf_forward, unpack_theta
+from piezo_opt.rbf.memory import MemoryRBFNetwork, tail_step_function
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
@@ -60,6 +63,8 @@ __all__ = [
     "PRECISIONS",
     "GeneratedCode",
     "generate",
+    "memory_feedforward_function",
+    "memory_params_header",
     "params_header",
 ]
 
@@ -82,6 +87,9 @@ _UPDATE = "rbf_update"
 
 
 _FEEDFORWARD = "rbf_feedforward"
+
+
+_MEMORY = "memory_feedforward"
 
 
 #: Flags of :func:`build` (and of the generated Makefile's default ``CFLAGS``).
@@ -141,6 +149,9 @@ class GeneratedCode:
         'sz_w'}, 'rbf_feedforward': {...}}`` (pointer slots and work entries).
     has_model : bool
         Whether ``rbf_params.h`` holds a trained model (else demo values).
+    memory : dict or None
+        For a memory model, ``{'n_play': m, 'n_hidden': J}`` of ``memory_feedforward``
+        (m play operators, J residual nodes, 0 for the tail alone); else None.
     """
 
     out_dir: Path
@@ -149,15 +160,40 @@ class GeneratedCode:
     precision: str
     sizes: dict[str, dict[str, int]]
     has_model: bool
+    memory: dict[str, int] | None = None
 
 
 # -- helpers -----------------------------------------------------------------------------
-def _load_model(model: RBFNetwork | str | os.PathLike | None) -> RBFNetwork | None:
-    if model is None or isinstance(model, RBFNetwork):
-        if model is not None:
-            model._check_fitted()
-        return model
-    return RBFNetwork.load(model)
+#: JSON kind of :meth:`MemoryRBFNetwork.save`.
+_MEMORY_KIND = "memory_rbf_network"
+
+
+def _json_kind(path: Path) -> Any:
+    """Return the ``kind`` of a JSON model file, or None if it has none or is not JSON."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return data.get("kind") if isinstance(data, dict) else None
+
+
+def _load_model(
+    model: RBFNetwork | MemoryRBFNetwork | str | os.PathLike | None,
+) -> tuple[RBFNetwork | None, MemoryRBFNetwork | None]:
+    """Return (network of the RBF files, memory model) of a model or its JSON file."""
+    if model is None:
+        return None, None
+    if isinstance(model, MemoryRBFNetwork):
+        model._check_fitted()
+        return model.network_, model
+    if isinstance(model, RBFNetwork):
+        model._check_fitted()
+        return model, None
+    path = Path(model)
+    if _json_kind(path) == _MEMORY_KIND:
+        memory = MemoryRBFNetwork.load(path)
+        return memory.network_, memory
+    return RBFNetwork.load(path), None
 
 
 def _c_number(value: float, precision: str) -> str:
@@ -444,6 +480,122 @@ def params_header(
     )
 
 
+def memory_feedforward_function(
+    n_play: int,
+    n_hidden: int = 0,
+    *,
+    compress: str | None = None,
+    output_bounds: tuple[float, float] = DEFAULT_OUTPUT_BOUNDS,
+    name: str = _MEMORY,
+) -> ca.Function:
+    """One sample of :meth:`MemoryRBFNetwork.feedforward`, its parameters as inputs.
+
+    The tail (:func:`~piezo_opt.rbf.memory.tail_step_function`) plus, for ``n_hidden`` > 0,
+    the residual network on the same raw features: the scaling and compression of
+    :func:`~piezo_opt.learning.law.feedforward_function` and the network output U_n of
+    eqs. 3 and 7, **not** saturated on its own (as ``MemoryRBFNetwork.predict``); the sum
+    is clipped to ``output_bounds``, and is 0 V if it is not finite.
+
+    Parameters
+    ----------
+    n_play : int
+        Play operators m of the tail (≥ 1).
+    n_hidden : int, default 0
+        Residual nodes J; 0 is the tail alone (no ``scaling``/``theta`` inputs).
+    compress : {'asinh', 'cbrt', 'linear'}, optional
+        Compression of the residual network's scaled features; default FeatureScaler's.
+    output_bounds : (float, float), default (0, 10)
+        Saturation of the feedforward (V).
+    name : str, default 'memory_feedforward'
+        Function name.
+
+    Returns
+    -------
+    casadi.Function
+        ``memory_feedforward(X[4], z[m], coef[7+3m], tail_scaling[3], thresholds[m]
+        [, scaling[8], theta[6J]]) -> (u_ff, z_next[m])``: raw features X (µm, µm/s,
+        µm/s², µm/s³), play states z (µm), the tail's parameters (``MemoryTail.coef``,
+        ``MemoryTail.scaling``, ``MemoryTail.thresholds_um``) and the residual network's
+        [center, half_range] and θ; ``u_ff`` (V), ``z_next`` the play states of the next
+        sample (µm).
+
+    Raises
+    ------
+    ValueError
+        For m < 1, J < 0 or bounds that are not ``lo < hi``.
+    """
+    if isinstance(n_hidden, bool) or not isinstance(n_hidden, (int, np.integer)) or n_hidden < 0:
+        raise ValueError(f"n_hidden must be an integer >= 0, got {n_hidden!r}")
+    lo, hi = (float(v) for v in output_bounds)
+    if not (lo < hi and math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(f"output_bounds must satisfy lo < hi (V), got {tuple(output_bounds)}")
+    tail = tail_step_function(n_play)
+    ins = tail.sx_in()
+    u, z_next = tail.call(ins)
+    names = list(tail.name_in())
+    names[names.index("scaling")] = "tail_scaling"
+    if n_hidden > 0:
+        j = int(n_hidden)
+        ff = feedforward_function(j, compress=compress, output_bounds=(lo, hi))
+        scaling = ca.SX.sym("scaling", 2 * N_FEATURES)
+        theta = ca.SX.sym("theta", 6 * j)
+        x = ff(ins[0], scaling, theta)[1]  # the scaled, compressed features
+        c, b, w = unpack_theta(theta, j)
+        u = u + rbf_forward(ca.reshape(x, 1, N_FEATURES), c, b, w)
+        ins, names = [*ins, scaling, theta], [*names, "scaling", "theta"]
+    u_ff = ca.if_else(ca.fabs(u) < math.inf, ca.fmin(ca.fmax(u, lo), hi), 0.0)
+    return ca.Function(name, ins, [u_ff, z_next], names, ["u_ff", "z_next"])
+
+
+def memory_params_header(memory: MemoryRBFNetwork, precision: str = "double") -> str:
+    """C initialiser header ``memory_params.h`` of a fitted memory model.
+
+    Parameters
+    ----------
+    memory : MemoryRBFNetwork
+        Fitted model: the tail's coefficients, thresholds (µm) and scaling, and for a
+        residual network its θ and feature scaling [center, half_range].
+    precision : {'double', 'float'}
+        Literal suffix.
+
+    Returns
+    -------
+    str
+        The header text.
+    """
+    memory._check_fitted()
+    tail, net = memory.tail_, memory.network_
+    names = ", ".join(tail.regressor_names)
+    text = (
+        "/* memory_params.h: parameters of the memory feedforward, written by\n"
+        " * piezo_opt.codegen from a trained model (MemoryRBFNetwork.save JSON).\n"
+        " * MEMORY_COEF (V per regressor), regressors in this order:\n"
+        f" *   {names}\n"
+        " *   (rho = (r - center_um) / half_range_um, vs = speed_um_per_s, p_k the play\n"
+        " *   operator of threshold h_k um)\n"
+        " * MEMORY_THRESHOLDS = h_k (um); MEMORY_TAIL_SCALING = [center_um, half_range_um,\n"
+        " *   speed_um_per_s]\n"
+        " * residual network (MEMORY_N_HIDDEN > 0): MEMORY_THETA = [C (J x 4, row-major),\n"
+        " *   b (J), w (J, V)], MEMORY_SCALING = [center (4), half_range (4)]\n"
+        " */\n"
+        "#ifndef MEMORY_PARAMS_H\n#define MEMORY_PARAMS_H\n\n"
+        '#include "rbf_config.h"\n\n'
+        + _c_array("MEMORY_COEF", np.asarray(tail.coef), precision)
+        + "\n"
+        + _c_array("MEMORY_THRESHOLDS", np.asarray(tail.thresholds_um), precision)
+        + "\n"
+        + _c_array("MEMORY_TAIL_SCALING", np.asarray(tail.scaling), precision, per_line=3)
+    )
+    if net is not None:
+        text += (
+            "\n"
+            + _c_array("MEMORY_THETA", net.theta_, precision)
+            + "\n"
+            + _c_array("MEMORY_SCALING", scaling_vector(net.scaler_), precision)
+        )
+    return text + "\n#endif /* MEMORY_PARAMS_H */\n"
+
+
 def _config_header(
     n_hidden: int,
     precision: str,
@@ -451,6 +603,7 @@ def _config_header(
     width_bounds: tuple[float, float],
     output_bounds: tuple[float, float],
     sizes: dict[str, dict[str, int]],
+    memory: MemoryRBFNetwork | None = None,
 ) -> str:
     u, f = sizes[_UPDATE], sizes[_FEEDFORWARD]
     return (
@@ -477,7 +630,27 @@ def _config_header(
         f"#define RBF_UPDATE_SZ_IW {u['sz_iw']}\n#define RBF_UPDATE_SZ_W {u['sz_w']}\n"
         f"#define RBF_FF_SZ_ARG {f['sz_arg']}\n#define RBF_FF_SZ_RES {f['sz_res']}\n"
         f"#define RBF_FF_SZ_IW {f['sz_iw']}\n#define RBF_FF_SZ_W {f['sz_w']}\n\n"
-        "#endif /* RBF_CONFIG_H */\n"
+        + ("" if memory is None else _memory_config(memory, precision, sizes[_MEMORY]))
+        + "#endif /* RBF_CONFIG_H */\n"
+    )
+
+
+def _memory_config(memory: MemoryRBFNetwork, precision: str, sizes: dict[str, int]) -> str:
+    """Return the memory feedforward's part of ``rbf_config.h``."""
+    m = len(memory.tail_.thresholds_um)
+    j = 0 if memory.network_ is None else memory.network_.n_hidden
+    lo, hi = memory.output_bounds
+    return (
+        "/* memory feedforward (memory_feedforward.h, memory_params.h) */\n"
+        "#define RBF_HAS_MEMORY 1\n"
+        f"#define MEMORY_N_PLAY {m}             /* play operators m */\n"
+        f"#define MEMORY_N_COEF {7 + 3 * m}            /* 7 + 3m tail coefficients */\n"
+        f"#define MEMORY_N_HIDDEN {j}           /* residual nodes J (0: the tail alone) */\n"
+        f"#define MEMORY_N_THETA {6 * j}\n"
+        f"#define MEMORY_U_MIN_V {_c_number(lo, precision)}\n"
+        f"#define MEMORY_U_MAX_V {_c_number(hi, precision)}\n"
+        f"#define MEMORY_SZ_ARG {sizes['sz_arg']}\n#define MEMORY_SZ_RES {sizes['sz_res']}\n"
+        f"#define MEMORY_SZ_IW {sizes['sz_iw']}\n#define MEMORY_SZ_W {sizes['sz_w']}\n\n"
     )
 
 
@@ -564,6 +737,7 @@ def _readme(
     output_bounds: tuple[float, float],
     sizes: dict[str, dict[str, int]],
     has_model: bool,
+    memory: MemoryRBFNetwork | None = None,
 ) -> str:
     fields = {
         f"{key}_{size}": value
@@ -583,7 +757,39 @@ def _readme(
         u_min_v=output_bounds[0],
         u_max_v=output_bounds[1],
         cflags=" ".join(DEFAULT_CFLAGS),
+        memory_section="" if memory is None else _memory_readme(memory, sizes[_MEMORY]),
         **fields,
+    )
+
+
+def _memory_readme(memory: MemoryRBFNetwork, sizes: dict[str, int]) -> str:
+    """Return the README's section on the memory feedforward."""
+    info = _memory_info(memory)
+    m, j = info["n_play"], info["n_hidden"]
+    lo, hi = memory.output_bounds
+    residual = j > 0
+    return _template("README_memory.md").format(
+        n_play=m,
+        mem_hidden=j,
+        n_coef=7 + 3 * m,
+        residual_text=(
+            f", plus a residual RBF network of {j} nodes on (r, v, a, jerk) (not saturated "
+            "on its own: the sum is)"
+            if residual
+            else " (the tail alone, no residual network)"
+        ),
+        residual_params=f", `MEMORY_SCALING[8]`, `MEMORY_THETA[{6 * j}]`" if residual else "",
+        residual_args=f", `scaling[8]`, `theta[{6 * j}]`" if residual else "",
+        residual_call=", MEMORY_SCALING, MEMORY_THETA" if residual else "",
+        residual_sum=(
+            " plus the residual network's U_n (eqs. 3, 7; the scaling and compression of "
+            "`rbf_feedforward`)"
+            if residual
+            else ""
+        ),
+        mem_u_min_v=lo,
+        mem_u_max_v=hi,
+        **{f"mem_{k}": v for k, v in sizes.items()},
     )
 
 
@@ -609,9 +815,15 @@ def generate(
         Hidden nodes J; ignored when ``model`` is given (its J is used).
     precision : {'double', 'float'}, default 'double'
         Floating-point type of ``casadi_real``; 'float' also maps the math calls.
-    model : RBFNetwork or path, optional
+    model : RBFNetwork, MemoryRBFNetwork or path, optional
         Fitted network (or its JSON file from :meth:`RBFNetwork.save`): its θ and feature
         scaling go into ``rbf_params.h`` and its bounds and compression into the code.
+        A memory model (or its JSON file from :meth:`MemoryRBFNetwork.save`, kind
+        ``memory_rbf_network``) also writes ``memory_feedforward.c/.h``
+        (:func:`memory_feedforward_function`), ``memory_params.h``
+        (:func:`memory_params_header`) and ``memory_example.c``; its residual network, if
+        it has one, is the network of the ``rbf_*`` files (J, θ, bounds ±(hi − lo) V),
+        else those hold demo values of ``n_hidden`` nodes.
     width_bounds : (float, float), optional
         Width projection [b_min, b_max]; default the model's, else (0.05, 2).
     output_bounds : (float, float), optional
@@ -626,7 +838,7 @@ def generate(
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    net = _load_model(model)
+    net, memory = _load_model(model)
     if net is not None:
         n_hidden = int(net.n_hidden)
         width_bounds = width_bounds or tuple(net.width_bounds)
@@ -637,28 +849,42 @@ def generate(
     compress = compress or FeatureScaler.__dataclass_fields__["compress"].default
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in (LIBRARY, "main_example", *(f"{n}.o" for n in (_UPDATE, _FEEDFORWARD))):
-        (out / stale).unlink(missing_ok=True)  # never load a build of other sources
+    stale = [LIBRARY, "main_example", "memory_example"]
+    for stem in (_UPDATE, _FEEDFORWARD, _MEMORY):
+        stale.append(f"{stem}.o")
+    if memory is None:
+        stale += [f"{_MEMORY}.c", f"{_MEMORY}.h", "memory_params.h", "memory_example.c"]
+    for name in stale:
+        (out / name).unlink(missing_ok=True)  # never load a build of other sources
     upd = unguarded_update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
     ff = feedforward_function(n_hidden, compress=compress, output_bounds=ob, name=_FEEDFORWARD)
-    for fun in (upd, ff):
+    funs = [upd, ff]
+    if memory is not None:
+        funs.append(_memory_function(memory))
+    for fun in funs:
         _generate_function(fun, out, precision)
     c_file = out / f"{_UPDATE}.c"
     _write_text(c_file, _guarded_entry(c_file.read_text(), _UPDATE, 6 * n_hidden))
-    sizes = {name: _header_sizes(out, name) for name in (_UPDATE, _FEEDFORWARD)}
-    files = [f"{n}{ext}" for n in (_UPDATE, _FEEDFORWARD) for ext in (".c", ".h")]
+    sizes = {fun.name(): _header_sizes(out, fun.name()) for fun in funs}
+    files = [f"{fun.name()}{ext}" for fun in funs for ext in (".c", ".h")]
     texts = {
-        "rbf_config.h": _config_header(n_hidden, precision, compress, wb, ob, sizes),
+        "rbf_config.h": _config_header(n_hidden, precision, compress, wb, ob, sizes, memory),
         "rbf_params.h": params_header(net, n_hidden, precision),
         "main_example.c": _template("main_example.c"),
         "Makefile": _template("Makefile").format(
             cflags=" ".join(DEFAULT_CFLAGS),
             library=LIBRARY,
             float_hdr=" rbf_float_math.h" if precision == "float" else "",
+            **_memory_make_fields(memory is not None),
         ),
-        "CMakeLists.txt": _template("CMakeLists.txt").format(cflags=" ".join(DEFAULT_CFLAGS)),
-        "README.md": _readme(n_hidden, precision, compress, wb, ob, sizes, net is not None),
+        "CMakeLists.txt": _template("CMakeLists.txt").format(
+            cflags=" ".join(DEFAULT_CFLAGS), **_memory_cmake_fields(memory is not None)
+        ),
+        "README.md": _readme(n_hidden, precision, compress, wb, ob, sizes, net is not None, memory),
     }
+    if memory is not None:
+        texts["memory_params.h"] = memory_params_header(memory, precision)
+        texts["memory_example.c"] = _template("memory_example.c")
     if precision == "float":
         texts["rbf_float_math.h"] = _float_math_header()
     else:
@@ -666,6 +892,7 @@ def generate(
     for name, text in texts.items():
         _write_text(out / name, text)
         files.append(name)
+    info = None if memory is None else _memory_info(memory)
     manifest = {
         "n_hidden": n_hidden,
         "precision": precision,
@@ -674,12 +901,58 @@ def generate(
         "output_bounds": list(ob),
         "sizes": sizes,
         "has_model": net is not None,
+        "memory": info,
         "casadi_version": ca.__version__,
         "files": sorted(files),
     }
     write_json(out / _MANIFEST, manifest, kind=_MANIFEST_KIND)
     files.append(_MANIFEST)
-    return GeneratedCode(out, tuple(files), n_hidden, precision, sizes, net is not None)
+    return GeneratedCode(out, tuple(files), n_hidden, precision, sizes, net is not None, info)
+
+
+def _memory_info(memory: MemoryRBFNetwork) -> dict[str, int]:
+    j = 0 if memory.network_ is None else int(memory.network_.n_hidden)
+    return {"n_play": len(memory.tail_.thresholds_um), "n_hidden": j}
+
+
+def _memory_function(memory: MemoryRBFNetwork) -> ca.Function:
+    """Return the ``memory_feedforward`` function of a fitted memory model."""
+    info = _memory_info(memory)
+    net = memory.network_
+    return memory_feedforward_function(
+        info["n_play"],
+        info["n_hidden"],
+        compress=None if net is None else net.scaler_.compress,
+        output_bounds=tuple(memory.output_bounds),
+    )
+
+
+def _memory_make_fields(on: bool) -> dict[str, str]:
+    """Fields of the Makefile template for the memory feedforward (empty without it)."""
+    if not on:
+        return dict.fromkeys(("memory_src", "memory_hdr", "memory_exe", "memory_rule"), "")
+    return {
+        "memory_src": f" {_MEMORY}.c",
+        "memory_hdr": f" {_MEMORY}.h memory_params.h",
+        "memory_exe": " memory_example",
+        "memory_rule": (
+            "memory_example: memory_example.c $(SRC) $(HDR)\n"
+            "\t$(CC) $(CFLAGS) -o $@ memory_example.c $(SRC) $(LDLIBS)\n\n"
+        ),
+    }
+
+
+def _memory_cmake_fields(on: bool) -> dict[str, str]:
+    """Fields of the CMakeLists template for the memory feedforward (empty without it)."""
+    if not on:
+        return {"memory_src": "", "memory_cmake": ""}
+    return {
+        "memory_src": f" {_MEMORY}.c",
+        "memory_cmake": (
+            "add_executable(memory_example memory_example.c)\n"
+            "target_link_libraries(memory_example PRIVATE rbf)\n"
+        ),
+    }
 
 
 def _manifest(out_dir: Path) -> dict[str, Any]:

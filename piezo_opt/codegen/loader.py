@@ -10,6 +10,7 @@ import casadi as ca
 
 from piezo_opt.codegen.generator import (
     _FEEDFORWARD,
+    _MEMORY,
     _UPDATE,
     LIBRARY,
     _manifest,
@@ -33,11 +34,15 @@ class LoadedCode:
         ``rbf_feedforward(X, scaling, theta) -> (u_ff, x)``.
     library : pathlib.Path
         The shared object.
+    memory : casadi.Function or None
+        ``memory_feedforward(X, z, coef, tail_scaling, thresholds[, scaling, theta]) ->
+        (u_ff, z_next)`` for code of a memory model, else None.
     """
 
     update: ca.Function
     feedforward: ca.Function
     library: Path
+    memory: ca.Function | None = None
 
 
 def load(out_dir: str | os.PathLike) -> LoadedCode:
@@ -51,7 +56,7 @@ def load(out_dir: str | os.PathLike) -> LoadedCode:
     Returns
     -------
     LoadedCode
-        ``update`` and ``feedforward`` as CasADi functions.
+        ``update``, ``feedforward`` (and ``memory``) as CasADi functions.
 
     Raises
     ------
@@ -73,4 +78,5 @@ def load(out_dir: str | os.PathLike) -> LoadedCode:
         update=ca.external(_UPDATE, str(lib)),
         feedforward=ca.external(_FEEDFORWARD, str(lib)),
         library=lib,
+        memory=ca.external(_MEMORY, str(lib)) if manifest.get("memory") else None,
     )

@@ -29,10 +29,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from piezo_opt.io import SCHEMA_VERSION, atomic_write, read_json
 from piezo_opt.paper import U_RANGE_V
+from piezo_opt.plant.hysteresis import play_update
 from piezo_opt.rbf.network import NotFittedError, RBFNetwork
 from piezo_opt.training.dataset import period_phases
 from piezo_opt.training.solve import FitError
@@ -48,6 +50,7 @@ __all__ = [
     "play_features",
     "residual_samples",
     "select_memory_capacity",
+    "tail_step_function",
 ]
 
 
@@ -213,6 +216,14 @@ class MemoryTail:
             + tuple(f"|v|/vs*(p_{h}-r)" for h in hs)
         )
 
+    @property
+    def scaling(self) -> tuple[float, float, float]:
+        """Tail scaling ``(center_um, half_range_um, speed_um_per_s)`` (µm, µm, µm/s).
+
+        The ``scaling`` input of :func:`tail_step_function`.
+        """
+        return (self.center_um, self.half_range_um, self.speed_um_per_s)
+
     def regressors(self, trajectory: Any) -> np.ndarray:
         """Regressors of every sample of a trajectory, shape (N, len(coef))."""
         X = np.asarray(trajectory.features(), dtype=float)
@@ -305,6 +316,59 @@ class MemoryTail:
             float(data["speed_um_per_s"]),
             tuple(data["coef"]),
         )
+
+
+def tail_step_function(n_play: int, *, name: str = "memory_tail_step") -> ca.Function:
+    """One sample of the tail as a symbolic function, its parameters as inputs.
+
+    The per-sample form of :meth:`MemoryTail.predict`: the play operators advance by one
+    sample (:func:`~piezo_opt.plant.hysteresis.play_update`), the regressors of
+    :class:`MemoryTail` are formed from the features and the new operator outputs, and
+    their sum weighted by ``coef`` is the output. Run over a reference with
+    ``z`` started at its first sample (every entry ``r[0]``) and ``z_next`` fed back, it
+    gives :meth:`MemoryTail.predict` of that reference, sample by sample.
+
+    Parameters
+    ----------
+    n_play : int
+        Play operators m (≥ 1).
+    name : str, default 'memory_tail_step'
+        Function name.
+
+    Returns
+    -------
+    casadi.Function
+        ``memory_tail_step(X[4], z[m], coef[7+3m], scaling[3], thresholds[m]) ->
+        (u_tail, z_next[m])``: raw features X = [r (µm), v (µm/s), a (µm/s²),
+        jerk (µm/s³)], operator states z (µm) before the sample, ``coef`` in the order of
+        :attr:`MemoryTail.regressor_names`, ``scaling`` = :attr:`MemoryTail.scaling`,
+        thresholds h_k (µm); ``u_tail`` the tail output (V, not saturated), ``z_next``
+        the operator outputs of this sample (µm), the states of the next.
+
+    Raises
+    ------
+    ValueError
+        If ``n_play`` is not a positive integer.
+    """
+    m = positive_int("n_play", n_play)
+    X = ca.SX.sym("X", 4)
+    z = ca.SX.sym("z", m)
+    coef = ca.SX.sym("coef", len(_LINEAR_TERMS) + 3 * m)
+    scaling = ca.SX.sym("scaling", 3)
+    h = ca.SX.sym("thresholds", m)
+    r, v = X[0], X[1]
+    p = play_update(z, r, h)
+    rho = (r - scaling[0]) / scaling[1]
+    rho2 = rho * rho
+    gap = p - r
+    phi = ca.vertcat(1.0, X, rho2, rho2 * rho, p, rho * gap, (ca.fabs(v) / scaling[2]) * gap)
+    return ca.Function(
+        name,
+        [X, z, coef, scaling, h],
+        [ca.dot(coef, phi), p],
+        ["X", "z", "coef", "scaling", "thresholds"],
+        ["u_tail", "z_next"],
+    )
 
 
 def memory_thresholds(

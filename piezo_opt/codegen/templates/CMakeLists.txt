@@ -2,7 +2,7 @@
 cmake_minimum_required(VERSION 3.10)
 project(rbf_feedforward C)
 set(CMAKE_C_STANDARD 99)
-set(RBF_SOURCES rbf_update.c rbf_feedforward.c)
+set(RBF_SOURCES rbf_update.c rbf_feedforward.c{memory_src})
 add_library(rbf STATIC ${{RBF_SOURCES}})
 target_include_directories(rbf PUBLIC ${{CMAKE_CURRENT_SOURCE_DIR}})
 target_compile_options(rbf PRIVATE {cflags})
@@ -12,3 +12,4 @@ if(MATH_LIBRARY)
 endif()
 add_executable(main_example main_example.c)
 target_link_libraries(main_example PRIVATE rbf)
+{memory_cmake}
