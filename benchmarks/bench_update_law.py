@@ -22,7 +22,12 @@ demo θ of ``rbf_params.h``.
 * (b) the CasADi ``Function`` called from Python (the SX virtual machine), numpy in/out;
 * (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`);
 * the generated feedforward (``rbf_feedforward``, raw features in), the other per-sample
-  call of a controller.
+  call of a controller;
+* the generated memory feedforward (``memory_feedforward``, docs/design.md §9: the linear
+  tail over 8 play operators, alone and with a residual network of J nodes), raw features
+  in, the play states updated in place; the tail's coefficients are a least-squares fit to
+  a synthetic table on the Table III sines, the residual network has the demo θ (the cost
+  does not depend on the values).
 
 References measured in the same run: numpy (c), and **the J exponentials alone** — a
 harness of the same shape that calls ``exp`` (``expf`` in float) on J precomputed
@@ -68,6 +73,11 @@ from piezo_opt.learning.law import (
     unguarded_update_law,
     update_law,
 )
+from piezo_opt.paper import TABLE3_FREQS_HZ
+from piezo_opt.rbf.memory import MEMORY_FRACTIONS, MemoryRBFNetwork
+from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.signals import trajectories
 
 J = 15
 ETA = (1e-4, 1e-4, 1e-3)
@@ -165,6 +175,59 @@ int main(int argc, char** argv) {
       arg[0] = Xs[k %% 1000]; arg[1] = RBF_SCALING; arg[2] = RBF_THETA0;
       res[0] = &u_ff; res[1] = x;
       rbf_feedforward(arg, res, 0, 0, 0);
+      sum += u_ff;
+    }
+    dt = now_s() - t0;
+    if (dt / n < best) best = dt / n;
+  }
+  printf("%%.3f 0 %%.9g\n", 1e9 * best, sum);
+  return 0;
+}
+"""
+
+
+HARNESS_MEM = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <math.h>
+#include <time.h>
+#include "rbf_config.h"
+#include "memory_params.h"
+#include "memory_feedforward.h"
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
+int main(int argc, char** argv) {
+  long n = argc > 1 ? atol(argv[1]) : 1000000L, k;
+  int repeat = argc > 2 ? atoi(argv[2]) : 7, r, i;
+  static rbf_real Xs[1000][RBF_N_FEATURES];
+  rbf_real z[MEMORY_N_PLAY], u_ff;
+  double best = 1e30, sum = 0;
+  const casadi_real* arg[MEMORY_SZ_ARG];
+  casadi_real* res[MEMORY_SZ_RES];
+  for (k = 0; k < 1000; ++k) {
+    double w = 6.283185307179586 * 100.0, t = k / 20000.0;
+    Xs[k][0] = (rbf_real)(50.0 - 40.0 * cos(w * t));
+    Xs[k][1] = (rbf_real)(40.0 * w * sin(w * t));
+    Xs[k][2] = (rbf_real)(40.0 * w * w * cos(w * t));
+    Xs[k][3] = (rbf_real)(-40.0 * w * w * w * sin(w * t));
+  }
+  arg[1] = z; arg[2] = MEMORY_COEF; arg[3] = MEMORY_TAIL_SCALING; arg[4] = MEMORY_THRESHOLDS;
+#if MEMORY_N_HIDDEN > 0
+  arg[5] = MEMORY_SCALING; arg[6] = MEMORY_THETA;
+#endif
+  res[0] = &u_ff; res[1] = z;
+  for (r = 0; r < repeat; ++r) {
+    double t0, dt;
+    for (i = 0; i < MEMORY_N_PLAY; ++i) z[i] = Xs[0][0];
+    t0 = now_s();
+    for (k = 0; k < n; ++k) {
+      arg[0] = Xs[k %% 1000];
+      memory_feedforward(arg, res, 0, 0, 0);
       sum += u_ff;
     }
     dt = now_s() - t0;
@@ -276,6 +339,38 @@ def _c_ff_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
     return exe
 
 
+def memory_model(n_hidden: int) -> MemoryRBFNetwork:
+    """A memory model for timing: a tail fitted to a synthetic table, the demo θ residual.
+
+    The tail's 8 play operators are fitted (least squares) to ``0.1 r + 0.05 + 1e-5 v``
+    (V) on one period of each Table III sine; ``n_hidden`` > 0 adds a residual network with
+    the demo θ of ``rbf_params.h`` and the 100 Hz sine's feature scaling.
+    """
+    trajs = [trajectories.sine(f, n_periods=1) for f in TABLE3_FREQS_HZ]
+    tables = [0.1 * t.r + 0.05 + 1e-5 * t.v for t in trajs]
+    tail = MemoryRBFNetwork(0).fit(trajs, tables)
+    if n_hidden == 0:
+        return tail
+    scaler = FeatureScaler.from_data(trajectories.sine(100.0, n_periods=1).features())
+    net = RBFNetwork.from_theta(codegen_theta0(n_hidden), scaler, n_hidden=n_hidden)
+    params = {k: list(v) if isinstance(v, tuple) else v for k, v in tail.get_params().items()}
+    params["n_hidden"] = n_hidden
+    return MemoryRBFNetwork.from_dict(
+        {"hyper_parameters": params, "tail": tail.tail_.to_dict(), "network": net.to_dict()}
+    )
+
+
+def _c_mem_harness(workdir: Path, precision: str, flags: list[str], n_hidden: int) -> Path:
+    """Compile the memory feedforward with its timing harness; return the executable."""
+    out = workdir / f"mem{n_hidden}_{precision}"
+    codegen.generate(out, precision=precision, model=memory_model(n_hidden))
+    (out / "bench_mem.c").write_text(HARNESS_MEM % {})
+    exe = out / "bench_mem"
+    src = [str(out / "bench_mem.c"), str(out / "memory_feedforward.c")]
+    subprocess.run(["gcc", *flags, "-I", str(out), "-o", str(exe), *src, "-lm"], check=True)
+    return exe
+
+
 def _casadi_as_written(out: Path, precision: str) -> None:
     """Replace ``rbf_update.c`` by CasADi's code of :func:`update_law` as CasADi writes it.
 
@@ -348,9 +443,9 @@ def _inputs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return theta, x, u
 
 
-def codegen_theta0() -> np.ndarray:
+def codegen_theta0(n_hidden: int | None = None) -> np.ndarray:
     """The demo θ of the generated ``rbf_params.h`` (same start as the C harness)."""
-    text = codegen.params_header(None, J)
+    text = codegen.params_header(None, J if n_hidden is None else n_hidden)
     body = text.split("RBF_THETA0")[1].split("{")[1].split("}")[0]
     return np.array([float(v) for v in body.replace("\n", " ").split(",")])
 
@@ -418,6 +513,10 @@ def main() -> None:
         ("C float -O3 -march=native (static)", "update", "float", ["-O3", "-march=native"], False),
         ("feedforward C double -O2 (static)", "feedforward", "double", ["-O2"], False),
         ("feedforward C float -O2 (static)", "feedforward", "float", ["-O2"], False),
+        ("memory tail C double -O2 (static)", "memory0", "double", ["-O2"], False),
+        ("memory tail C float -O2 (static)", "memory0", "float", ["-O2"], False),
+        (f"memory tail+{J} C double -O2 (static)", "memoryJ", "double", ["-O2"], False),
+        (f"memory tail+{J} C float -O2 (static)", "memoryJ", "float", ["-O2"], False),
         (f"{J} exp, C double -O2 (reference)", "exp", "double", ["-O2"], False),
         (f"{J} expf, C float -O2 (reference)", "exp", "float", ["-O2"], False),
         (f"{J} exp, C double -O3 -march=native", "exp", "double", ["-O3", "-march=native"], False),
@@ -433,6 +532,8 @@ def main() -> None:
                 exes[label] = _c_harness(work, precision, flags, shared, kind == "as_written")
             elif kind == "feedforward":
                 exes[label] = _c_ff_harness(work, precision, flags)
+            elif kind.startswith("memory"):
+                exes[label] = _c_mem_harness(work, precision, flags, 0 if kind == "memory0" else J)
             else:
                 exes[label] = _c_exp_harness(work, precision, flags)
         for precision in codegen.PRECISIONS:
@@ -448,6 +549,12 @@ def main() -> None:
             code[precision]["rbf_update_as_written_text_bytes"] = text_bytes(
                 folder / "rbf_update.c", precision
             )
+            for tag, j in (("memory_tail", 0), (f"memory_tail_{J}", J)):
+                folder = work / f"size_{precision}_{tag}"
+                codegen.generate(folder, precision=precision, model=memory_model(j))
+                code[precision][f"{tag}_text_bytes"] = text_bytes(
+                    folder / "memory_feedforward.c", precision
+                )
         # rounds over all executables, each ``--calls`` calls: the variants see the same
         # background load; min and median over rounds
         checks: dict[str, dict[str, float]] = {}
@@ -457,10 +564,13 @@ def main() -> None:
                 rounds.setdefault(label, []).append(res["ns_per_update"])
                 checks[label] = res
 
+    n_play = len(MEMORY_FRACTIONS)
     ops = {
         "rbf_update": operation_counts(unguarded_update_law(J)),
         "rbf_update_as_written": operation_counts(update_law(J)),
         "rbf_feedforward": operation_counts(feedforward_function(J)),
+        "memory_tail": operation_counts(codegen.memory_feedforward_function(n_play)),
+        f"memory_tail_{J}": operation_counts(codegen.memory_feedforward_function(n_play, J)),
     }
     theta0, x, u = _inputs(1000)
     fun = update_law(J)
@@ -508,7 +618,7 @@ def main() -> None:
                 rejected=int(checks[label]["rejected"]),
                 checksum=checks[label]["checksum"],
             )
-            if kind != "exp":
+            if kind in ("update", "as_written", "feedforward"):
                 row["ns_per_node"] = min(times) / J
         else:
             row["calls"] = n_py
