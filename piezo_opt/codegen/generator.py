@@ -36,6 +36,7 @@ import json
 import math
 import os
 import re
+import textwrap
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -565,12 +566,12 @@ def memory_params_header(memory: MemoryRBFNetwork, precision: str = "double") ->
     """
     memory._check_fitted()
     tail, net = memory.tail_, memory.network_
-    names = ", ".join(tail.regressor_names)
+    names = "\n".join(" *   " + line for line in textwrap.wrap(", ".join(tail.regressor_names), 84))
     text = (
         "/* memory_params.h: parameters of the memory feedforward, written by\n"
         " * piezo_opt.codegen from a trained model (MemoryRBFNetwork.save JSON).\n"
         " * MEMORY_COEF (V per regressor), regressors in this order:\n"
-        f" *   {names}\n"
+        f"{names}\n"
         " *   (rho = (r - center_um) / half_range_um, vs = speed_um_per_s, p_k the play\n"
         " *   operator of threshold h_k um)\n"
         " * MEMORY_THRESHOLDS = h_k (um); MEMORY_TAIL_SCALING = [center_um, half_range_um,\n"
@@ -773,16 +774,16 @@ def _memory_readme(memory: MemoryRBFNetwork, sizes: dict[str, int]) -> str:
         mem_hidden=j,
         n_coef=7 + 3 * m,
         residual_text=(
-            f", plus a residual RBF network of {j} nodes on (r, v, a, jerk) (not saturated "
+            f",\nplus a residual RBF network of {j} nodes on (r, v, a, jerk) (not saturated "
             "on its own: the sum is)"
             if residual
-            else " (the tail alone, no residual network)"
+            else " (the tail\nalone, no residual network)"
         ),
         residual_params=f", `MEMORY_SCALING[8]`, `MEMORY_THETA[{6 * j}]`" if residual else "",
         residual_args=f", `scaling[8]`, `theta[{6 * j}]`" if residual else "",
         residual_call=", MEMORY_SCALING, MEMORY_THETA" if residual else "",
         residual_sum=(
-            " plus the residual network's U_n (eqs. 3, 7; the scaling and compression of "
+            "\nplus the residual network's U_n (eqs. 3, 7; the scaling and compression of\n"
             "`rbf_feedforward`)"
             if residual
             else ""
