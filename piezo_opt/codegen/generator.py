@@ -828,7 +828,8 @@ def generate(
     width_bounds : (float, float), optional
         Width projection [b_min, b_max]; default the model's, else (0.05, 2).
     output_bounds : (float, float), optional
-        Saturation of U_n and u_ff (V); default the model's, else (0, 10).
+        Saturation of U_n and u_ff (V) of the ``rbf_*`` files; default the model's, else
+        (0, 10). ``memory_feedforward`` clips to the memory model's ``output_bounds``.
     compress : {'asinh', 'cbrt', 'linear'}, optional
         Feature compression; default the model's, else FeatureScaler's default.
 
