@@ -11,6 +11,9 @@ Three separate steps, in the style of acados:
   bounds, precision), ``rbf_params.h`` (the trained θ and feature scaling of a model as C
   initialisers, or demo values without a model), ``main_example.c``, a ``Makefile``, a
   ``CMakeLists.txt``, a ``README.md`` for the embedded engineer and ``manifest.json``;
+  for a memory model (:class:`~piezo_opt.rbf.memory.MemoryRBFNetwork`) also
+  ``memory_feedforward.c/.h`` (one sample of its feedforward, the play states in and out:
+  :func:`memory_feedforward_function`), ``memory_params.h`` and ``memory_example.c``;
 * :func:`build` compiles them with the system C compiler (``make`` when present, else
   direct compiler calls) into ``librbf.so`` and ``main_example``;
 * :func:`load` loads a double-precision build back into Python as CasADi functions
