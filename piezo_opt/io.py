@@ -29,12 +29,14 @@ __all__ = [
     "SCHEMA_VERSION",
     "RecordedRun",
     "atomic_write",
+    "csv_number",
     "json_ready",
     "read_json",
     "read_run_csv",
     "save_figure",
     "write_json",
     "write_run_csv",
+    "write_table_csv",
 ]
 
 #: Version of the JSON layouts written by piezo_opt.
@@ -366,16 +368,7 @@ def read_run_csv(
     for i, row in enumerate(rows, start=1):
         for j, (col, _unit) in enumerate(RUN_COLUMNS):
             k = index[col]
-            try:
-                value = float(row[k])
-            except (IndexError, ValueError):
-                cell = row[k] if k < len(row) else "<missing>"
-                raise ValueError(
-                    f"{path}: row {i}, column {col!r}: {cell!r} is not a number"
-                ) from None
-            if not math.isfinite(value):
-                raise ValueError(f"{path}: row {i}, column {col!r}: value is {value}")
-            data[i - 1, j] = value
+            data[i - 1, j] = csv_number(path, i, col, row[k] if k < len(row) else "<missing>")
     t = data[:, 0]
     dt = np.diff(t)
     if np.any(dt <= 0):
@@ -401,6 +394,47 @@ def read_run_csv(
     return RecordedRun(*(data[:, j].copy() for j in range(len(RUN_COLUMNS))), name=path.stem)
 
 
+def csv_number(path: str | os.PathLike, row: int, column: str, cell: str) -> float:
+    """Return a CSV cell as a finite float, or raise ``ValueError`` naming file, row and column.
+
+    ``row`` is the 1-based data row (after the header), ``column`` the column's name.
+    """
+    try:
+        value = float(cell)
+    except ValueError:
+        raise ValueError(
+            f"{path}: row {row}, column {column!r}: {cell!r} is not a number"
+        ) from None
+    if not math.isfinite(value):
+        raise ValueError(f"{path}: row {row}, column {column!r}: value is {value}")
+    return value
+
+
+def write_table_csv(
+    path: str | os.PathLike, columns: Sequence[str], values: np.ndarray, *, what: str = "table"
+) -> Path:
+    """Write a numeric table as CSV with a header, atomically (17 significant digits).
+
+    Raises
+    ------
+    ValueError
+        If the table does not have one column per name or holds NaN or inf (nothing written).
+    """
+    a = np.asarray(values, dtype=float)
+    if a.ndim != 2 or a.shape[1] != len(columns):
+        raise ValueError(f"the {what} must have {len(columns)} columns, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"the {what} contains NaN or inf; nothing written")
+
+    def write(fh: IO[bytes]) -> None:
+        text = io.StringIO()
+        text.write(",".join(columns) + "\n")
+        np.savetxt(text, a, delimiter=",", fmt="%.17g")
+        fh.write(text.getvalue().encode())
+
+    return atomic_write(path, write)
+
+
 def write_run_csv(path: str | os.PathLike, run: RecordedRun) -> Path:
     """Write a recorded run as CSV (header ``t_s,r_um,u_ff_v,u_fb_v,y_um``), atomically.
 
@@ -417,13 +451,4 @@ def write_run_csv(path: str | os.PathLike, run: RecordedRun) -> Path:
         The destination path.
     """
     cols = np.column_stack([run.t_s, run.r_um, run.u_ff_v, run.u_fb_v, run.y_um])
-    if not np.all(np.isfinite(cols)):
-        raise ValueError("the run contains NaN or inf; nothing written")
-
-    def write(fh: IO[bytes]) -> None:
-        text = io.StringIO()
-        text.write(",".join(c for c, _ in RUN_COLUMNS) + "\n")
-        np.savetxt(text, cols, delimiter=",", fmt="%.17g")
-        fh.write(text.getvalue().encode())
-
-    return atomic_write(path, write)
+    return write_table_csv(path, [c for c, _ in RUN_COLUMNS], cols, what="run")

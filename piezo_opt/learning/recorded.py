@@ -16,13 +16,12 @@ first row.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import control
 import numpy as np
@@ -30,7 +29,14 @@ import numpy as np
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.pid import controller_tf
-from piezo_opt.io import RecordedRun, atomic_write, read_json, write_json, write_run_csv
+from piezo_opt.io import (
+    RecordedRun,
+    csv_number,
+    read_json,
+    write_json,
+    write_run_csv,
+    write_table_csv,
+)
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter
 from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.learner import RunToRunLearner
@@ -632,16 +638,8 @@ def write_feedforward_csv(path: str | os.PathLike, step: LearningStep) -> Path:
     pathlib.Path
         The destination path.
     """
-    if not np.all(np.isfinite(step.table)):
-        raise ValueError("the feedforward table contains NaN or inf; nothing written")
-
-    def write(fh: IO[bytes]) -> None:
-        text = io.StringIO()
-        text.write(",".join(c for c, _ in FEEDFORWARD_COLUMNS) + "\n")
-        np.savetxt(text, step.table, delimiter=",", fmt="%.17g")
-        fh.write(text.getvalue().encode())
-
-    return atomic_write(path, write)
+    columns = [c for c, _ in FEEDFORWARD_COLUMNS]
+    return write_table_csv(path, columns, step.table, what="feedforward table")
 
 
 def read_feedforward_csv(path: str | os.PathLike) -> np.ndarray:
@@ -673,18 +671,9 @@ def read_feedforward_csv(path: str | os.PathLike) -> np.ndarray:
         cells = line.split(",")
         if len(cells) != len(expected):
             raise ValueError(f"{path}: row {i} has {len(cells)} values, expected {len(expected)}")
-        row = []
-        for col, cell in zip(expected, cells, strict=True):
-            try:
-                value = float(cell)
-            except ValueError:
-                raise ValueError(
-                    f"{path}: row {i}, column {col!r}: {cell!r} is not a number"
-                ) from None
-            if not math.isfinite(value):
-                raise ValueError(f"{path}: row {i}, column {col!r}: value is {value}")
-            row.append(value)
-        rows.append(row)
+        rows.append(
+            [csv_number(path, i, col, cell) for col, cell in zip(expected, cells, strict=True)]
+        )
     if len(rows) < 4:
         raise ValueError(f"{path}: needs at least 4 rows (one period), found {len(rows)}")
     return np.array(rows)

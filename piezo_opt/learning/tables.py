@@ -13,15 +13,14 @@ periodic steady state.
 
 from __future__ import annotations
 
-import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
-from piezo_opt.io import atomic_write
+from piezo_opt.io import csv_number, write_table_csv
 from piezo_opt.learning.recorded import FEEDFORWARD_COLUMNS, periodic_features
 from piezo_opt.rbf.memory import MemoryRBFNetwork
 from piezo_opt.sampling import JITTER_RTOL, SampleClock
@@ -220,16 +219,8 @@ def read_reference_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]
         cells = line.split(",")
         if len(cells) < 2:
             raise ValueError(f"{path}: row {i} has {len(cells)} values, expected at least 2")
-        for col, cell, out in (("t_s", cells[0], t), ("r_um", cells[1], r)):
-            try:
-                value = float(cell)
-            except ValueError:
-                raise ValueError(
-                    f"{path}: row {i}, column {col!r}: {cell!r} is not a number"
-                ) from None
-            if not np.isfinite(value):
-                raise ValueError(f"{path}: row {i}, column {col!r}: value is {value}")
-            out.append(value)
+        t.append(csv_number(path, i, "t_s", cells[0]))
+        r.append(csv_number(path, i, "r_um", cells[1]))
     if len(t) < 4:
         raise ValueError(f"{path}: needs at least 4 rows (one period), found {len(t)}")
     return np.array(t), np.array(r)
@@ -237,16 +228,5 @@ def read_reference_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]
 
 def write_memory_table_csv(path: str | os.PathLike, table: np.ndarray) -> Path:
     """Write a :func:`memory_feedforward_table` as CSV (``t_s,r_um,u_ff_v``), atomically."""
-    a = np.asarray(table, dtype=float)
-    if a.ndim != 2 or a.shape[1] != len(MEMORY_TABLE_COLUMNS):
-        raise ValueError(f"a memory feedforward table has 3 columns, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError("the feedforward table contains NaN or inf; nothing written")
-
-    def write(fh: IO[bytes]) -> None:
-        text = io.StringIO()
-        text.write(",".join(c for c, _ in MEMORY_TABLE_COLUMNS) + "\n")
-        np.savetxt(text, a, delimiter=",", fmt="%.17g")
-        fh.write(text.getvalue().encode())
-
-    return atomic_write(path, write)
+    columns = [c for c, _ in MEMORY_TABLE_COLUMNS]
+    return write_table_csv(path, columns, table, what="memory feedforward table")
