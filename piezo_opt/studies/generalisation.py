@@ -165,6 +165,85 @@ def _periodic_case(
     return UnseenCase(key, traj, window, k, note)
 
 
+def _full_range(plant: Plant) -> tuple[float, float, str]:
+    """Return the reference range (µm) of a plant and its text."""
+    lo, hi = reference_range_um(plant)
+    return lo, hi, f"{lo:.3g}–{hi:.3g} µm"
+
+
+def _sine_case(
+    plant: Plant,
+    freq_hz: float,
+    periods: Callable[[float], int],
+    *,
+    variant: tuple[str, float, float, str] | None = None,
+) -> UnseenCase:
+    """Return a sine over the reference range, or a variant ``(key, offset, amp, note)``."""
+    lo, hi, full = _full_range(plant)
+    key, offset, amp, note = variant or (
+        f"sine {freq_hz:g} Hz",
+        0.5 * (lo + hi),
+        0.5 * (hi - lo),
+        full,
+    )
+    return _periodic_case(
+        key,
+        lambda n: trajectories.sine(
+            freq_hz,
+            offset_um=offset,
+            amplitude_um=amp,
+            n_periods=n,
+            fs_hz=plant.fs,
+            stroke_um=(lo, hi),
+        ),
+        1.0 / freq_hz,
+        plant.fs,
+        periods,
+        note,
+    )
+
+
+def _polynomial_case(plant: Plant, period_s: float, periods: Callable[[float], int]) -> UnseenCase:
+    """Return the 4th-order profile of Fig. 9 of period ``period_s`` (s) over the range."""
+    lo, hi, full = _full_range(plant)
+    return _periodic_case(
+        f"polynomial T = {period_s:g} s",
+        lambda n: trajectories.polynomial(
+            period_s=period_s,
+            low_um=lo,
+            high_um=hi,
+            n_periods=n,
+            fs_hz=plant.fs,
+            stroke_um=(lo, hi),
+        ),
+        period_s,
+        plant.fs,
+        periods,
+        f"4th-order profile of Fig. 9, {full}",
+    )
+
+
+def _raster_case(plant: Plant, rate_hz: float, periods: Callable[[float], int]) -> UnseenCase:
+    """Return a raster at ``rate_hz`` lines (Hz) over the range, its central lines scored."""
+    lo, hi, full = _full_range(plant)
+    return _periodic_case(
+        f"raster {rate_hz:g} Hz lines",
+        lambda n: trajectories.raster(
+            rate_hz,
+            offset_um=0.5 * (lo + hi),
+            amplitude_um=0.5 * (hi - lo),
+            n_periods=n,
+            fs_hz=plant.fs,
+            stroke_um=(lo, hi),
+        ),
+        1.0 / rate_hz,
+        plant.fs,
+        periods,
+        f"{full}, error over the central {LINE_FRACTION:.0%} of each line",
+        lines=True,
+    )
+
+
 def sine_variants(
     plant: Plant,
     freq_hz: float,
@@ -250,11 +329,6 @@ def unseen_trajectories(
         ``{key: reason}`` of variants that do not fit the reference range.
     """
     periods = periods or table3_periods
-    fs = plant.fs
-    lo, hi = reference_range_um(plant)
-    a0, centre = 0.5 * (hi - lo), 0.5 * (lo + hi)
-    rng = (lo, hi)
-    full = f"{lo:.3g}–{hi:.3g} µm"
     trained = {float(f) for f in freqs_hz}
     sine_freqs = [f for f in UNSEEN_SINE_FREQS_HZ if f not in trained]
     f_mid = mid_frequency(freqs_hz)
@@ -264,66 +338,11 @@ def unseen_trajectories(
         sine_freqs = [f for f in sine_freqs if f == max(sine_freqs)]
         variants = variants[-1:]
         rates = rates[-1:]
-    cases = []
-    for f in sine_freqs:
-        cases.append(
-            _periodic_case(
-                f"sine {f:g} Hz",
-                lambda n, f=f: trajectories.sine(
-                    f, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
-                ),
-                1.0 / f,
-                fs,
-                periods,
-                full,
-            )
-        )
-    for key, offset, amp, note in variants:
-        cases.append(
-            _periodic_case(
-                key,
-                lambda n, o=offset, a=amp: trajectories.sine(
-                    f_mid, offset_um=o, amplitude_um=a, n_periods=n, fs_hz=fs, stroke_um=rng
-                ),
-                1.0 / f_mid,
-                fs,
-                periods,
-                note,
-            )
-        )
+    cases = [_sine_case(plant, f, periods) for f in sine_freqs]
+    cases += [_sine_case(plant, f_mid, periods, variant=v) for v in variants]
     if not quick:
-        poly_period = 2.0 / max(freqs_hz)
-        cases.append(
-            _periodic_case(
-                f"polynomial T = {poly_period:g} s",
-                lambda n: trajectories.polynomial(
-                    period_s=poly_period,
-                    low_um=lo,
-                    high_um=hi,
-                    n_periods=n,
-                    fs_hz=fs,
-                    stroke_um=rng,
-                ),
-                poly_period,
-                fs,
-                periods,
-                f"4th-order profile of Fig. 9, {full}",
-            )
-        )
-    for rate in rates:
-        cases.append(
-            _periodic_case(
-                f"raster {rate:g} Hz lines",
-                lambda n, r=rate: trajectories.raster(
-                    r, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
-                ),
-                1.0 / rate,
-                fs,
-                periods,
-                f"{full}, error over the central {LINE_FRACTION:.0%} of each line",
-                lines=True,
-            )
-        )
+        cases.append(_polynomial_case(plant, 2.0 / max(freqs_hz), periods))
+    cases += [_raster_case(plant, rate, periods) for rate in rates]
     return cases, skipped
 
 
@@ -359,70 +378,16 @@ def check_trajectories(
         ``{key: reason}`` of variants that do not fit the reference range.
     """
     periods = periods or table3_periods
-    fs = plant.fs
-    lo, hi = reference_range_um(plant)
-    a0, centre = 0.5 * (hi - lo), 0.5 * (lo + hi)
-    rng = (lo, hi)
-    full = f"{lo:.3g}–{hi:.3g} µm"
-    cases = [
-        _periodic_case(
-            f"sine {f:g} Hz",
-            lambda n, f=f: trajectories.sine(
-                f, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
-            ),
-            1.0 / f,
-            fs,
-            periods,
-            full,
-        )
-        for f in CHECK_SINE_FREQS_HZ
-    ]
     v20, skipped = sine_variants(
         plant, 20.0, amplitude_scales=(0.75,), offset_shifts=(-0.25, 0.0, 0.25)
     )
     v10, skipped10 = sine_variants(plant, 10.0, amplitude_scales=(0.25,), offset_shifts=(0.0,))
     skipped.update(skipped10)
-    for f, variants in ((20.0, v20), (10.0, v10)):
-        for key, offset, amp, note in variants:
-            cases.append(
-                _periodic_case(
-                    key,
-                    lambda n, f=f, o=offset, a=amp: trajectories.sine(
-                        f, offset_um=o, amplitude_um=a, n_periods=n, fs_hz=fs, stroke_um=rng
-                    ),
-                    1.0 / f,
-                    fs,
-                    periods,
-                    note,
-                )
-            )
-    t_poly = CHECK_POLYNOMIAL_PERIOD_S
-    cases.append(
-        _periodic_case(
-            f"polynomial T = {t_poly:g} s",
-            lambda n: trajectories.polynomial(
-                period_s=t_poly, low_um=lo, high_um=hi, n_periods=n, fs_hz=fs, stroke_um=rng
-            ),
-            t_poly,
-            fs,
-            periods,
-            f"4th-order profile of Fig. 9, {full}",
-        )
-    )
-    rate = CHECK_RASTER_LINE_RATE_HZ
-    cases.append(
-        _periodic_case(
-            f"raster {rate:g} Hz lines",
-            lambda n: trajectories.raster(
-                rate, offset_um=centre, amplitude_um=a0, n_periods=n, fs_hz=fs, stroke_um=rng
-            ),
-            1.0 / rate,
-            fs,
-            periods,
-            f"{full}, error over the central {LINE_FRACTION:.0%} of each line",
-            lines=True,
-        )
-    )
+    cases = [_sine_case(plant, f, periods) for f in CHECK_SINE_FREQS_HZ]
+    cases += [_sine_case(plant, 20.0, periods, variant=v) for v in v20]
+    cases += [_sine_case(plant, 10.0, periods, variant=v) for v in v10]
+    cases.append(_polynomial_case(plant, CHECK_POLYNOMIAL_PERIOD_S, periods))
+    cases.append(_raster_case(plant, CHECK_RASTER_LINE_RATE_HZ, periods))
     return cases, skipped
 
 
