@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from piezo_opt.cli import main
+from piezo_opt.rbf.memory import MemoryRBFNetwork
+from piezo_opt.rbf.network import RBFNetwork
 
 USER_PLANT = '''
 """A user's own stage: one play operator, a first-order lag and a 1.5 kHz mode."""
@@ -128,6 +130,12 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     assert all(0 < e for row in sel["held_out_e_rms_um"] for e in row)
     assert mem["n_tail_coefficients"] == 7 + 3 * len(mem["thresholds_um"])
     assert "Memory feedforward (OfflineMemoryFF+FB" in report
+    # the offline models are saved for codegen and memory play
+    assert m["models"]["OfflineMemoryFF+FB"] == "memory_feedforward.json"
+    memory = MemoryRBFNetwork.load(out / "memory_feedforward.json")
+    assert memory.n_hidden == mem["n_hidden"]
+    net = RBFNetwork.load(out / "offline_network.json")
+    assert net.n_hidden == tr["n_hidden"]
     # the filtered learners improve at 100 Hz; the paper's target is reported beside them
     for key in ("online_100hz", "online_100hz_from_pid_only", "ilc_100hz"):
         runs = [r["e_rms_um"] for r in m[key].values()]

@@ -1214,12 +1214,46 @@ def run_reproduce(
     metrics["seed"] = seed
     metrics["quick"] = quick
     metrics["freqs_hz"] = [float(f) for f in freqs_hz]
+    metrics["models"] = save_models(out, ctx)
     write_json(out / "metrics.json", metrics, kind="reproduce_metrics")
     write_report(out, ctx, metrics, figures, plant_name)
     return metrics
 
 
 _Filters = dict[str, tuple[LearningFilter, dict[str, Any]]]
+
+
+#: Files :func:`save_models` writes: the offline network, the paper's size, the memory model.
+MODEL_FILES = {
+    "OfflineRBFNN+FB": "offline_network.json",
+    PAPER_NETWORK_ROW: "paper_network.json",
+    MEMORY_ROW: "memory_feedforward.json",
+}
+
+
+def save_models(out_dir: str | Path, ctx: StudyContext) -> dict[str, str]:
+    """Save the study's offline models as JSON in ``out_dir`` (atomic writes).
+
+    ``piezo-opt codegen --model`` and ``piezo-opt memory play --model`` read them; the paper's
+    size is written only when it is another model than the chosen network.
+
+    Returns
+    -------
+    dict
+        ``{row: file name}`` of the files written.
+    """
+    out = Path(out_dir)
+    models = {
+        "OfflineRBFNN+FB": ctx.network,
+        PAPER_NETWORK_ROW: ctx.paper_network if ctx.paper_network is not ctx.network else None,
+        MEMORY_ROW: ctx.memory_network,
+    }
+    written = {}
+    for row, model in models.items():
+        if model is not None:
+            model.save(out / MODEL_FILES[row])
+            written[row] = MODEL_FILES[row]
+    return written
 
 
 def learning_filter(
