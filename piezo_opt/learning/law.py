@@ -100,6 +100,7 @@ __all__ = [
     "gradient_function",
     "numpy_update",
     "run_update_law",
+    "run_update_parts",
     "scaling_vector",
     "unguarded_update_law",
     "update_law",
@@ -460,6 +461,58 @@ def _sample_kernel(n_hidden: int) -> ca.Function:
     )
 
 
+def _run_step_function(n_hidden: int, width_bounds: Sequence[float]) -> ca.Function:
+    """Return the per-run law's step on the summed gradient.
+
+    ``rbf_run_step_J(theta[6J], g[6J], eta[3], lam[3], bad[2]) -> (theta_next[6J], status)``:
+    ``g`` the sum over the run of ∇_θ ½ e², ``bad`` the counts of samples with a non-finite
+    input and a non-finite U_n; λ ⊙ θ is added once, then the step, projection and guard of
+    :func:`update_law`.
+    """
+    j = n_hidden
+    th_s = ca.SX.sym("theta", 6 * j)
+    g_s = ca.SX.sym("g", 6 * j)
+    eta_s = ca.SX.sym("eta", 3)
+    lam_s = ca.SX.sym("lam", 3)
+    bad_s = ca.SX.sym("bad", 2)
+    ok_in = _all_finite(eta_s, lam_s) * (bad_s[0] == 0)
+    delta = per_group(eta_s, j) * (g_s + per_group(lam_s, j) * th_s)
+    th_next, status = _step(th_s, delta, ok_in, bad_s[1], j, width_bounds)
+    return ca.Function(f"rbf_run_step_{j}", [th_s, g_s, eta_s, lam_s, bad_s], [th_next, status])
+
+
+def run_update_parts(
+    n_hidden: int, *, width_bounds: Sequence[float] = DEFAULT_WIDTH_BOUNDS
+) -> tuple[ca.Function, ca.Function]:
+    """Return the two halves of :func:`run_update_law`: the sample term and the step.
+
+    :func:`run_update_law` is ``step(θ, Σ_k grad_k, η, λ, [Σ_k bad_in_k, Σ_k bad_out_k])``,
+    the sums over the run's samples in sample order starting from 0. A caller that forms
+    those sums itself, in the same order, gets the same bits without holding the N
+    per-sample gradients (e.g. a compiled loop over the samples that accumulates them).
+
+    Parameters
+    ----------
+    n_hidden : int
+        Hidden nodes J.
+    width_bounds : (float, float), default (0.05, 2.0)
+        Projection interval [b_min, b_max] of the widths (scaled-feature units).
+
+    Returns
+    -------
+    sample_term : casadi.Function
+        ``rbf_sample_term_J(theta[6J], x[4], u) -> (grad[6J], u_n, bad_in, bad_out)``: the
+        gradient of ½ (U − U_n)² (exact AD), the unsaturated U_n (V), and 1 where the
+        sample (x, U), respectively U_n, is not finite, else 0.
+    step : casadi.Function
+        ``rbf_run_step_J(theta[6J], g[6J], eta[3], lam[3], bad[2]) -> (theta_next[6J],
+        status)`` with ``status`` as in :func:`update_law`.
+    """
+    j = _check_hidden(n_hidden)
+    _check_bounds(width_bounds, DEFAULT_OUTPUT_BOUNDS)
+    return _sample_kernel(j), _run_step_function(j, width_bounds)
+
+
 def run_update_law(
     n_hidden: int,
     n_samples: int,
@@ -472,7 +525,7 @@ def run_update_law(
 
     The per-sample gradient of ½ (U_k − U_n(x_k))² is mapped over the samples with a sum
     reduction (``Function.map``), λ ⊙ θ is added once, and the step, projection and guard
-    are those of :func:`update_law`.
+    are those of :func:`update_law` (the two halves: :func:`run_update_parts`).
 
     Parameters
     ----------
@@ -504,17 +557,7 @@ def run_update_law(
     eta = ca.MX.sym("eta", 3)
     lam = ca.MX.sym("lam", 3)
     g_sum, u_n, bad_in, bad_out = kernel(theta, x, u)
-
-    # the step on the summed gradient, as an SX function called once
-    th_s = ca.SX.sym("theta", 6 * j)
-    g_s = ca.SX.sym("g", 6 * j)
-    eta_s = ca.SX.sym("eta", 3)
-    lam_s = ca.SX.sym("lam", 3)
-    bad_s = ca.SX.sym("bad", 2)
-    ok_in = _all_finite(eta_s, lam_s) * (bad_s[0] == 0)
-    delta = per_group(eta_s, j) * (g_s + per_group(lam_s, j) * th_s)
-    th_next, status = _step(th_s, delta, ok_in, bad_s[1], j, width_bounds)
-    step = ca.Function(f"rbf_run_step_{j}", [th_s, g_s, eta_s, lam_s, bad_s], [th_next, status])
+    step = _run_step_function(j, width_bounds)
     th_next_mx, status_mx = step(theta, g_sum, eta, lam, ca.vertcat(bad_in, bad_out))
     lo, hi = (float(v) for v in output_bounds)
     u_n_sat = ca.if_else(bad_out == 0, ca.fmin(ca.fmax(u_n, lo), hi), ca.MX.zeros(1, n_samples))

@@ -31,7 +31,7 @@ from piezo_opt.learning.law import (
     _check_bounds,
     _check_hidden,
     auto_rates,
-    run_update_law,
+    run_update_parts,
     update_law,
 )
 from piezo_opt.paper import U_RANGE_V
@@ -58,44 +58,74 @@ __all__ = [
 
 
 # -- compiled evaluators -----------------------------------------------------------------------
-def _as_step(law: ca.Function, n_hidden: int, n_samples: int) -> ca.Function:
-    """Wrap a law as ``(x=θ, w=[x_1..x_N, U_1..U_N], p=[η, λ]) -> (θ⁺, [status, U_n])``.
+class _PerRunDescent:
+    """The per-run law (:func:`~piezo_opt.learning.law.run_update_law`) applied epoch after epoch.
 
-    The shape :class:`~piezo_opt.compiled.StepEvaluator` and
-    :class:`~piezo_opt.compiled.ChunkedRunner` evaluate.
+    Each epoch sums the sample term over the run in a compiled loop (the sum is the loop's
+    state: no per-sample gradients are stored, and one object serves every run length) and
+    then takes the step on the sums; the halves are those of
+    :func:`~piezo_opt.learning.law.run_update_parts`, the sums formed in sample order from 0
+    as ``run_update_law`` forms them, so θ comes out bit for bit the same.
     """
-    theta = ca.MX.sym("x", 6 * n_hidden)
-    w = ca.MX.sym("w", (N_FEATURES + 1) * n_samples)
-    p = ca.MX.sym("p", 6)
-    x = ca.reshape(w[: N_FEATURES * n_samples], N_FEATURES, n_samples)
-    u = ca.reshape(w[N_FEATURES * n_samples :], 1, n_samples)
-    th_next, u_n, status = law(theta, x, u, p[:3], p[3:])
-    return ca.Function(
-        f"{law.name()}_step",
-        [theta, w, p],
-        [th_next, ca.vertcat(status, ca.reshape(u_n, n_samples, 1))],
-        ["x", "w", "p"],
-        ["x_next", "out"],
-    )
 
-
-def _per_run_evaluator(
-    n_hidden: int, n_samples: int, width_bounds: Sequence[float], output_bounds: Sequence[float]
-) -> StepEvaluator:
-    """Compiled per-run law for N samples (built once per shape and bounds)."""
-
-    def build() -> StepEvaluator:
-        law = run_update_law(
-            n_hidden,
-            n_samples,
-            width_bounds=width_bounds,
-            output_bounds=output_bounds,
-            name=f"rbf_run_update_{n_hidden}_{n_samples}",
+    def __init__(self, n_hidden: int, width_bounds: Sequence[float]) -> None:
+        term, step = run_update_parts(n_hidden, width_bounds=width_bounds)
+        j = n_hidden
+        acc = ca.SX.sym("x", 6 * j + 2)
+        w = ca.SX.sym("w", N_FEATURES + 1)
+        theta = ca.SX.sym("p", 6 * j)
+        grad, u_n, bad_in, bad_out = term(theta, w[:N_FEATURES], w[N_FEATURES])
+        accumulate = ca.Function(
+            f"rbf_run_sum_{j}",
+            [acc, w, theta],
+            [acc + ca.vertcat(grad, bad_in, bad_out), u_n],
+            ["x", "w", "p"],
+            ["x_next", "out"],
         )
-        return StepEvaluator(_as_step(law, n_hidden, n_samples))
+        th = ca.SX.sym("x", 6 * j)
+        sums = ca.SX.sym("w", 6 * j + 2)
+        rates = ca.SX.sym("p", 6)
+        th_next, status = step(th, sums[: 6 * j], rates[:3], rates[3:], sums[6 * j :])
+        self._sum = ChunkedRunner(accumulate, chunk=500)
+        self._step = StepEvaluator(
+            ca.Function(
+                f"rbf_run_descent_{j}",
+                [th, sums, rates],
+                [th_next, status],
+                ["x", "w", "p"],
+                ["x_next", "out"],
+            )
+        )
+        self._zeros = np.zeros(6 * j + 2)
 
-    key = ("run", n_hidden, n_samples, tuple(width_bounds), tuple(output_bounds))
-    return memoize("learning", key, build)
+    def __call__(
+        self, theta: np.ndarray, x: np.ndarray, u: np.ndarray, p: np.ndarray, epochs: int
+    ) -> tuple[np.ndarray, int]:
+        """Apply up to ``epochs`` steps from ``theta`` on the samples (x (N, 4), u (N,)).
+
+        ``p`` = [η (3) for the summed gradient, λ (3)]. Stops at the first step whose status
+        is not :data:`~piezo_opt.learning.law.STATUS_OK`; returns (θ before that step, or
+        after the last, and the last status).
+        """
+        w = np.ascontiguousarray(np.column_stack([x, u]), dtype=float)
+        ev = self._step
+        ev.p[:] = p
+        ev.x[:] = theta
+        status = STATUS_OK
+        for _ in range(epochs):
+            _, ev.w[:] = self._sum.run(self._zeros, w, ev.x)
+            ev()
+            status = int(ev.out[0])
+            if status != STATUS_OK:
+                break
+            ev.x[:] = ev.x_next
+        return ev.x.copy(), status
+
+
+def _per_run_descent(n_hidden: int, width_bounds: Sequence[float]) -> _PerRunDescent:
+    """Compiled per-run law of J nodes (built once per J and bounds)."""
+    key = ("run-descent", n_hidden, tuple(width_bounds))
+    return memoize("learning", key, lambda: _PerRunDescent(n_hidden, tuple(width_bounds)))
 
 
 def _per_sample_runner(
@@ -789,17 +819,8 @@ class RunToRunLearner:
         status = STATUS_OK
         for _ in range(6):  # halve the rates if the loss went up
             if self.mode == "per-run":
-                ev = _per_run_evaluator(n_hidden, n, wb, ob)
-                ev.w[:] = np.concatenate([x.ravel(), u])
-                ev.p[:] = np.concatenate([eta / n, lam])
-                ev.x[:] = theta
-                for _ in range(self.epochs):
-                    ev()
-                    status = int(ev.out[0])
-                    if status != STATUS_OK:
-                        break
-                    ev.x[:] = ev.x_next
-                new = ev.x.copy()
+                descent = _per_run_descent(n_hidden, wb)
+                new, status = descent(theta, x, u, np.concatenate([eta / n, lam]), self.epochs)
             else:
                 runner = _per_sample_runner(n_hidden, wb, ob)
                 w = np.column_stack([x, u])
