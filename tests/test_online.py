@@ -20,7 +20,7 @@ from piezo_opt.learning.law import (
     scaling_vector,
     update_law,
 )
-from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.learner import RunToRunLearner, _per_run_descent
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
@@ -219,6 +219,36 @@ def test_per_run_law_sums_eqs_16_to_18(grad_fun):
     th_bad, _, status_bad = fun(theta, x.T, u[None, :], eta, lam)
     assert int(status_bad) == STATUS_NONFINITE_INPUT
     assert np.array(th_bad).ravel().tobytes() == theta.tobytes()
+
+
+@pytest.mark.parametrize("case", ["ok", "nan-sample", "step-overflows"])
+def test_learner_descent_is_the_per_run_law_bit_for_bit(case):
+    # the learner's compiled loop (sums formed as the samples stream by) against the
+    # per-run law as one CasADi function, epoch after epoch
+    rng = np.random.default_rng(11)
+    n, epochs = 37, 25
+    theta = _theta(8)
+    x = rng.uniform(-1, 1, (n, 4))
+    u = rng.uniform(0, 8, n)
+    eta, lam = np.array([0.3, 0.1, 0.05]) / n, np.array([1e-3, 2e-3, 3e-3])
+    if case == "nan-sample":
+        x[5, 1] = math.nan
+    if case == "step-overflows":
+        eta = eta * 1e305
+    fun = run_update_law(J, n)
+    expected, status = theta.copy(), STATUS_OK
+    for _ in range(epochs):
+        th, _, st = fun(expected, x.T, u[None, :], eta, lam)
+        status = int(st)
+        if status != STATUS_OK:
+            break
+        expected = np.array(th).ravel()
+    got, got_status = _per_run_descent(J, (B_MIN, B_MAX))(
+        theta, x, u, np.concatenate([eta, lam]), epochs
+    )
+    assert got_status == status
+    assert got.tobytes() == expected.tobytes()
+    assert (status == STATUS_OK) == (case == "ok")
 
 
 def test_feedforward_function_matches_the_network():

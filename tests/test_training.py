@@ -2,6 +2,7 @@ import argparse
 import csv
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from piezo_opt.training.gradient_descent import (
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.selection import (
     group_folds,
+    idle_cpus,
     interior_groups,
     kfold_indices,
     select_capacity,
@@ -321,6 +323,37 @@ def test_select_capacity_picks_a_candidate_of_the_grid(small):
     assert d["best_n_hidden"] == 9 and len(d["curve"]) == 4
     with pytest.raises(ValueError, match="compressions"):
         select_capacity(X, U, groups=groups, compressions=())
+
+
+def _without_times(d):
+    """A selection's plain data without its wall and fit times."""
+    d = dict(d, wall_time_s=None)
+    d["curve"] = [dict(row, fit_time_s=None) for row in d["curve"]]
+    return d
+
+
+def test_select_capacity_in_two_processes_gives_the_same_bits(small):
+    X, U = small
+    groups = np.repeat([0, 1, 2, 3], 100)
+    kwargs = dict(
+        groups=groups,
+        held_out=[1, 2],
+        candidates=(3, 9),
+        compressions=("asinh", "linear"),
+        max_iter=15,
+        constraint_samples=50,
+    )
+    one = select_capacity(X, U, workers=1, **kwargs)
+    seen = []
+    two = select_capacity(
+        X, U, workers=2, progress=lambda c, j, f, rep: seen.append((c, j, f)), **kwargs
+    )
+    assert json.dumps(_without_times(two.to_dict())) == json.dumps(_without_times(one.to_dict()))
+    grid = [(c, j, f) for c in ("asinh", "linear") for j in (3, 9) for f in (0, 1)]
+    assert sorted(seen) == sorted(grid)
+    with pytest.raises(ValueError, match="workers"):
+        select_hidden_nodes(X, U, candidates=(3,), workers=0)
+    assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
 
 
 # -- CLI -----------------------------------------------------------------------------------

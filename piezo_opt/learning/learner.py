@@ -808,12 +808,12 @@ class RunToRunLearner:
         lam = np.broadcast_to(np.asarray(self.lam, dtype=float), (3,))
         lam_full = per_group(lam, n_hidden) / (n if self.mode == "per-run" else 1)
 
-        def objective(th: np.ndarray) -> float:
-            # E_l of the mode divided by N: mean ½ e² plus the regulariser's share
-            return _mean_loss(th, x, u, n_hidden) + 0.5 * float(np.sum(lam_full * th * th))
+        def regulariser(th: np.ndarray) -> float:
+            # the regulariser's share of E_l of the mode divided by N (E_l / N = mean ½ e² + it)
+            return 0.5 * float(np.sum(lam_full * th * th))
 
         loss0 = _mean_loss(theta, x, u, n_hidden)
-        obj0 = objective(theta)
+        obj0 = loss0 + regulariser(theta)
         eta = self._rates(theta, x, u, n_hidden)
         wb, ob = self._width_bounds(), self._output_bounds()
         status = STATUS_OK
@@ -833,12 +833,13 @@ class RunToRunLearner:
                     if bad.size:
                         break
                     new = th
-            if status == STATUS_OK and objective(new) <= obj0:
-                break
+            if status == STATUS_OK:
+                loss1 = _mean_loss(new, x, u, n_hidden)
+                if loss1 + regulariser(new) <= obj0:
+                    break
             eta = eta / 2
         else:
-            new = theta
-        loss1 = _mean_loss(new, x, u, n_hidden)
+            new, loss1 = theta, loss0
         info = {
             "epochs": int(self.epochs),
             "loss_before_v2": loss0,

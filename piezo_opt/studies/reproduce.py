@@ -545,6 +545,7 @@ def _choose_capacity(
         compressions=settings.capacity_compressions,
         seed=seed,
         max_iter=settings.cv_max_iter,
+        workers=None,
     )
     j, comp = cap.best_n_hidden, cap.best_compress
     held_out_v2 = cap.best.val_sse_per_sample_mean

@@ -22,13 +22,17 @@ from __future__ import annotations
 import csv
 import io
 import math
+import multiprocessing
+import os
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
+from piezo_opt.blas import single_threaded_blas
 from piezo_opt.io import atomic_write
 from piezo_opt.rbf.core import check_features, check_targets, rbf_forward, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
@@ -40,6 +44,7 @@ __all__ = [
     "CapacitySelection",
     "NodeSelection",
     "group_folds",
+    "idle_cpus",
     "interior_groups",
     "kfold_indices",
     "select_capacity",
@@ -310,6 +315,7 @@ def select_hidden_nodes(
     shuffle: bool = True,
     compress: str = "asinh",
     progress: Callable[[int, int, FitReport | None], None] | None = None,
+    workers: int | None = 1,
     **fit_settings: Any,
 ) -> NodeSelection:
     """Choose the number of hidden nodes by k-fold cross-validated SSE.
@@ -342,7 +348,13 @@ def select_hidden_nodes(
     compress : {'asinh', 'cbrt', 'linear'}, default 'asinh'
         Feature compression of each fold's scaling (:class:`FeatureScaler`).
     progress : callable, optional
-        ``progress(n_hidden, fold, report)`` after each fit (``report`` None if it failed).
+        ``progress(n_hidden, fold, report)`` after each fit (``report`` None if it failed),
+        in the order the fits finish.
+    workers : int or None, default 1
+        Processes that run the fits: 1 runs them here, one after the other; more run them
+        in a pool of that many spawned processes (each fit is independent and runs with one
+        BLAS thread, so the scores are the same bits whatever the number and the order);
+        None takes the CPUs left idle by the 1-minute load average (:func:`idle_cpus`).
     **fit_settings
         Other :class:`~piezo_opt.training.problem.FitSettings` fields (``max_iter``,
         ``hessian``, ``lambdas``, …).
@@ -361,54 +373,172 @@ def select_hidden_nodes(
     t0 = time.perf_counter()
     X = check_features(X)
     U = check_targets(U, X.shape[0])
-    cands: Sequence[int] = [int(c) for c in candidates]
-    if not cands or any(c < 1 for c in cands):
-        raise ValueError(f"candidates must be positive node counts, got {cands}")
+    cands, folds, fold_labels = _folds(X, candidates, k_folds, groups, held_out, seed, shuffle)
+    fit_settings = _fit_settings(fit_settings, seed)
+    with _FoldRunner(workers, len(cands) * len(folds)) as runner:
+        scores = _scores(runner, X, U, cands, folds, fit_settings, compress, progress)
+    return _selection(scores, folds, seed, shuffle, X.shape[0], t0, fold_labels, compress)
+
+
+def _fit_settings(fit_settings: dict[str, Any], seed: int) -> dict[str, Any]:
+    """Return the FitSettings fields of every fit (``seed`` by default the folds' seed)."""
     if "n_hidden" in fit_settings:
         raise ValueError("n_hidden is set by the candidates, not by fit_settings")
-    fit_settings.setdefault("seed", seed)
-    fold_labels: tuple[Any, ...] | None = None
+    return {"seed": seed, **fit_settings}
+
+
+def _folds(
+    X: np.ndarray,
+    candidates: Iterable[int],
+    k_folds: int | None,
+    groups: Any,
+    held_out: Sequence[Any] | None,
+    seed: int,
+    shuffle: bool,
+) -> tuple[list[int], list[np.ndarray], tuple[Any, ...] | None]:
+    """Return the checked candidates, the validation folds and their held-out labels."""
+    cands = [int(c) for c in candidates]
+    if not cands or any(c < 1 for c in cands):
+        raise ValueError(f"candidates must be positive node counts, got {cands}")
     if held_out is not None and groups is None:
         raise ValueError("held_out needs groups")
     if groups is None:
         folds = kfold_indices(
             X.shape[0], 5 if k_folds is None else k_folds, seed=seed, shuffle=shuffle
         )
-    else:
-        folds, labels = group_folds(groups, X.shape[0])
-        if held_out is not None:
-            unknown = [h for h in held_out if h not in labels]
-            if unknown or not held_out:
-                raise ValueError(
-                    f"held_out must name some of the groups {labels}, got {list(held_out)}"
-                )
-            folds = [f for f, lab in zip(folds, labels, strict=True) if lab in held_out]
-            labels = [lab for lab in labels if lab in held_out]
-        if k_folds is not None and k_folds != len(folds):
+        return cands, folds, None
+    folds, labels = group_folds(groups, X.shape[0])
+    if held_out is not None:
+        unknown = [h for h in held_out if h not in labels]
+        if unknown or not held_out:
             raise ValueError(
-                f"k_folds = {k_folds} but groups hold {len(folds)} labels (one fold each)"
+                f"held_out must name some of the groups {labels}, got {list(held_out)}"
             )
-        fold_labels = tuple(labels)
-    scores = []
-    for j in cands:
-        settings = FitSettings(j, **fit_settings)
-        fits = []
-        for f, val_idx in enumerate(folds):
-            fits.append(_fit_fold(X, U, val_idx, settings, compress))
-            if progress is not None:
-                progress(j, f, fits[-1][2])
-        scores.append(_candidate_score(j, fits))
-    return _selection(scores, folds, seed, shuffle, X.shape[0], t0, fold_labels, compress)
+        folds = [f for f, lab in zip(folds, labels, strict=True) if lab in held_out]
+        labels = [lab for lab in labels if lab in held_out]
+    if k_folds is not None and k_folds != len(folds):
+        raise ValueError(f"k_folds = {k_folds} but groups hold {len(folds)} labels (one fold each)")
+    return cands, folds, tuple(labels)
+
+
+_Fit = tuple[float, float, FitReport | None, float]
+
+
+def _scores(
+    runner: _FoldRunner,
+    X: np.ndarray,
+    U: np.ndarray,
+    cands: Sequence[int],
+    folds: Sequence[np.ndarray],
+    fit_settings: dict[str, Any],
+    compress: str,
+    progress: Callable[[int, int, FitReport | None], None] | None,
+) -> list[CandidateScore]:
+    """Fit every candidate on every fold (through ``runner``); one score per candidate."""
+    tasks = {
+        (j, f): (val_idx, FitSettings(j, **fit_settings))
+        for j in cands
+        for f, val_idx in enumerate(folds)
+    }
+
+    def done(key: tuple[int, int], fit: _Fit) -> None:
+        if progress is not None:
+            progress(key[0], key[1], fit[2])
+
+    fits = runner.run(X, U, tasks, compress, done)
+    return [_candidate_score(j, [fits[j, f] for f in range(len(folds))]) for j in cands]
+
+
+def idle_cpus() -> int:
+    """Return the CPUs this process may use that the 1-minute load average leaves idle.
+
+    ``usable − (load − 1)`` rounded down (the caller counts as one unit of the load), at
+    least 1 and at most the CPUs of the process's affinity; the affinity count where the
+    load average is unknown.
+    """
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return usable
+    return max(1, min(usable, math.floor(usable - max(load - 1.0, 0.0) + 1e-9)))
+
+
+class _FoldRunner:
+    """Runs fold fits in this process (one worker) or in a pool of spawned processes.
+
+    A context manager: the pool (if any) is shut down on exit. ``run`` submits the fits
+    with the most nodes first (the longest ones: the pool's processes finish at nearly the
+    same time) and collects the results by key, so they do not depend on the order the
+    fits finish in.
+    """
+
+    def __init__(self, workers: int | None, n_fits: int) -> None:
+        if workers is None:
+            workers = idle_cpus()
+        if not (isinstance(workers, (int, np.integer)) and workers >= 1):
+            raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+        self.workers = int(min(workers, max(n_fits, 1)))
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> _FoldRunner:
+        if self.workers > 1:
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")
+            )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def run(
+        self,
+        X: np.ndarray,
+        U: np.ndarray,
+        tasks: dict[Any, tuple[np.ndarray, FitSettings]],
+        compress: str,
+        done: Callable[[Any, _Fit], None],
+    ) -> dict[Any, _Fit]:
+        """Fit every task ``key: (val_idx, settings)``; ``done(key, fit)`` as each finishes."""
+        fits: dict[Any, _Fit] = {}
+        if self._pool is None:
+            for key, (val_idx, settings) in tasks.items():
+                fits[key] = _fit_fold(X, U, val_idx, settings, compress)
+                done(key, fits[key])
+            return fits
+        order = sorted(tasks, key=lambda k: -tasks[k][1].n_hidden)
+        futures = {
+            self._pool.submit(_fit_fold, X, U, tasks[k][0], tasks[k][1], compress): k for k in order
+        }
+        for fut in as_completed(futures):
+            key = futures[fut]
+            fits[key] = fut.result()
+            done(key, fits[key])
+        return fits
 
 
 def _fit_fold(
     X: np.ndarray, U: np.ndarray, val_idx: np.ndarray, settings: FitSettings, compress: str
-) -> tuple[float, float, FitReport | None, float]:
+) -> _Fit:
     """Fit on the samples outside ``val_idx``, score on it.
 
     Returns (validation SSE per sample, training SSE per sample (V²), report, fit time (s));
-    NaN scores and no report if the fit failed.
+    NaN scores and no report if the fit failed. Runs with one BLAS thread: the same bits in
+    this process and in a pool's.
     """
+    with single_threaded_blas():
+        return _fit_fold_here(X, U, val_idx, settings, compress)
+
+
+def _fit_fold_here(
+    X: np.ndarray, U: np.ndarray, val_idx: np.ndarray, settings: FitSettings, compress: str
+) -> _Fit:
+    """:func:`_fit_fold` with the BLAS settings as they are."""
     train_idx = np.setdiff1d(np.arange(X.shape[0]), val_idx, assume_unique=True)
     t_fit = time.perf_counter()
     scaler = FeatureScaler.from_data(X[train_idx], compress)
@@ -574,6 +704,7 @@ def select_capacity(
     k_folds: int | None = None,
     seed: int = 0,
     progress: Callable[[str, int, int, FitReport | None], None] | None = None,
+    workers: int | None = 1,
     **fit_settings: Any,
 ) -> CapacitySelection:
     """Choose the node count and the feature scaling by cross-validated SSE.
@@ -602,6 +733,8 @@ def select_capacity(
         Seed of the folds and the initialisations.
     progress : callable, optional
         ``progress(compress, n_hidden, fold, report)`` after each fit.
+    workers : int or None, default 1
+        As :func:`select_hidden_nodes`; one pool serves every scaling.
     **fit_settings
         Other :class:`~piezo_opt.training.problem.FitSettings` fields (``max_iter``, …).
 
@@ -619,24 +752,19 @@ def select_capacity(
     comps = list(compressions)
     if not comps:
         raise ValueError("compressions must name at least one feature scaling")
-    cands = tuple(candidates)
+    X = check_features(X)
+    U = check_targets(U, X.shape[0])
+    cands, folds, fold_labels = _folds(X, candidates, k_folds, groups, held_out, seed, True)
+    settings = _fit_settings(fit_settings, seed)
     selections = []
-    for comp in comps:
-        report = None if progress is None else _tagged(progress, comp)
-        selections.append(
-            select_hidden_nodes(
-                X,
-                U,
-                candidates=cands,
-                k_folds=k_folds,
-                groups=groups,
-                held_out=held_out,
-                seed=seed,
-                compress=comp,
-                progress=report,
-                **fit_settings,
+    with _FoldRunner(workers, len(comps) * len(cands) * len(folds)) as runner:
+        for comp in comps:
+            t_comp = time.perf_counter()
+            report = None if progress is None else _tagged(progress, comp)
+            scores = _scores(runner, X, U, cands, folds, settings, comp, report)
+            selections.append(
+                _selection(scores, folds, seed, True, X.shape[0], t_comp, fold_labels, comp)
             )
-        )
     valid = [
         (s.val_sse_per_sample_mean, s.n_hidden, i, sel.compress)
         for i, sel in enumerate(selections)
