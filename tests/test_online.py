@@ -7,8 +7,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rbf_cases import network_from
 
+from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.learning.curve import LearningCurve
+from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
     STATUS_NONFINITE_RESULT,
@@ -20,7 +22,7 @@ from piezo_opt.learning.law import (
     scaling_vector,
     update_law,
 )
-from piezo_opt.learning.learner import RunToRunLearner, _per_run_descent
+from piezo_opt.learning.learner import RunToRunLearner, _per_run_descent, run_sessions
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
@@ -465,3 +467,31 @@ def test_auto_rates_match_the_old_per_group_loop():
         old.append(0.5 / lip if lip > 0 else 0.0)
     np.testing.assert_allclose(auto_rates(jac, j, 0.5), old, rtol=1e-12, atol=0)
     assert auto_rates(jac, j, 0.5)[1] == 0.0
+
+
+def test_sessions_in_two_processes_give_the_same_bits(stage_loop):
+    stage, pid = stage_loop
+    simulate(stage, trajectories.sine(50.0, n_periods=2, fs_hz=stage.fs), None, pid, seed=0)
+    models = identified_loop_models(stage, seed=0)  # state-space models (they do not pickle)
+
+    def sessions():
+        sines = [trajectories.sine(f, n_periods=3, fs_hz=stage.fs) for f in (100.0, 200.0)]
+        return [
+            (RunToRunLearner(n_hidden, loop_models=models, n_runs=3, epochs=30), stage, s, pid, 0)
+            for n_hidden, s in zip(((6, 12), 6), sines, strict=True)
+        ]
+
+    here = run_sessions(sessions(), workers=1)
+    jobs = sessions()
+    there = run_sessions(jobs, workers=2)
+    assert [lrn for lrn, *_ in jobs] == there  # the given learners, fitted
+    for a, b in zip(here, there, strict=True):
+        assert a.curve_.e_rms_um.tobytes() == b.curve_.e_rms_um.tobytes()
+        assert a.network_.theta_.tobytes() == b.network_.theta_.tobytes()
+        assert a.last_result_.y.tobytes() == b.last_result_.y.tobytes()
+        assert a.loop_models is models and b.loop_models is models
+    assert here[0].curve_.settings["hidden_choice"] == there[0].curve_.settings["hidden_choice"]
+    with pytest.raises(ValueError, match="workers"):
+        run_sessions(sessions(), workers=0)
+    with pytest.raises(ValueError, match="sessions"):
+        run_sessions([(stage, pid)])

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
+import multiprocessing
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
+import control
 import numpy as np
 
 from piezo_opt.blas import single_threaded_blas
@@ -48,12 +52,15 @@ from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.dataset import Dataset
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import residual_jacobian_function
+from piezo_opt.training.selection import idle_cpus
 
 __all__ = [
     "HIDDEN_TOLERANCE",
     "MODES",
     "TARGETS",
     "RunToRunLearner",
+    "Session",
+    "run_sessions",
 ]
 
 
@@ -848,3 +855,104 @@ class RunToRunLearner:
             "status": status,
         }
         return new, info
+
+
+# -- independent sessions ------------------------------------------------------------------
+#: One learning session for :func:`run_sessions`: the learner, the plant, the trajectory,
+#: the feedback and the noise seed of :meth:`RunToRunLearner.run`.
+Session = tuple[RunToRunLearner, Any, Any, Any, "int | None"]
+
+
+@dataclass(frozen=True)
+class _StateSpaceData:
+    """A discrete state-space model as plain arrays (python-control's own does not pickle)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    dt: Any
+
+    def model(self) -> Any:
+        return control.ss(self.a, self.b, self.c, self.d, self.dt)
+
+
+def _portable(models: Sequence[Any] | None) -> list[Any] | None:
+    """``models`` with each state-space model as :class:`_StateSpaceData`."""
+    if models is None:
+        return None
+    return [
+        _StateSpaceData(m.A, m.B, m.C, m.D, m.dt) if isinstance(m, control.StateSpace) else m
+        for m in models
+    ]
+
+
+def _run_session(
+    learner: RunToRunLearner, plant: Any, trajectory: Any, feedback: Any, seed: int | None
+) -> dict[str, Any]:
+    """Run one session in a pool's process; return the learner's fitted attributes."""
+    if learner.loop_models is not None:
+        learner.loop_models = [
+            m.model() if isinstance(m, _StateSpaceData) else m for m in learner.loop_models
+        ]
+    learner.run(plant, trajectory, feedback, seed=seed)
+    return {k: v for k, v in vars(learner).items() if k.endswith("_") and not k.startswith("_")}
+
+
+def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> list[RunToRunLearner]:
+    """Run independent learning sessions, here one after the other or in spawned processes.
+
+    Each session is ``learner.run(plant, trajectory, feedback, seed=seed)``
+    (:meth:`RunToRunLearner.run`). A session starts from its own plant reset and noise
+    seed and runs with one BLAS thread, so its results are the same bits wherever and in
+    whatever order it runs.
+
+    Parameters
+    ----------
+    sessions : sequence of (RunToRunLearner, Plant, Trajectory, feedback, int or None)
+        The sessions: learner, plant, reference, feedback law and noise seed.
+    workers : int or None, default 1
+        Processes: 1 runs the sessions here, in order; more run them in a pool of that many
+        spawned processes (a copy of the learner, the plant, trajectory and feedback are
+        pickled to it, the fitted attributes come back); None takes the CPUs left idle by
+        the load (:func:`~piezo_opt.training.selection.idle_cpus`).
+
+    Returns
+    -------
+    list of RunToRunLearner
+        The learners of ``sessions``, in their order, fitted (``curve_``, ``network_``,
+        ``last_result_``).
+
+    Raises
+    ------
+    ValueError
+        If ``workers`` is not a positive integer or None, or a session is not a 5-tuple.
+    """
+    jobs = list(sessions)
+    for i, job in enumerate(jobs):
+        if not (isinstance(job, tuple) and len(job) == 5 and isinstance(job[0], RunToRunLearner)):
+            raise ValueError(
+                f"sessions[{i}] must be (RunToRunLearner, plant, trajectory, feedback, seed)"
+            )
+    if workers is None:
+        workers = idle_cpus()
+    if not (isinstance(workers, (int, np.integer)) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    workers = int(min(workers, max(len(jobs), 1)))
+    learners = [job[0] for job in jobs]
+    if workers == 1:
+        for learner, plant, trajectory, feedback, seed in jobs:
+            learner.run(plant, trajectory, feedback, seed=seed)
+        return learners
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn")
+    ) as pool:
+        futures = []
+        for learner, *rest in jobs:
+            clone = copy.copy(learner)
+            clone.loop_models = _portable(learner.loop_models)
+            futures.append(pool.submit(_run_session, clone, *rest))
+        for learner, fut in zip(learners, futures, strict=True):
+            for name, value in fut.result().items():
+                setattr(learner, name, value)
+    return learners

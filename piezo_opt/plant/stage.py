@@ -433,6 +433,13 @@ class PiezoStage:
         self.n_saturated = 0
         self.reset(seed)
 
+    def __getstate__(self) -> dict[str, object]:
+        """Return the state to pickle: without the loaded compiled evaluators (rebuilt on use)."""
+        state = self.__dict__.copy()
+        state.pop("_runner", None)
+        state["_stepper"] = None
+        return state
+
     # -- model description ------------------------------------------------------------
     @property
     def fs(self) -> float:
