@@ -47,7 +47,7 @@ from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identified_loop_models
-from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.learner import RunToRunLearner, run_sessions
 from piezo_opt.learning.refined import (
     REFINE_ITERATIONS,
     held_out_tracking,
@@ -723,7 +723,7 @@ def table3(
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
     for f in freqs_hz:
-        traj = reference_sine(plant, f, n_periods=settled_periods(ctx, f, table3_periods(f)))
+        traj = table3_reference(ctx, f)
         for name, run in runners.items():
             out[name][f"{f:g}"] = run(traj)
     return out
@@ -1125,15 +1125,45 @@ def _ilc_then_track(
 def _online_then_track(
     ctx: StudyContext, filters: _Filters
 ) -> Callable[[trajectories.Trajectory], TrackingResult]:
-    """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network."""
+    """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network.
+
+    The first call learns on the Table III sine of every frequency of ``filters`` at once
+    (:func:`~piezo_opt.learning.learner.run_sessions`: on the idle CPUs, the same bits as one
+    session after the other).
+    """
+    learned: dict[str, RunToRunLearner] = {}
 
     def run(traj: trajectories.Trajectory) -> TrackingResult:
-        _, learner = online_learning(
-            ctx, traj, n_runs=ctx.settings.online_runs, learning_filter=_for_period(filters, traj)
-        )
+        if not learned:
+            sines = [table3_reference(ctx, float(f)) for f in filters]
+            jobs = [
+                _online_session(
+                    ctx, sine, n_runs=ctx.settings.online_runs, learning_filter=filters[f][0]
+                )
+                for f, sine in zip(filters, sines, strict=True)
+            ]
+            learned.update(zip(filters, run_sessions(jobs, workers=None), strict=True))
+        learner = learned[f"{1.0 / traj.period_s:g}"]
+        if not np.array_equal(learner.last_result_.trajectory.r, traj.r):
+            _, learner = online_learning(
+                ctx,
+                traj,
+                n_runs=ctx.settings.online_runs,
+                learning_filter=_for_period(filters, traj),
+            )
         return simulate(ctx.plant, traj, learner.network_, ctx.pid(), seed=ctx.seed)
 
     return run
+
+
+def table3_reference(ctx: StudyContext, freq_hz: float) -> trajectories.Trajectory:
+    """Return the Table III sine at ``freq_hz`` (Hz), settled on the study's plant.
+
+    :func:`~piezo_opt.paper.table3_periods` periods, or more (:func:`settled_periods`).
+    """
+    return reference_sine(
+        ctx.plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, table3_periods(freq_hz))
+    )
 
 
 def _curve_metrics(curve: Any) -> dict[str, dict[str, float]]:
@@ -1168,6 +1198,30 @@ def online_learning(
     learner : RunToRunLearner
         The learner (``network_``, ``last_result_``).
     """
+    learner, plant, trajectory, feedback, seed = _online_session(
+        ctx,
+        trajectory,
+        n_runs=n_runs,
+        trigger_um=trigger_um,
+        from_offline=from_offline,
+        target=target,
+        learning_filter=learning_filter,
+    )
+    curve = learner.run(plant, trajectory, feedback, seed=seed)
+    return curve, learner
+
+
+def _online_session(
+    ctx: StudyContext,
+    trajectory: trajectories.Trajectory,
+    *,
+    n_runs: int,
+    trigger_um: float | None = None,
+    from_offline: bool = True,
+    target: str = "filtered",
+    learning_filter: LearningFilter | None = None,
+) -> tuple[RunToRunLearner, Plant, trajectories.Trajectory, Any, int]:
+    """Return the session of :func:`online_learning` (learner, plant, reference, PID, seed)."""
     refit = from_offline and target == "filtered"
     learner = RunToRunLearner(
         # the paper's learner keeps the offline network's size
@@ -1182,8 +1236,7 @@ def online_learning(
         seed=ctx.seed,
         epochs=ctx.settings.online_epochs,
     )
-    curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
-    return curve, learner
+    return learner, ctx.plant, trajectory, ctx.pid(), ctx.seed
 
 
 def plain_ilc(
@@ -1235,16 +1288,27 @@ def _online_studies(
     sine = reference_sine(plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, n_periods))
     filt, report = filters[f"{freq_hz:g}"]
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
-    curves = {}
+    keys, jobs = [], []
     for key, from_offline, target in (
         ("online_100hz", True, "filtered"),
         ("online_100hz_from_pid_only", False, "filtered"),
         ("online_100hz_paper", True, "paper"),
         ("online_100hz_paper_from_pid_only", False, "paper"),
     ):
-        curves[key], _ = online_learning(
-            ctx, sine, n_runs=n_runs, from_offline=from_offline, target=target, learning_filter=filt
+        keys.append(key)
+        jobs.append(
+            _online_session(
+                ctx,
+                sine,
+                n_runs=n_runs,
+                from_offline=from_offline,
+                target=target,
+                learning_filter=filt,
+            )
         )
+    curves = {
+        key: lrn.curve_ for key, lrn in zip(keys, run_sessions(jobs, workers=None), strict=True)
+    }
     ilc = PeriodicILC(n_runs, learning_filter=filt)
     curves["ilc_100hz"] = ilc.run(plant, sine, ctx.pid(), seed=ctx.seed)
 
