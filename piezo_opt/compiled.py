@@ -27,19 +27,24 @@ The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``
 Loaded compiled objects are also kept for the life of the process (building one takes code
 generation and hashing even when the shared object is on disk): :func:`memoize` is the one
 process-wide cache, a dict per namespace (``'closed_loop'``, ``'training'``, ``'learning'``)
-filled on first use.
+filled on first use. So is the pool of worker processes that independent fits and learning
+sessions share (:func:`worker_pool`): its processes start once and keep what they loaded
+from one task to the next.
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
+import multiprocessing
 import os
 import shutil
 import subprocess
 import tempfile
 import warnings
 from collections.abc import Callable, Hashable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -56,8 +61,11 @@ __all__ = [
     "compile_function",
     "compile_record",
     "generated_source",
+    "idle_cpus",
     "memoize",
     "process_cache",
+    "worker_count",
+    "worker_pool",
 ]
 
 _CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-semantic-interposition", "-fno-math-errno")
@@ -116,6 +124,72 @@ def memoize(namespace: str, key: Hashable, build: Callable[[], _T]) -> _T:
     if key not in cache:
         cache[key] = build()
     return cache[key]
+
+
+def idle_cpus() -> int:
+    """Return the CPUs this process may use that the 1-minute load average leaves idle.
+
+    ``usable − (load − 1)`` rounded down (the caller counts as one unit of the load), at
+    least 1 and at most the CPUs of the process's affinity; the affinity count where the
+    load average is unknown.
+    """
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return usable
+    return max(1, min(usable, math.floor(usable - max(load - 1.0, 0.0) + 1e-9)))
+
+
+def worker_count(workers: int | None, n_tasks: int) -> int:
+    """Return the processes to run ``n_tasks`` independent tasks on.
+
+    Parameters
+    ----------
+    workers : int or None
+        Processes asked for (≥ 1); None takes :func:`idle_cpus`.
+    n_tasks : int
+        Tasks to run: never more processes than tasks.
+
+    Raises
+    ------
+    ValueError
+        If ``workers`` is neither a positive integer nor None.
+    """
+    if workers is None:
+        workers = idle_cpus()
+    if isinstance(workers, bool) or not (isinstance(workers, (int, np.integer)) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    return int(max(1, min(workers, n_tasks)))
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """Return the process-wide pool of ``workers`` spawned processes.
+
+    Started on first use and kept for the life of the process (its processes keep their
+    imports and loaded compiled objects between tasks; they exit with the process); one pool
+    per worker count and cache folder (:func:`cache_dir`, which the processes inherit).
+    ``spawn`` start: safe with CasADi and threaded libraries. A pool whose process died is
+    replaced.
+
+    Parameters
+    ----------
+    workers : int
+        Processes of the pool (≥ 2; one worker is this process).
+    """
+    if not (isinstance(workers, (int, np.integer)) and workers >= 2):
+        raise ValueError(f"a worker pool needs at least 2 processes, got {workers!r}")
+    cache = process_cache("pools")
+    key = (int(workers), str(cache_dir()))
+    pool = cache.get(key)
+    if pool is None or getattr(pool, "_broken", False):
+        pool = cache[key] = ProcessPoolExecutor(
+            max_workers=int(workers), mp_context=multiprocessing.get_context("spawn")
+        )
+    return pool
 
 
 def _c_compiler() -> str | None:

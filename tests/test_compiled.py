@@ -1,13 +1,20 @@
 """The compiled record loop against the reference paths, to round-off."""
 
 import math
+import os
 
 import casadi as ca
 import numpy as np
 import pytest
 
 from piezo_opt.closed_loop import _closed_loop_step, _unit_noise, simulate
-from piezo_opt.compiled import ChunkedRunner, compile_function
+from piezo_opt.compiled import (
+    ChunkedRunner,
+    compile_function,
+    idle_cpus,
+    worker_count,
+    worker_pool,
+)
 from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.plant.dynamics import first_order_pole, mode_zoh
 from piezo_opt.plant.stage import PiezoStage, StageParams, tanh_nonnegative
@@ -165,3 +172,17 @@ def test_record_loop_of_an_mx_step_with_work_arrays():
     out_v, xf_v = ChunkedRunner(step, chunk=64, use_compiler=False).run(np.ones(3), wv, pv)
     np.testing.assert_allclose(out_c, out_v, rtol=0, atol=1e-12)
     np.testing.assert_allclose(xf_c, xf_v, rtol=0, atol=1e-12)
+
+
+def test_worker_count_and_the_shared_pool():
+    assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
+    assert worker_count(4, 2) == 2 and worker_count(1, 10) == 1 and worker_count(3, 0) == 1
+    assert 1 <= worker_count(None, 10) <= idle_cpus()
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="workers"):
+            worker_count(bad, 3)
+    with pytest.raises(ValueError, match="at least 2"):
+        worker_pool(1)
+    pool = worker_pool(2)
+    assert worker_pool(2) is pool  # one pool per worker count, kept
+    assert pool.submit(math.sqrt, 16.0).result() == 4.0

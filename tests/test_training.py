@@ -2,7 +2,6 @@ import argparse
 import csv
 import importlib.util
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,6 @@ from piezo_opt.training.gradient_descent import (
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.selection import (
     group_folds,
-    idle_cpus,
     interior_groups,
     kfold_indices,
     select_capacity,
@@ -353,7 +351,8 @@ def test_select_capacity_in_two_processes_gives_the_same_bits(small):
     assert sorted(seen) == sorted(grid)
     with pytest.raises(ValueError, match="workers"):
         select_hidden_nodes(X, U, candidates=(3,), workers=0)
-    assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
+    with pytest.raises(ValueError, match="workers"):
+        select_capacity(X, U, groups=groups, candidates=(3,), workers=1.5)
 
 
 # -- CLI -----------------------------------------------------------------------------------

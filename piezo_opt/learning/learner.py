@@ -5,10 +5,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import multiprocessing
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +16,14 @@ import numpy as np
 
 from piezo_opt.blas import single_threaded_blas
 from piezo_opt.closed_loop import simulate
-from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
+from piezo_opt.compiled import (
+    ChunkedMap,
+    ChunkedRunner,
+    StepEvaluator,
+    memoize,
+    worker_count,
+    worker_pool,
+)
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import (
@@ -52,7 +57,6 @@ from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.dataset import Dataset
 from piezo_opt.training.init import initial_theta
 from piezo_opt.training.problem import residual_jacobian_function
-from piezo_opt.training.selection import idle_cpus
 
 __all__ = [
     "HIDDEN_TOLERANCE",
@@ -912,10 +916,11 @@ def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> lis
     sessions : sequence of (RunToRunLearner, Plant, Trajectory, feedback, int or None)
         The sessions: learner, plant, reference, feedback law and noise seed.
     workers : int or None, default 1
-        Processes: 1 runs the sessions here, in order; more run them in a pool of that many
-        spawned processes (a copy of the learner, the plant, trajectory and feedback are
-        pickled to it, the fitted attributes come back); None takes the CPUs left idle by
-        the load (:func:`~piezo_opt.training.selection.idle_cpus`).
+        Processes: 1 runs the sessions here, in order; more run them in the process-wide
+        pool of that many spawned processes (:func:`~piezo_opt.compiled.worker_pool`: a
+        copy of the learner, the plant, trajectory and feedback are pickled to it, the
+        fitted attributes come back); None takes the CPUs left idle by the load
+        (:func:`~piezo_opt.compiled.idle_cpus`).
 
     Returns
     -------
@@ -934,25 +939,23 @@ def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> lis
             raise ValueError(
                 f"sessions[{i}] must be (RunToRunLearner, plant, trajectory, feedback, seed)"
             )
-    if workers is None:
-        workers = idle_cpus()
-    if not (isinstance(workers, (int, np.integer)) and workers >= 1):
-        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
-    workers = int(min(workers, max(len(jobs), 1)))
+    workers = worker_count(workers, len(jobs))
     learners = [job[0] for job in jobs]
     if workers == 1:
         for learner, plant, trajectory, feedback, seed in jobs:
             learner.run(plant, trajectory, feedback, seed=seed)
         return learners
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=multiprocessing.get_context("spawn")
-    ) as pool:
-        futures = []
-        for learner, *rest in jobs:
-            clone = copy.copy(learner)
-            clone.loop_models = _portable(learner.loop_models)
-            futures.append(pool.submit(_run_session, clone, *rest))
+    pool = worker_pool(workers)
+    futures = []
+    for learner, *rest in jobs:
+        clone = copy.copy(learner)
+        clone.loop_models = _portable(learner.loop_models)
+        futures.append(pool.submit(_run_session, clone, *rest))
+    try:
         for learner, fut in zip(learners, futures, strict=True):
             for name, value in fut.result().items():
                 setattr(learner, name, value)
+    finally:
+        for fut in futures:
+            fut.cancel()
     return learners

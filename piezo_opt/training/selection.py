@@ -22,17 +22,16 @@ from __future__ import annotations
 import csv
 import io
 import math
-import multiprocessing
-import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
 from piezo_opt.blas import single_threaded_blas
+from piezo_opt.compiled import worker_count, worker_pool
 from piezo_opt.io import atomic_write
 from piezo_opt.rbf.core import check_features, check_targets, rbf_forward, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
@@ -44,7 +43,6 @@ __all__ = [
     "CapacitySelection",
     "NodeSelection",
     "group_folds",
-    "idle_cpus",
     "interior_groups",
     "kfold_indices",
     "select_capacity",
@@ -352,9 +350,11 @@ def select_hidden_nodes(
         in the order the fits finish.
     workers : int or None, default 1
         Processes that run the fits: 1 runs them here, one after the other; more run them
-        in a pool of that many spawned processes (each fit is independent and runs with one
+        in the process-wide pool of that many spawned processes
+        (:func:`~piezo_opt.compiled.worker_pool`; each fit is independent and runs with one
         BLAS thread, so the scores are the same bits whatever the number and the order);
-        None takes the CPUs left idle by the 1-minute load average (:func:`idle_cpus`).
+        None takes the CPUs left idle by the 1-minute load average
+        (:func:`~piezo_opt.compiled.idle_cpus`).
     **fit_settings
         Other :class:`~piezo_opt.training.problem.FitSettings` fields (``max_iter``,
         ``hessian``, ``lambdas``, …).
@@ -375,8 +375,8 @@ def select_hidden_nodes(
     U = check_targets(U, X.shape[0])
     cands, folds, fold_labels = _folds(X, candidates, k_folds, groups, held_out, seed, shuffle)
     fit_settings = _fit_settings(fit_settings, seed)
-    with _FoldRunner(workers, len(cands) * len(folds)) as runner:
-        scores = _scores(runner, X, U, cands, folds, fit_settings, compress, progress)
+    runner = _FoldRunner(workers, len(cands) * len(folds))
+    scores = _scores(runner, X, U, cands, folds, fit_settings, compress, progress)
     return _selection(scores, folds, seed, shuffle, X.shape[0], t0, fold_labels, compress)
 
 
@@ -449,52 +449,16 @@ def _scores(
     return [_candidate_score(j, [fits[j, f] for f in range(len(folds))]) for j in cands]
 
 
-def idle_cpus() -> int:
-    """Return the CPUs this process may use that the 1-minute load average leaves idle.
-
-    ``usable − (load − 1)`` rounded down (the caller counts as one unit of the load), at
-    least 1 and at most the CPUs of the process's affinity; the affinity count where the
-    load average is unknown.
-    """
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        usable = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):
-        return usable
-    return max(1, min(usable, math.floor(usable - max(load - 1.0, 0.0) + 1e-9)))
-
-
 class _FoldRunner:
-    """Runs fold fits in this process (one worker) or in a pool of spawned processes.
+    """Runs fold fits in this process (one worker) or in the process-wide worker pool.
 
-    A context manager: the pool (if any) is shut down on exit. ``run`` submits the fits
-    with the most nodes first (the longest ones: the pool's processes finish at nearly the
-    same time) and collects the results by key, so they do not depend on the order the
-    fits finish in.
+    ``run`` submits the fits with the most nodes first (the longest ones: the pool's
+    processes finish at nearly the same time) and collects the results by key, so they do
+    not depend on the order the fits finish in.
     """
 
     def __init__(self, workers: int | None, n_fits: int) -> None:
-        if workers is None:
-            workers = idle_cpus()
-        if not (isinstance(workers, (int, np.integer)) and workers >= 1):
-            raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
-        self.workers = int(min(workers, max(n_fits, 1)))
-        self._pool: ProcessPoolExecutor | None = None
-
-    def __enter__(self) -> _FoldRunner:
-        if self.workers > 1:
-            self._pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")
-            )
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
+        self.workers = worker_count(workers, n_fits)
 
     def run(
         self,
@@ -506,19 +470,24 @@ class _FoldRunner:
     ) -> dict[Any, _Fit]:
         """Fit every task ``key: (val_idx, settings)``; ``done(key, fit)`` as each finishes."""
         fits: dict[Any, _Fit] = {}
-        if self._pool is None:
+        if self.workers == 1:
             for key, (val_idx, settings) in tasks.items():
                 fits[key] = _fit_fold(X, U, val_idx, settings, compress)
                 done(key, fits[key])
             return fits
+        pool = worker_pool(self.workers)
         order = sorted(tasks, key=lambda k: -tasks[k][1].n_hidden)
         futures = {
-            self._pool.submit(_fit_fold, X, U, tasks[k][0], tasks[k][1], compress): k for k in order
+            pool.submit(_fit_fold, X, U, tasks[k][0], tasks[k][1], compress): k for k in order
         }
-        for fut in as_completed(futures):
-            key = futures[fut]
-            fits[key] = fut.result()
-            done(key, fits[key])
+        try:
+            for fut in as_completed(futures):
+                key = futures[fut]
+                fits[key] = fut.result()
+                done(key, fits[key])
+        finally:
+            for fut in futures:
+                fut.cancel()
         return fits
 
 
@@ -757,14 +726,14 @@ def select_capacity(
     cands, folds, fold_labels = _folds(X, candidates, k_folds, groups, held_out, seed, True)
     settings = _fit_settings(fit_settings, seed)
     selections = []
-    with _FoldRunner(workers, len(comps) * len(cands) * len(folds)) as runner:
-        for comp in comps:
-            t_comp = time.perf_counter()
-            report = None if progress is None else _tagged(progress, comp)
-            scores = _scores(runner, X, U, cands, folds, settings, comp, report)
-            selections.append(
-                _selection(scores, folds, seed, True, X.shape[0], t_comp, fold_labels, comp)
-            )
+    runner = _FoldRunner(workers, len(comps) * len(cands) * len(folds))
+    for comp in comps:
+        t_comp = time.perf_counter()
+        report = None if progress is None else _tagged(progress, comp)
+        scores = _scores(runner, X, U, cands, folds, settings, comp, report)
+        selections.append(
+            _selection(scores, folds, seed, True, X.shape[0], t_comp, fold_labels, comp)
+        )
     valid = [
         (s.val_sse_per_sample_mean, s.n_hidden, i, sel.compress)
         for i, sel in enumerate(selections)
