@@ -42,6 +42,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 import warnings
 from collections.abc import Callable, Hashable
 from concurrent.futures import ProcessPoolExecutor
@@ -126,17 +127,39 @@ def memoize(namespace: str, key: Hashable, build: Callable[[], _T]) -> _T:
     return cache[key]
 
 
-def idle_cpus() -> int:
-    """Return the CPUs this process may use that the 1-minute load average leaves idle.
+def _cpu_times() -> tuple[float, float] | None:
+    """(idle, total) CPU time of the machine so far (``/proc/stat``, clock ticks), or None."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 5:
+        return None
+    ticks = [float(v) for v in fields[1:9]]  # user … steal (guest time is inside user)
+    return ticks[3] + (ticks[4] if len(ticks) > 4 else 0.0), sum(ticks)
 
-    ``usable − (load − 1)`` rounded down (the caller counts as one unit of the load), at
-    least 1 and at most the CPUs of the process's affinity; the affinity count where the
-    load average is unknown.
+
+def idle_cpus(interval_s: float = 0.2) -> int:
+    """Return the CPUs this process may use that the other processes leave idle.
+
+    Where ``/proc/stat`` exists (Linux): the idle share of the machine's CPU time over
+    ``interval_s`` (s; this process sleeps meanwhile, so only the others count) times the
+    CPUs of the process's affinity, rounded down after adding 0.25 (a core busy a quarter
+    of the time still counts as free). Elsewhere ``usable − (load − 1)`` from the 1-minute
+    load average, rounded down. At least 1 and at most the affinity count.
     """
     try:
         usable = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         usable = os.cpu_count() or 1
+    before = _cpu_times()
+    if before is not None:
+        time.sleep(interval_s)
+        after = _cpu_times()
+        if after is not None and after[1] > before[1]:
+            share = (after[0] - before[0]) / (after[1] - before[1])
+            return max(1, min(usable, math.floor(share * usable + 0.25)))
     try:
         load = os.getloadavg()[0]
     except (AttributeError, OSError):
@@ -150,7 +173,7 @@ def worker_count(workers: int | None, n_tasks: int) -> int:
     Parameters
     ----------
     workers : int or None
-        Processes asked for (≥ 1); None takes :func:`idle_cpus`.
+        Processes asked for (≥ 1); None takes :func:`idle_cpus` (measured now).
     n_tasks : int
         Tasks to run: never more processes than tasks.
 

@@ -919,8 +919,8 @@ def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> lis
         Processes: 1 runs the sessions here, in order; more run them in the process-wide
         pool of that many spawned processes (:func:`~piezo_opt.compiled.worker_pool`: a
         copy of the learner, the plant, trajectory and feedback are pickled to it, the
-        fitted attributes come back); None takes the CPUs left idle by the load
-        (:func:`~piezo_opt.compiled.idle_cpus`).
+        fitted attributes come back); None takes the CPUs the other processes leave idle
+        now (:func:`~piezo_opt.compiled.idle_cpus`).
 
     Returns
     -------

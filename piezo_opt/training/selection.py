@@ -353,7 +353,7 @@ def select_hidden_nodes(
         in the process-wide pool of that many spawned processes
         (:func:`~piezo_opt.compiled.worker_pool`; each fit is independent and runs with one
         BLAS thread, so the scores are the same bits whatever the number and the order);
-        None takes the CPUs left idle by the 1-minute load average
+        None takes the CPUs the other processes leave idle now
         (:func:`~piezo_opt.compiled.idle_cpus`).
     **fit_settings
         Other :class:`~piezo_opt.training.problem.FitSettings` fields (``max_iter``,
