@@ -174,17 +174,11 @@ def test_record_loop_of_an_mx_step_with_work_arrays():
     np.testing.assert_allclose(xf_c, xf_v, rtol=0, atol=1e-12)
 
 
-def test_worker_count_and_the_shared_pool():
+def test_worker_count_and_the_shared_pool(monkeypatch):
     assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
     # without /proc/stat: from the load average
-    import piezo_opt.compiled as compiled
-
-    saved = compiled._cpu_times
-    compiled._cpu_times = lambda: None
-    try:
-        assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
-    finally:
-        compiled._cpu_times = saved
+    monkeypatch.setattr("piezo_opt.compiled._cpu_times", lambda: None)
+    assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
     assert worker_count(4, 2) == 2 and worker_count(1, 10) == 1 and worker_count(3, 0) == 1
     assert 1 <= worker_count(None, 10) <= (os.cpu_count() or 1)
     for bad in (0, -1, 1.5, True, "2"):
