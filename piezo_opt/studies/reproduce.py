@@ -1284,11 +1284,23 @@ def _online_studies(
     plant = ctx.plant
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
-    _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets)")
+    _say(
+        progress,
+        f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets) and on "
+        f"the unknown trajectory (4th-order polynomial profile, {n_runs} runs)",
+    )
     sine = reference_sine(plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, n_periods))
     filt, report = filters[f"{freq_hz:g}"]
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
-    keys, jobs = [], []
+    # twice the sine period keeps the profile's velocity and jerk near the trained range
+    poly_period_s = 2.0 / freq_hz
+    poly = reference_polynomial(
+        plant, poly_period_s, settled_periods(ctx, 1.0 / poly_period_s, n_periods)
+    )
+    offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
+    trigger = float(trigger_um)
+    # the five sessions are independent: they run together (the longest, the profile's, first)
+    keys, jobs = ["polynomial"], [_online_session(ctx, poly, n_runs=n_runs, trigger_um=trigger)]
     for key, from_offline, target in (
         ("online_100hz", True, "filtered"),
         ("online_100hz_from_pid_only", False, "filtered"),
@@ -1306,21 +1318,12 @@ def _online_studies(
                 learning_filter=filt,
             )
         )
-    curves = {
-        key: lrn.curve_ for key, lrn in zip(keys, run_sessions(jobs, workers=None), strict=True)
-    }
+    learners = dict(zip(keys, run_sessions(jobs, workers=None), strict=True))
+    learner_poly = learners.pop("polynomial")
+    curve_poly = learner_poly.curve_
+    curves = {key: lrn.curve_ for key, lrn in learners.items()}
     ilc = PeriodicILC(n_runs, learning_filter=filt)
     curves["ilc_100hz"] = ilc.run(plant, sine, ctx.pid(), seed=ctx.seed)
-
-    _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
-    # twice the sine period keeps the profile's velocity and jerk near the trained range
-    poly_period_s = 2.0 / freq_hz
-    poly = reference_polynomial(
-        plant, poly_period_s, settled_periods(ctx, 1.0 / poly_period_s, n_periods)
-    )
-    offline_poly = simulate(plant, poly, ctx.network, ctx.pid(), seed=ctx.seed)
-    trigger = float(trigger_um)
-    curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
 
     metrics: dict[str, Any] = {key: _curve_metrics(c) for key, c in curves.items()}
     metrics["unknown_trajectory"] = _curve_metrics(curve_poly)
