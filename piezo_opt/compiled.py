@@ -41,6 +41,7 @@ import multiprocessing
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -194,9 +195,10 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
 
     Started on first use and kept for the life of the process (its processes keep their
     imports and loaded compiled objects between tasks; they exit with the process); one pool
-    per worker count and cache folder (:func:`cache_dir`, which the processes inherit).
-    ``spawn`` start: safe with CasADi and threaded libraries. A pool whose process died is
-    replaced.
+    per worker count. Its processes inherit the cache folder (:func:`cache_dir`) and
+    ``sys.path`` of the moment it starts: when either has changed since, or a process of
+    the pool died, the pool is replaced. ``spawn`` start: safe with CasADi and threaded
+    libraries.
 
     Parameters
     ----------
@@ -206,13 +208,17 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     if not (isinstance(workers, (int, np.integer)) and workers >= 2):
         raise ValueError(f"a worker pool needs at least 2 processes, got {workers!r}")
     cache = process_cache("pools")
-    key = (int(workers), str(cache_dir()))
-    pool = cache.get(key)
-    if pool is None or getattr(pool, "_broken", False):
-        pool = cache[key] = ProcessPoolExecutor(
+    started_with = (str(cache_dir()), tuple(sys.path))
+    entry = cache.get(int(workers))
+    if entry is not None and (entry[1] != started_with or getattr(entry[0], "_broken", False)):
+        entry[0].shutdown(wait=False, cancel_futures=True)
+        entry = None
+    if entry is None:
+        pool = ProcessPoolExecutor(
             max_workers=int(workers), mp_context=multiprocessing.get_context("spawn")
         )
-    return pool
+        entry = cache[int(workers)] = (pool, started_with)
+    return entry[0]
 
 
 def _c_compiler() -> str | None:

@@ -174,7 +174,7 @@ def test_record_loop_of_an_mx_step_with_work_arrays():
     np.testing.assert_allclose(xf_c, xf_v, rtol=0, atol=1e-12)
 
 
-def test_worker_count_and_the_shared_pool(monkeypatch):
+def test_worker_count_and_the_shared_pool(monkeypatch, tmp_path):
     assert 1 <= idle_cpus() <= (os.cpu_count() or 1)
     # without /proc/stat: from the load average
     monkeypatch.setattr("piezo_opt.compiled._cpu_times", lambda: None)
@@ -189,3 +189,8 @@ def test_worker_count_and_the_shared_pool(monkeypatch):
     pool = worker_pool(2)
     assert worker_pool(2) is pool  # one pool per worker count, kept
     assert pool.submit(math.sqrt, 16.0).result() == 4.0
+    # a new sys.path (a user's plant module, say) needs processes started with it
+    monkeypatch.syspath_prepend(str(tmp_path))
+    fresh = worker_pool(2)
+    assert fresh is not pool and worker_pool(2) is fresh
+    assert fresh.submit(math.sqrt, 9.0).result() == 3.0

@@ -491,6 +491,16 @@ def test_sessions_in_two_processes_give_the_same_bits(stage_loop):
         assert a.last_result_.y.tobytes() == b.last_result_.y.tobytes()
         assert a.loop_models is models and b.loop_models is models
     assert here[0].curve_.settings["hidden_choice"] == there[0].curve_.settings["hidden_choice"]
+    # a plant a spawned process cannot receive (closures do not pickle) runs here instead
+    toy = trajectories.sine(20.0, n_periods=3, fs_hz=2000.0, offset_um=40.0, amplitude_um=20.0)
+
+    def toy_session():
+        learner = RunToRunLearner(8, target="paper", n_runs=3, epochs=30)
+        return (learner, _toy_plant(), toy, _PI(), 0)
+
+    alone = run_sessions([toy_session()], workers=1)[0]
+    mixed = run_sessions([toy_session(), sessions()[1]], workers=2)[0]
+    assert alone.curve_.e_rms_um.tobytes() == mixed.curve_.e_rms_um.tobytes()
     with pytest.raises(ValueError, match="workers"):
         run_sessions(sessions(), workers=0)
     with pytest.raises(ValueError, match="sessions"):

@@ -919,8 +919,10 @@ def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> lis
         Processes: 1 runs the sessions here, in order; more run them in the process-wide
         pool of that many spawned processes (:func:`~piezo_opt.compiled.worker_pool`: a
         copy of the learner, the plant, trajectory and feedback are pickled to it, the
-        fitted attributes come back); None takes the CPUs the other processes leave idle
-        now (:func:`~piezo_opt.compiled.idle_cpus`).
+        fitted attributes come back; a session that cannot run there, e.g. on a plant whose
+        class the spawned process cannot import, or that fails there, is run here); None
+        takes the CPUs the other processes leave idle now
+        (:func:`~piezo_opt.compiled.idle_cpus`).
 
     Returns
     -------
@@ -952,8 +954,15 @@ def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> lis
         clone.loop_models = _portable(learner.loop_models)
         futures.append(pool.submit(_run_session, clone, *rest))
     try:
-        for learner, fut in zip(learners, futures, strict=True):
-            for name, value in fut.result().items():
+        for (learner, plant, trajectory, feedback, seed), fut in zip(jobs, futures, strict=True):
+            try:
+                fitted = fut.result()
+            except Exception:
+                # not runnable there (a plant class a spawned process cannot import or
+                # unpickle, a pool that broke) or failing: run it here, as workers=1 would
+                learner.run(plant, trajectory, feedback, seed=seed)
+                continue
+            for name, value in fitted.items():
                 setattr(learner, name, value)
     finally:
         for fut in futures:

@@ -483,7 +483,11 @@ class _FoldRunner:
         try:
             for fut in as_completed(futures):
                 key = futures[fut]
-                fits[key] = fut.result()
+                try:
+                    fits[key] = fut.result()
+                except Exception:
+                    # a pool that broke, or a fit that failed there: fit it here
+                    fits[key] = _fit_fold(X, U, tasks[key][0], tasks[key][1], compress)
                 done(key, fits[key])
         finally:
             for fut in futures:
