@@ -27,19 +27,26 @@ The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``
 Loaded compiled objects are also kept for the life of the process (building one takes code
 generation and hashing even when the shared object is on disk): :func:`memoize` is the one
 process-wide cache, a dict per namespace (``'closed_loop'``, ``'training'``, ``'learning'``)
-filled on first use.
+filled on first use. So is the pool of worker processes that independent fits and learning
+sessions share (:func:`worker_pool`): its processes start once and keep what they loaded
+from one task to the next.
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
+import multiprocessing
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
+import time
 import warnings
 from collections.abc import Callable, Hashable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -56,8 +63,11 @@ __all__ = [
     "compile_function",
     "compile_record",
     "generated_source",
+    "idle_cpus",
     "memoize",
     "process_cache",
+    "worker_count",
+    "worker_pool",
 ]
 
 _CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-semantic-interposition", "-fno-math-errno")
@@ -116,6 +126,99 @@ def memoize(namespace: str, key: Hashable, build: Callable[[], _T]) -> _T:
     if key not in cache:
         cache[key] = build()
     return cache[key]
+
+
+def _cpu_times() -> tuple[float, float] | None:
+    """(idle, total) CPU time of the machine so far (``/proc/stat``, clock ticks), or None."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 5:
+        return None
+    ticks = [float(v) for v in fields[1:9]]  # user … steal (guest time is inside user)
+    return ticks[3] + (ticks[4] if len(ticks) > 4 else 0.0), sum(ticks)
+
+
+def idle_cpus(interval_s: float = 0.2) -> int:
+    """Return the CPUs this process may use that the other processes leave idle.
+
+    Where ``/proc/stat`` exists (Linux): the idle share of the machine's CPU time over
+    ``interval_s`` (s; this process sleeps meanwhile, so only the others count) times the
+    CPUs of the process's affinity, rounded down after adding 0.25 (a core busy a quarter
+    of the time still counts as free). Elsewhere ``usable − (load − 1)`` from the 1-minute
+    load average, rounded down. At least 1 and at most the affinity count.
+    """
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 1
+    before = _cpu_times()
+    if before is not None:
+        time.sleep(interval_s)
+        after = _cpu_times()
+        if after is not None and after[1] > before[1]:
+            share = (after[0] - before[0]) / (after[1] - before[1])
+            return max(1, min(usable, math.floor(share * usable + 0.25)))
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return usable
+    return max(1, min(usable, math.floor(usable - max(load - 1.0, 0.0) + 1e-9)))
+
+
+def worker_count(workers: int | None, n_tasks: int) -> int:
+    """Return the processes to run ``n_tasks`` independent tasks on.
+
+    Parameters
+    ----------
+    workers : int or None
+        Processes asked for (≥ 1); None takes :func:`idle_cpus` (measured now).
+    n_tasks : int
+        Tasks to run: never more processes than tasks.
+
+    Raises
+    ------
+    ValueError
+        If ``workers`` is neither a positive integer nor None.
+    """
+    if workers is None:
+        workers = idle_cpus()
+    if isinstance(workers, bool) or not (isinstance(workers, (int, np.integer)) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    return int(max(1, min(workers, n_tasks)))
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """Return the process-wide pool of ``workers`` spawned processes.
+
+    Started on first use and kept for the life of the process (its processes keep their
+    imports and loaded compiled objects between tasks; they exit with the process); one pool
+    per worker count. Its processes inherit the cache folder (:func:`cache_dir`) and
+    ``sys.path`` of the moment it starts: when either has changed since, or a process of
+    the pool died, the pool is replaced. ``spawn`` start: safe with CasADi and threaded
+    libraries.
+
+    Parameters
+    ----------
+    workers : int
+        Processes of the pool (≥ 2; one worker is this process).
+    """
+    if not (isinstance(workers, (int, np.integer)) and workers >= 2):
+        raise ValueError(f"a worker pool needs at least 2 processes, got {workers!r}")
+    cache = process_cache("pools")
+    started_with = (str(cache_dir()), tuple(sys.path))
+    entry = cache.get(int(workers))
+    if entry is not None and (entry[1] != started_with or getattr(entry[0], "_broken", False)):
+        entry[0].shutdown(wait=False, cancel_futures=True)
+        entry = None
+    if entry is None:
+        pool = ProcessPoolExecutor(
+            max_workers=int(workers), mp_context=multiprocessing.get_context("spawn")
+        )
+        entry = cache[int(workers)] = (pool, started_with)
+    return entry[0]
 
 
 def _c_compiler() -> str | None:

@@ -7,8 +7,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rbf_cases import network_from
 
+from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.learning.curve import LearningCurve
+from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
     STATUS_NONFINITE_RESULT,
@@ -20,7 +22,7 @@ from piezo_opt.learning.law import (
     scaling_vector,
     update_law,
 )
-from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.learner import RunToRunLearner, _per_run_descent, run_sessions
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
@@ -219,6 +221,36 @@ def test_per_run_law_sums_eqs_16_to_18(grad_fun):
     th_bad, _, status_bad = fun(theta, x.T, u[None, :], eta, lam)
     assert int(status_bad) == STATUS_NONFINITE_INPUT
     assert np.array(th_bad).ravel().tobytes() == theta.tobytes()
+
+
+@pytest.mark.parametrize("case", ["ok", "nan-sample", "step-overflows"])
+def test_learner_descent_is_the_per_run_law_bit_for_bit(case):
+    # the learner's compiled loop (sums formed as the samples stream by) against the
+    # per-run law as one CasADi function, epoch after epoch
+    rng = np.random.default_rng(11)
+    n, epochs = 37, 25
+    theta = _theta(8)
+    x = rng.uniform(-1, 1, (n, 4))
+    u = rng.uniform(0, 8, n)
+    eta, lam = np.array([0.3, 0.1, 0.05]) / n, np.array([1e-3, 2e-3, 3e-3])
+    if case == "nan-sample":
+        x[5, 1] = math.nan
+    if case == "step-overflows":
+        eta = eta * 1e305
+    fun = run_update_law(J, n)
+    expected, status = theta.copy(), STATUS_OK
+    for _ in range(epochs):
+        th, _, st = fun(expected, x.T, u[None, :], eta, lam)
+        status = int(st)
+        if status != STATUS_OK:
+            break
+        expected = np.array(th).ravel()
+    got, got_status = _per_run_descent(J, (B_MIN, B_MAX))(
+        theta, x, u, np.concatenate([eta, lam]), epochs
+    )
+    assert got_status == status
+    assert got.tobytes() == expected.tobytes()
+    assert (status == STATUS_OK) == (case == "ok")
 
 
 def test_feedforward_function_matches_the_network():
@@ -435,3 +467,41 @@ def test_auto_rates_match_the_old_per_group_loop():
         old.append(0.5 / lip if lip > 0 else 0.0)
     np.testing.assert_allclose(auto_rates(jac, j, 0.5), old, rtol=1e-12, atol=0)
     assert auto_rates(jac, j, 0.5)[1] == 0.0
+
+
+def test_sessions_in_two_processes_give_the_same_bits(stage_loop):
+    stage, pid = stage_loop
+    simulate(stage, trajectories.sine(50.0, n_periods=2, fs_hz=stage.fs), None, pid, seed=0)
+    models = identified_loop_models(stage, seed=0)  # state-space models (they do not pickle)
+
+    def sessions():
+        sines = [trajectories.sine(f, n_periods=3, fs_hz=stage.fs) for f in (100.0, 200.0)]
+        return [
+            (RunToRunLearner(n_hidden, loop_models=models, n_runs=3, epochs=30), stage, s, pid, 0)
+            for n_hidden, s in zip(((6, 12), 6), sines, strict=True)
+        ]
+
+    here = run_sessions(sessions(), workers=1)
+    jobs = sessions()
+    there = run_sessions(jobs, workers=2)
+    assert [lrn for lrn, *_ in jobs] == there  # the given learners, fitted
+    for a, b in zip(here, there, strict=True):
+        assert a.curve_.e_rms_um.tobytes() == b.curve_.e_rms_um.tobytes()
+        assert a.network_.theta_.tobytes() == b.network_.theta_.tobytes()
+        assert a.last_result_.y.tobytes() == b.last_result_.y.tobytes()
+        assert a.loop_models is models and b.loop_models is models
+    assert here[0].curve_.settings["hidden_choice"] == there[0].curve_.settings["hidden_choice"]
+    # a plant a spawned process cannot receive (closures do not pickle) runs here instead
+    toy = trajectories.sine(20.0, n_periods=3, fs_hz=2000.0, offset_um=40.0, amplitude_um=20.0)
+
+    def toy_session():
+        learner = RunToRunLearner(8, target="paper", n_runs=3, epochs=30)
+        return (learner, _toy_plant(), toy, _PI(), 0)
+
+    alone = run_sessions([toy_session()], workers=1)[0]
+    mixed = run_sessions([toy_session(), sessions()[1]], workers=2)[0]
+    assert alone.curve_.e_rms_um.tobytes() == mixed.curve_.e_rms_um.tobytes()
+    with pytest.raises(ValueError, match="workers"):
+        run_sessions(sessions(), workers=0)
+    with pytest.raises(ValueError, match="sessions"):
+        run_sessions([(stage, pid)])

@@ -323,6 +323,38 @@ def test_select_capacity_picks_a_candidate_of_the_grid(small):
         select_capacity(X, U, groups=groups, compressions=())
 
 
+def _without_times(d):
+    """A selection's plain data without its wall and fit times."""
+    d = dict(d, wall_time_s=None)
+    d["curve"] = [dict(row, fit_time_s=None) for row in d["curve"]]
+    return d
+
+
+def test_select_capacity_in_two_processes_gives_the_same_bits(small):
+    X, U = small
+    groups = np.repeat([0, 1, 2, 3], 100)
+    kwargs = dict(
+        groups=groups,
+        held_out=[1, 2],
+        candidates=(3, 9),
+        compressions=("asinh", "linear"),
+        max_iter=15,
+        constraint_samples=50,
+    )
+    one = select_capacity(X, U, workers=1, **kwargs)
+    seen = []
+    two = select_capacity(
+        X, U, workers=2, progress=lambda c, j, f, rep: seen.append((c, j, f)), **kwargs
+    )
+    assert json.dumps(_without_times(two.to_dict())) == json.dumps(_without_times(one.to_dict()))
+    grid = [(c, j, f) for c in ("asinh", "linear") for j in (3, 9) for f in (0, 1)]
+    assert sorted(seen) == sorted(grid)
+    with pytest.raises(ValueError, match="workers"):
+        select_hidden_nodes(X, U, candidates=(3,), workers=0)
+    with pytest.raises(ValueError, match="workers"):
+        select_capacity(X, U, groups=groups, candidates=(3,), workers=1.5)
+
+
 # -- CLI -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):

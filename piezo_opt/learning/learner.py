@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -10,11 +11,19 @@ from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
+import control
 import numpy as np
 
 from piezo_opt.blas import single_threaded_blas
 from piezo_opt.closed_loop import simulate
-from piezo_opt.compiled import ChunkedMap, ChunkedRunner, StepEvaluator, memoize
+from piezo_opt.compiled import (
+    ChunkedMap,
+    ChunkedRunner,
+    StepEvaluator,
+    memoize,
+    worker_count,
+    worker_pool,
+)
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import (
@@ -31,7 +40,7 @@ from piezo_opt.learning.law import (
     _check_bounds,
     _check_hidden,
     auto_rates,
-    run_update_law,
+    run_update_parts,
     update_law,
 )
 from piezo_opt.paper import U_RANGE_V
@@ -55,48 +64,80 @@ __all__ = [
     "MODES",
     "TARGETS",
     "RunToRunLearner",
+    "Session",
+    "run_sessions",
 ]
 
 
 # -- compiled evaluators -----------------------------------------------------------------------
-def _as_step(law: ca.Function, n_hidden: int, n_samples: int) -> ca.Function:
-    """Wrap a law as ``(x=θ, w=[x_1..x_N, U_1..U_N], p=[η, λ]) -> (θ⁺, [status, U_n])``.
+class _PerRunDescent:
+    """The per-run law (:func:`~piezo_opt.learning.law.run_update_law`) applied epoch after epoch.
 
-    The shape :class:`~piezo_opt.compiled.StepEvaluator` and
-    :class:`~piezo_opt.compiled.ChunkedRunner` evaluate.
+    Each epoch sums the sample term over the run in a compiled loop (the sum is the loop's
+    state: no per-sample gradients are stored, and one object serves every run length) and
+    then takes the step on the sums; the halves are those of
+    :func:`~piezo_opt.learning.law.run_update_parts`, the sums formed in sample order from 0
+    as ``run_update_law`` forms them, so θ comes out bit for bit the same.
     """
-    theta = ca.MX.sym("x", 6 * n_hidden)
-    w = ca.MX.sym("w", (N_FEATURES + 1) * n_samples)
-    p = ca.MX.sym("p", 6)
-    x = ca.reshape(w[: N_FEATURES * n_samples], N_FEATURES, n_samples)
-    u = ca.reshape(w[N_FEATURES * n_samples :], 1, n_samples)
-    th_next, u_n, status = law(theta, x, u, p[:3], p[3:])
-    return ca.Function(
-        f"{law.name()}_step",
-        [theta, w, p],
-        [th_next, ca.vertcat(status, ca.reshape(u_n, n_samples, 1))],
-        ["x", "w", "p"],
-        ["x_next", "out"],
-    )
 
-
-def _per_run_evaluator(
-    n_hidden: int, n_samples: int, width_bounds: Sequence[float], output_bounds: Sequence[float]
-) -> StepEvaluator:
-    """Compiled per-run law for N samples (built once per shape and bounds)."""
-
-    def build() -> StepEvaluator:
-        law = run_update_law(
-            n_hidden,
-            n_samples,
-            width_bounds=width_bounds,
-            output_bounds=output_bounds,
-            name=f"rbf_run_update_{n_hidden}_{n_samples}",
+    def __init__(self, n_hidden: int, width_bounds: Sequence[float]) -> None:
+        term, step = run_update_parts(n_hidden, width_bounds=width_bounds)
+        j = n_hidden
+        acc = ca.SX.sym("x", 6 * j + 2)
+        w = ca.SX.sym("w", N_FEATURES + 1)
+        theta = ca.SX.sym("p", 6 * j)
+        grad, u_n, bad_in, bad_out = term(theta, w[:N_FEATURES], w[N_FEATURES])
+        accumulate = ca.Function(
+            f"rbf_run_sum_{j}",
+            [acc, w, theta],
+            [acc + ca.vertcat(grad, bad_in, bad_out), u_n],
+            ["x", "w", "p"],
+            ["x_next", "out"],
         )
-        return StepEvaluator(_as_step(law, n_hidden, n_samples))
+        th = ca.SX.sym("x", 6 * j)
+        sums = ca.SX.sym("w", 6 * j + 2)
+        rates = ca.SX.sym("p", 6)
+        th_next, status = step(th, sums[: 6 * j], rates[:3], rates[3:], sums[6 * j :])
+        self._sum = ChunkedRunner(accumulate, chunk=500)
+        self._step = StepEvaluator(
+            ca.Function(
+                f"rbf_run_descent_{j}",
+                [th, sums, rates],
+                [th_next, status],
+                ["x", "w", "p"],
+                ["x_next", "out"],
+            )
+        )
+        self._zeros = np.zeros(6 * j + 2)
 
-    key = ("run", n_hidden, n_samples, tuple(width_bounds), tuple(output_bounds))
-    return memoize("learning", key, build)
+    def __call__(
+        self, theta: np.ndarray, x: np.ndarray, u: np.ndarray, p: np.ndarray, epochs: int
+    ) -> tuple[np.ndarray, int]:
+        """Apply up to ``epochs`` steps from ``theta`` on the samples (x (N, 4), u (N,)).
+
+        ``p`` = [η (3) for the summed gradient, λ (3)]. Stops at the first step whose status
+        is not :data:`~piezo_opt.learning.law.STATUS_OK`; returns (θ before that step, or
+        after the last, and the last status).
+        """
+        w = np.ascontiguousarray(np.column_stack([x, u]), dtype=float)
+        ev = self._step
+        ev.p[:] = p
+        ev.x[:] = theta
+        status = STATUS_OK
+        for _ in range(epochs):
+            _, ev.w[:] = self._sum.run(self._zeros, w, ev.x)
+            ev()
+            status = int(ev.out[0])
+            if status != STATUS_OK:
+                break
+            ev.x[:] = ev.x_next
+        return ev.x.copy(), status
+
+
+def _per_run_descent(n_hidden: int, width_bounds: Sequence[float]) -> _PerRunDescent:
+    """Compiled per-run law of J nodes (built once per J and bounds)."""
+    key = ("run-descent", n_hidden, tuple(width_bounds))
+    return memoize("learning", key, lambda: _PerRunDescent(n_hidden, tuple(width_bounds)))
 
 
 def _per_sample_runner(
@@ -826,28 +867,19 @@ class RunToRunLearner:
         lam = np.broadcast_to(np.asarray(self.lam, dtype=float), (3,))
         lam_full = per_group(lam, n_hidden) / (n if self.mode == "per-run" else 1)
 
-        def objective(th: np.ndarray) -> float:
-            # E_l of the mode divided by N: mean ½ e² plus the regulariser's share
-            return _mean_loss(th, x, u, n_hidden) + 0.5 * float(np.sum(lam_full * th * th))
+        def regulariser(th: np.ndarray) -> float:
+            # the regulariser's share of E_l of the mode divided by N (E_l / N = mean ½ e² + it)
+            return 0.5 * float(np.sum(lam_full * th * th))
 
         loss0 = _mean_loss(theta, x, u, n_hidden)
-        obj0 = objective(theta)
+        obj0 = loss0 + regulariser(theta)
         eta = self._rates(theta, x, u, n_hidden)
         wb, ob = self._width_bounds(), self._output_bounds()
         status = STATUS_OK
         for _ in range(6):  # halve the rates if the loss went up
             if self.mode == "per-run":
-                ev = _per_run_evaluator(n_hidden, n, wb, ob)
-                ev.w[:] = np.concatenate([x.ravel(), u])
-                ev.p[:] = np.concatenate([eta / n, lam])
-                ev.x[:] = theta
-                for _ in range(self.epochs):
-                    ev()
-                    status = int(ev.out[0])
-                    if status != STATUS_OK:
-                        break
-                    ev.x[:] = ev.x_next
-                new = ev.x.copy()
+                descent = _per_run_descent(n_hidden, wb)
+                new, status = descent(theta, x, u, np.concatenate([eta / n, lam]), self.epochs)
             else:
                 runner = _per_sample_runner(n_hidden, wb, ob)
                 w = np.column_stack([x, u])
@@ -860,12 +892,13 @@ class RunToRunLearner:
                     if bad.size:
                         break
                     new = th
-            if status == STATUS_OK and objective(new) <= obj0:
-                break
+            if status == STATUS_OK:
+                loss1 = _mean_loss(new, x, u, n_hidden)
+                if loss1 + regulariser(new) <= obj0:
+                    break
             eta = eta / 2
         else:
-            new = theta
-        loss1 = _mean_loss(new, x, u, n_hidden)
+            new, loss1 = theta, loss0
         info = {
             "epochs": int(self.epochs),
             "loss_before_v2": loss0,
@@ -874,3 +907,112 @@ class RunToRunLearner:
             "status": status,
         }
         return new, info
+
+
+# -- independent sessions ------------------------------------------------------------------
+#: One learning session for :func:`run_sessions`: the learner, the plant, the trajectory,
+#: the feedback and the noise seed of :meth:`RunToRunLearner.run`.
+Session = tuple[RunToRunLearner, Any, Any, Any, "int | None"]
+
+
+@dataclass(frozen=True)
+class _StateSpaceData:
+    """A discrete state-space model as plain arrays (python-control's own does not pickle)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    dt: Any
+
+    def model(self) -> Any:
+        return control.ss(self.a, self.b, self.c, self.d, self.dt)
+
+
+def _portable(models: Sequence[Any] | None) -> list[Any] | None:
+    """``models`` with each state-space model as :class:`_StateSpaceData`."""
+    if models is None:
+        return None
+    return [
+        _StateSpaceData(m.A, m.B, m.C, m.D, m.dt) if isinstance(m, control.StateSpace) else m
+        for m in models
+    ]
+
+
+def _run_session(
+    learner: RunToRunLearner, plant: Any, trajectory: Any, feedback: Any, seed: int | None
+) -> dict[str, Any]:
+    """Run one session in a pool's process; return the learner's fitted attributes."""
+    if learner.loop_models is not None:
+        learner.loop_models = [
+            m.model() if isinstance(m, _StateSpaceData) else m for m in learner.loop_models
+        ]
+    learner.run(plant, trajectory, feedback, seed=seed)
+    return {k: v for k, v in vars(learner).items() if k.endswith("_") and not k.startswith("_")}
+
+
+def run_sessions(sessions: Sequence[Session], *, workers: int | None = 1) -> list[RunToRunLearner]:
+    """Run independent learning sessions, here one after the other or in spawned processes.
+
+    Each session is ``learner.run(plant, trajectory, feedback, seed=seed)``
+    (:meth:`RunToRunLearner.run`). A session starts from its own plant reset and noise
+    seed and runs with one BLAS thread, so its results are the same bits wherever and in
+    whatever order it runs.
+
+    Parameters
+    ----------
+    sessions : sequence of (RunToRunLearner, Plant, Trajectory, feedback, int or None)
+        The sessions: learner, plant, reference, feedback law and noise seed.
+    workers : int or None, default 1
+        Processes: 1 runs the sessions here, in order; more run them in the process-wide
+        pool of that many spawned processes (:func:`~piezo_opt.compiled.worker_pool`: a
+        copy of the learner, the plant, trajectory and feedback are pickled to it, the
+        fitted attributes come back; a session that cannot run there, e.g. on a plant whose
+        class the spawned process cannot import, or that fails there, is run here); None
+        takes the CPUs the other processes leave idle now
+        (:func:`~piezo_opt.compiled.idle_cpus`).
+
+    Returns
+    -------
+    list of RunToRunLearner
+        The learners of ``sessions``, in their order, fitted (``curve_``, ``network_``,
+        ``last_result_``).
+
+    Raises
+    ------
+    ValueError
+        If ``workers`` is not a positive integer or None, or a session is not a 5-tuple.
+    """
+    jobs = list(sessions)
+    for i, job in enumerate(jobs):
+        if not (isinstance(job, tuple) and len(job) == 5 and isinstance(job[0], RunToRunLearner)):
+            raise ValueError(
+                f"sessions[{i}] must be (RunToRunLearner, plant, trajectory, feedback, seed)"
+            )
+    workers = worker_count(workers, len(jobs))
+    learners = [job[0] for job in jobs]
+    if workers == 1:
+        for learner, plant, trajectory, feedback, seed in jobs:
+            learner.run(plant, trajectory, feedback, seed=seed)
+        return learners
+    pool = worker_pool(workers)
+    futures = []
+    for learner, *rest in jobs:
+        clone = copy.copy(learner)
+        clone.loop_models = _portable(learner.loop_models)
+        futures.append(pool.submit(_run_session, clone, *rest))
+    try:
+        for (learner, plant, trajectory, feedback, seed), fut in zip(jobs, futures, strict=True):
+            try:
+                fitted = fut.result()
+            except Exception:
+                # not runnable there (a plant class a spawned process cannot import or
+                # unpickle, a pool that broke) or failing: run it here, as workers=1 would
+                learner.run(plant, trajectory, feedback, seed=seed)
+                continue
+            for name, value in fitted.items():
+                setattr(learner, name, value)
+    finally:
+        for fut in futures:
+            fut.cancel()
+    return learners

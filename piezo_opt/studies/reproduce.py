@@ -51,7 +51,7 @@ from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, identified_loop_models
-from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.learner import RunToRunLearner, run_sessions
 from piezo_opt.learning.refined import (
     REFINE_ITERATIONS,
     held_out_tracking,
@@ -634,6 +634,7 @@ def _choose_capacity(
         compressions=settings.capacity_compressions,
         seed=seed,
         max_iter=settings.cv_max_iter,
+        workers=None,
     )
     j, comp = cap.best_n_hidden, cap.best_compress
     held_out_v2 = cap.best.val_sse_per_sample_mean
@@ -820,7 +821,7 @@ def table3(
     }
     out: dict[str, dict[str, TrackingResult]] = {name: {} for name in runners}
     for f in freqs_hz:
-        traj = reference_sine(plant, f, n_periods=settled_periods(ctx, f, table3_periods(f)))
+        traj = table3_reference(ctx, f)
         for name, run in runners.items():
             out[name][f"{f:g}"] = run(traj)
     return out
@@ -1297,15 +1298,45 @@ def _ilc_then_track(
 def _online_then_track(
     ctx: StudyContext, filters: _Filters
 ) -> Callable[[trajectories.Trajectory], TrackingResult]:
-    """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network."""
+    """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network.
+
+    The first call learns on the Table III sine of every frequency of ``filters`` at once
+    (:func:`~piezo_opt.learning.learner.run_sessions`: on the idle CPUs, the same bits as one
+    session after the other).
+    """
+    learned: dict[str, RunToRunLearner] = {}
 
     def run(traj: trajectories.Trajectory) -> TrackingResult:
-        _, learner = online_learning(
-            ctx, traj, n_runs=ctx.settings.online_runs, learning_filter=_for_period(filters, traj)
-        )
+        if not learned:
+            sines = [table3_reference(ctx, float(f)) for f in filters]
+            jobs = [
+                _online_session(
+                    ctx, sine, n_runs=ctx.settings.online_runs, learning_filter=filters[f][0]
+                )
+                for f, sine in zip(filters, sines, strict=True)
+            ]
+            learned.update(zip(filters, run_sessions(jobs, workers=None), strict=True))
+        learner = learned[f"{1.0 / traj.period_s:g}"]
+        if not np.array_equal(learner.last_result_.trajectory.r, traj.r):
+            _, learner = online_learning(
+                ctx,
+                traj,
+                n_runs=ctx.settings.online_runs,
+                learning_filter=_for_period(filters, traj),
+            )
         return simulate(ctx.plant, traj, learner.feedforward_, ctx.pid(), seed=ctx.seed)
 
     return run
+
+
+def table3_reference(ctx: StudyContext, freq_hz: float) -> trajectories.Trajectory:
+    """Return the Table III sine at ``freq_hz`` (Hz), settled on the study's plant.
+
+    :func:`~piezo_opt.paper.table3_periods` periods, or more (:func:`settled_periods`).
+    """
+    return reference_sine(
+        ctx.plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, table3_periods(freq_hz))
+    )
 
 
 def _curve_metrics(curve: Any) -> dict[str, dict[str, float]]:
@@ -1344,6 +1375,32 @@ def online_learning(
     learner : RunToRunLearner
         The learner (``feedforward_``, ``network_``, ``last_result_``).
     """
+    learner, plant, trajectory, feedback, seed = _online_session(
+        ctx,
+        trajectory,
+        n_runs=n_runs,
+        trigger_um=trigger_um,
+        from_offline=from_offline,
+        target=target,
+        learning_filter=learning_filter,
+        memory=memory,
+    )
+    curve = learner.run(plant, trajectory, feedback, seed=seed)
+    return curve, learner
+
+
+def _online_session(
+    ctx: StudyContext,
+    trajectory: trajectories.Trajectory,
+    *,
+    n_runs: int,
+    trigger_um: float | None = None,
+    from_offline: bool = True,
+    target: str = "filtered",
+    learning_filter: LearningFilter | None = None,
+    memory: bool | None = None,
+) -> tuple[RunToRunLearner, Plant, trajectories.Trajectory, Any, int]:
+    """Return the session of :func:`online_learning` (learner, plant, reference, PID, seed)."""
     if memory is None:
         memory = ctx.memory_network is not None
     if memory and ctx.memory_network is None:
@@ -1364,8 +1421,7 @@ def online_learning(
         seed=ctx.seed,
         epochs=ctx.settings.online_epochs,
     )
-    curve = learner.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
-    return curve, learner
+    return learner, ctx.plant, trajectory, ctx.pid(), ctx.seed
 
 
 def plain_ilc(
@@ -1415,24 +1471,14 @@ def _online_studies(
     plant = ctx.plant
     n_runs = ctx.settings.online_runs
     n_periods = ctx.settings.online_periods
-    _say(progress, f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets)")
+    _say(
+        progress,
+        f"online learning at {freq_hz:g} Hz ({n_runs} runs, filtered and paper targets) and on "
+        f"the unknown trajectory (4th-order polynomial profile, {n_runs} runs)",
+    )
     sine = reference_sine(plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, n_periods))
     filt, report = filters[f"{freq_hz:g}"]
     offline_sine = simulate(plant, sine, ctx.network, ctx.pid(), seed=ctx.seed)
-    curves = {}
-    for key, from_offline, target in (
-        ("online_100hz", True, "filtered"),
-        ("online_100hz_from_pid_only", False, "filtered"),
-        ("online_100hz_paper", True, "paper"),
-        ("online_100hz_paper_from_pid_only", False, "paper"),
-    ):
-        curves[key], _ = online_learning(
-            ctx, sine, n_runs=n_runs, from_offline=from_offline, target=target, learning_filter=filt
-        )
-    ilc = PeriodicILC(n_runs, learning_filter=filt)
-    curves["ilc_100hz"] = ilc.run(plant, sine, ctx.pid(), seed=ctx.seed)
-
-    _say(progress, f"unknown trajectory: 4th-order polynomial profile ({n_runs} runs)")
     # twice the sine period keeps the profile's velocity and jerk near the trained range
     poly_period_s = 2.0 / freq_hz
     poly = reference_polynomial(
@@ -1444,7 +1490,31 @@ def _online_studies(
         memory_sine = simulate(plant, sine, ctx.memory_network, ctx.pid(), seed=ctx.seed)
         memory_poly = simulate(plant, poly, ctx.memory_network, ctx.pid(), seed=ctx.seed)
     trigger = float(trigger_um)
-    curve_poly, learner_poly = online_learning(ctx, poly, n_runs=n_runs, trigger_um=trigger)
+    # the five sessions are independent: they run together (the longest, the profile's, first)
+    keys, jobs = ["polynomial"], [_online_session(ctx, poly, n_runs=n_runs, trigger_um=trigger)]
+    for key, from_offline, target in (
+        ("online_100hz", True, "filtered"),
+        ("online_100hz_from_pid_only", False, "filtered"),
+        ("online_100hz_paper", True, "paper"),
+        ("online_100hz_paper_from_pid_only", False, "paper"),
+    ):
+        keys.append(key)
+        jobs.append(
+            _online_session(
+                ctx,
+                sine,
+                n_runs=n_runs,
+                from_offline=from_offline,
+                target=target,
+                learning_filter=filt,
+            )
+        )
+    learners = dict(zip(keys, run_sessions(jobs, workers=None), strict=True))
+    learner_poly = learners.pop("polynomial")
+    curve_poly = learner_poly.curve_
+    curves = {key: lrn.curve_ for key, lrn in learners.items()}
+    ilc = PeriodicILC(n_runs, learning_filter=filt)
+    curves["ilc_100hz"] = ilc.run(plant, sine, ctx.pid(), seed=ctx.seed)
 
     metrics: dict[str, Any] = {key: _curve_metrics(c) for key, c in curves.items()}
     metrics["unknown_trajectory"] = _curve_metrics(curve_poly)
