@@ -167,9 +167,20 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
 
 def test_same_seed_gives_identical_metrics(quick, tmp_path):
     _, first = quick
-    again = _run(tmp_path, "--freqs", "10,100")
+    # one process here, the idle CPUs in the fixture: the same results
+    again = _run(tmp_path, "--freqs", "10,100", "--workers", "1")
     for key in KEYS:
         assert again[key] == first[key]
+    assert (
+        again["training"]["memory_network"]["selection"]["scores"]
+        == (first["training"]["memory_network"]["selection"]["scores"])
+    )
+
+
+def test_workers_must_be_a_positive_count(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--quick", "--out", str(tmp_path), "--workers", "0"])
+    assert "--workers" in capsys.readouterr().err
 
 
 def test_reproduce_runs_on_a_user_plant(tmp_path, monkeypatch):

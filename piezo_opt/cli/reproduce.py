@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from piezo_opt.cli.argtypes import frequency_list
+from piezo_opt.cli.argtypes import frequency_list, positive_int
 from piezo_opt.progress import timestamped
 from piezo_opt.studies.reproduce import load_plant, run_reproduce
 
@@ -26,6 +26,7 @@ def _run(args: argparse.Namespace) -> int:
         freqs_hz=args.freqs,
         seed=args.seed,
         quick=args.quick,
+        workers=args.workers,
         progress=progress,
     )
     table = metrics["table3"]
@@ -43,6 +44,13 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``reproduce`` subcommand to ``parser.add_subparsers()`` and return its parser."""
     p = subparsers.add_parser("reproduce", help="run the paper's studies (Table III, Figs. 3-9)")
     p.add_argument("--quick", action="store_true", help="reduced settings for a smoke run")
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes for the independent fits and learning sessions (default: the idle "
+        "CPUs); the results do not depend on it",
+    )
     p.add_argument("--out", default="results/reproduce", help="output folder")
     p.add_argument(
         "--plant",

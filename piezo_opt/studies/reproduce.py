@@ -46,6 +46,7 @@ import numpy as np
 
 from piezo_opt.baselines.identification import Baselines, identify_baselines
 from piezo_opt.closed_loop import TrackingResult, simulate
+from piezo_opt.compiled import worker_count
 from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.io import atomic_write, save_figure, write_json
@@ -277,6 +278,10 @@ class StudyContext:
         The memory feedforward (a linear tail over play operators of the reference plus a
         residual network of the size chosen by held-out closed-loop error) fitted to the
         same refined feedforward (:mod:`piezo_opt.rbf.memory`).
+    workers : int or None
+        Processes for the independent fits and learning sessions (None: the CPUs the other
+        processes leave idle, :func:`~piezo_opt.compiled.idle_cpus`); the results do not
+        depend on it.
     """
 
     plant: Plant
@@ -292,6 +297,7 @@ class StudyContext:
     warnings: list[str] = field(default_factory=list)
     paper_network: RBFNetwork | None = None
     memory_network: MemoryRBFNetwork | None = None
+    workers: int | None = None
 
     def pid(self) -> Any:
         """Return a fresh instance of the designed feedback controller."""
@@ -366,6 +372,7 @@ def prepare(
     freqs_hz: Sequence[float] = TABLE3_FREQS_HZ,
     seed: int = 0,
     quick: bool = False,
+    workers: int | None = None,
     progress: Progress | None = None,
 ) -> StudyContext:
     """Design the loop, identify the baselines and train the offline network on a plant.
@@ -380,9 +387,14 @@ def prepare(
         Seed of the noise, the identification and the training.
     quick : bool
         Fewer samples and iterations.
+    workers : int, optional
+        Processes for the cross-validation's fits and the studies' learning sessions
+        (default: the idle CPUs); the results do not depend on it.
     progress : callable, optional
         Receives one line per step.
     """
+    if workers is not None:
+        worker_count(workers, 1)  # validates
     plant = PiezoStage(seed=seed) if plant is None else as_plant(plant)
     settings = ReproduceSettings.of(quick)
     _say(progress, "designing the feedback loop")
@@ -424,7 +436,7 @@ def prepare(
     _say(progress, "identifying the loop for the learning filter")
     learning_models = identified_loop_models(plant, seed=seed)
     training, net, paper_net, memory_net = _offline_network(
-        plant, design, learning_models, loop, freqs_hz, settings, seed, progress
+        plant, design, learning_models, loop, freqs_hz, settings, seed, progress, workers
     )
     return StudyContext(
         plant,
@@ -440,6 +452,7 @@ def prepare(
         warnings,
         paper_net,
         memory_net,
+        workers,
     )
 
 
@@ -452,6 +465,7 @@ def _offline_network(
     settings: ReproduceSettings,
     seed: int,
     progress: Progress | None,
+    workers: int | None = None,
 ) -> tuple[dict[str, Any], RBFNetwork, RBFNetwork, MemoryRBFNetwork | None]:
     """Refine the training data, choose the capacity, fit the chosen and the paper's network.
 
@@ -503,7 +517,7 @@ def _offline_network(
         _say(progress, f"  one training frequency: no cross-validation, {j} nodes")
     else:
         j, comp, capacity = _choose_capacity(
-            plant, design, data, trajs, names, settings, seed, progress
+            plant, design, data, trajs, names, settings, seed, progress, workers
         )
     _say(progress, f"training the RBF network offline (IPOPT, {data.n_samples} samples, J = {j})")
 
@@ -612,6 +626,7 @@ def _choose_capacity(
     settings: ReproduceSettings,
     seed: int,
     progress: Progress | None,
+    workers: int | None = None,
 ) -> tuple[int, str, dict[str, Any]]:
     """Cross-validate the capacity on held-out frequencies; return J, scaling and report."""
     cv = data.per_group(settings.cv_samples_per_freq)
@@ -634,7 +649,7 @@ def _choose_capacity(
         compressions=settings.capacity_compressions,
         seed=seed,
         max_iter=settings.cv_max_iter,
-        workers=None,
+        workers=workers,
     )
     j, comp = cap.best_n_hidden, cap.best_compress
     held_out_v2 = cap.best.val_sse_per_sample_mean
@@ -1150,6 +1165,7 @@ def run_reproduce(
     freqs_hz: Sequence[float] | None = None,
     seed: int = 0,
     quick: bool = False,
+    workers: int | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Run every study and write ``report.md``, ``metrics.json`` and PNG figures.
@@ -1170,6 +1186,9 @@ def run_reproduce(
         Seed of every random choice (same seed, same metrics).
     quick : bool
         Reduced settings (fewer samples, iterations and runs).
+    workers : int, optional
+        Processes for the independent fits and learning sessions (default: the CPUs the
+        other processes leave idle); ``metrics.json`` does not depend on it.
     progress : callable, optional
         Receives one line per step.
 
@@ -1181,7 +1200,9 @@ def run_reproduce(
     out = Path(out_dir)
     if freqs_hz is None:
         freqs_hz = tuple(getattr(plant, "reference_freqs_hz", None) or TABLE3_FREQS_HZ)
-    ctx = prepare(plant, freqs_hz=freqs_hz, seed=seed, quick=quick, progress=progress)
+    ctx = prepare(
+        plant, freqs_hz=freqs_hz, seed=seed, quick=quick, workers=workers, progress=progress
+    )
     _say(progress, "Table III: every controller at every frequency")
     filters = {f"{f:g}": learning_filter(ctx, reference_sine(ctx.plant, f)) for f in freqs_hz}
     extra = {
@@ -1315,7 +1336,7 @@ def _online_then_track(
                 )
                 for f, sine in zip(filters, sines, strict=True)
             ]
-            learned.update(zip(filters, run_sessions(jobs, workers=None), strict=True))
+            learned.update(zip(filters, run_sessions(jobs, workers=ctx.workers), strict=True))
         learner = learned[f"{1.0 / traj.period_s:g}"]
         if not np.array_equal(learner.last_result_.trajectory.r, traj.r):
             _, learner = online_learning(
@@ -1509,7 +1530,7 @@ def _online_studies(
                 learning_filter=filt,
             )
         )
-    learners = dict(zip(keys, run_sessions(jobs, workers=None), strict=True))
+    learners = dict(zip(keys, run_sessions(jobs, workers=ctx.workers), strict=True))
     learner_poly = learners.pop("polynomial")
     curve_poly = learner_poly.curve_
     curves = {key: lrn.curve_ for key, lrn in learners.items()}
