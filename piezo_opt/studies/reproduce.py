@@ -1207,7 +1207,7 @@ def run_reproduce(
     filters = {f"{f:g}": learning_filter(ctx, reference_sine(ctx.plant, f)) for f in freqs_hz}
     extra = {
         "ILC+FB": _ilc_then_track(ctx, filters),
-        "OnlineRBFNN+FB": _online_then_track(ctx, filters),
+        "OnlineRBFNN+FB": _online_then_track(ctx, filters, freqs_hz),
     }
     results = table3(ctx, freqs_hz, extra=extra)
     metrics: dict[str, Any] = {"table3": table3_metrics(results)}
@@ -1317,11 +1317,12 @@ def _ilc_then_track(
 
 
 def _online_then_track(
-    ctx: StudyContext, filters: _Filters
+    ctx: StudyContext, filters: _Filters, freqs_hz: Sequence[float]
 ) -> Callable[[trajectories.Trajectory], TrackingResult]:
     """Table III runner of OnlineRBFNN+FB: learn run to run, then track with the best network.
 
-    The first call learns on the Table III sine of every frequency of ``filters`` at once
+    The first call learns on the Table III sine of every frequency of ``freqs_hz`` (Hz; the
+    keys of ``filters`` are their ``:g`` text, which rounds them) at once
     (:func:`~piezo_opt.learning.learner.run_sessions`: on the idle CPUs, the same bits as one
     session after the other).
     """
@@ -1329,14 +1330,17 @@ def _online_then_track(
 
     def run(traj: trajectories.Trajectory) -> TrackingResult:
         if not learned:
-            sines = [table3_reference(ctx, float(f)) for f in filters]
+            keys = [f"{f:g}" for f in freqs_hz]
             jobs = [
                 _online_session(
-                    ctx, sine, n_runs=ctx.settings.online_runs, learning_filter=filters[f][0]
+                    ctx,
+                    table3_reference(ctx, float(f)),
+                    n_runs=ctx.settings.online_runs,
+                    learning_filter=filters[key][0],
                 )
-                for f, sine in zip(filters, sines, strict=True)
+                for f, key in zip(freqs_hz, keys, strict=True)
             ]
-            learned.update(zip(filters, run_sessions(jobs, workers=ctx.workers), strict=True))
+            learned.update(zip(keys, run_sessions(jobs, workers=ctx.workers), strict=True))
         learner = learned[f"{1.0 / traj.period_s:g}"]
         if not np.array_equal(learner.last_result_.trajectory.r, traj.r):
             _, learner = online_learning(
