@@ -5,7 +5,9 @@ benchmarks/results]``. Prints a table and writes ``bench_reproduce.json``.
 
 Workload: :func:`piezo_opt.studies.reproduce.run_reproduce` on the built-in stage at seed 0
 (full settings unless ``--quick``), once per worker count, in this order, each into its own
-temporary folder; the compile cache is warmed by a quick run first (not timed). A stage is
+temporary folder; the compile cache is warmed by a quick run first (not timed), which also
+fills the process's own caches (the stage's loop design is then not recomputed: a fresh
+``piezo-opt reproduce`` takes about 4 s more). A stage is
 the time from one top-level progress line to the next (the loop design, the baselines and
 the learning filter's loop; the refined data; the capacity cross-validation; the two fits;
 the memory feedforward; Table III with its online learning; Fig. 8 with the unknown
