@@ -7,6 +7,7 @@ import pytest
 from piezo_opt.cli import main
 from piezo_opt.rbf.memory import MemoryRBFNetwork
 from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.studies import reproduce as rp
 
 USER_PLANT = '''
 """A user's own stage: one play operator, a first-order lag and a 1.5 kHz mode."""
@@ -311,3 +312,14 @@ def test_saturation_everywhere_is_a_warning_not_a_result():
     assert text.startswith("at 100 Hz every controller saturates on at least 20%")
     sat["IFF+FB"]["100"] = 0.01  # one controller stays in range: the control is the limit
     assert saturation_warnings(sat) == []
+
+
+def test_online_table3_sessions_keep_the_exact_frequency(quick_context):
+    # 200/3 Hz is 300 samples at 20 kHz, but its key "66.6667" is not a whole number of them
+    ctx = quick_context
+    f = 200.0 / 3.0
+    traj = rp.table3_reference(ctx, f)
+    filters = {f"{f:g}": rp.learning_filter(ctx, traj)}
+    result = rp._online_then_track(ctx, filters, (f,))(traj)
+    pid = rp.simulate(ctx.plant, traj, None, ctx.pid(), seed=ctx.seed)
+    assert 0 < result.e_rms_um < pid.e_rms_um
