@@ -788,20 +788,22 @@ class _ReducedLeastSquares:
         return grad, m
 
 
-class _ProjectedHessian(ca.Callback):
-    """IPOPT Hessian of the reduced problem (no constraints), upper triangle.
+class _UpperHessian(ca.Callback):
+    """An IPOPT ``hess_lag`` callback: ``(x, p, lam_f, lam_g) -> upper triangle`` of n×n.
 
-    σ times the damped Gauss–Newton Schur complement of :class:`_ProjectedState`.
+    Subclasses give the input sizes and :meth:`_hessian`, the full symmetric matrix at
+    ``x`` for the objective factor σ and the constraint multipliers; its upper triangle is
+    written straight into the nonzero buffer (no DM conversions).
     """
 
-    def __init__(self, state: _ProjectedState) -> None:
+    def __init__(self, name: str, sizes: tuple[int, int, int, int]) -> None:
         ca.Callback.__init__(self)
-        self._state = state
-        self._n = state.size
+        self._n = sizes[0]
+        self._sizes = sizes
         self._sp = ca.Sparsity.upper(self._n)
         tri_r, tri_c = self._sp.get_triplet()
         self._tri = (np.asarray(tri_r), np.asarray(tri_c))
-        self.construct("rbf_projected_hessian", {})
+        self.construct(name, {})
 
     def get_n_in(self) -> int:
         return 4
@@ -816,7 +818,7 @@ class _ProjectedHessian(ca.Callback):
         return "hess_gamma_x_x"
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense((self._n, 0, 1, 0)[i], 1)
+        return ca.Sparsity.dense(self._sizes[i], 1)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
         return self._sp
@@ -825,11 +827,29 @@ class _ProjectedHessian(ca.Callback):
         return True
 
     def eval_buffer(self, arg: Any, res: Any) -> int:
-        p = np.frombuffer(arg[0], dtype=np.float64)
+        x = np.frombuffer(arg[0], dtype=np.float64)
         sigma = float(np.frombuffer(arg[2], dtype=np.float64)[0])
-        self._state.update(p)
-        np.frombuffer(res[0], dtype=np.float64)[:] = sigma * self._state.hess[self._tri]
+        lam_g = np.frombuffer(arg[3], dtype=np.float64) if self._sizes[3] else np.zeros(0)
+        np.frombuffer(res[0], dtype=np.float64)[:] = self._hessian(x, sigma, lam_g)[self._tri]
         return 0
+
+    def _hessian(self, x: np.ndarray, sigma: float, lam_g: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+class _ProjectedHessian(_UpperHessian):
+    """IPOPT Hessian of the reduced problem (no constraints), upper triangle.
+
+    σ times the damped Gauss–Newton Schur complement of :class:`_ProjectedState`.
+    """
+
+    def __init__(self, state: _ProjectedState) -> None:
+        self._state = state
+        super().__init__("rbf_projected_hessian", (state.size, 0, 1, 0))
+
+    def _hessian(self, x: np.ndarray, sigma: float, lam_g: np.ndarray) -> np.ndarray:
+        self._state.update(x)
+        return sigma * self._state.hess
 
 
 class _Objective(ca.Callback):
@@ -923,7 +943,7 @@ def _constraint_hessian_map(n_hidden: int) -> ChunkedMap:
     )
 
 
-class _LeastSquaresHessian(ca.Callback):
+class _LeastSquaresHessian(_UpperHessian):
     """IPOPT Lagrangian Hessian assembled from the least-squares structure (upper triangle).
 
     ``σ (JᵀJ + Σ_k e_k ∇²e_k + diag(λ)) + Σ_c λ_g,c ∇²U_n(x_c)`` with J the residual
@@ -943,67 +963,35 @@ class _LeastSquaresHessian(ca.Callback):
         n_p: int,
         exact: bool,
     ):
-        ca.Callback.__init__(self)
         self._state = state
         self._lam = state.lam
-        self._n = state.lam.size
+        n = state.lam.size
         self._exact = exact
         self._xw = np.zeros((x_cons.shape[0], N_FEATURES + 1))
         self._xw[:, :N_FEATURES] = x_cons
-        n_hidden = self._n // 6
+        n_hidden = n // 6
         if exact:
             self._rows, self._cols = _hessian_pattern(n_hidden)
             self._cons = _constraint_hessian_map(n_hidden) if x_cons.shape[0] else None
-        sp = ca.Sparsity.upper(self._n)
-        self._sp = sp
-        tri_r, tri_c = sp.get_triplet()
-        self._tri = (np.asarray(tri_r), np.asarray(tri_c))
-        self._h = np.zeros((self._n, self._n))
-        self._sizes = (self._n, n_p, 1, x_cons.shape[0])
-        self.construct("rbf_least_squares_hessian", {})
+        super().__init__("rbf_least_squares_hessian", (n, n_p, 1, x_cons.shape[0]))
 
-    def get_n_in(self) -> int:
-        return 4
-
-    def get_n_out(self) -> int:
-        return 1
-
-    def get_name_in(self, i: int) -> str:
-        return ("x", "p", "lam_f", "lam_g")[i]
-
-    def get_name_out(self, i: int) -> str:
-        return "hess_gamma_x_x"
-
-    def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(self._sizes[i], 1)
-
-    def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return self._sp
-
-    def has_eval_buffer(self) -> bool:
-        return True
-
-    def eval_buffer(self, arg: Any, res: Any) -> int:
-        theta = np.frombuffer(arg[0], dtype=np.float64)
-        sigma = float(np.frombuffer(arg[2], dtype=np.float64)[0])
+    def _hessian(self, x: np.ndarray, sigma: float, lam_g: np.ndarray) -> np.ndarray:
         st = self._state
-        st.update(theta)
+        st.update(x)
         # upper triangle of JᵀJ (Jᵀ is F-contiguous: no copy)
         h = dsyrk(1.0, st.jac.T, trans=0, lower=0)
         if self._exact:
             h[self._rows, self._cols] += st.ehe
             h[np.diag_indices(self._n)] += self._lam
             h *= sigma
-            lam_g = np.frombuffer(arg[3], dtype=np.float64)
             if self._cons is not None and np.any(lam_g):
                 self._xw[:, N_FEATURES] = lam_g
-                h[self._rows, self._cols] += self._cons(theta, self._xw)
+                h[self._rows, self._cols] += self._cons(x, self._xw)
         else:
             d = np.diag(h).copy()
             h[np.diag_indices(self._n)] += self._lam + _MARQUARDT_DAMPING * d
             h *= sigma
-        np.frombuffer(res[0], dtype=np.float64)[:] = h[self._tri]
-        return 0
+        return h
 
 
 class FitProblem:
