@@ -31,6 +31,7 @@ __all__ = [
     "atomic_write",
     "csv_number",
     "json_ready",
+    "load_json",
     "read_json",
     "read_run_csv",
     "save_figure",
@@ -129,6 +130,26 @@ def json_ready(value: Any) -> Any:
     if isinstance(value, numbers.Complex):
         return [json_ready(value.real), json_ready(value.imag)]
     return value
+
+
+def load_json(
+    path: str | os.PathLike,
+    kind: str | Sequence[str],
+    build: Callable[[dict[str, Any]], Any],
+    *,
+    what: str | None = None,
+    writer: str | None = None,
+) -> Any:
+    """Read a file of :func:`write_json` (:func:`read_json`) and build an object from it.
+
+    ``build(data)`` gets the file's content (``schema_version`` and ``kind`` included); a
+    ``ValueError`` it raises is raised again with the file's path in front.
+    """
+    data = read_json(path, kind, what=what, writer=writer)
+    try:
+        return build(data)
+    except ValueError as exc:
+        raise ValueError(f"{Path(path)}: {exc}") from None
 
 
 def read_json(

@@ -43,7 +43,7 @@ from piezo_opt.control.shaping import (
     _optimise_shape,
 )
 from piezo_opt.control.structures import design_robust
-from piezo_opt.io import json_ready, read_json, write_json
+from piezo_opt.io import json_ready, load_json, write_json
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation
 
@@ -204,16 +204,19 @@ class FeedbackDesign:
             If the file cannot be read.
 
         """
-        path = Path(path)
-        data = read_json(
-            path, FEEDBACK_DESIGN_KIND, what="a feedback design", writer="`piezo-opt design-pid`"
-        )
-        data.pop("schema_version")
-        data.pop("kind")
-        try:
+
+        def build(data: dict[str, Any]) -> FeedbackDesign:
+            data.pop("schema_version")
+            data.pop("kind")
             return cls.from_dict(data)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
+
+        return load_json(
+            path,
+            FEEDBACK_DESIGN_KIND,
+            build,
+            what="a feedback design",
+            writer="`piezo-opt design-pid`",
+        )
 
 
 def _find_resonance_hz(model: Any, omega: np.ndarray) -> float:

@@ -32,7 +32,7 @@ from piezo_opt.control.pid import controller_tf
 from piezo_opt.io import (
     RecordedRun,
     csv_number,
-    read_json,
+    load_json,
     write_json,
     write_run_csv,
     write_table_csv,
@@ -271,14 +271,13 @@ class LearningLoop:
         ValueError
             For a file that is not such a loop, naming the file and the problem.
         """
-        path = Path(path)
-        data = read_json(
-            path, LOOP_KIND, what="a learning loop", writer="`piezo-opt learn --write-loop`"
+        return load_json(
+            path,
+            LOOP_KIND,
+            cls.from_dict,
+            what="a learning loop",
+            writer="`piezo-opt learn --write-loop`",
         )
-        try:
-            return cls.from_dict(data)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
 
     @classmethod
     def for_stage(cls, stage: Any, *, seed: int | None = 0) -> LearningLoop:

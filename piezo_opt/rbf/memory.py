@@ -20,7 +20,6 @@ a basis, like the Gaussians, with no plant parameter in it.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -32,7 +31,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.io import SCHEMA_VERSION, atomic_write, read_json
+from piezo_opt.io import load_json, write_json
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.hysteresis import play_update
 from piezo_opt.rbf.network import NotFittedError, RBFNetwork
@@ -792,18 +791,15 @@ class MemoryRBFNetwork:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Save as JSON with a schema version (atomic write; no pickle)."""
-        data = {"schema_version": SCHEMA_VERSION, "kind": _MODEL_KIND, **self.to_dict()}
-        text = json.dumps(data, indent=2, allow_nan=False) + "\n"
-        return atomic_write(path, lambda fh: fh.write(text.encode()))
+        return write_json(path, self.to_dict(), kind=_MODEL_KIND)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> MemoryRBFNetwork:
         """Load a model saved by :meth:`save`; a wrong file gives a clear ``ValueError``."""
-        path = Path(path)
-        data = read_json(
-            path, _MODEL_KIND, what="a memory RBF network model", writer="`MemoryRBFNetwork.save`"
+        return load_json(
+            path,
+            _MODEL_KIND,
+            cls.from_dict,
+            what="a memory RBF network model",
+            writer="`MemoryRBFNetwork.save`",
         )
-        try:
-            return cls.from_dict(data)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None

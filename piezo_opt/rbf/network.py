@@ -6,7 +6,6 @@ scikit-learn conventions; saved as plain JSON with a schema version (no pickle).
 from __future__ import annotations
 
 import inspect
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.io import SCHEMA_VERSION, atomic_write, read_json
+from piezo_opt.io import load_json, write_json
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.rbf.core import (
     FEATURE_NAMES,
@@ -350,9 +349,7 @@ class RBFNetwork:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Save as JSON with a schema version (atomic write; no pickle)."""
-        data = {"schema_version": SCHEMA_VERSION, "kind": _MODEL_KIND, **self.to_dict()}
-        text = json.dumps(data, indent=2, allow_nan=False) + "\n"
-        return atomic_write(path, lambda fh: fh.write(text.encode()))
+        return write_json(path, self.to_dict(), kind=_MODEL_KIND)
 
     @classmethod
     def from_theta(
@@ -428,9 +425,10 @@ class RBFNetwork:
     @classmethod
     def load(cls, path: str | os.PathLike) -> RBFNetwork:
         """Load a network saved by :meth:`save`; a wrong file gives a clear ``ValueError``."""
-        path = Path(path)
-        data = read_json(path, _MODEL_KIND, what="an RBF network model", writer="`RBFNetwork.save`")
-        try:
-            return cls.from_dict(data)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
+        return load_json(
+            path,
+            _MODEL_KIND,
+            cls.from_dict,
+            what="an RBF network model",
+            writer="`RBFNetwork.save`",
+        )
