@@ -18,7 +18,11 @@ demo θ of ``rbf_params.h``.
   post-processing, CasADi's code of :func:`~piezo_opt.learning.law.update_law` as CasADi
   writes it ("CasADi as written": the guarded law, inputs copied into locals, CasADi's
   statement order; only the precision handling and the ``fmin``/``fmax`` comparisons
-  applied), same harness and flags;
+  applied), same harness and flags; CasADi's ``map`` over the nodes
+  (:func:`mapped_update_law`: per-node kernels in a serial loop, a loop a compiler could
+  vectorise) and the law written by hand as loops over the nodes (``HAND_C``, not
+  generated: what a loop-shaped code gives with the same flags), both checked against
+  the generated code's θ trajectory (Σθ after the last round);
 * (b) the CasADi ``Function`` called from Python (the SX virtual machine), numpy in/out;
 * (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`);
 * the generated feedforward (``rbf_feedforward``, raw features in), the other per-sample
@@ -53,6 +57,7 @@ Targets (J = 15, -O2, static): update ≤ 150 ns double and ≤ 105 ns float and
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -90,7 +95,7 @@ HARNESS = r"""
 #include <time.h>
 #include "rbf_config.h"
 #include "rbf_params.h"
-#include "rbf_update.h"
+%(header)s
 
 #define N_DATA 1000
 static rbf_real xs[N_DATA][RBF_N_FEATURES], us[N_DATA];
@@ -108,8 +113,9 @@ int main(int argc, char** argv) {
   const rbf_real eta[3] = {%(eta)s}, lam[3] = {%(lam)s};
   rbf_real u_n, status;
   double best = 1e30, sum = 0;
-  const casadi_real* arg[RBF_UPDATE_SZ_ARG];
-  casadi_real* res[RBF_UPDATE_SZ_RES];
+  const casadi_real* arg[%(sz_arg)s];
+  casadi_real* res[%(sz_res)s];
+  static casadi_real work[%(sz_w)s + 1];
   for (k = 0; k < N_DATA; ++k) {
     double p = 6.283185307179586 * k / 200.0;
     xs[k][0] = (rbf_real)(-cos(p)); xs[k][1] = (rbf_real)cbrt(sin(p));
@@ -125,7 +131,7 @@ int main(int argc, char** argv) {
       int d = (int)(k %% N_DATA);
       arg[0] = th[cur]; arg[1] = xs[d]; arg[2] = &us[d]; arg[3] = eta; arg[4] = lam;
       res[0] = th[1 - cur]; res[1] = &u_n; res[2] = &status;
-      rbf_update(arg, res, 0, 0, 0);
+      rbf_update(arg, res, 0, work, 0);
       n_bad += status != 0;
       cur = 1 - cur;
     }
@@ -393,22 +399,174 @@ def _casadi_as_written(out: Path, precision: str) -> None:
     (out / "rbf_update.c").write_text(generator._PRAGMA + source)
 
 
+HAND_C = r"""
+/* The update law written by hand as loops over the nodes (not generated): the reference
+ * of what a loop-shaped code gives with the same compiler flags. The same operations as
+ * piezo_opt.learning.law's unguarded law and the generated entry's guard. */
+#include <math.h>
+#include "rbf_config.h"
+#ifdef RBF_FLOAT_MATH
+#include "rbf_float_math.h"
+#endif
+#define J RBF_N_HIDDEN
+typedef rbf_real R;
+int rbf_update(const R** arg, R** res, long long* iw, R* work, int mem) {
+  const R *th = arg[0], *x = arg[1], *eta = arg[3], *lam = arg[4];
+  const R u = arg[2][0], S = (R)5.9604644775390625e-08;
+  const R *C = th, *b = th + 4 * J, *w = th + 5 * J;
+  R *out = res[0];
+  R d0[J], d1[J], d2[J], d3[J], a[J], h[J], r2[J], qb[J];
+  R un = 0, e, el0, el1, el2, ew, fin = 0, fin_in, st, unc;
+  int j;
+  (void)iw; (void)work; (void)mem;
+  for (j = 0; j < J; ++j) {
+    R t0 = x[0] - C[4 * j], t1 = x[1] - C[4 * j + 1];
+    R t2 = x[2] - C[4 * j + 2], t3 = x[3] - C[4 * j + 3];
+    R q = (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3), r = 1 / b[j], rr = r * r;
+    d0[j] = t0; d1[j] = t1; d2[j] = t2; d3[j] = t3;
+    r2[j] = rr; qb[j] = (q * rr) * b[j]; a[j] = (R)-0.5 * (q * rr);
+  }
+  for (j = 0; j < J; ++j) h[j] = exp(a[j]);
+  for (j = 0; j < J; ++j) un += w[j] * h[j];
+  e = u - un;
+  el0 = eta[0] * lam[0]; el1 = eta[1] * lam[1]; el2 = eta[2] * lam[2]; ew = eta[2] * e;
+  for (j = 0; j < J; ++j) {
+    R s = e * (w[j] * h[j]) * r2[j], sc = eta[0] * s;
+    R c0 = C[4 * j] - (el0 * C[4 * j] - sc * d0[j]);
+    R c1 = C[4 * j + 1] - (el0 * C[4 * j + 1] - sc * d1[j]);
+    R c2 = C[4 * j + 2] - (el0 * C[4 * j + 2] - sc * d2[j]);
+    R c3 = C[4 * j + 3] - (el0 * C[4 * j + 3] - sc * d3[j]);
+    R bb = b[j] - (el1 * b[j] - (eta[1] * s) * qb[j]);
+    R ww = w[j] - (el2 * w[j] - ew * h[j]);
+    fin += ((c0 * S + c1 * S) + (c2 * S + c3 * S)) + (bb * S + ww * S);
+    out[4 * j] = c0; out[4 * j + 1] = c1; out[4 * j + 2] = c2; out[4 * j + 3] = c3;
+    bb = bb > (R)RBF_B_MIN ? bb : (R)RBF_B_MIN;
+    out[4 * J + j] = bb < (R)RBF_B_MAX ? bb : (R)RBF_B_MAX;
+    out[5 * J + j] = ww;
+  }
+  fin_in = ((x[0] + x[1]) + (x[2] + x[3]) + u + (eta[0] + eta[1] + eta[2])
+            + (lam[0] + lam[1] + lam[2])) * S;
+  fin += un * S;
+  st = fabs(fin_in) < (R)INFINITY ? (fabs(fin) < (R)INFINITY ? 0 : 2) : 1;
+  unc = un > (R)RBF_U_MIN_V ? un : (R)RBF_U_MIN_V;
+  unc = unc < (R)RBF_U_MAX_V ? unc : (R)RBF_U_MAX_V;
+  res[1][0] = fabs(un) < (R)INFINITY ? unc : 0;
+  res[2][0] = st;
+  if (st != 0) for (j = 0; j < 6 * J; ++j) out[j] = th[j];
+  return 0;
+}
+"""
+
+
+def mapped_update_law(n_hidden: int) -> ca.Function:
+    """The per-sample law built with CasADi's ``map`` over the nodes.
+
+    Two per-node SX kernels — the forward pass (d, 1/b², ‖x − C_j‖²/b, h, w h) and the
+    step (C⁺, b⁺ clipped, w⁺, the scaled finiteness sum) — mapped serially over the J
+    nodes (CasADi writes a loop calling each kernel), with U_n and the finiteness sum as
+    map reductions. The same operations as
+    :func:`~piezo_opt.learning.law.unguarded_update_law` (``status``, U_n saturation);
+    the harness checks its θ trajectory against the generated code's (checksum).
+    """
+    nf, s_fin = 4, 2.0**-24
+    c, b, w, x = ca.SX.sym("c", nf), ca.SX.sym("b"), ca.SX.sym("w"), ca.SX.sym("x", nf)
+    d = x - c
+    q = (d[0] * d[0] + d[1] * d[1]) + (d[2] * d[2] + d[3] * d[3])
+    r2 = (1 / b) * (1 / b)
+    h = ca.exp(-0.5 * (q * r2))
+    fwd = ca.Function("node_forward", [c, b, w, x], [d, r2, (q * r2) * b, h, w * h])
+    dd, r2s, qb, hs = ca.SX.sym("d", nf), ca.SX.sym("r2"), ca.SX.sym("qb"), ca.SX.sym("h")
+    e, eta, lam = ca.SX.sym("e"), ca.SX.sym("eta", 3), ca.SX.sym("lam", 3)
+    s = e * (w * hs) * r2s
+    c_n = c - (eta[0] * lam[0] * c - (eta[0] * s) * dd)
+    b_n = b - (eta[1] * lam[1] * b - (eta[1] * s) * qb)
+    w_n = w - (eta[2] * lam[2] * w - (eta[2] * e) * hs)
+    fin = ((c_n[0] * s_fin + c_n[1] * s_fin) + (c_n[2] * s_fin + c_n[3] * s_fin)) + (
+        b_n * s_fin + w_n * s_fin
+    )
+    step = ca.Function(
+        "node_step",
+        [c, b, w, dd, r2s, qb, hs, e, eta, lam],
+        [c_n, ca.fmin(ca.fmax(b_n, 0.05), 2.0), w_n, fin],
+    )
+    j = n_hidden
+    fwd_map = fwd.map("forward_map", "serial", j, [3], [4])
+    step_map = step.map("step_map", "serial", j, [7, 8, 9], [3])
+    th, xm, um = ca.MX.sym("theta", 6 * j), ca.MX.sym("x", nf), ca.MX.sym("u")
+    etam, lamm = ca.MX.sym("eta", 3), ca.MX.sym("lam", 3)
+    cm, bm, wm = ca.reshape(th[: 4 * j], nf, j), th[4 * j : 5 * j].T, th[5 * j :].T
+    d_m, r2_m, qb_m, h_m, u_n = fwd_map(cm, bm, wm, xm)
+    c_n, b_n, w_n, fin = step_map(cm, bm, wm, d_m, r2_m, qb_m, h_m, um - u_n, etam, lamm)
+    ok_in = ca.fabs(ca.sum1(ca.vertcat(xm, um, etam, lamm) * s_fin)) < math.inf
+    ok_out = ca.fabs(fin + u_n * s_fin) < math.inf
+    status = ca.if_else(ok_in, ca.if_else(ok_out, 0.0, 2.0), 1.0)
+    u_sat = ca.if_else(ca.fabs(u_n) < math.inf, ca.fmin(ca.fmax(u_n, 0.0), 10.0), 0.0)
+    theta_next = ca.vertcat(ca.vec(c_n), b_n.T, w_n.T)
+    return ca.Function("rbf_update", [th, xm, um, etam, lamm], [theta_next, u_sat, status])
+
+
+def _replace_update(out: Path, kind: str, precision: str) -> dict[str, str]:
+    """Put the ``kind`` variant's ``rbf_update.c`` in ``out``; return the harness sizes."""
+    sizes = {
+        "sz_arg": "RBF_UPDATE_SZ_ARG",
+        "sz_res": "RBF_UPDATE_SZ_RES",
+        "sz_w": "RBF_UPDATE_SZ_W",
+        "header": '#include "rbf_update.h"',
+    }
+    if kind == "as_written":
+        _casadi_as_written(out, precision)
+    elif kind == "hand":
+        (out / "rbf_update.c").write_text(HAND_C)
+        sizes["header"] = (
+            "int rbf_update(const casadi_real** arg, casadi_real** res, long long* iw, "
+            "casadi_real* w, int mem);"
+        )
+    elif kind == "mapped":
+        fun = mapped_update_law(J)
+        opts: dict[str, object] = {"with_header": False}
+        if precision == "float":
+            opts.update(casadi_real="float", casadi_int="int")
+        cg = ca.CodeGenerator("rbf_update.c", opts)
+        cg.add(fun)
+        cg.generate(str(out) + os.sep)
+        source = generator._comparison_minmax((out / "rbf_update.c").read_text())
+        if precision == "float":
+            source = source.replace(
+                "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"'
+            )
+            source = generator._float_literals(source)
+        (out / "rbf_update.c").write_text(generator._PRAGMA + source)
+        int_t = "int" if precision == "float" else "long long int"
+        sizes = {
+            "sz_arg": str(fun.sz_arg()),
+            "sz_res": str(fun.sz_res()),
+            "sz_w": str(fun.sz_w()),
+            "header": (
+                f"int rbf_update(const casadi_real** arg, casadi_real** res, {int_t}* iw, "
+                "casadi_real* w, int mem);"
+            ),
+        }
+    return sizes
+
+
 def _c_harness(
-    workdir: Path, precision: str, flags: list[str], shared: bool, as_written: bool = False
+    workdir: Path, precision: str, flags: list[str], shared: bool, kind: str = "update"
 ) -> Path:
-    """Generate the code, compile it with the timing harness; return the executable."""
-    tag = ("_so" if shared else "") + ("_as_written" if as_written else "")
+    """Generate the code (``kind``: the generator's, CasADi as written, CasADi ``map`` or
+    hand-written loops), compile it with the timing harness; return the executable."""
+    tag = ("_so" if shared else "") + ("" if kind == "update" else f"_{kind}")
     out = workdir / f"{precision}{tag}_{'_'.join(f.strip('-') for f in flags)}"
     codegen.generate(out, n_hidden=J, precision=precision)
-    if as_written:
-        _casadi_as_written(out, precision)
+    sizes = _replace_update(out, kind, precision)
     src = HARNESS % {
         "eta": ", ".join(map(str, ETA)),
         "lam": ", ".join(map(str, LAM)),
+        **sizes,
     }
     (out / "bench.c").write_text(src)
     exe = out / "bench"
-    cc = ["gcc", *flags, "-I", str(out)]
+    defs = ["-DRBF_FLOAT_MATH"] if precision == "float" and kind == "hand" else []
+    cc = ["gcc", *flags, *defs, "-I", str(out)]
     if shared:
         lib = out / "librbf_update.so"
         subprocess.run(
@@ -425,6 +583,10 @@ def _c_harness(
             check=True,
         )
     return exe
+
+
+#: the update-law variants timed in the update harness
+_UPDATE_KINDS = ("update", "as_written", "mapped", "hand")
 
 
 def _run_c(exe: Path, calls: int, repeat: int) -> dict[str, float]:
@@ -508,9 +670,21 @@ def main() -> None:
             False,
         ),
         ("C double -O2 (-fPIC .so)", "update", "double", ["-O2"], True),
+        ("C double -O2, CasADi map over nodes", "mapped", "double", ["-O2"], False),
+        ("C double -O2, hand-written loops", "hand", "double", ["-O2"], False),
+        (
+            "C double -O3 -march=native, hand loops",
+            "hand",
+            "double",
+            ["-O3", "-march=native"],
+            False,
+        ),
         ("C float -O2 (static)", "update", "float", ["-O2"], False),
         ("C float -O2, CasADi as written", "as_written", "float", ["-O2"], False),
         ("C float -O3 -march=native (static)", "update", "float", ["-O3", "-march=native"], False),
+        ("C float -O2, CasADi map over nodes", "mapped", "float", ["-O2"], False),
+        ("C float -O2, hand-written loops", "hand", "float", ["-O2"], False),
+        ("C float -O3 -march=native, hand loops", "hand", "float", ["-O3", "-march=native"], False),
         ("feedforward C double -O2 (static)", "feedforward", "double", ["-O2"], False),
         ("feedforward C float -O2 (static)", "feedforward", "float", ["-O2"], False),
         ("memory tail C double -O2 (static)", "memory0", "double", ["-O2"], False),
@@ -528,8 +702,8 @@ def main() -> None:
         work = Path(tmp)
         exes = {}
         for label, kind, precision, flags, shared in variants:
-            if kind in ("update", "as_written"):
-                exes[label] = _c_harness(work, precision, flags, shared, kind == "as_written")
+            if kind in _UPDATE_KINDS:
+                exes[label] = _c_harness(work, precision, flags, shared, kind)
             elif kind == "feedforward":
                 exes[label] = _c_ff_harness(work, precision, flags)
             elif kind.startswith("memory"):
@@ -618,8 +792,15 @@ def main() -> None:
                 rejected=int(checks[label]["rejected"]),
                 checksum=checks[label]["checksum"],
             )
-            if kind in ("update", "as_written", "feedforward"):
+            if kind in (*_UPDATE_KINDS, "feedforward"):
                 row["ns_per_node"] = min(times) / J
+            if kind in _UPDATE_KINDS:
+                # the same θ trajectory as the generated code of this precision
+                gen = f"C {precision} -O2 (static)"
+                ref_sum = float(checks[gen]["checksum"])
+                row["checksum_rel_diff"] = abs(float(checks[label]["checksum"]) - ref_sum) / abs(
+                    ref_sum
+                )
         else:
             row["calls"] = n_py
         rows[label] = row
@@ -671,6 +852,19 @@ def main() -> None:
             f"{label:<38} {row['ns_min']:>9.1f} {row['ns_median']:>9.1f} {per_node} {vs_exp} "
             f"{row['vs_numpy']:>8.0f}x"
         )
+    worst = {
+        p: max(
+            float(r["checksum_rel_diff"])
+            for r in rows.values()
+            if r.get("precision") == p and "checksum_rel_diff" in r
+        )
+        for p in codegen.PRECISIONS
+    }
+    print(
+        "update variants: Σθ after the last round agrees with the generated code's to "
+        + ", ".join(f"{v:.1e} ({p})" for p, v in worst.items())
+        + " relative"
+    )
     for name in ops:
         o = ops[name]
         sizes = ", ".join(f"{p} {code[p][f'{name}_text_bytes']} B" for p in codegen.PRECISIONS)
