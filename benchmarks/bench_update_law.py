@@ -44,8 +44,9 @@ the median over rounds (another job on this 2-CPU machine slows everything by 10
 the JSON records the load average at the start).
 
 Also reported: the ``.text`` size (bytes, ``size``) of each generated object compiled with
-``-O2``, and the operation count per call, counted from the generated CasADi function's
-algorithm (``rbf_update``: :func:`~piezo_opt.learning.law.unguarded_update_law`)
+``-O2`` (and, where ``arm-none-eabi-gcc`` is installed, of the float objects for
+Cortex-M4F: Thumb-2, single-precision FPU), and the operation count per call, counted from
+the generated CasADi function's algorithm (``rbf_update``: :func:`~piezo_opt.learning.law.unguarded_update_law`)
 (``Function.instruction_id`` over ``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL,
 DIV, INV, SQ, TWICE, NEG; ``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX,
 IF_ELSE_ZERO; ``math_calls`` = EXP, ASINH, POW, ….
@@ -60,6 +61,7 @@ import argparse
 import math
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import tempfile
@@ -639,11 +641,23 @@ def operation_counts(fun: ca.Function) -> dict[str, object]:
     return {"flops": flops, "compare_select": compare, "math_calls": calls, "by_op": by_op}
 
 
-def text_bytes(source: Path, precision: str) -> int:
-    """``.text`` size (bytes, Berkeley ``size``) of ``source`` compiled with ``-O2 -c``."""
-    obj = source.with_suffix(f".{precision}.o")
-    subprocess.run(["gcc", "-O2", "-c", str(source), "-o", str(obj)], check=True)
-    out = subprocess.run(["size", str(obj)], check=True, capture_output=True, text=True)
+#: Cortex-M4F flags of the float code-size figure (arm-none-eabi-gcc, where installed)
+CORTEX_M4F = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
+
+
+def text_bytes(source: Path, precision: str, target: str = "x86") -> int:
+    """``.text`` size (bytes, Berkeley ``size``) of ``source`` compiled with ``-O2 -c``.
+
+    ``target`` 'x86' uses the system gcc; 'cortex-m4f' uses ``arm-none-eabi-gcc`` with
+    :data:`CORTEX_M4F` (Thumb-2 code, single-precision FPU).
+    """
+    obj = source.with_suffix(f".{precision}.{target}.o")
+    cc, size, flags = ("gcc", "size", [])
+    if target == "cortex-m4f":
+        cc, size, flags = ("arm-none-eabi-gcc", "arm-none-eabi-size", CORTEX_M4F)
+    include = ["-I", str(source.parent)]
+    subprocess.run([cc, "-O2", *flags, *include, "-c", str(source), "-o", str(obj)], check=True)
+    out = subprocess.run([size, str(obj)], check=True, capture_output=True, text=True)
     return int(out.stdout.splitlines()[1].split()[0])
 
 
@@ -729,6 +743,22 @@ def main() -> None:
                 code[precision][f"{tag}_text_bytes"] = text_bytes(
                     folder / "memory_feedforward.c", precision
                 )
+        if shutil.which("arm-none-eabi-gcc") and shutil.which("arm-none-eabi-size"):
+            arm: dict[str, object] = {"flags": " ".join(["-O2", *CORTEX_M4F])}
+            for name, model, j in (
+                ("rbf_update", None, J),
+                ("rbf_feedforward", None, J),
+                ("memory_tail", memory_model(0), 0),
+                (f"memory_tail_{J}", memory_model(J), J),
+            ):
+                folder = work / f"arm_{name}"
+                if model is None:
+                    codegen.generate(folder, n_hidden=j, precision="float")
+                else:
+                    codegen.generate(folder, precision="float", model=model)
+                stem = name if model is None else "memory_feedforward"
+                arm[f"{name}_text_bytes"] = text_bytes(folder / f"{stem}.c", "float", "cortex-m4f")
+            code["float_cortex_m4f"] = arm
         # rounds over all executables, each ``--calls`` calls: the variants see the same
         # background load; min and median over rounds
         checks: dict[str, dict[str, float]] = {}
@@ -868,6 +898,9 @@ def main() -> None:
     for name in ops:
         o = ops[name]
         sizes = ", ".join(f"{p} {code[p][f'{name}_text_bytes']} B" for p in codegen.PRECISIONS)
+        arm_bytes = code.get("float_cortex_m4f", {}).get(f"{name}_text_bytes")
+        if arm_bytes is not None:
+            sizes += f", float Cortex-M4F {arm_bytes} B"
         print(
             f"{name}: {o['flops']} flops, {o['compare_select']} compare/select, "
             f"math calls {o['math_calls']} per call; .text (-O2) {sizes}"
