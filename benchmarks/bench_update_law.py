@@ -46,8 +46,8 @@ the JSON records the load average at the start).
 Also reported: the ``.text`` size (bytes, ``size``) of each generated object compiled with
 ``-O2`` (and, where ``arm-none-eabi-gcc`` is installed, of the float objects for
 Cortex-M4F: Thumb-2, single-precision FPU), and the operation count per call, counted from
-the generated CasADi function's algorithm (``rbf_update``: :func:`~piezo_opt.learning.law.unguarded_update_law`)
-(``Function.instruction_id`` over ``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL,
+the generated CasADi function's algorithm (``rbf_update``:
+:func:`~piezo_opt.learning.law.unguarded_update_law`) (``Function.instruction_id`` over ``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL,
 DIV, INV, SQ, TWICE, NEG; ``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX,
 IF_ELSE_ZERO; ``math_calls`` = EXP, ASINH, POW, ….
 
