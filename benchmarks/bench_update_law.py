@@ -47,9 +47,10 @@ Also reported: the ``.text`` size (bytes, ``size``) of each generated object com
 ``-O2`` (and, where ``arm-none-eabi-gcc`` is installed, of the float objects for
 Cortex-M4F: Thumb-2, single-precision FPU), and the operation count per call, counted from
 the generated CasADi function's algorithm (``rbf_update``:
-:func:`~piezo_opt.learning.law.unguarded_update_law`) (``Function.instruction_id`` over ``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL,
-DIV, INV, SQ, TWICE, NEG; ``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX,
-IF_ELSE_ZERO; ``math_calls`` = EXP, ASINH, POW, ….
+:func:`~piezo_opt.learning.law.unguarded_update_law`) (``Function.instruction_id`` over
+``n_instructions``, by op type): ``flops`` = ADD, SUB, MUL, DIV, INV, SQ, TWICE, NEG;
+``compare_select`` = FABS, LT, LE, EQ, NOT, FMIN, FMAX, IF_ELSE_ZERO; ``math_calls`` = EXP,
+ASINH, POW, ….
 
 Targets (J = 15, -O2, static): update ≤ 150 ns double and ≤ 105 ns float and
 ≤ 2× the J exponentials of the same precision; feedforward ≤ 100 ns double, ≤ 70 ns float.
