@@ -331,9 +331,7 @@ CORTEX_M = (
 )
 @pytest.mark.parametrize("target,flags", CORTEX_M, ids=[t for t, _ in CORTEX_M])
 @pytest.mark.parametrize("name", ["tail", "residual"])
-def test_float_memory_feedforward_cross_compiles_for_cortex_m(
-    built, tmp_path, name, target, flags
-):
+def test_float_memory_feedforward_cross_compiles_for_cortex_m(built, tmp_path, name, target, flags):
     folder = built[name, "float"].out_dir
     obj = tmp_path / f"memory_feedforward_{target}.o"
     cmd = ["arm-none-eabi-gcc", *flags, *PROMOTION, "-I", str(folder)]
