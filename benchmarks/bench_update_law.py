@@ -387,11 +387,17 @@ def _casadi_as_written(out: Path, precision: str) -> None:
     into locals, statements in CasADi's order; only the precision's types, literals and
     math calls and the comparisons for ``fmin``/``fmax`` (as the generator does).
     """
-    opts: dict[str, object] = {"with_header": True, "static_aux": True}
+    _write_casadi_code(update_law(J, name="rbf_update"), out, precision, with_header=True)
+
+
+def _write_casadi_code(fun: ca.Function, out: Path, precision: str, with_header: bool) -> None:
+    """Write CasADi's code of ``fun`` as ``out/rbf_update.c`` with only the precision's
+    types, literals and math calls and the comparisons for ``fmin``/``fmax``."""
+    opts: dict[str, object] = {"with_header": with_header, "static_aux": True}
     if precision == "float":
         opts.update(casadi_real="float", casadi_int="int")
     cg = ca.CodeGenerator("rbf_update.c", opts)
-    cg.add(update_law(J, name="rbf_update"))
+    cg.add(fun)
     cg.generate(str(out) + os.sep)
     source = generator._comparison_minmax((out / "rbf_update.c").read_text())
     if precision == "float":
@@ -526,19 +532,7 @@ def _replace_update(out: Path, kind: str, precision: str) -> dict[str, str]:
         )
     elif kind == "mapped":
         fun = mapped_update_law(J)
-        opts: dict[str, object] = {"with_header": False}
-        if precision == "float":
-            opts.update(casadi_real="float", casadi_int="int")
-        cg = ca.CodeGenerator("rbf_update.c", opts)
-        cg.add(fun)
-        cg.generate(str(out) + os.sep)
-        source = generator._comparison_minmax((out / "rbf_update.c").read_text())
-        if precision == "float":
-            source = source.replace(
-                "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"'
-            )
-            source = generator._float_literals(source)
-        (out / "rbf_update.c").write_text(generator._PRAGMA + source)
+        _write_casadi_code(fun, out, precision, with_header=False)
         int_t = "int" if precision == "float" else "long long int"
         sizes = {
             "sz_arg": str(fun.sz_arg()),

@@ -10,6 +10,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from cortex_m import each_target, needs_arm_gcc, soft_float_double, undefined_symbols
 from rbf_cases import network_from
 
 from piezo_opt import codegen
@@ -508,19 +509,8 @@ def test_float_build_is_warning_free_with_double_promotion(built, tmp_path):
             assert all(s.endswith("f") for s in syms), syms
 
 
-#: Cortex-M targets with a single-precision FPU: (name, flags).
-CORTEX_M = (
-    ("cortex-m4f", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),
-    ("cortex-m7", ["-mcpu=cortex-m7", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv5-sp-d16"]),
-)
-
-
-@pytest.mark.skipif(
-    shutil.which("arm-none-eabi-gcc") is None,
-    reason="needs arm-none-eabi-gcc (Debian: apt install gcc-arm-none-eabi) to cross-compile "
-    "the float build for Cortex-M4F/M7",
-)
-@pytest.mark.parametrize("target,flags", CORTEX_M, ids=[t for t, _ in CORTEX_M])
+@needs_arm_gcc
+@each_target
 def test_float_build_cross_compiles_for_cortex_m(built, tmp_path, target, flags):
     folder = built["float"].out_dir
     strict = ["-O2", "-std=c99", "-Wall", "-Wextra", "-Wdouble-promotion", "-Werror"]
@@ -530,9 +520,7 @@ def test_float_build_cross_compiles_for_cortex_m(built, tmp_path, target, flags)
             folder / f"{name}.c", obj, [*flags, *strict, "-I", str(folder)], "arm-none-eabi-gcc"
         )
         assert stderr == "", stderr
-        nm = shutil.which("arm-none-eabi-nm") or "nm"
-        out = subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True, check=True)
-        syms = {line.split()[-1] for line in out.stdout.splitlines() if line.strip()}
+        syms = undefined_symbols(obj)
         # soft-float helpers (__aeabi_d*) would mean double arithmetic on the FPU-less path
-        assert not {s for s in syms if s.startswith("__aeabi_d")}, syms
+        assert not soft_float_double(syms), syms
         assert not syms & DOUBLE_LIBM, syms

@@ -7,6 +7,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from cortex_m import each_target, needs_arm_gcc, soft_float_double, undefined_symbols
 
 from piezo_opt import codegen
 from piezo_opt.cli.codegen import register as register_codegen
@@ -317,19 +318,8 @@ def test_float_object_is_warning_free_and_calls_only_float_math(built, tmp_path,
             assert syms <= {"fabs", "fabsf"}, syms
 
 
-#: Cortex-M targets with a single-precision FPU: (name, flags), as for the RBF code.
-CORTEX_M = (
-    ("cortex-m4f", ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]),
-    ("cortex-m7", ["-mcpu=cortex-m7", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv5-sp-d16"]),
-)
-
-
-@pytest.mark.skipif(
-    shutil.which("arm-none-eabi-gcc") is None,
-    reason="needs arm-none-eabi-gcc (Debian: apt install gcc-arm-none-eabi) to cross-compile "
-    "the float memory feedforward for Cortex-M4F/M7",
-)
-@pytest.mark.parametrize("target,flags", CORTEX_M, ids=[t for t, _ in CORTEX_M])
+@needs_arm_gcc
+@each_target
 @pytest.mark.parametrize("name", ["tail", "residual"])
 def test_float_memory_feedforward_cross_compiles_for_cortex_m(built, tmp_path, name, target, flags):
     folder = built[name, "float"].out_dir
@@ -341,11 +331,9 @@ def test_float_memory_feedforward_cross_compiles_for_cortex_m(built, tmp_path, n
         text=True,
     )
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
-    nm = shutil.which("arm-none-eabi-nm") or "nm"
-    out = subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True, check=True)
-    syms = {line.split()[-1] for line in out.stdout.splitlines() if line.strip()}
+    syms = undefined_symbols(obj)
     # soft-float helpers (__aeabi_d*) would mean double arithmetic on the FPU-less path
-    assert not {s for s in syms if s.startswith("__aeabi_d")}, syms
+    assert not soft_float_double(syms), syms
     assert not syms & DOUBLE_LIBM, syms
     assert not syms & {"malloc", "calloc", "realloc", "free"}, syms
 
