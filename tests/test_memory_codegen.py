@@ -286,6 +286,21 @@ def test_c_harness_matches_python_over_whole_references(built, models, tmp_path,
             assert err / np.max(np.abs(ref)) <= 1e-5
 
 
+@pytest.mark.parametrize("precision", codegen.PRECISIONS)
+def test_c_non_finite_position_gives_zero_and_leaves_the_play_states(built, tmp_path, precision):
+    exe = _harness(built["residual", precision].out_dir, tmp_path)
+    X = REFERENCES["sine50"].features()[:400]
+    bad = [57, 58, 203, 371]  # NaN, +inf, -inf, NaN: two in a row, then single ones
+    X_bad = X.copy()
+    X_bad[bad, 0] = [np.nan, np.inf, -np.inf, np.nan]
+    u_bad = _run_harness(exe, X_bad)
+    assert np.all(u_bad[bad] == 0.0)
+    keep = np.setdiff1d(np.arange(len(X)), bad)
+    # the play states are held over the bad samples: the rest is the run without them
+    assert np.array_equal(u_bad[keep], _run_harness(exe, X[keep]))
+    assert np.array_equal(_run_harness(exe, X_bad, "inplace"), u_bad)
+
+
 def _undefined_symbols(obj):
     out = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True, check=True)
     return {line.split()[-1].split("@")[0] for line in out.stdout.splitlines() if line.strip()}

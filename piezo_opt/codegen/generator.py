@@ -498,7 +498,9 @@ def memory_feedforward_function(
     the residual network on the same raw features: the scaling and compression of
     :func:`~piezo_opt.learning.law.feedforward_function` and the network output U_n of
     eqs. 3 and 7, **not** saturated on its own (as ``MemoryRBFNetwork.predict``); the sum
-    is clipped to ``output_bounds``, and is 0 V if it is not finite.
+    is clipped to ``output_bounds``, and is 0 V if it is not finite. A sample whose
+    position r is not finite (NaN, ±inf) leaves the play states unchanged
+    (``z_next = z``): the samples after it see the operators as if it had not occurred.
 
     Parameters
     ----------
@@ -536,6 +538,8 @@ def memory_feedforward_function(
     tail = tail_step_function(n_play)
     ins = tail.sx_in()
     u, z_next = tail.call(ins)
+    # a non-finite position leaves the play states as they were (u_ff is then 0 V)
+    z_next = ca.if_else(ca.fabs(ins[0][0]) < math.inf, z_next, ins[1])
     names = list(tail.name_in())
     names[names.index("scaling")] = "tail_scaling"
     if n_hidden > 0:
