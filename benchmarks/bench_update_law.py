@@ -25,6 +25,9 @@ demo θ of ``rbf_params.h``.
   the generated code's θ trajectory (Σθ after the last round);
 * (b) the CasADi ``Function`` called from Python (the SX virtual machine), numpy in/out;
 * (c) a straightforward numpy implementation (:func:`piezo_opt.learning.law.numpy_update`);
+* where valgrind is installed, the instructions executed per call of each ``-O2`` build
+  (callees such as ``exp`` included; callgrind, ``--instruction-calls`` calls): a count
+  the machine's load does not change;
 * the generated feedforward (``rbf_feedforward``, raw features in), the other per-sample
   call of a controller;
 * the generated memory feedforward (``memory_feedforward``, docs/design.md §9: the linear
@@ -314,7 +317,7 @@ void rbf_exps(const rbf_real* a, rbf_real* out) {
 
 def _c_exp_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
     """Compile the J-exponentials reference with its timing harness; return the executable."""
-    out = workdir / f"exp_{precision}"
+    out = workdir / f"exp_{precision}_{'_'.join(f.strip('-') for f in flags)}"
     codegen.generate(out, n_hidden=J, precision=precision)
     (out / "bench_exp.c").write_text(HARNESS_EXP % {})
     (out / "exps.c").write_text(EXPS_C)
@@ -582,6 +585,47 @@ def _c_harness(
     return exe
 
 
+#: the entry symbol each kind of executable calls once per sample
+_SYMBOL = {
+    "update": "rbf_update",
+    "as_written": "rbf_update",
+    "mapped": "rbf_update",
+    "hand": "rbf_update",
+    "feedforward": "rbf_feedforward",
+    "memory0": "memory_feedforward",
+    "memoryJ": "memory_feedforward",
+    "exp": "rbf_exps",
+}
+
+
+def instructions_per_call(exe: Path, symbol: str, calls: int) -> float:
+    """Instructions executed per call of ``symbol``, its callees included (callgrind).
+
+    Runs ``exe`` for ``calls`` calls under ``valgrind --tool=callgrind`` with collection
+    on only inside ``symbol`` (``--toggle-collect``): the program total over the calls.
+    Load-independent, unlike the timings; needs valgrind (code without AVX-512).
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "callgrind.out"
+        subprocess.run(
+            [
+                "valgrind",
+                "--tool=callgrind",
+                f"--callgrind-out-file={out}",
+                f"--toggle-collect={symbol}",
+                str(exe),
+                str(calls),
+                "1",
+            ],
+            check=True,
+            capture_output=True,
+        )
+        for line in out.read_text().splitlines():
+            if line.startswith("totals:") or line.startswith("summary:"):
+                return int(line.split()[1]) / calls
+    raise RuntimeError(f"no instruction total in callgrind's output for {exe}")
+
+
 #: the update-law variants timed in the update harness
 _UPDATE_KINDS = ("update", "as_written", "mapped", "hand")
 
@@ -662,6 +706,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=7)
     parser.add_argument("--python-calls", type=int, default=20_000)
     parser.add_argument("--hidden", type=int, default=15, help="hidden nodes J (default 15)")
+    parser.add_argument(
+        "--instruction-calls",
+        type=int,
+        default=20_000,
+        help="calls counted under callgrind where valgrind is installed (0: skip)",
+    )
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     global J  # every measurement below reads the network size from here
@@ -762,6 +812,14 @@ def main() -> None:
                 res = _run_c(exe, args.calls, 1)
                 rounds.setdefault(label, []).append(res["ns_per_update"])
                 checks[label] = res
+        # instructions per call, where valgrind runs (not the -march=native builds)
+        instructions: dict[str, float] = {}
+        if shutil.which("valgrind") and args.instruction_calls > 0:
+            for label, kind, _precision, flags, shared in variants:
+                if "-march=native" not in flags and not shared:
+                    instructions[label] = instructions_per_call(
+                        exes[label], _SYMBOL[kind], args.instruction_calls
+                    )
 
     n_play = len(MEMORY_FRACTIONS)
     ops = {
@@ -815,6 +873,7 @@ def main() -> None:
                 vs_exps=min(times) / min(rounds[ref]),
                 exps_reference=ref,
                 rejected=int(checks[label]["rejected"]),
+                instructions_per_call=instructions.get(label),
                 checksum=checks[label]["checksum"],
             )
             if kind in (*_UPDATE_KINDS, "feedforward"):
@@ -868,14 +927,17 @@ def main() -> None:
     }
     print(f"per-sample update law and feedforward, J = {J} (4-{J}-1 network, {6 * J} parameters)")
     print(
-        f"{'path':<38} {'ns min':>9} {'median':>9} {'ns/node':>8} {'vs J exp':>9} {'vs numpy':>9}"
+        f"{'path':<38} {'ns min':>9} {'median':>9} {'ns/node':>8} {'vs J exp':>9} "
+        f"{'vs numpy':>9} {'instr.':>7}"
     )
     for label, row in rows.items():
         per_node = f"{row['ns_per_node']:8.2f}" if "ns_per_node" in row else " " * 8
         vs_exp = f"{row['vs_exps']:8.2f}x" if "vs_exps" in row else " " * 9
+        n_instr = row.get("instructions_per_call")
+        instr = f"{n_instr:7.0f}" if n_instr is not None else ""
         print(
             f"{label:<38} {row['ns_min']:>9.1f} {row['ns_median']:>9.1f} {per_node} {vs_exp} "
-            f"{row['vs_numpy']:>8.0f}x"
+            f"{row['vs_numpy']:>8.0f}x {instr}"
         )
     worst = {
         p: max(
