@@ -220,6 +220,39 @@ def test_selection_scores_held_out_trajectories_and_picks_the_lowest():
     assert no_track.held_out == (0, 1, 2, 3)
 
 
+class _TableRms:
+    """A picklable ``track``: the rms distance to the held-out table (V), plus 1e-9."""
+
+    def __init__(self, trajs, tables):
+        self.trajs, self.tables = trajs, tables
+
+    def __call__(self, model, g):
+        n = self.tables[g].size
+        u = model.predict(self.trajs[g])[-n:]
+        return float(np.sqrt(np.mean((u - self.tables[g]) ** 2))) + 1e-9
+
+
+def test_selection_is_the_same_on_two_workers():
+    trajs = _sines(freqs=(5.0, 20.0, 50.0, 80.0))
+    _, tables = _true_tail(trajs)
+    tables = [t + 5.0 + 0.05 * np.sin(np.arange(t.size)) for t in tables]
+    kw = dict(held_out=[1, 2], candidates=(0, 3), samples_per_trajectory=100, max_iter=20)
+    track = _TableRms(trajs, tables)
+    one = select_memory_capacity(trajs, tables, track=track, workers=1, **kw)
+    two = select_memory_capacity(trajs, tables, track=track, workers=2, **kw)
+    assert one.val_sse_per_sample == two.val_sse_per_sample
+    assert one.held_out_e_rms_um == two.held_out_e_rms_um
+    assert one.best_n_hidden == two.best_n_hidden
+    assert all(np.isfinite(one.held_out_e_rms_um[1]))  # the residual folds were fitted
+
+    # a closure cannot be sent to the workers: its folds are fitted here, same result
+    def closure(model, g):
+        return track(model, g)
+
+    local = select_memory_capacity(trajs, tables, track=closure, workers=2, **kw)
+    assert local.held_out_e_rms_um == one.held_out_e_rms_um
+
+
 def test_selection_errors():
     trajs = _sines()
     tables = [np.zeros(_period(t)) for t in trajs]

@@ -31,6 +31,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from piezo_opt.blas import single_threaded_blas
+from piezo_opt.compiled import worker_count, worker_pool
 from piezo_opt.io import load_json, write_json
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.hysteresis import play_update
@@ -505,6 +507,7 @@ def select_memory_capacity(
     candidates: Sequence[int] = MEMORY_CANDIDATES,
     track: Callable[[MemoryRBFNetwork, int], float] | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    workers: int | None = 1,
     **params: Any,
 ) -> MemorySelection:
     """Choose the residual network's size by holding out whole trajectories.
@@ -527,7 +530,16 @@ def select_memory_capacity(
         ``track(model, index) -> e_rms`` (µm): the held-out trajectory ``index`` tracked in
         closed loop with the fold's model as feedforward.
     progress : callable, optional
-        ``progress(n_hidden, fold, score)`` after each fold (µm or V²).
+        ``progress(n_hidden, fold, score)`` after each fold (µm or V²), in the order of
+        the candidates and folds.
+    workers : int or None, default 1
+        Processes: 1 fits the folds here, one after the other; more fit them in the
+        process-wide pool of that many spawned processes
+        (:func:`~piezo_opt.compiled.worker_pool`; ``track`` and the data are pickled to
+        it: ``track`` must then be a picklable object, e.g. an instance of a module-level
+        class; a fold that cannot run there is fitted here); None takes the CPUs the
+        other processes leave idle now. Each fold runs with one BLAS thread, so the
+        result is the same bits with any number of workers.
     **params
         Other :class:`MemoryRBFNetwork` hyper-parameters (``samples_per_trajectory``,
         ``max_iter``, ``compress``, …).
@@ -555,24 +567,17 @@ def select_memory_capacity(
     cands = [int(c) for c in candidates]
     if not cands or any(c < 0 for c in cands):
         raise ValueError(f"candidates must be node counts >= 0, got {list(candidates)}")
+    tasks = [(j, g) for j in cands for g in folds]
+    results = _run_folds(trajs, tabs, tasks, track, params, workers)
     v2_rows, cl_rows = [], []
     for j in cands:
         v2, cl = [], []
         for g in folds:
-            keep = [i for i in range(len(trajs)) if i != g]
-            model = MemoryRBFNetwork(j, **params)
-            try:
-                model.fit([trajs[i] for i in keep], [tabs[i] for i in keep])
-            except FitError:
-                v2.append(math.nan)
-                cl.append(math.nan)
-                continue
-            idx, u = _last_rows(trajs[g], tabs[g], f"table {g}")
-            e = u - model.predict(trajs[g])[idx]
-            v2.append(float(e @ e) / e.size)
-            cl.append(float(track(model, g)) if track is not None else math.nan)
-            if progress is not None:
-                progress(j, g, cl[-1] if track is not None else v2[-1])
+            v2_g, cl_g = results[j, g]
+            v2.append(v2_g)
+            cl.append(cl_g)
+            if progress is not None and math.isfinite(v2_g):
+                progress(j, g, cl_g if track is not None else v2_g)
         v2_rows.append(tuple(v2))
         cl_rows.append(tuple(cl))
     sel = MemorySelection(
@@ -589,6 +594,63 @@ def select_memory_capacity(
         raise ValueError("every cross-validation fit of the memory network failed")
     best = min(range(len(cands)), key=lambda k: (scores[k], cands[k]))
     return replace(sel, best_n_hidden=cands[best], wall_time_s=time.perf_counter() - t0)
+
+
+def _memory_fold(
+    trajs: list[Any],
+    tabs: list[Any],
+    j: int,
+    g: int,
+    track: Callable[[MemoryRBFNetwork, int], float] | None,
+    params: dict[str, Any],
+) -> tuple[float, float]:
+    """Fit the fold without trajectory ``g`` (residual of ``j`` nodes) and score it.
+
+    Returns (held-out V², closed-loop e_rms µm or NaN without ``track``); (NaN, NaN) if the
+    fit fails. Runs with one BLAS thread: the same bits here and in a pool's process.
+    """
+    keep = [i for i in range(len(trajs)) if i != g]
+    with single_threaded_blas():
+        model = MemoryRBFNetwork(j, **params)
+        try:
+            model.fit([trajs[i] for i in keep], [tabs[i] for i in keep])
+        except FitError:
+            return math.nan, math.nan
+        idx, u = _last_rows(trajs[g], tabs[g], f"table {g}")
+        e = u - model.predict(trajs[g])[idx]
+        cl = float(track(model, g)) if track is not None else math.nan
+    return float(e @ e) / e.size, cl
+
+
+def _run_folds(
+    trajs: list[Any],
+    tabs: list[Any],
+    tasks: list[tuple[int, int]],
+    track: Callable[[MemoryRBFNetwork, int], float] | None,
+    params: dict[str, Any],
+    workers: int | None,
+) -> dict[tuple[int, int], tuple[float, float]]:
+    """Every fold ``(j, g)`` of ``tasks``, here or in the worker pool, by key."""
+    n = worker_count(workers, len(tasks))
+    if n == 1:
+        return {(j, g): _memory_fold(trajs, tabs, j, g, track, params) for j, g in tasks}
+    pool = worker_pool(n)
+    # the largest residuals first: the longest fits, so the processes finish together
+    order = sorted(tasks, key=lambda t: -t[0])
+    futures = {t: pool.submit(_memory_fold, trajs, tabs, *t, track, params) for t in order}
+    results = {}
+    try:
+        for t in tasks:
+            try:
+                results[t] = futures[t].result()
+            except Exception:
+                # not runnable there (an object the process cannot unpickle, a broken
+                # pool) or failing: run it here, as one worker would
+                results[t] = _memory_fold(trajs, tabs, *t, track, params)
+    finally:
+        for fut in futures.values():
+            fut.cancel()
+    return results
 
 
 class MemoryRBFNetwork:

@@ -535,7 +535,7 @@ def _offline_network(
         paper.fit(data.X, data.U)
         _say(progress, "  " + paper.fit_report_.summary())
     memory, memory_report = _memory_network(
-        plant, design, refined, trajs, names, data, settings, seed, progress
+        plant, design, refined, trajs, names, data, settings, seed, progress, workers
     )
     training = {
         "n_samples": data.n_samples,
@@ -552,6 +552,25 @@ def _offline_network(
     return training, net, paper, memory
 
 
+@dataclass(frozen=True)
+class _HeldOutTracking:
+    """Closed-loop e_rms (µm) of a fold's memory model on held-out trajectory ``g``, PID loop.
+
+    A module-level class, not a closure, so that the memory feedforward's cross-validation
+    can send it to spawned worker processes.
+    """
+
+    plant: Plant
+    trajectories: tuple[trajectories.Trajectory, ...]
+    design: FeedbackDesign
+    seed: int
+
+    def __call__(self, model: MemoryRBFNetwork, g: int) -> float:
+        """Track trajectory ``g`` once with ``model`` as feedforward; return e_rms (µm)."""
+        ctrl = self.design.controller()
+        return simulate(self.plant, self.trajectories[g], model, ctrl, seed=self.seed).e_rms_um
+
+
 def _memory_network(
     plant: Plant,
     design: FeedbackDesign,
@@ -562,13 +581,14 @@ def _memory_network(
     settings: ReproduceSettings,
     seed: int,
     progress: Progress | None,
+    workers: int | None = None,
 ) -> tuple[MemoryRBFNetwork | None, dict[str, Any]]:
     """Fit the memory feedforward to the refined tables, its residual size cross-validated.
 
     The folds hold out the same frequencies as the network's capacity selection (the
     interior ones); each fold's model (tail and residual network fitted without that
     frequency) tracks it once with the PID, and the residual size of the lowest geometric
-    mean e_rms wins.
+    mean e_rms wins. The folds run on ``workers`` processes (the same bits with any count).
     """
     t0 = time.perf_counter()
     if len(trajs) < 2:
@@ -583,15 +603,13 @@ def _memory_network(
         f"{', '.join(names[i] for i in held)} Hz in closed loop",
     )
 
-    def track(model: MemoryRBFNetwork, g: int) -> float:
-        return simulate(plant, trajs[g], model, design.controller(), seed=seed).e_rms_um
-
     sel = select_memory_capacity(
         trajs,
         refined.feedforward_v,
         held_out=held,
         candidates=settings.memory_candidates,
-        track=track,
+        track=_HeldOutTracking(plant, tuple(trajs), design, seed),
+        workers=workers,
         samples_per_trajectory=settings.cv_samples_per_freq,
         max_iter=settings.cv_max_iter,
         seed=seed,
