@@ -22,6 +22,7 @@ from piezo_opt.learning.ilc import (
     period_samples,
     tile_period,
 )
+from piezo_opt.learning.learner import hidden_candidates
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.memory import MemoryRBFNetwork, MemoryTail
@@ -181,15 +182,30 @@ def test_plain_ilc_guard_restores_the_best_table_outside_the_check(stage_loop, s
     np.testing.assert_allclose(guarded.e_rms_um[-1], guarded.e_rms_um.min(), rtol=1e-9)
 
 
-def test_candidates_larger_than_a_period_are_left_out(stage_loop):
+def test_candidates_larger_than_a_period_are_reduced_to_one_node_per_phase(stage_loop):
     stage, design = stage_loop
     short = trajectories.sine(1000.0, n_periods=6, fs_hz=stage.fs)  # 20 samples per period
     curve = RunToRunLearner((15, 60), n_runs=2, seed=0).run(
         stage, short, design.controller(), seed=0
     )
-    assert set(curve.settings["hidden_choice"]["predicted_e_rms_um"]) == {"15"}
-    with pytest.raises(ValueError, match="fits a period of 20 samples"):
-        RunToRunLearner((30, 60), n_runs=2, seed=0).run(stage, short, design.controller())
+    choice = curve.settings["hidden_choice"]
+    assert choice["candidates"] == [15, 20]
+    assert set(choice["predicted_e_rms_um"]) == {"15", "20"}
+    # 20 nodes on 20 phases carry the target exactly: nothing left to move the error
+    assert choice["predicted_e_rms_um"]["20"] < 1e-6 * choice["predicted_e_rms_um"]["15"]
+    assert choice["n_hidden"] == 20
+    both = RunToRunLearner((30, 60), n_runs=2, seed=0)
+    curve = both.run(stage, short, design.controller(), seed=0)
+    assert curve.settings["hidden_choice"]["candidates"] == [20]
+    assert both.network_.n_hidden == 20
+
+
+def test_hidden_candidates_reduce_keep_order_and_drop_duplicates():
+    assert hidden_candidates((15, 30, 60, 90), 50) == (15, 30, 50)
+    assert hidden_candidates((90, 15, 60), 200) == (90, 15, 60)
+    assert hidden_candidates((30, 60), 20) == (20,)
+    with pytest.raises(ValueError, match="n_phases"):
+        hidden_candidates((15,), 0)
 
 
 def _static_tail(stage, traj):

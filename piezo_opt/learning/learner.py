@@ -65,6 +65,7 @@ __all__ = [
     "TARGETS",
     "RunToRunLearner",
     "Session",
+    "hidden_candidates",
     "run_sessions",
 ]
 
@@ -188,6 +189,41 @@ TARGETS = ("filtered", "paper")
 STOP_REASONS = ("converged", "diverging", "n_runs", "not_triggered")
 
 
+def hidden_candidates(candidates: Sequence[int], n_phases: int) -> tuple[int, ...]:
+    """Return the node counts worth trying on a period of ``n_phases`` distinct samples.
+
+    Each candidate J is reduced to ``min(J, n_phases)``: a period of N samples holds N
+    distinct feature points, and more nodes than that only repeat them, while N nodes
+    carry any table of one period. Duplicates after the reduction are dropped; the order
+    is kept.
+
+    Parameters
+    ----------
+    candidates : sequence of int
+        Candidate node counts J (≥ 1).
+    n_phases : int
+        Distinct samples the network is fitted on (one period's, ≥ 1).
+
+    Returns
+    -------
+    tuple of int
+        The reduced candidates, each at most ``n_phases``.
+
+    Raises
+    ------
+    ValueError
+        If ``n_phases`` is not a positive integer.
+    """
+    if not (isinstance(n_phases, (int, np.integer)) and n_phases >= 1):
+        raise ValueError(f"n_phases must be a positive integer, got {n_phases!r}")
+    out: list[int] = []
+    for j in candidates:
+        k = min(int(j), int(n_phases))
+        if k not in out:
+            out.append(k)
+    return tuple(out)
+
+
 def _mean_loss(theta: np.ndarray, x: np.ndarray, u: np.ndarray, n_hidden: int) -> float:
     c, b, w = unpack_theta(theta, n_hidden)
     with np.errstate(all="ignore"):
@@ -245,7 +281,9 @@ class RunToRunLearner:
         learning run each is fitted to the run's target by least squares and the smallest J
         whose fit residual over one period, mapped through the loop model ``P̂·Ŝ = γ/L`` of
         the learning filter, costs at most :data:`HIDDEN_TOLERANCE` × the best candidate's
-        tracking error is kept (the capacity the tracked trajectory needs).
+        tracking error is kept (the capacity the tracked trajectory needs); a candidate
+        larger than the period's sample count N is tried as N nodes
+        (:func:`hidden_candidates`).
     target : {'filtered', 'paper'}, default 'filtered'
         What the network learns after a run (see above). 'filtered' needs a periodic
         reference whose period is a whole number of samples and reference features.
@@ -759,21 +797,17 @@ class RunToRunLearner:
         Each candidate is initialised on the run's samples (:meth:`_initial_theta`); its
         residual over the run's last period, ``target − U_n``, moves the error by
         ``P̂·Ŝ·residual`` (``P̂·Ŝ = γ/L`` on the filter's learned harmonics). The smallest J
-        within :data:`HIDDEN_TOLERANCE` of the best predicted error (µm rms) is kept;
-        candidates with more nodes than a period has samples are left out.
+        within :data:`HIDDEN_TOLERANCE` of the best predicted error (µm rms) is kept. A
+        candidate with more nodes than a period has samples (or than the run has learning
+        samples) is reduced to that many, one node per phase: the largest network the
+        period can tell apart, which carries any table of one period (plain ILC's).
         """
         filt = state.filter
         n = filt.n_period
         x_period = state.scaler.transform(res.trajectory.features()[-n:])
         ps = filt.loop_model
         # a period of n samples holds n distinct phases: more nodes than that only repeat them
-        fitting = [j for j in candidates if j <= min(n, x.shape[0])]
-        if not fitting:
-            raise ValueError(
-                f"no n_hidden candidate {list(candidates)} fits a period of {n} samples "
-                f"({x.shape[0]} learning samples): give a smaller one"
-            )
-        candidates = fitting
+        candidates = hidden_candidates(candidates, min(n, x.shape[0]))
         thetas, errors = {}, {}
         learned = state.last_target
         if state.base_u is not None:
@@ -788,6 +822,7 @@ class RunToRunLearner:
         chosen = min(j for j in candidates if errors[j] <= HIDDEN_TOLERANCE * best)
         state.hidden_choice = {
             "n_hidden": chosen,
+            "candidates": list(candidates),
             "predicted_e_rms_um": {str(j): errors[j] for j in candidates},
         }
         return thetas[chosen]
