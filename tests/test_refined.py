@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
+from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage, stage_model_set
 from piezo_opt.learning.ilc import filter_for_trajectory
 from piezo_opt.learning.refined import held_out_tracking, refined_training_data
@@ -50,6 +53,33 @@ def test_refined_data_shapes_groups_and_learning_curve(case, refined):
     np.testing.assert_array_equal(d.X[400:], np.tile(trajs[1].features()[-200:], (2, 1)))
     summary = refined.to_dict()
     assert summary["n_iterations"] == 4 and len(summary["e_rms_um_per_iteration"]) == 2
+    assert refined.sources == ("learned", "learned")
+    assert summary["table_source"] == {t.name: "learned" for t in trajs}
+
+
+def test_a_trajectory_learning_cannot_improve_gets_the_feedback_control(case):
+    """A filter whose L has the wrong sign learns the wrong way: run 2 is worse, the guard
+    keeps feedback only, and the data are that run's total control, not its 0 V table."""
+    stage, design, models, trajs = case
+    traj = trajs[1]
+    good = filter_for_trajectory(traj, models, design.controller())[0]
+    filt = dataclasses.replace(good, l_gain=-good.l_gain)
+    out = refined_training_data(
+        stage,
+        [traj],
+        design.controller(),
+        learning_filters=[filt],
+        n_iterations=3,
+        samples_per_trajectory=200,
+    )
+    curve = out.e_rms_um[0]
+    assert curve[1] > 1.1 * curve[0]  # the wrong-way update, stopped by the guard
+    assert out.sources == ("feedback",)
+    fb_only = simulate(stage, traj, None, design.controller(), seed=0)
+    np.testing.assert_allclose(out.feedforward_v[0], fb_only.u[-200:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.dataset.U, fb_only.u[-200:], rtol=0, atol=1e-12)
+    assert np.ptp(out.feedforward_v[0]) > 1.0  # the stage's control, not 0 V
+    assert out.to_dict()["table_source"] == {traj.name: "feedback"}
 
 
 def test_refined_data_from_the_measured_output_and_given_filters(case):

@@ -28,6 +28,7 @@ from piezo_opt.validation import positive_int
 
 __all__ = [
     "REFINE_ITERATIONS",
+    "TABLE_SOURCES",
     "RefinedData",
     "held_out_tracking",
     "refined_training_data",
@@ -38,6 +39,10 @@ __all__ = [
 #: 0.002–0.007 µm rms at 1–100 Hz, well under what a 15–60-node network fitted to them
 #: reaches (0.005–0.6 µm); after 5 they are still at 0.008–0.17 µm, which the network copies.
 REFINE_ITERATIONS = 10
+
+#: Where a refined table comes from: the learned feedforward, or the feedback-only run's
+#: total control when learning kept no table better than feedback only.
+TABLE_SOURCES = ("learned", "feedback")
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,6 +66,10 @@ class RefinedData:
         Learning iterations per trajectory.
     wall_time_s : float
         Wall time of the learning runs (s).
+    sources : tuple of str
+        Per trajectory, where its table comes from (:data:`TABLE_SOURCES`): ``'learned'``,
+        the learned feedforward table; ``'feedback'``, the total control of the
+        feedback-only run, when no learned table tracked better than feedback only.
     """
 
     dataset: Dataset
@@ -70,6 +79,7 @@ class RefinedData:
     filters: tuple[LearningFilter, ...] = field(repr=False)
     n_iterations: int = REFINE_ITERATIONS
     wall_time_s: float = 0.0
+    sources: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data summary (JSON): error per iteration and filter per trajectory."""
@@ -85,6 +95,7 @@ class RefinedData:
                 name: {"gamma": float(f.gamma), "q_cutoff_hz": float(f.q_cutoff_hz)}
                 for name, f in zip(self.names, self.filters, strict=True)
             },
+            "table_source": dict(zip(self.names, self.sources, strict=True)),
             "wall_time_s": self.wall_time_s,
         }
 
@@ -120,7 +131,12 @@ def refined_training_data(
     ``n_iterations`` runs from feedback only; the feedforward table after the last update
     is run once more, and the steady-state periods of that run (all but the first) give the
     samples: the features of the reference (or of the measured output) against the table's
-    feedforward (V). Every trajectory contributes about ``samples_per_trajectory`` samples,
+    feedforward (V). Where no learned table tracked better than feedback only (run 1 is the
+    best run: on a reference the input range cannot follow, the learning guard stops at
+    run 2 and keeps the 0 V table), the samples are the final run's applied total control
+    ``u`` instead, the paper's closed-loop data for that trajectory: a 0 V table would teach
+    the fits that it needs no voltage (``RefinedData.sources``). Every trajectory
+    contributes about ``samples_per_trajectory`` samples,
     each phase of its period weighted the same (every k-th sample of a long period, a short
     one repeated whole), so that trajectories weigh about the same in a fit; each is its own
     group of ``Dataset.groups``.
@@ -184,7 +200,7 @@ def refined_training_data(
                 f"learning_filters must hold one filter per trajectory ({len(trajs)}), "
                 f"got {len(filters)}"
             )
-    parts, curves, tables, names = [], [], [], []
+    parts, curves, tables, names, sources = [], [], [], [], []
     for i, (traj, filt) in enumerate(zip(trajs, filters, strict=True)):
         n = period_samples(traj)
         if traj.n_samples < 2 * n:
@@ -196,14 +212,20 @@ def refined_training_data(
         curve = ilc.run(plant, traj, feedback, seed=seed)
         final = simulate(plant, traj, ilc.feedforward_, feedback, seed=seed)
         curves.append((*(float(e) for e in curve.e_rms_um), float(final.e_rms_um)))
-        tables.append(np.asarray(final.u_ff[-n:], dtype=float).copy())
+        # run 1 (feedback only) was the best: the guard keeps its 0 V table, and the control
+        # under which the plant followed best is the feedback's, the applied total control
+        source = "feedback" if curve.best_run == 1 else "learned"
+        u_table = final.u if source == "feedback" else final.u_ff
+        sources.append(source)
+        tables.append(np.asarray(u_table[-n:], dtype=float).copy())
         names.append(str(traj.name))
-        data = Dataset.from_result(final, u_v=final.u_ff, features=features, filter_hz=filter_hz)
+        data = Dataset.from_result(final, u_v=u_table, features=features, filter_hz=filter_hz)
         parts.append(_equal_share(data, n_samples, n, i))
         if progress is not None:
+            note = "" if source == "learned" else " (no table beat feedback only: its control)"
             progress(
                 f"  {traj.name}: e_rms {curves[-1][0]:.4g} → {curves[-1][-1]:.4g} µm after "
-                f"{n_it} learning runs"
+                f"{n_it} learning runs{note}"
             )
     return RefinedData(
         dataset=Dataset.concatenate(parts),
@@ -213,6 +235,7 @@ def refined_training_data(
         filters=tuple(filters),
         n_iterations=n_it,
         wall_time_s=time.perf_counter() - t0,
+        sources=tuple(sources),
     )
 
 
