@@ -323,3 +323,16 @@ def test_online_table3_sessions_keep_the_exact_frequency(quick_context):
     result = rp._online_then_track(ctx, filters, (f,))(traj)
     pid = rp.simulate(ctx.plant, traj, None, ctx.pid(), seed=ctx.seed)
     assert 0 < result.e_rms_um < pid.e_rms_um
+
+
+def test_context_keeps_the_data_its_networks_were_fitted_to(quick_context):
+    ctx = quick_context
+    data = ctx.dataset
+    settings = ctx.settings
+    assert data.n_samples == ctx.training["n_samples"]
+    groups, counts = np.unique(data.groups, return_counts=True)
+    assert np.array_equal(groups, np.arange(4))  # one group per Table III sine
+    assert np.all(counts <= settings.samples_per_freq)
+    for net in (ctx.network, ctx.paper_network):
+        e = data.U - net.predict(data.X)
+        assert float(e @ e) == pytest.approx(net.fit_report_.sse, rel=1e-9)

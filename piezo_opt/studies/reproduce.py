@@ -282,6 +282,9 @@ class StudyContext:
         Processes for the independent fits and learning sessions (None: the CPUs the other
         processes leave idle, :func:`~piezo_opt.compiled.idle_cpus`); the results do not
         depend on it.
+    dataset : Dataset or None
+        The refined offline training data the networks were fitted to (features, targets V,
+        one group per training frequency).
     """
 
     plant: Plant
@@ -298,6 +301,7 @@ class StudyContext:
     paper_network: RBFNetwork | None = None
     memory_network: MemoryRBFNetwork | None = None
     workers: int | None = None
+    dataset: Dataset | None = None
 
     def pid(self) -> Any:
         """Return a fresh instance of the designed feedback controller."""
@@ -435,7 +439,7 @@ def prepare(
     )
     _say(progress, "identifying the loop for the learning filter")
     learning_models = identified_loop_models(plant, seed=seed)
-    training, net, paper_net, memory_net = _offline_network(
+    training, net, paper_net, memory_net, data = _offline_network(
         plant, design, learning_models, loop, freqs_hz, settings, seed, progress, workers
     )
     return StudyContext(
@@ -453,6 +457,7 @@ def prepare(
         paper_net,
         memory_net,
         workers,
+        data,
     )
 
 
@@ -466,7 +471,7 @@ def _offline_network(
     seed: int,
     progress: Progress | None,
     workers: int | None = None,
-) -> tuple[dict[str, Any], RBFNetwork, RBFNetwork, MemoryRBFNetwork | None]:
+) -> tuple[dict[str, Any], RBFNetwork, RBFNetwork, MemoryRBFNetwork | None, Dataset]:
     """Refine the training data, choose the capacity, fit the chosen and the paper's network.
 
     The training trajectories are the Table III sines (as Table III runs them); the
@@ -484,6 +489,8 @@ def _offline_network(
         The chosen network and the paper's size (the same object if the choice is that).
     memory_network : MemoryRBFNetwork or None
         The memory feedforward (:func:`_memory_network`); None with one training frequency.
+    dataset : Dataset
+        The refined training data.
     """
     t0 = time.perf_counter()
     trajs = [
@@ -549,7 +556,7 @@ def _offline_network(
         "memory_network": memory_report,
         "wall_time_total_s": time.perf_counter() - t0,
     }
-    return training, net, paper, memory
+    return training, net, paper, memory, data
 
 
 def _memory_network(
