@@ -336,3 +336,11 @@ def test_context_keeps_the_data_its_networks_were_fitted_to(quick_context):
     for net in (ctx.network, ctx.paper_network):
         e = data.U - net.predict(data.X)
         assert float(e @ e) == pytest.approx(net.fit_report_.sse, rel=1e-9)
+
+
+def test_report_names_trajectories_trained_on_the_feedback_control():
+    refined = {"table_source": {"sine 1 Hz": "feedback", "sine 10 Hz": "learned"}}
+    note = rp._feedback_tables_note(refined)
+    assert "sine 1 Hz" in note and "sine 10 Hz" not in note
+    assert rp._feedback_tables_note({"table_source": {"sine 1 Hz": "learned"}}) == ""
+    assert rp._feedback_tables_note({}) == ""  # metrics written before the source was kept

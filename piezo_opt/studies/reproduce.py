@@ -1067,6 +1067,17 @@ def _generalisation_lines(metrics: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _feedback_tables_note(refined: dict[str, Any]) -> str:
+    """Sentence naming the trajectories whose table is the feedback-only run's control."""
+    fed = [name for name, src in refined.get("table_source", {}).items() if src == "feedback"]
+    if not fed:
+        return ""
+    return (
+        " On " + ", ".join(fed) + " no learned table tracked better than feedback only: the "
+        "data there are the feedback-only run's total control."
+    )
+
+
 def _capacity_lines(training: dict[str, Any]) -> list[str]:
     """Markdown of the refined data and the cross-validation curve of the offline network."""
     cap = training.get("capacity")
@@ -1087,7 +1098,8 @@ def _capacity_lines(training: dict[str, Any]) -> list[str]:
             if cap.get("held_out_rule") == "interior"
             else ""
         )
-        + f"): {training['n_hidden']} nodes, {training['compress']} scaling.",
+        + f"): {training['n_hidden']} nodes, {training['compress']} scaling."
+        + _feedback_tables_note(refined),
         "",
         "| J | scaling | mean held-out V² | " + " | ".join(f"held out {f} Hz" for f in held) + " |",
         "|---:|---|---:|" + "---:|" * len(held),
