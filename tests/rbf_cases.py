@@ -1,6 +1,7 @@
 """Synthetic RBF problems shared by the network and training tests."""
 
 import numpy as np
+import pytest
 
 from piezo_opt.rbf.network import RBFNetwork
 
@@ -30,3 +31,12 @@ def known_network(j, seed=1, widths=(0.8, 1.5)):
 def network_from(theta, scaler, n_hidden):
     """A fitted RBFNetwork with parameters θ and a FeatureScaler."""
     return RBFNetwork.from_theta(theta, scaler, n_hidden=n_hidden)
+
+
+def assert_feasible(net, X, U):
+    """The fitted network's output is inside [0, 10] V and its report's SSE is its own."""
+    un = net.predict(X)
+    rep = net.fit_report_
+    assert un.min() >= -1e-6 and un.max() <= 10 + 1e-6
+    assert rep.max_violation_v <= 1e-6
+    assert rep.sse == pytest.approx(np.sum((U - un) ** 2), rel=1e-9)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rbf_cases import known_network, random_features
+from rbf_cases import assert_feasible, known_network, random_features
 
 from piezo_opt.cli.train import register as register_train
 from piezo_opt.closed_loop import simulate
@@ -587,14 +587,6 @@ def above_bound():
     return X, 1.0 + 11.0 * (X[:, 0] - 10) / 80
 
 
-def _assert_feasible(net, X, U):
-    un = net.predict(X)
-    rep = net.fit_report_
-    assert un.min() >= -1e-6 and un.max() <= 10 + 1e-6
-    assert rep.max_violation_v <= 1e-6
-    assert rep.sse == pytest.approx(np.sum((U - un) ** 2), rel=1e-9)
-
-
 def test_bounds_still_violated_after_refinement_end_in_the_weights_qp(above_bound):
     # two starts of 60 iterations: each refinement round stops at the iteration limit, and
     # the fit used to end with "output bounds still violated after refinement"
@@ -603,7 +595,7 @@ def test_bounds_still_violated_after_refinement_end_in_the_weights_qp(above_boun
     net = RBFNetwork(6, seed=0, max_iter=60, n_starts=2, method="full")
     net.fit(X, U, log=messages.append)
     rep = net.fit_report_
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and not rep.converged
     assert rep.feasibility_step == "weights-qp" and rep.violation_before_step_v > 1e-3
     assert "feasibility step weights-qp" in rep.summary()
@@ -636,7 +628,7 @@ def test_ipopt_failure_keeps_the_best_iterate_made_feasible(above_bound, monkeyp
     messages = []
     net = RBFNetwork(6, seed=0, max_iter=30, method="full").fit(X, U, log=messages.append)
     rep = net.fit_report_
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and rep.iterations == 30
     assert any("IPOPT failed (Maximum_Iterations_Exceeded)" in m for m in messages)
 
@@ -649,7 +641,7 @@ def test_a_failed_projection_goes_on_with_the_full_space_nlp(above_bound, monkey
     messages = []
     net = RBFNetwork(6, seed=0, max_iter=30, method="varpro").fit(X, U, log=messages.append)
     rep = net.fit_report_
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     assert rep.method == "varpro+full" and rep.iterations == 60 and not rep.converged
     assert any("variable projection (30 iterations" in m and "IPOPT failed" in m for m in messages)
     assert any("IPOPT failed (Maximum_Iterations_Exceeded)" in m for m in messages)
@@ -670,7 +662,7 @@ def test_keyboard_interrupt_in_progress_keeps_a_feasible_model(above_bound):
     rep = net.fit_report_
     assert rep is exc.report and rep.status == "interrupted" and not rep.success
     assert rep.iterations == 5
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     np.testing.assert_array_equal(net.theta_, exc.theta)
 
 
@@ -692,7 +684,7 @@ def test_sigint_during_a_fit_stops_ipopt_and_keeps_a_feasible_model(above_bound)
         net.fit(X, U, progress=ctrl_c_at_3)
     assert iterations == [0, 1, 2, 3]  # IPOPT stopped at the next iteration
     assert net.fit_report_.status == "interrupted"
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
@@ -775,14 +767,19 @@ def test_varpro_fit_meets_the_bounds_and_reports_honestly(small):
     assert rep.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Objective_Settled")
     assert rep.n_constraint_samples == 0 and rep.feasibility_step is None
     assert "ipopt (varpro): " in rep.summary()
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     assert np.all(net.widths_ >= 0.05) and np.all(net.widths_ <= 2.0)
     short = RBFNetwork(9, seed=0, max_iter=5).fit(X, U).fit_report_
     assert short.status == "Maximum_Iterations_Exceeded" and not short.converged
     assert short.success and short.iterations == 5 and short.sse > rep.sse
 
 
-def test_varpro_and_full_space_reach_the_same_sse_from_the_same_start():
+@pytest.mark.parametrize(
+    ("method", "sse_rel", "predict_atol"), [("varpro", 1e-4, 1e-4), ("lm", 1e-6, 1e-5)]
+)
+def test_reduced_and_full_space_reach_the_same_sse_from_the_same_start(
+    method, sse_rel, predict_atol
+):
     # a 4-node network plus 10 mV noise, started at its parameters: one basin for both
     X = random_features(300, seed=1)
     scaler = FeatureScaler.from_data(X)
@@ -790,25 +787,29 @@ def test_varpro_and_full_space_reach_the_same_sse_from_the_same_start():
     U = rbf_forward(scaler.transform(X), *truth)
     U = U + np.random.default_rng(1).normal(0.0, 0.01, U.size)
     start = RBFNetwork.from_theta(pack_theta(*truth), scaler, n_hidden=4)
-    fits = {m: RBFNetwork(4, method=m).fit(X, U, init=start) for m in ("varpro", "full")}
-    full, varpro = fits["full"].fit_report_, fits["varpro"].fit_report_
-    assert full.converged and varpro.converged and varpro.method == "varpro"
-    assert varpro.sse == pytest.approx(full.sse, rel=1e-4)
-    np.testing.assert_allclose(fits["varpro"].predict(X), fits["full"].predict(X), atol=1e-4)
+    fits = {m: RBFNetwork(4, method=m).fit(X, U, init=start) for m in (method, "full")}
+    full, reduced = fits["full"].fit_report_, fits[method].fit_report_
+    assert full.converged and reduced.converged and reduced.method == method
+    assert reduced.sse == pytest.approx(full.sse, rel=sse_rel)
+    np.testing.assert_allclose(fits[method].predict(X), fits["full"].predict(X), atol=predict_atol)
 
 
-def test_varpro_with_active_output_bounds_ends_in_the_full_space_nlp(above_bound):
+@pytest.mark.parametrize(
+    ("method", "log_prefix"),
+    [("varpro", "variable projection ("), ("lm", "Levenberg–Marquardt (")],
+)
+def test_reduced_fit_with_active_output_bounds_ends_in_the_full_space_nlp(
+    above_bound, method, log_prefix
+):
     X, U = above_bound
     messages = []
-    net = RBFNetwork(6, seed=0, max_iter=100, method="varpro").fit(X, U, log=messages.append)
+    net = RBFNetwork(6, seed=0, max_iter=100, method=method).fit(X, U, log=messages.append)
     rep = net.fit_report_
-    _assert_feasible(net, X, U)
-    assert rep.method == "varpro+full" and rep.hessian == "least-squares"
+    assert_feasible(net, X, U)
+    assert rep.method == f"{method}+full" and rep.solver == "ipopt"
+    assert rep.hessian == "least-squares"
     assert rep.n_constraint_samples > 0
-    assert any(
-        m.startswith("variable projection (") and "the output bounds are violated" in m
-        for m in messages
-    )
+    assert any(m.startswith(log_prefix) and "the output bounds are violated" in m for m in messages)
 
 
 def test_continuation_fits_a_subset_first_then_every_sample(small):

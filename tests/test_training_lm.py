@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from rbf_cases import known_network, random_features
+from rbf_cases import assert_feasible, known_network, random_features
 
-from piezo_opt.rbf.core import pack_theta, rbf_forward
+from piezo_opt.rbf.core import rbf_forward
 from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.problem import FitProblem, FitSettings
@@ -25,14 +25,6 @@ def lm_fit(small):
     seen = []
     net = RBFNetwork(9, seed=0, method="lm").fit(X, U, progress=lambda k, f: seen.append((k, f)))
     return net, seen
-
-
-def _assert_feasible(net, X, U):
-    un = net.predict(X)
-    rep = net.fit_report_
-    assert un.min() >= -1e-6 and un.max() <= 10 + 1e-6
-    assert rep.max_violation_v <= 1e-6
-    assert rep.sse == pytest.approx(np.sum((U - un) ** 2), rel=1e-9)
 
 
 def _augmented_residual(problem, p):
@@ -83,7 +75,7 @@ def test_lm_fit_meets_the_bounds_and_reports_honestly(lm_fit, small):
     assert rep.n_constraint_samples == 0 and rep.feasibility_step is None
     assert "levenberg-marquardt (reduced problem): " in rep.summary()
     assert rep.iterations == seen[-1][0]
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
     assert np.all(net.widths_ >= 0.05) and np.all(net.widths_ <= 2.0)
     # the noise floor: 400 samples of 10 mV noise give an SSE of about 0.04 V²
     assert rep.sse < 0.06
@@ -117,36 +109,6 @@ def test_lm_is_deterministic_with_continuation():
     assert not np.array_equal(other.theta_, fits[0].theta_)
 
 
-def test_lm_and_full_space_reach_the_same_sse_from_the_same_start():
-    # a 4-node network plus 10 mV noise, started at its parameters: one basin for both
-    X = random_features(300, seed=1)
-    scaler = FeatureScaler.from_data(X)
-    truth = known_network(4, seed=1)
-    U = rbf_forward(scaler.transform(X), *truth)
-    U = U + np.random.default_rng(1).normal(0.0, 0.01, U.size)
-    start = RBFNetwork.from_theta(pack_theta(*truth), scaler, n_hidden=4)
-    fits = {m: RBFNetwork(4, method=m).fit(X, U, init=start) for m in ("lm", "full")}
-    full, lm = fits["full"].fit_report_, fits["lm"].fit_report_
-    assert full.converged and lm.converged and lm.method == "lm"
-    assert lm.sse == pytest.approx(full.sse, rel=1e-6)
-    np.testing.assert_allclose(fits["lm"].predict(X), fits["full"].predict(X), atol=1e-5)
-
-
-def test_lm_with_active_output_bounds_ends_in_the_full_space_nlp():
-    X = random_features(250, seed=4)
-    U = 1.0 + 11.0 * (X[:, 0] - 10) / 80  # up to 12 V, above the 10 V bound
-    messages = []
-    net = RBFNetwork(6, seed=0, max_iter=100, method="lm").fit(X, U, log=messages.append)
-    rep = net.fit_report_
-    _assert_feasible(net, X, U)
-    assert rep.method == "lm+full" and rep.solver == "ipopt" and rep.hessian == "least-squares"
-    assert rep.n_constraint_samples > 0
-    assert any(
-        m.startswith("Levenberg–Marquardt (") and "the output bounds are violated" in m
-        for m in messages
-    )
-
-
 def test_keyboard_interrupt_in_lm_keeps_a_feasible_model(small):
     X, U = small
 
@@ -160,7 +122,7 @@ def test_keyboard_interrupt_in_lm_keeps_a_feasible_model(small):
     rep = net.fit_report_
     assert info.value.network is net and rep.status == "interrupted" and not rep.success
     assert rep.iterations == 4
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
 
 
 def test_lm_passes_on_an_error_raised_by_progress(small):
@@ -195,4 +157,4 @@ def test_lm_keeps_active_width_bounds(small):
     assert np.any(net.widths_ == 0.5)
     short = RBFNetwork(9, seed=0, method="lm", width_bounds=(0.3, 0.5), max_iter=2).fit(X, U)
     assert rep.sse < short.fit_report_.sse
-    _assert_feasible(net, X, U)
+    assert_feasible(net, X, U)
