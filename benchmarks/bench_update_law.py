@@ -315,40 +315,35 @@ void rbf_exps(const rbf_real* a, rbf_real* out) {
 """
 
 
+def _build_dir(workdir: Path, tag: str, precision: str, flags: list[str]) -> Path:
+    """The folder of one executable: its kind, precision and flags in the name (unique)."""
+    return workdir / f"{tag}_{precision}_{'_'.join(f.strip('-') for f in flags)}"
+
+
+def _link(out: Path, name: str, sources: list[str], flags: list[str], defs: list[str]) -> Path:
+    """Compile ``sources`` (file names in ``out``) into the static executable ``out/name``."""
+    exe = out / name
+    cmd = ["gcc", *flags, *defs, "-I", str(out), "-o", str(exe)]
+    subprocess.run([*cmd, *(str(out / f) for f in sources), "-lm"], check=True)
+    return exe
+
+
 def _c_exp_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
     """Compile the J-exponentials reference with its timing harness; return the executable."""
-    out = workdir / f"exp_{precision}_{'_'.join(f.strip('-') for f in flags)}"
+    out = _build_dir(workdir, "exp", precision, flags)
     codegen.generate(out, n_hidden=J, precision=precision)
     (out / "bench_exp.c").write_text(HARNESS_EXP % {})
     (out / "exps.c").write_text(EXPS_C)
-    exe = out / "bench_exp"
     defs = ["-DRBF_FLOAT_MATH"] if precision == "float" else []
-    cmd = ["gcc", *flags, *defs, "-I", str(out), "-o", str(exe)]
-    subprocess.run([*cmd, str(out / "bench_exp.c"), str(out / "exps.c"), "-lm"], check=True)
-    return exe
+    return _link(out, "bench_exp", ["bench_exp.c", "exps.c"], flags, defs)
 
 
 def _c_ff_harness(workdir: Path, precision: str, flags: list[str]) -> Path:
     """Compile the feedforward with its timing harness; return the executable."""
-    out = workdir / f"ff_{precision}"
+    out = _build_dir(workdir, "ff", precision, flags)
     codegen.generate(out, n_hidden=J, precision=precision)
     (out / "bench_ff.c").write_text(HARNESS_FF % {})
-    exe = out / "bench_ff"
-    subprocess.run(
-        [
-            "gcc",
-            *flags,
-            "-I",
-            str(out),
-            "-o",
-            str(exe),
-            str(out / "bench_ff.c"),
-            str(out / "rbf_feedforward.c"),
-            "-lm",
-        ],
-        check=True,
-    )
-    return exe
+    return _link(out, "bench_ff", ["bench_ff.c", "rbf_feedforward.c"], flags, [])
 
 
 def memory_model(n_hidden: int) -> MemoryRBFNetwork:
@@ -374,13 +369,10 @@ def memory_model(n_hidden: int) -> MemoryRBFNetwork:
 
 def _c_mem_harness(workdir: Path, precision: str, flags: list[str], n_hidden: int) -> Path:
     """Compile the memory feedforward with its timing harness; return the executable."""
-    out = workdir / f"mem{n_hidden}_{precision}"
+    out = _build_dir(workdir, f"mem{n_hidden}", precision, flags)
     codegen.generate(out, precision=precision, model=memory_model(n_hidden))
     (out / "bench_mem.c").write_text(HARNESS_MEM % {})
-    exe = out / "bench_mem"
-    src = [str(out / "bench_mem.c"), str(out / "memory_feedforward.c")]
-    subprocess.run(["gcc", *flags, "-I", str(out), "-o", str(exe), *src, "-lm"], check=True)
-    return exe
+    return _link(out, "bench_mem", ["bench_mem.c", "memory_feedforward.c"], flags, [])
 
 
 def _casadi_as_written(out: Path, precision: str) -> None:
@@ -554,8 +546,7 @@ def _c_harness(
 ) -> Path:
     """Generate the code (``kind``: the generator's, CasADi as written, CasADi ``map`` or
     hand-written loops), compile it with the timing harness; return the executable."""
-    tag = ("_so" if shared else "") + ("" if kind == "update" else f"_{kind}")
-    out = workdir / f"{precision}{tag}_{'_'.join(f.strip('-') for f in flags)}"
+    out = _build_dir(workdir, kind + ("_so" if shared else ""), precision, flags)
     codegen.generate(out, n_hidden=J, precision=precision)
     sizes = _replace_update(out, kind, precision)
     src = HARNESS % {
@@ -564,24 +555,18 @@ def _c_harness(
         **sizes,
     }
     (out / "bench.c").write_text(src)
-    exe = out / "bench"
     defs = ["-DRBF_FLOAT_MATH"] if precision == "float" and kind == "hand" else []
+    if not shared:
+        return _link(out, "bench", ["bench.c", "rbf_update.c"], flags, defs)
+    exe, lib = out / "bench", out / "librbf_update.so"
     cc = ["gcc", *flags, *defs, "-I", str(out)]
-    if shared:
-        lib = out / "librbf_update.so"
-        subprocess.run(
-            [*cc, "-fPIC", "-shared", "-o", str(lib), str(out / "rbf_update.c"), "-lm"],
-            check=True,
-        )
-        subprocess.run(
-            [*cc, "-o", str(exe), str(out / "bench.c"), str(lib), f"-Wl,-rpath,{out}", "-lm"],
-            check=True,
-        )
-    else:
-        subprocess.run(
-            [*cc, "-o", str(exe), str(out / "bench.c"), str(out / "rbf_update.c"), "-lm"],
-            check=True,
-        )
+    subprocess.run(
+        [*cc, "-fPIC", "-shared", "-o", str(lib), str(out / "rbf_update.c"), "-lm"], check=True
+    )
+    subprocess.run(
+        [*cc, "-o", str(exe), str(out / "bench.c"), str(lib), f"-Wl,-rpath,{out}", "-lm"],
+        check=True,
+    )
     return exe
 
 
