@@ -45,8 +45,8 @@ import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Hashable
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Hashable, Mapping
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -219,6 +219,44 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
         )
         entry = cache[int(workers)] = (pool, started_with)
     return entry[0]
+
+
+def run_tasks(
+    fn: Callable[..., Any],
+    tasks: Mapping[Any, tuple[Any, ...]],
+    workers: int,
+    done: Callable[[Any, Any], None] | None = None,
+) -> dict[Any, Any]:
+    """Run ``fn(*args)`` for every ``key: args`` of ``tasks``; return the results by key.
+
+    With ``workers`` = 1 the calls run here, in the order of ``tasks``; with more they are
+    submitted in that order to :func:`worker_pool` (``fn`` and the arguments are pickled
+    to it), and a call that cannot run there (an object a spawned process cannot unpickle,
+    a broken pool) or fails there is run here, as one worker would. ``done(key, result)``
+    after each call, as they finish.
+    """
+    results: dict[Any, Any] = {}
+    if workers == 1:
+        for key, args in tasks.items():
+            results[key] = fn(*args)
+            if done is not None:
+                done(key, results[key])
+        return results
+    pool = worker_pool(workers)
+    futures = {pool.submit(fn, *args): key for key, args in tasks.items()}
+    try:
+        for fut in as_completed(futures):
+            key = futures[fut]
+            try:
+                results[key] = fut.result()
+            except Exception:
+                results[key] = fn(*tasks[key])
+            if done is not None:
+                done(key, results[key])
+    finally:
+        for fut in futures:
+            fut.cancel()
+    return results
 
 
 def _c_compiler() -> str | None:

@@ -194,3 +194,22 @@ def test_worker_count_and_the_shared_pool(monkeypatch, tmp_path):
     fresh = worker_pool(2)
     assert fresh is not pool and worker_pool(2) is fresh
     assert fresh.submit(math.sqrt, 9.0).result() == 3.0
+
+
+def _power(x, k):
+    return x**k
+
+
+def test_run_tasks_gives_results_by_key_here_and_in_the_pool():
+    from piezo_opt.compiled import run_tasks
+
+    tasks = {"a": (2, 3), "b": (3, 2), "c": (5, 1)}
+    seen = []
+    here = run_tasks(_power, tasks, 1, done=lambda k, r: seen.append((k, r)))
+    assert here == {"a": 8, "b": 9, "c": 5}
+    assert seen == [("a", 8), ("b", 9), ("c", 5)]  # here: in the order given
+    seen.clear()
+    assert run_tasks(_power, tasks, 2, done=lambda k, r: seen.append((k, r))) == here
+    assert sorted(seen) == sorted(here.items())
+    # a call the pool cannot take (a lambda does not pickle) runs here, same result
+    assert run_tasks(lambda x, k: x**k, tasks, 2) == here

@@ -32,7 +32,7 @@ import casadi as ca
 import numpy as np
 
 from piezo_opt.blas import single_threaded_blas
-from piezo_opt.compiled import worker_count, worker_pool
+from piezo_opt.compiled import run_tasks, worker_count
 from piezo_opt.io import load_json, write_json
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.hysteresis import play_update
@@ -632,25 +632,11 @@ def _run_folds(
 ) -> dict[tuple[int, int], tuple[float, float]]:
     """Every fold ``(j, g)`` of ``tasks``, here or in the worker pool, by key."""
     n = worker_count(workers, len(tasks))
-    if n == 1:
-        return {(j, g): _memory_fold(trajs, tabs, j, g, track, params) for j, g in tasks}
-    pool = worker_pool(n)
-    # the largest residuals first: the longest fits, so the processes finish together
-    order = sorted(tasks, key=lambda t: -t[0])
-    futures = {t: pool.submit(_memory_fold, trajs, tabs, *t, track, params) for t in order}
-    results = {}
-    try:
-        for t in tasks:
-            try:
-                results[t] = futures[t].result()
-            except Exception:
-                # not runnable there (an object the process cannot unpickle, a broken
-                # pool) or failing: run it here, as one worker would
-                results[t] = _memory_fold(trajs, tabs, *t, track, params)
-    finally:
-        for fut in futures.values():
-            fut.cancel()
-    return results
+    # in the pool the largest residuals first (the longest fits: the processes finish
+    # together); here in the order given
+    order = list(tasks) if n == 1 else sorted(tasks, key=lambda t: -t[0])
+    calls = {t: (trajs, tabs, *t, track, params) for t in order}
+    return run_tasks(_memory_fold, calls, n)
 
 
 class MemoryRBFNetwork:

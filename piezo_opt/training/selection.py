@@ -24,14 +24,13 @@ import io
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
 from piezo_opt.blas import single_threaded_blas
-from piezo_opt.compiled import worker_count, worker_pool
+from piezo_opt.compiled import run_tasks, worker_count
 from piezo_opt.io import atomic_write
 from piezo_opt.rbf.core import check_features, check_targets, rbf_forward, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
@@ -469,30 +468,12 @@ class _FoldRunner:
         done: Callable[[Any, _Fit], None],
     ) -> dict[Any, _Fit]:
         """Fit every task ``key: (val_idx, settings)``; ``done(key, fit)`` as each finishes."""
-        fits: dict[Any, _Fit] = {}
-        if self.workers == 1:
-            for key, (val_idx, settings) in tasks.items():
-                fits[key] = _fit_fold(X, U, val_idx, settings, compress)
-                done(key, fits[key])
-            return fits
-        pool = worker_pool(self.workers)
-        order = sorted(tasks, key=lambda k: -tasks[k][1].n_hidden)
-        futures = {
-            pool.submit(_fit_fold, X, U, tasks[k][0], tasks[k][1], compress): k for k in order
-        }
-        try:
-            for fut in as_completed(futures):
-                key = futures[fut]
-                try:
-                    fits[key] = fut.result()
-                except Exception:
-                    # a pool that broke, or a fit that failed there: fit it here
-                    fits[key] = _fit_fold(X, U, tasks[key][0], tasks[key][1], compress)
-                done(key, fits[key])
-        finally:
-            for fut in futures:
-                fut.cancel()
-        return fits
+        # in the pool the fits with the most nodes first; here in the order given
+        order = list(tasks)
+        if self.workers > 1:
+            order.sort(key=lambda k: -tasks[k][1].n_hidden)
+        calls = {k: (X, U, tasks[k][0], tasks[k][1], compress) for k in order}
+        return run_tasks(_fit_fold, calls, self.workers, done)
 
 
 def _fit_fold(
