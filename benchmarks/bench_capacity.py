@@ -35,9 +35,9 @@ from piezo_opt.control.loop_design import design_for_plant
 from piezo_opt.io import write_json
 from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.refined import held_out_tracking, refined_training_data
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.studies.reproduce import reference_sine
 from piezo_opt.training.selection import CAPACITY_CANDIDATES, interior_groups, select_capacity
 

@@ -48,8 +48,9 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.io import write_json
+from piezo_opt.metrics import geometric_mean
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.studies.generalisation import check_trajectories, unseen_trajectories
 from piezo_opt.studies.reproduce import prepare, settled_periods, table3_reference
 from piezo_opt.training import solve
@@ -90,13 +91,7 @@ def evaluate(ctx: Any, ff: Any, refs: list[tuple[str, Any]]) -> dict[str, Any]:
         ).e_rms_um
         for key, c in refs
     }
-    return {"table3_e_rms_um": t3, "e_rms_um": gen, "gmean_um": gmean(gen.values())}
-
-
-def gmean(values: Any) -> float:
-    """Geometric mean."""
-    v = np.asarray(list(values), dtype=float)
-    return float(np.exp(np.mean(np.log(v))))
+    return {"table3_e_rms_um": t3, "e_rms_um": gen, "gmean_um": geometric_mean(list(gen.values()))}
 
 
 def objective(net: RBFNetwork) -> float:

@@ -52,9 +52,9 @@ import numpy as np
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import read_json, write_json
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 from piezo_opt.training.gradient_descent import DEFAULT_LEARNING_RATES, fit_gradient_descent

@@ -84,9 +84,9 @@ from piezo_opt.learning.law import (
     unguarded_update_law,
     update_law,
 )
+from piezo_opt.models.memory import MEMORY_FRACTIONS, MemoryRBFNetwork
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ
-from piezo_opt.rbf.memory import MEMORY_FRACTIONS, MemoryRBFNetwork
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 

@@ -28,11 +28,11 @@ from IPython.display import Image, display
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.plant.characterise import hysteresis_loop
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.loop import plot_loop
 from piezo_opt.plotting.tracking import plot_tracking
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 

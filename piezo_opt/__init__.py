@@ -36,7 +36,7 @@ _EXPORTS = {
     "PIDGains": "piezo_opt.control.pid",
     "PiezoStage": "piezo_opt.plant.stage",
     "Plant": "piezo_opt.plant.protocol",
-    "RBFNetwork": "piezo_opt.rbf.network",
+    "RBFNetwork": "piezo_opt.models.network",
     "RunToRunLearner": "piezo_opt.learning.learner",
     "StageParams": "piezo_opt.plant.stage",
     "StageVariation": "piezo_opt.plant.variation",
@@ -87,10 +87,10 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from piezo_opt.control.pid import DiscretePID, PIDGains
     from piezo_opt.learning.convergence import convergence_check
     from piezo_opt.learning.learner import RunToRunLearner
+    from piezo_opt.models.network import RBFNetwork
     from piezo_opt.plant.protocol import FunctionPlant, Plant
     from piezo_opt.plant.stage import PiezoStage, StageParams
     from piezo_opt.plant.variation import StageVariation
-    from piezo_opt.rbf.network import RBFNetwork
     from piezo_opt.signals.trajectories import Trajectory, polynomial, sine
     from piezo_opt.studies.reproduce import run_reproduce
     from piezo_opt.training.dataset import Dataset

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 
 from piezo_opt.signals.trajectories import Trajectory
 
-__all__ = ["e_max", "e_rms", "window_mask"]
+__all__ = ["e_max", "e_rms", "geometric_mean", "window_mask"]
 
 
 def e_max(e: np.ndarray) -> float:
@@ -17,6 +20,16 @@ def e_max(e: np.ndarray) -> float:
 def e_rms(e: np.ndarray) -> float:
     """Root-mean-square error, ``sqrt(mean(e²))`` (same unit as ``e``, µm)."""
     return float(np.sqrt(np.mean(np.square(e))))
+
+
+def geometric_mean(values: Sequence[float]) -> float:
+    """Geometric mean of positive errors (their unit); inf if any is not finite and > 0.
+
+    The score of a set of references whose errors differ in scale: each counts the same.
+    """
+    v = np.asarray(values, dtype=float)
+    ok = v.size > 0 and np.all(np.isfinite(v)) and np.all(v > 0)
+    return float(np.exp(np.mean(np.log(v)))) if ok else math.inf
 
 
 def window_mask(

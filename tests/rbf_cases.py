@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.models.network import RBFNetwork
 
 
 def random_features(n, seed=0):

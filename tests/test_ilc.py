@@ -23,9 +23,9 @@ from piezo_opt.learning.ilc import (
     tile_period,
 )
 from piezo_opt.learning.learner import hidden_candidates
+from piezo_opt.models.memory import MemoryRBFNetwork, MemoryTail
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.rbf.memory import MemoryRBFNetwork, MemoryTail
 from piezo_opt.signals import trajectories
 
 

@@ -5,16 +5,16 @@ import json
 import numpy as np
 import pytest
 
-from piezo_opt.rbf.memory import (
+from piezo_opt.models.memory import (
     MEMORY_FRACTIONS,
     MemoryRBFNetwork,
     MemoryTail,
     memory_thresholds,
     play_features,
     residual_samples,
-    select_memory_capacity,
 )
-from piezo_opt.rbf.network import NotFittedError
+from piezo_opt.models.network import NotFittedError
+from piezo_opt.models.selection import select_memory_capacity
 from piezo_opt.signals import trajectories
 
 FS = 10_000.0

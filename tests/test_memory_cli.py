@@ -18,7 +18,7 @@ from piezo_opt.learning.tables import (
     read_reference_csv,
     table_trajectory,
 )
-from piezo_opt.rbf.memory import MemoryRBFNetwork
+from piezo_opt.models.memory import MemoryRBFNetwork
 from piezo_opt.signals import trajectories
 
 TRAIN_HZ = (10.0, 50.0, 100.0)

@@ -12,7 +12,7 @@ from cortex_m import each_target, needs_arm_gcc, soft_float_double, undefined_sy
 from piezo_opt import codegen
 from piezo_opt.cli.codegen import register as register_codegen
 from piezo_opt.learning.law import scaling_vector
-from piezo_opt.rbf.memory import MemoryRBFNetwork, tail_step_function
+from piezo_opt.models.memory import MemoryRBFNetwork, tail_step_function
 from piezo_opt.signals import trajectories
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from rbf_cases import known_network, network_from, random_features
 
+from piezo_opt.models.network import NotFittedError, RBFNetwork
 from piezo_opt.rbf.core import pack_theta, rbf_forward, unpack_theta
-from piezo_opt.rbf.network import NotFittedError, RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 from piezo_opt.training.problem import residual_jacobian_function

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from piezo_opt.cli import main
-from piezo_opt.rbf.memory import MemoryRBFNetwork
-from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.models.memory import MemoryRBFNetwork
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.studies import reproduce as rp
 
 USER_PLANT = '''

@@ -5,7 +5,7 @@ import pytest
 
 from piezo_opt.cli import main
 from piezo_opt.io import read_run_csv
-from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.sampling import JITTER_RTOL, SampleClock
 from piezo_opt.signals import trajectories
 from piezo_opt.training.dataset import Dataset

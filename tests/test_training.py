@@ -12,9 +12,9 @@ from piezo_opt.cli.train import register as register_train
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import RecordedRun, write_run_csv
+from piezo_opt.models.network import NotFittedError, RBFNetwork
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, rbf_forward
-from piezo_opt.rbf.network import NotFittedError, RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 from piezo_opt.training.gradient_descent import (
@@ -699,7 +699,7 @@ def test_an_error_in_progress_is_raised_again(small):
 
 
 def test_cli_train_on_ctrl_c_saves_the_model_and_exits_130(recorded, tmp_path, capsys, monkeypatch):
-    from piezo_opt.training import recorded as recorded_module
+    from piezo_opt.models import recorded as recorded_module
 
     def printer(stream):
         def show(k, f):

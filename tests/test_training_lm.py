@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from rbf_cases import assert_feasible, known_network, random_features
 
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.rbf.core import rbf_forward
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.problem import FitProblem, FitSettings
 from piezo_opt.training.solve import FitInterrupted, fit_nlp

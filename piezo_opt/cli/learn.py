@@ -14,9 +14,9 @@ from piezo_opt.learning.recorded import (
     learn_from_recorded,
     write_feedforward_csv,
 )
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.rbf.network import RBFNetwork
 
 __all__ = [
     "register",

@@ -1,6 +1,6 @@
 """``piezo-opt memory``: fit the memory feedforward to feedforward tables, play it on a reference.
 
-``memory fit`` fits :class:`~piezo_opt.rbf.memory.MemoryRBFNetwork` to tables written by
+``memory fit`` fits :class:`~piezo_opt.models.memory.MemoryRBFNetwork` to tables written by
 ``piezo-opt learn --table`` (one period of a periodic reference each, e.g. the tables a
 learning loop on the stage converged to) and saves it as JSON; ``memory play`` writes the
 table of one period of another reference that a controller plays (``t_s,r_um,u_ff_v``).
@@ -23,7 +23,7 @@ from piezo_opt.learning.tables import (
     read_reference_csv,
     write_memory_table_csv,
 )
-from piezo_opt.rbf.memory import MemoryRBFNetwork
+from piezo_opt.models.memory import MemoryRBFNetwork
 
 __all__ = [
     "register",

@@ -1,7 +1,7 @@
 """``piezo-opt train``: fit the RBF feedforward network offline from recorded runs.
 
-The fit is :func:`piezo_opt.training.recorded.fit_recorded_runs`; the model is saved as
-JSON (:meth:`~piezo_opt.rbf.network.RBFNetwork.save`; read it back with
+The fit is :func:`piezo_opt.models.recorded.fit_recorded_runs`; the model is saved as
+JSON (:meth:`~piezo_opt.models.network.RBFNetwork.save`; read it back with
 ``RBFNetwork.load``).
 """
 
@@ -12,9 +12,9 @@ import sys
 from typing import Any
 
 from piezo_opt.cli.argtypes import positive_int
+from piezo_opt.models.recorded import fit_recorded_runs
 from piezo_opt.training.dataset import FEATURE_SOURCES
 from piezo_opt.training.problem import HESSIANS
-from piezo_opt.training.recorded import fit_recorded_runs
 from piezo_opt.training.solve import FitInterrupted
 
 __all__ = [

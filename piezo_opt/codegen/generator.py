@@ -11,7 +11,7 @@ Three separate steps, in the style of acados:
   bounds, precision), ``rbf_params.h`` (the trained θ and feature scaling of a model as C
   initialisers, or demo values without a model), ``main_example.c``, a ``Makefile``, a
   ``CMakeLists.txt``, a ``README.md`` for the embedded engineer and ``manifest.json``;
-  for a memory model (:class:`~piezo_opt.rbf.memory.MemoryRBFNetwork`) also
+  for a memory model (:class:`~piezo_opt.models.memory.MemoryRBFNetwork`) also
   ``memory_feedforward.c/.h`` (one sample of its feedforward, the play states in and out:
   :func:`memory_feedforward_function`), ``memory_params.h`` and ``memory_example.c``;
 * :func:`build` compiles them with the system C compiler (``make`` when present, else
@@ -56,9 +56,9 @@ from piezo_opt.learning.law import (
     scaling_vector,
     unguarded_update_law,
 )
+from piezo_opt.models.memory import MemoryRBFNetwork, tail_step_function
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.rbf.core import N_FEATURES, rbf_forward, unpack_theta
-from piezo_opt.rbf.memory import MemoryRBFNetwork, tail_step_function
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 
@@ -494,7 +494,7 @@ def memory_feedforward_function(
 ) -> ca.Function:
     """One sample of :meth:`MemoryRBFNetwork.feedforward`, its parameters as inputs.
 
-    The tail (:func:`~piezo_opt.rbf.memory.tail_step_function`) plus, for ``n_hidden`` > 0,
+    The tail (:func:`~piezo_opt.models.memory.tail_step_function`) plus, for ``n_hidden`` > 0,
     the residual network on the same raw features: the scaling and compression of
     :func:`~piezo_opt.learning.law.feedforward_function` and the network output U_n of
     eqs. 3 and 7, **not** saturated on its own (as ``MemoryRBFNetwork.predict``); the sum

@@ -70,8 +70,8 @@ from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
 from piezo_opt.io import json_ready
 from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, learning_gains
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
 __all__ = [

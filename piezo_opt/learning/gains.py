@@ -60,12 +60,12 @@ import numpy as np
 
 from piezo_opt.io import json_ready
 from piezo_opt.learning.law import auto_rates
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.rbf.core import (
     N_FEATURES,
     network_jacobian,
     per_group,
 )
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.training.dataset import learning_samples
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 

@@ -43,6 +43,8 @@ from piezo_opt.learning.law import (
     run_update_parts,
     update_law,
 )
+from piezo_opt.models.memory import MemoryRBFNetwork, MemoryTail
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import input_range_v
 from piezo_opt.rbf.core import (
@@ -52,8 +54,6 @@ from piezo_opt.rbf.core import (
     theta_slices,
     unpack_theta,
 )
-from piezo_opt.rbf.memory import MemoryRBFNetwork, MemoryTail
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.dataset import Dataset
 from piezo_opt.training.init import initial_theta
@@ -370,7 +370,7 @@ class RunToRunLearner:
         there was neither a start network nor a learning run. With ``base`` the residual.
     feedforward_ : RBFNetwork, MemoryRBFNetwork or None
         What the session's feedforward is: ``network_``, or with ``base`` the
-        :class:`~piezo_opt.rbf.memory.MemoryRBFNetwork` of ``base`` and ``network_``.
+        :class:`~piezo_opt.models.memory.MemoryRBFNetwork` of ``base`` and ``network_``.
     curve_ : LearningCurve
         The learning curve of the last session.
     last_result_ : TrackingResult

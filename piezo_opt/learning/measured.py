@@ -21,7 +21,7 @@ from piezo_opt.io import json_ready
 from piezo_opt.learning.convergence import ConvergenceCheck, convergence_check
 from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, _two_sided
 from piezo_opt.learning.learner import RunToRunLearner
-from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive
 
 __all__ = [

@@ -40,8 +40,8 @@ from piezo_opt.io import (
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter
 from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import U_RANGE_V
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [

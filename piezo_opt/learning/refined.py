@@ -22,7 +22,7 @@ import numpy as np
 from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, period_samples
-from piezo_opt.rbf.network import RBFNetwork
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.training.dataset import FEATURE_SOURCES, Dataset, period_phases
 from piezo_opt.validation import positive_int
 
@@ -252,7 +252,7 @@ def held_out_tracking(
     """Return the run-1 e_rms (µm) of networks on the trajectories they were not fitted to.
 
     For each trajectory ``i`` (group ``i`` of ``data.groups``), an
-    :class:`~piezo_opt.rbf.network.RBFNetwork` with ``network_params`` is fitted to the
+    :class:`~piezo_opt.models.network.RBFNetwork` with ``network_params`` is fitted to the
     samples of the other groups and run once on trajectory ``i`` with ``feedback``: the
     closed-loop confirmation of a leave-one-trajectory-out cross-validation.
 
@@ -271,7 +271,7 @@ def held_out_tracking(
     seed : int, optional
         Noise seed of the runs.
     **network_params
-        Hyper-parameters of :class:`~piezo_opt.rbf.network.RBFNetwork` (``n_hidden``,
+        Hyper-parameters of :class:`~piezo_opt.models.network.RBFNetwork` (``n_hidden``,
         ``compress``, ``max_iter``, …).
 
     Returns

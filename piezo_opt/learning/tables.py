@@ -3,7 +3,7 @@
 A feedforward table is one period of a periodic reference and its feedforward, as
 ``piezo-opt learn --table`` writes it (``t_s, r_um, u_ff_v, u_target_v``; a table a learning
 loop on a real stage has converged to). :func:`fit_memory_tables` fits the memory feedforward
-(:class:`~piezo_opt.rbf.memory.MemoryRBFNetwork`, docs/design.md §9) to a set of such tables;
+(:class:`~piezo_opt.models.memory.MemoryRBFNetwork`, docs/design.md §9) to a set of such tables;
 :func:`memory_feedforward_table` evaluates it on one period of another reference and returns
 the table a controller plays. Both build the reference's features by spectral differentiation
 of the period (:func:`~piezo_opt.learning.recorded.periodic_features`) and run the play
@@ -22,7 +22,7 @@ import numpy as np
 
 from piezo_opt.io import csv_number, write_table_csv
 from piezo_opt.learning.recorded import FEEDFORWARD_COLUMNS, periodic_features
-from piezo_opt.rbf.memory import MemoryRBFNetwork
+from piezo_opt.models.memory import MemoryRBFNetwork
 from piezo_opt.sampling import JITTER_RTOL, SampleClock
 from piezo_opt.signals.trajectories import Trajectory
 from piezo_opt.validation import finite_array, positive_int
@@ -132,7 +132,7 @@ def fit_memory_tables(
     names : sequence of str, optional
         Names of the tables, for messages.
     **params
-        :class:`~piezo_opt.rbf.memory.MemoryRBFNetwork` hyper-parameters (``n_hidden``
+        :class:`~piezo_opt.models.memory.MemoryRBFNetwork` hyper-parameters (``n_hidden``
         default 0: the tail alone; ``samples_per_trajectory``, ``max_iter``, …).
 
     Returns

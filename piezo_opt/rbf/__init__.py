@@ -2,8 +2,8 @@
 
 :mod:`~piezo_opt.rbf.core` holds the forward pass (eqs. 3 and 7), the θ layout and the
 Jacobian; :mod:`~piezo_opt.rbf.scaler` the feature scaling. The estimator
-:class:`~piezo_opt.rbf.network.RBFNetwork` sits above :mod:`piezo_opt.training` and is
-imported from :mod:`piezo_opt.rbf.network` (docs/design.md §2).
+:class:`~piezo_opt.models.network.RBFNetwork` sits above :mod:`piezo_opt.training` and is
+imported from :mod:`piezo_opt.models.network` (docs/design.md §2).
 """
 
 from piezo_opt.rbf.core import (

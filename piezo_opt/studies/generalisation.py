@@ -8,7 +8,7 @@ training (:func:`unseen_trajectories`), beside the other controllers:
 * ``IFF+FB`` — the identified inverse MPI feedforward with the PID (its model never saw these
   references either);
 * ``OfflineRBFNN+FB`` — the offline network as feedforward with the PID;
-* ``OfflineMemoryFF+FB`` — the memory feedforward (:mod:`piezo_opt.rbf.memory`: a linear
+* ``OfflineMemoryFF+FB`` — the memory feedforward (:mod:`piezo_opt.models.memory`: a linear
   tail over play operators of the reference plus a residual network), when the study has one;
 * ``ILC+FB`` — plain periodic ILC (:class:`~piezo_opt.learning.ilc.PeriodicILC`): at run 1 it
   has never run the reference, its feedforward is zero and it *is* the PID (reported as such);
@@ -84,7 +84,7 @@ CHECK_RASTER_LINE_RATE_HZ = 25.0
 #: Scored fraction of each raster line (the turnarounds are left out).
 LINE_FRACTION = 0.8
 
-#: Row of the memory feedforward (:mod:`piezo_opt.rbf.memory`).
+#: Row of the memory feedforward (:mod:`piezo_opt.models.memory`).
 MEMORY_ROW = "OfflineMemoryFF+FB"
 
 #: Controllers of the table, in order; ``ILC+FB`` is at run 1, the learned ILC is its own row;
@@ -353,7 +353,7 @@ def check_trajectories(
 ) -> tuple[list[UnseenCase], dict[str, str]]:
     """Return a second set of unseen references, for a check no design choice has seen.
 
-    The memory feedforward's basis (:mod:`piezo_opt.rbf.memory`) was chosen while looking at
+    The memory feedforward's basis (:mod:`piezo_opt.models.memory`) was chosen while looking at
     :func:`unseen_trajectories`; this set was fixed before anything was measured on it and
     is used to choose nothing:
 

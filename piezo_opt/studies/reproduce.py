@@ -12,7 +12,7 @@ Every controller is a feedforward plus the designed feedback loop, run through
   scaling chosen by cross-validation on held-out trajectories
   (:func:`~piezo_opt.training.selection.select_capacity`), with the PID;
 * ``OfflineRBFNN(4-15-1)+FB`` — the paper's 15-node size fitted to the same data, with the PID;
-* ``OfflineMemoryFF+FB`` — the memory feedforward (:mod:`piezo_opt.rbf.memory`: a linear tail
+* ``OfflineMemoryFF+FB`` — the memory feedforward (:mod:`piezo_opt.models.memory`: a linear tail
   over play operators of the reference plus a residual network, its size chosen by the
   held-out closed-loop error) fitted to the same data, with the PID;
 * ``OnlineRBFNN+FB`` — a network learned run to run (filtered target, 10 runs; 4 in quick
@@ -58,13 +58,14 @@ from piezo_opt.learning.refined import (
     held_out_tracking,
     refined_training_data,
 )
+from piezo_opt.models.memory import MemoryRBFNetwork
+from piezo_opt.models.network import RBFNetwork
+from piezo_opt.models.selection import MEMORY_CANDIDATES, select_memory_capacity
 from piezo_opt.paper import PAPER_TABLE3, REFERENCE_RANGE_UM, TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.protocol import Plant, as_plant, input_range_v, reference_range_um
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
-from piezo_opt.rbf.memory import MEMORY_CANDIDATES, MemoryRBFNetwork, select_memory_capacity
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.generalisation import (
     MEMORY_ROW,
@@ -194,7 +195,7 @@ class ReproduceSettings:
         Periods of the trajectories of Figs. 8 and 9.
     memory_candidates : tuple of int
         Residual node counts of the memory feedforward's cross-validation (0: its tail
-        alone; :func:`~piezo_opt.rbf.memory.select_memory_capacity`).
+        alone; :func:`~piezo_opt.models.selection.select_memory_capacity`).
     online_hidden : tuple of int
         Candidate node counts of the network online learning re-fits on a trajectory
         (filtered target; the learner keeps the one whose least-squares fit costs the least
@@ -277,7 +278,7 @@ class StudyContext:
     memory_network : MemoryRBFNetwork or None
         The memory feedforward (a linear tail over play operators of the reference plus a
         residual network of the size chosen by held-out closed-loop error) fitted to the
-        same refined feedforward (:mod:`piezo_opt.rbf.memory`).
+        same refined feedforward (:mod:`piezo_opt.models.memory`).
     workers : int or None
         Processes for the independent fits and learning sessions (None: the CPUs the other
         processes leave idle, :func:`~piezo_opt.compiled.idle_cpus`); the results do not

@@ -56,6 +56,7 @@ from piezo_opt.learning.ilc import (
 )
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.learning.measured import predict_and_measure
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
@@ -64,7 +65,6 @@ from piezo_opt.plotting.robustness import (
     plot_error_vs_parameter,
     plot_online_recovery,
 )
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.reproduce import prepare, table3, table3_metrics
 from piezo_opt.sweep.journal import Case, code_fingerprint

@@ -383,7 +383,7 @@ def fit_gradient_descent(
     seed: int | None = None,
     progress: Callable[[int, float], None] | None = None,
 ) -> Any:
-    """Fit an :class:`~piezo_opt.rbf.network.RBFNetwork`'s settings by the paper's gradient descent.
+    """Fit an RBF network's settings by the paper's gradient descent.
 
     The counterpart of ``net.fit(X, U)`` (IPOPT): the same feature scaling, loss (with the
     network's λ), width bounds and initialisation, so the two can be compared from the same

@@ -67,7 +67,7 @@ class FitSettings:
         λ of eq. 15 per group (C, b, w); one value is used for every group.
     hessian : {'least-squares', 'gauss-newton', 'exact', 'limited-memory'}
         Hessian given to IPOPT in the full-space solve (see
-        :class:`~piezo_opt.rbf.network.RBFNetwork`).
+        :class:`~piezo_opt.models.network.RBFNetwork`).
     method : {'full', 'varpro', 'lm'}
         'full' (default): IPOPT over all of θ. 'varpro': IPOPT over the centres and widths
         with the weights solved exactly for each (variable projection, see

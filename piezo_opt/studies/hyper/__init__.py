@@ -4,8 +4,8 @@ The network has three hyper-parameters the paper leaves to the designer:
 
 * ``n_hidden`` — hidden nodes J, bounded by eq. 2 (7–17 in the paper's text);
 * ``lam`` — the regularisation λ of eq. 15 (dimensionless, on the sum ½ Σ e² in V²), used
-  both by the offline fit (:class:`~piezo_opt.rbf.network.RBFNetwork` ``regularization``, one value
-  for the three groups C, b, w) and by the online law
+  both by the offline fit (:class:`~piezo_opt.models.network.RBFNetwork` ``regularization``,
+  one value for the three groups C, b, w) and by the online law
   (:class:`~piezo_opt.learning.learner.RunToRunLearner` ``lam``);
 * ``step_fraction`` — the online learning rate η, expressed as the learner's step fraction
   α for ``eta="auto"``: η_g = α / L_g, L_g the largest eigenvalue of group g's block of the

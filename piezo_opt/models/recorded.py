@@ -4,7 +4,7 @@ Each file is a CSV as read by :func:`piezo_opt.io.read_run_csv` (columns ``t_s, 
 u_ff_v, u_fb_v, y_um``). The targets are the applied control U = u_ff + u_fb (V); the
 features are the reference's [r, v, a, jerk] (the paper) or those of the measured position
 (direct inverse learning), see :class:`piezo_opt.training.dataset.Dataset`. The network is
-fitted by IPOPT (:meth:`piezo_opt.rbf.network.RBFNetwork.fit`).
+fitted by IPOPT (:meth:`piezo_opt.models.network.RBFNetwork.fit`).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from collections.abc import Callable, Sequence
 from typing import TextIO
 
 from piezo_opt.io import read_run_csv
+from piezo_opt.models.network import RBFNetwork
 from piezo_opt.progress import task
-from piezo_opt.rbf.network import RBFNetwork
 from piezo_opt.training.dataset import Dataset
 
 __all__ = [
@@ -97,7 +97,7 @@ def fit_recorded_runs(
     max_iter : int, default 500
         IPOPT iteration limit.
     hessian : str, default 'least-squares'
-        Hessian given to IPOPT (one of :data:`piezo_opt.rbf.network.HESSIANS`).
+        Hessian given to IPOPT (one of :data:`piezo_opt.models.network.HESSIANS`).
     seed : int, default 0
         Initialisation seed.
     init : str or os.PathLike, optional
