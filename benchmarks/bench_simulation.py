@@ -34,12 +34,13 @@ import casadi as ca
 import numpy as np
 
 from piezo_opt import compiled as compiled_module
-from piezo_opt.closed_loop import _closed_loop_step, _compiled_runner, simulate
+from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import ChunkedRunner, _bind, compile_function
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
 from piezo_opt.plant import stage as stage_module
 from piezo_opt.plant.stage import PiezoStage, stage_step_function
+from piezo_opt.plant.whole_run import closed_loop_runner, closed_loop_step
 from piezo_opt.signals import trajectories
 
 TARGET_SAMPLES_PER_S = 10e6
@@ -101,7 +102,7 @@ def _libm_tanh_runner(fb_fun: ca.Function) -> ChunkedRunner:
     exp_form = stage_module.tanh_nonnegative
     stage_module.tanh_nonnegative = ca.tanh
     try:
-        return ChunkedRunner(_closed_loop_step(PiezoStage(seed=0), fb_fun))
+        return ChunkedRunner(closed_loop_step(PiezoStage(seed=0), fb_fun))
     finally:
         stage_module.tanh_nonnegative = exp_form
 
@@ -131,8 +132,8 @@ def main() -> None:
     build_s = time.perf_counter() - t0
 
     fb_fun = pid.casadi_function()
-    runner = _compiled_runner(stage, fb_fun)
-    step = _closed_loop_step(stage, fb_fun)
+    runner = closed_loop_runner(stage, fb_fun)
+    step = closed_loop_step(stage, fb_fun)
     w = np.column_stack([traj.r, np.zeros(n), np.random.default_rng(0).standard_normal(n)])
     x0 = np.concatenate([stage.x0, np.zeros(fb_fun.size1_in(0)), [0.0]])
     p = np.concatenate([stage.params.vector(), pid.params_vector()])

@@ -6,18 +6,15 @@ sample; ``y_initial_um`` before the first), forms ``e[k] = r[k] − y[k]``, the 
 applies it for one sample. Every controller of a study is a feedforward signal plus an
 optional feedback block run through this one function, so their numbers are comparable.
 
-On the built-in :class:`~piezo_opt.plant.stage.PiezoStage` the whole loop (feedforward signal,
+On a plant with a whole-run path (:class:`~piezo_opt.plant.protocol.WholeRunPlant`: the
+built-in :class:`~piezo_opt.plant.stage.PiezoStage`) the whole loop (feedforward signal,
 feedback law and stage) runs in one call of a compiled record loop
-(:class:`~piezo_opt.compiled.RecordLoop`); any other Plant runs in a Python step loop. Both
-give the same numbers on the built-in stage.
+(:mod:`piezo_opt.plant.whole_run`); any other Plant runs in a Python step loop. Both give the
+same numbers on the built-in stage.
 """
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import numbers
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -25,10 +22,15 @@ from typing import Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
-from piezo_opt.compiled import ChunkedRunner, memoize
 from piezo_opt.metrics import e_max, e_rms, window_mask
-from piezo_opt.plant.protocol import OpenLoopPlant, Plant, as_plant, input_range_v
-from piezo_opt.plant.stage import PiezoStage, check_signal
+from piezo_opt.plant.protocol import (
+    OpenLoopPlant,
+    Plant,
+    WholeRunPlant,
+    as_plant,
+    input_range_v,
+)
+from piezo_opt.plant.stage import check_signal
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = ["Feedback", "TrackingResult", "simulate"]
@@ -192,99 +194,6 @@ class _NoFeedback:
         )
 
 
-def _closed_loop_step(stage: PiezoStage, fb_fun: ca.Function) -> ca.Function:
-    """Symbolic one-sample closed loop: ``(xs, w=[r, u_ff, noise], p) -> (xs_next, out)``.
-
-    ``xs = [stage state, controller state, y_meas]``; ``out = [y_meas, y_true, u_fb, u,
-    saturated]`` at the current sample.
-    """
-    nx = stage.n_states
-    nc = fb_fun.size1_in(0)
-    n_ps = stage.params.vector().size
-    n_pc = fb_fun.size1_in(3)
-    xs = ca.SX.sym("xs", nx + nc + 1)
-    w = ca.SX.sym("w", 3)
-    p = ca.SX.sym("p", n_ps + n_pc)
-    x, xc, y_meas = xs[:nx], xs[nx : nx + nc], xs[nx + nc]
-    r, u_ff, noise = w[0], w[1], w[2]
-    xc_next, u_fb = fb_fun(xc, r - y_meas, u_ff, p[n_ps:])
-    x_next, st_out = stage.run_step_function(x, ca.vertcat(u_ff + u_fb, noise), p[:n_ps])
-    y_true = x[nx - 2]
-    out = ca.vertcat(y_meas, y_true, u_fb, st_out[2], st_out[3])
-    return ca.Function(
-        "piezo_closed_loop_step",
-        [xs, w, p],
-        [ca.vertcat(x_next, xc_next, st_out[0]), out],
-        ["xs", "w", "p"],
-        ["xs_next", "out"],
-    )
-
-
-@functools.lru_cache(maxsize=16)
-def _function_digest(fun: ca.Function) -> str:
-    """SHA-256 of a serialized CasADi function (cached per function object)."""
-    return hashlib.sha256(fun.serialize().encode()).hexdigest()
-
-
-def _compiled_runner(stage: PiezoStage, fb_fun: ca.Function) -> ChunkedRunner:
-    """Build (once per model structure) the compiled closed-loop runner."""
-    key = (stage.params.structure, _function_digest(fb_fun), stage.use_compiler)
-    return memoize(
-        "closed_loop",
-        key,
-        lambda: ChunkedRunner(_closed_loop_step(stage, fb_fun), use_compiler=stage.use_compiler),
-    )
-
-
-_NOISE_CACHE: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
-_NOISE_CACHE_SIZE = 8
-
-
-def _unit_noise(seed: object, n: int) -> np.ndarray:
-    """Return ``default_rng(seed).standard_normal(n)``, read-only, cached for integer seeds.
-
-    A study simulates many loops with the same seed and length; drawing the noise again
-    each time cost about a tenth of a compiled run. The few most recent draws are kept.
-    """
-    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool):
-        return np.random.default_rng(seed).standard_normal(n)
-    key = (int(seed), int(n))
-    noise = _NOISE_CACHE.get(key)
-    if noise is None:
-        noise = np.random.default_rng(key[0]).standard_normal(n)
-        noise.setflags(write=False)
-        _NOISE_CACHE[key] = noise
-        while len(_NOISE_CACHE) > _NOISE_CACHE_SIZE:
-            _NOISE_CACHE.popitem(last=False)
-    else:
-        _NOISE_CACHE.move_to_end(key)
-    return noise
-
-
-def _run_compiled(
-    stage: PiezoStage,
-    fb: object,
-    trajectory: Trajectory,
-    u_ff: np.ndarray,
-    seed: int | None,
-    y_initial_um: float,
-) -> tuple[np.ndarray, ...]:
-    fb_fun = fb.casadi_function()
-    runner = _compiled_runner(stage, fb_fun)
-    n = trajectory.n_samples
-    w = np.empty((n, 3))
-    w[:, 0] = trajectory.r
-    w[:, 1] = u_ff
-    w[:, 2] = _unit_noise(stage.seed if seed is None else seed, n)
-    xc0 = np.zeros(fb_fun.size1_in(0))
-    if hasattr(fb, "state"):
-        xc0[:] = np.asarray(fb.state, dtype=float)
-    x0 = np.concatenate([stage.x0, xc0, [y_initial_um]])
-    p = np.concatenate([stage._p, np.asarray(fb.params_vector(), dtype=float)])
-    out, _ = runner.run(x0, w, p)
-    return out[:, 0], out[:, 1], out[:, 2], out[:, 3], int(out[:, 4].sum())
-
-
 def _run_steps(
     plant: Plant,
     fb: Feedback,
@@ -337,7 +246,7 @@ def simulate(
     Parameters
     ----------
     plant : Plant
-        Any Plant; the built-in ``PiezoStage`` runs compiled.
+        Any Plant; one with a whole-run path (the built-in ``PiezoStage``) runs compiled.
     trajectory : Trajectory
         Reference (µm) sampled at the plant's rate.
     feedforward : None, array_like, callable or object, optional
@@ -376,20 +285,21 @@ def simulate(
     u_ff = feedforward_signal(feedforward, trajectory)
     fb = _NoFeedback() if feedback is None else feedback
     fb.reset()
-    is_stage = isinstance(plant, PiezoStage)
+    whole_run = isinstance(plant, WholeRunPlant)
     own_range = input_range_v(plant)
     if u_limits_v is None:
         u_limits_v = own_range
-    elif is_stage and tuple(float(v) for v in u_limits_v) != own_range:
+    elif whole_run and tuple(float(v) for v in u_limits_v) != own_range:
         raise ValueError(
-            f"u_limits_v = {tuple(u_limits_v)} V differs from the built-in stage's input range "
-            f"{own_range} V; set StageParams.u_min_v / u_max_v instead"
+            f"u_limits_v = {tuple(u_limits_v)} V differs from the plant's own input range "
+            f"{own_range} V, at which it saturates; change the plant's range instead "
+            "(StageParams.u_min_v / u_max_v on the built-in stage)"
         )
-    compiled_ok = is_stage and hasattr(fb, "casadi_function")
+    compiled_ok = whole_run and hasattr(fb, "casadi_function")
     if path == "compiled" and not compiled_ok:
         raise ValueError(
-            "the compiled path needs the built-in PiezoStage and a feedback block with "
-            "casadi_function(); use path='step'"
+            "the compiled path needs a plant with a whole-run path (run_closed_loop, as the "
+            "built-in PiezoStage) and a feedback block with casadi_function(); use path='step'"
         )
     use_compiled = compiled_ok and path != "step"
     if isinstance(plant, OpenLoopPlant):
@@ -402,7 +312,9 @@ def simulate(
         y_true, u_fb = None, np.zeros_like(u)
         n_sat = int(np.count_nonzero((u_ff < lo) | (u_ff > hi)))
     elif use_compiled:
-        y, y_true, u_fb, u, n_sat = _run_compiled(plant, fb, trajectory, u_ff, seed, y_initial_um)
+        y, y_true, u_fb, u, n_sat = plant.run_closed_loop(
+            fb, trajectory.r, u_ff, seed, y_initial_um
+        )
     else:
         y, y_true, u_fb, u, n_sat = _run_steps(
             plant, fb, trajectory, u_ff, seed, y_initial_um, u_limits_v

@@ -152,5 +152,5 @@ def test_the_input_range_comes_from_the_plant(stage):
     res = simulate(plain, traj, feedforward=np.full(traj.n_samples, 12.0), u_limits_v=(0, 3))
     assert np.max(res.u) == 3.0
     # the built-in stage saturates at its own StageParams range: another one is an error
-    with pytest.raises(ValueError, match="differs from the built-in stage's input range"):
+    with pytest.raises(ValueError, match="differs from the plant's own input range"):
         simulate(stage, traj, u_limits_v=(0.0, 5.0))

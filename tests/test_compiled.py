@@ -7,7 +7,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from piezo_opt.closed_loop import _closed_loop_step, _unit_noise, simulate
+from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import (
     ChunkedRunner,
     compile_function,
@@ -18,6 +18,7 @@ from piezo_opt.compiled import (
 from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.plant.dynamics import first_order_pole, mode_zoh
 from piezo_opt.plant.stage import PiezoStage, StageParams, tanh_nonnegative
+from piezo_opt.plant.whole_run import closed_loop_step, unit_noise
 from piezo_opt.signals import trajectories
 
 
@@ -27,7 +28,7 @@ def loop():
     stage = PiezoStage(seed=0)
     pid = DiscretePID(PIDGains(kp=0.02, ki=400.0, fs_hz=stage.fs))
     fb_fun = pid.casadi_function()
-    step = _closed_loop_step(stage, fb_fun)
+    step = closed_loop_step(stage, fb_fun)
     traj = trajectories.sine(100.0, n_periods=3, fs_hz=stage.fs)
     n = traj.n_samples
     w = np.column_stack([traj.r, np.full(n, 1.0), np.random.default_rng(3).standard_normal(n)])
@@ -140,10 +141,10 @@ def test_compiled_stage_matches_the_numpy_formulas_to_round_off():
 
 
 def test_noise_is_cached_only_for_integer_seeds():
-    a, b = _unit_noise(7, 100), _unit_noise(7, 100)
+    a, b = unit_noise(7, 100), unit_noise(7, 100)
     assert a is b and not a.flags.writeable
     np.testing.assert_array_equal(a, np.random.default_rng(7).standard_normal(100))
-    assert not np.array_equal(_unit_noise(None, 100), _unit_noise(None, 100))
+    assert not np.array_equal(unit_noise(None, 100), unit_noise(None, 100))
 
 
 def test_simulate_is_repeatable_with_the_cached_noise():

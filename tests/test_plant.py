@@ -91,3 +91,27 @@ def test_input_range_of_a_plant():
     Odd.u_range_v = "x"
     with pytest.raises(ValueError, match=r"\(u_min, u_max\) in V"):
         input_range_v(Odd())
+
+
+def test_capabilities_are_asked_of_the_protocol_not_the_class():
+    from piezo_opt.plant import (
+        FunctionPlant,
+        ModelledPlant,
+        PiezoStage,
+        WholeRunPlant,
+        sensor_noise_um,
+    )
+
+    stage = PiezoStage(use_compiler=False)
+    black_box = FunctionPlant(lambda u: 2.0 * u, fs=1000.0)
+    assert isinstance(stage, ModelledPlant) and isinstance(stage, WholeRunPlant)
+    assert not isinstance(black_box, ModelledPlant)
+    assert not isinstance(black_box, WholeRunPlant)
+    assert sensor_noise_um(stage) == stage.params.sensor_noise_um
+    assert sensor_noise_um(black_box) is None
+
+    class BadNoise:
+        sensor_noise_um = float("nan")
+
+    with pytest.raises(ValueError, match="sensor_noise_um"):
+        sensor_noise_um(BadNoise())

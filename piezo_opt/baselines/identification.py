@@ -36,8 +36,13 @@ from piezo_opt.baselines.mpi import DEFAULT_N_DZ, DEFAULT_N_PLAY, MPIModel
 from piezo_opt.baselines.mpi_fit import identify_mpi
 from piezo_opt.closed_loop import Feedback, TrackingResult, simulate
 from piezo_opt.control.design import design_for_stage
-from piezo_opt.plant.protocol import Plant, as_plant, input_range_v
-from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plant.protocol import (
+    ModelledPlant,
+    Plant,
+    as_plant,
+    input_range_v,
+    sensor_noise_um,
+)
 from piezo_opt.signals.excitation import multisine_samples, random_phases
 from piezo_opt.signals.trajectories import Trajectory
 
@@ -301,8 +306,8 @@ def identify_baselines(
         mpi_fit=mpi_fit,
     )
     noise = (
-        f"the plant's sensor noise, σ = {1e3 * plant.params.sensor_noise_um:g} nm"
-        if isinstance(plant, PiezoStage)
+        f"the plant's sensor noise, σ = {1e3 * sensor_noise_um(plant):g} nm"
+        if sensor_noise_um(plant) is not None
         else "the plant's own measurement noise"
     )
     mpi_on_dynamic = mpi_fit.predict(res_d.u)
@@ -375,10 +380,10 @@ def _feedback_law(plant: Plant, feedback: Any) -> tuple[Feedback, dict[str, Any]
     built-in stage only); a design object (with ``controller()``) gives its controller.
     """
     if feedback is None:
-        if not isinstance(plant, PiezoStage):
+        if not isinstance(plant, ModelledPlant):
             raise ValueError(
                 "pass feedback= (a Feedback such as DiscretePID, or a FeedbackDesign) for a "
-                "plant other than the built-in PiezoStage"
+                "plant that does not know its own model (the built-in PiezoStage does)"
             )
         feedback = design_for_stage(plant)
     if hasattr(feedback, "controller") and not hasattr(feedback, "step"):

@@ -71,7 +71,7 @@ from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
 from piezo_opt.io import json_ready
 from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, learning_gains
 from piezo_opt.models.network import RBFNetwork
-from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plant.protocol import ModelledPlant
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
 __all__ = [
@@ -268,10 +268,13 @@ def _check_lti(name: str, sys: Any) -> float:
 
 def _plant_model(plant: Any, slope_um_per_v: float | None) -> Any:
 
-    if isinstance(plant, PiezoStage):
+    if isinstance(plant, ModelledPlant):
         return plant.linear_model(slope_um_per_v)
     if slope_um_per_v is not None:
-        raise ValueError("slope_um_per_v applies to a PiezoStage only, not to a given model")
+        raise ValueError(
+            "slope_um_per_v applies to a plant that knows its model (a PiezoStage) only, "
+            "not to a given model"
+        )
     _check_lti("plant", plant)
     return plant
 

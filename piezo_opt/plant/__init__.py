@@ -23,11 +23,14 @@ from piezo_opt.plant.characterise import (
 )
 from piezo_opt.plant.protocol import (
     FunctionPlant,
+    ModelledPlant,
     OpenLoopPlant,
     Plant,
+    WholeRunPlant,
     as_plant,
     input_range_v,
     open_loop,
+    sensor_noise_um,
 )
 from piezo_opt.plant.stage import PiezoStage, StageParams, StageResponse
 from piezo_opt.plant.variation import StageVariation, draw_stage, draw_stages
@@ -35,12 +38,14 @@ from piezo_opt.plant.variation import StageVariation, draw_stage, draw_stages
 __all__ = [
     "FunctionPlant",
     "LoopCharacteristics",
+    "ModelledPlant",
     "OpenLoopPlant",
     "PiezoStage",
     "Plant",
     "StageParams",
     "StageResponse",
     "StageVariation",
+    "WholeRunPlant",
     "as_plant",
     "creep_per_decade",
     "draw_stage",
@@ -49,4 +54,5 @@ __all__ = [
     "input_range_v",
     "loop_width",
     "open_loop",
+    "sensor_noise_um",
 ]

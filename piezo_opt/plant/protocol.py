@@ -10,16 +10,24 @@ alike (the model-free promise)::
         def step(self, u: float) -> float: ...      # apply u (V) one sample; return y (µm)
 
 ``step`` returns the measured position *after* the sample; a feedback law uses it at the
-next sample. A plant that can also tell its noise-free position (a simulator) may offer a
-``true_position_um`` property (µm, the position of the current state); the closed-loop
-simulator then reports true-position metrics beside the measured ones.
+next sample. A plant may offer more, and the code downstream asks for a capability, never
+for a class:
+
+- ``true_position_um`` (a simulator's noise-free position, µm): the closed-loop simulator
+  then reports true-position metrics beside the measured ones;
+- ``sensor_noise_um`` (σ of its white sensor noise, µm): :func:`sensor_noise_um`;
+- ``run_closed_loop(...)``: a whole-run path (:class:`WholeRunPlant`), which
+  :func:`piezo_opt.closed_loop.simulate` takes instead of the step loop;
+- ``params``, ``linear_model(...)``, ``stroke_um()``: a plant that knows its own model and
+  unit variation (:class:`ModelledPlant`: the built-in stage), whose loop is designed from
+  that model instead of identified.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -27,12 +35,15 @@ from piezo_opt.paper import REFERENCE_RANGE_UM, U_RANGE_V
 
 __all__ = [
     "FunctionPlant",
+    "ModelledPlant",
     "OpenLoopPlant",
     "Plant",
+    "WholeRunPlant",
     "as_plant",
     "input_range_v",
     "open_loop",
     "reference_range_um",
+    "sensor_noise_um",
 ]
 
 
@@ -51,6 +62,57 @@ class Plant(Protocol):
 
     def step(self, u: float) -> float:
         """Apply ``u`` (V) for one sample and return the measured position (µm)."""
+
+
+@runtime_checkable
+class WholeRunPlant(Plant, Protocol):
+    """A plant that runs a whole closed-loop record in one call (a compiled simulator).
+
+    ``run_closed_loop(feedback, r_um, u_ff_v, seed, y_initial_um)`` returns ``(y, y_true,
+    u_fb, u, n_saturated)`` as :meth:`piezo_opt.plant.stage.PiezoStage.run_closed_loop`;
+    the plant saturates at its own ``u_range_v``.
+    """
+
+    def run_closed_loop(
+        self, feedback: Any, r_um: Any, u_ff_v: Any, seed: int | None, y_initial_um: float
+    ) -> tuple[Any, ...]:
+        """Run the loop over the record; see the class docstring."""
+
+
+@runtime_checkable
+class ModelledPlant(Plant, Protocol):
+    """A plant that knows its own model: parameters, linear model, stroke.
+
+    The built-in :class:`~piezo_opt.plant.stage.PiezoStage` (``params`` a
+    :class:`~piezo_opt.plant.stage.StageParams`, with its unit variation): its feedback loop
+    is designed from that model (:func:`piezo_opt.control.design.design_for_stage`) instead of
+    identified on the plant as a black box.
+    """
+
+    params: Any
+
+    def linear_model(self, slope_um_per_v: float | None = None) -> Any:
+        """Linearised plant model (V to µm) at a given local slope (µm/V)."""
+
+    def stroke_um(self) -> float:
+        """Position span over the whole input range (µm)."""
+
+
+def sensor_noise_um(plant: object) -> float | None:
+    """Return a plant's sensor-noise σ (µm) if it declares one (``sensor_noise_um``), else None.
+
+    Raises
+    ------
+    ValueError
+        If the declared σ is not a finite number ≥ 0.
+    """
+    sigma = getattr(plant, "sensor_noise_um", None)
+    if sigma is None:
+        return None
+    sigma = float(sigma)
+    if not (math.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"the plant's sensor_noise_um must be a finite σ >= 0 µm, got {sigma}")
+    return sigma
 
 
 def _check_fs(fs: float) -> float:

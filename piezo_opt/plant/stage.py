@@ -32,6 +32,7 @@ import numpy as np
 from piezo_opt.compiled import ChunkedRunner, StepEvaluator
 from piezo_opt.plant.dynamics import first_order_pole, mode_zoh
 from piezo_opt.plant.hysteresis import deadzone_superposition, play_update
+from piezo_opt.plant.whole_run import closed_loop_runner, unit_noise
 
 __all__ = [
     "PiezoStage",
@@ -500,6 +501,54 @@ class PiezoStage:
         self._x = self.x0
         self._rng = np.random.default_rng(self.seed if seed is None else seed)
         self.n_saturated = 0
+
+    @property
+    def sensor_noise_um(self) -> float:
+        """Standard deviation of the white sensor noise (µm)."""
+        return self.params.sensor_noise_um
+
+    def run_closed_loop(
+        self,
+        feedback: object,
+        r_um: np.ndarray,
+        u_ff_v: np.ndarray,
+        seed: int | None,
+        y_initial_um: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """Run the closed loop over a whole record in one compiled call.
+
+        Parameters
+        ----------
+        feedback : object
+            A feedback law with ``casadi_function()`` (the ``pid_step`` signature) and
+            ``params_vector()``, and optionally ``state`` (its initial state).
+        r_um, u_ff_v : numpy.ndarray
+            Reference (µm) and feedforward (V) per sample.
+        seed : int or None
+            Seed of the sensor noise; None uses the stage's.
+        y_initial_um : float
+            Measured position before the first sample (µm).
+
+        Returns
+        -------
+        tuple
+            ``(y, y_true, u_fb, u, n_saturated)``: measured and true position (µm), feedback
+            and applied control (V), the number of saturated samples.
+        """
+        fb_fun = feedback.casadi_function()
+        runner = closed_loop_runner(self, fb_fun)
+        n = np.asarray(r_um).size
+        w = np.empty((n, 3))
+        w[:, 0] = r_um
+        w[:, 1] = u_ff_v
+        w[:, 2] = unit_noise(self.seed if seed is None else seed, n)
+        xc0 = np.zeros(fb_fun.size1_in(0))
+        if hasattr(feedback, "state"):
+            xc0[:] = np.asarray(feedback.state, dtype=float)
+        x0 = np.concatenate([self.x0, xc0, [y_initial_um]])
+        p = np.concatenate([self._p, np.asarray(feedback.params_vector(), dtype=float)])
+        out, _ = runner.run(x0, w, p)
+        return out[:, 0], out[:, 1], out[:, 2], out[:, 3], int(out[:, 4].sum())
 
     @property
     def true_position_um(self) -> float:

@@ -62,7 +62,13 @@ from piezo_opt.models.memory import MemoryRBFNetwork
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.models.selection import MEMORY_CANDIDATES, select_memory_capacity
 from piezo_opt.paper import PAPER_TABLE3, REFERENCE_RANGE_UM, TABLE3_FREQS_HZ, table3_periods
-from piezo_opt.plant.protocol import Plant, as_plant, input_range_v, reference_range_um
+from piezo_opt.plant.protocol import (
+    ModelledPlant,
+    Plant,
+    as_plant,
+    input_range_v,
+    reference_range_um,
+)
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_learning_curve
 from piezo_opt.plotting.tracking import plot_errors, plot_tracking, plot_tracking_grid
@@ -405,7 +411,7 @@ def prepare(
     _say(progress, "designing the feedback loop")
     loop: dict[str, Any] = {}
     warnings: list[str] = []
-    if isinstance(plant, PiezoStage):
+    if isinstance(plant, ModelledPlant):
         design, models = design_for_plant(plant, seed=seed)
     else:
         bb = design_black_box(plant, seed=seed, reference_freqs_hz=freqs_hz)
@@ -418,8 +424,9 @@ def prepare(
         )
         warnings += list(bb.warnings)  # the margin relaxation, if any
         models, slope = bb.models, bb.identification.mean_slope_um_per_v
-    if isinstance(plant, PiezoStage):
-        slope = plant.stroke_um() / (plant.params.u_max_v - plant.params.u_min_v)
+    if isinstance(plant, ModelledPlant):
+        lo, hi = input_range_v(plant)
+        slope = plant.stroke_um() / (hi - lo)
     nominal_model = next(iter(models.values()))
     warnings += _slew_warnings(
         nominal_model, plant.fs, freqs_hz, input_range_v(plant), slope, reference_range_um(plant)
