@@ -409,38 +409,16 @@ def convergence_check(
     if not math.isclose(float(C.dt), ts, rel_tol=1e-9):
         raise ValueError(f"controller dt = {C.dt!r} s does not match the plant's dt = {ts!r} s")
     fs = 1.0 / ts
-    n_freq = positive_int("n_freq", n_freq)
-    if n_freq < 2:
-        raise ValueError(f"n_freq must be >= 2, got {n_freq}")
-    f_min = finite_positive("f_min_hz", f_min_hz)
-    if f_min >= 0.5 * fs:
-        raise ValueError(f"f_min_hz must be below fs/2 = {0.5 * fs:g} Hz, got {f_min_hz!r}")
-    tol = finite_positive("tol", tol)
+    n_freq, f_min, tol = _grid_settings(n_freq, f_min_hz, tol, fs)
     if network is not None and learning_gain is not None:
         raise ValueError("give either learning_gain or network, not both")
     if network is None and any(v is not None for v in (learner, eta, epochs, result)):
         raise ValueError("learner, eta, epochs and result need a network to compute L from")
-    if trajectory is not None and not math.isclose(trajectory.fs_hz, fs, rel_tol=1e-9):
-        raise ValueError(
-            f"trajectory sampled at {trajectory.fs_hz:g} Hz, the loop runs at {fs:g} Hz"
-        )
-    if trajectory_freqs_hz is None:
-        if trajectory is None:
-            raise ValueError("give trajectory_freqs_hz or a trajectory")
-        if trajectory.period_s is None:
-            raise ValueError("the trajectory is not periodic: give trajectory_freqs_hz")
-        trajectory_freqs_hz = harmonic_freqs(1.0 / trajectory.period_s, n_harmonics, fs_hz=fs)
-    f_traj = _freq_array("trajectory_freqs_hz", trajectory_freqs_hz, fs)
+    f_traj = _trajectory_freqs(trajectory, trajectory_freqs_hz, n_harmonics, fs)
 
     T_sys = control.feedback(control.series(C, P), 1)
     SP_sys = control.feedback(P, C)
-    poles = np.asarray(T_sys.poles())
-    radius = float(np.max(np.abs(poles))) if poles.size else 0.0
-    if radius >= 1.0:
-        raise ValueError(
-            f"the closed loop is unstable (largest pole modulus {radius:.4g}): learning "
-            "convergence is only defined around a stable feedback loop"
-        )
+    radius = _stable_radius(T_sys)
     f_grid = np.logspace(math.log10(f_min), math.log10(0.5 * fs * (1 - 1e-4)), n_freq)
     T_grid = _response(T_sys, f_grid)
     T_traj = _response(T_sys, f_traj)
@@ -466,28 +444,8 @@ def convergence_check(
         basis, coupling = gains.basis_hz, gains.coupling
         source = "network"
         details["learning_gains"] = gains.to_dict()
-    elif learning_gain is None:
-        L_traj = np.ones(f_traj.size)
-        L_grid = np.ones(f_grid.size)
-        source = "fit to convergence (L = 1)"
-    elif callable(learning_gain):
-        L_traj = _gain_values(learning_gain(f_traj), f_traj.size)
-        L_grid = _gain_values(learning_gain(f_grid), f_grid.size)
-        source = "given"
     else:
-        values = finite_array("learning_gain", np.atleast_1d(learning_gain), ndim=1).real
-        if values.size == 1:
-            L_traj = np.full(f_traj.size, values[0])
-            L_grid = np.full(f_grid.size, values[0])
-        elif values.size == f_traj.size:
-            L_traj = values
-            L_grid = _interp_gain(f_grid, f_traj, values)
-        else:
-            raise ValueError(
-                f"learning_gain has {values.size} values; give one, or one per trajectory "
-                f"frequency ({f_traj.size})"
-            )
-        source = "given"
+        L_traj, L_grid, source = _given_gains(learning_gain, f_traj, f_grid)
     with np.errstate(invalid="ignore", over="ignore"):
         rho_grid = np.abs(1.0 - L_grid * T_grid)
         rho_traj = np.abs(1.0 - L_traj * T_traj)
@@ -519,6 +477,66 @@ def convergence_check(
         basis_hz=basis,
         coupling=coupling,
         details=details,
+    )
+
+
+def _grid_settings(n_freq: int, f_min_hz: float, tol: float, fs: float) -> tuple[int, float, float]:
+    """Validate the grid size, its lowest frequency (Hz) and the verdict's margin."""
+    n_freq = positive_int("n_freq", n_freq)
+    if n_freq < 2:
+        raise ValueError(f"n_freq must be >= 2, got {n_freq}")
+    f_min = finite_positive("f_min_hz", f_min_hz)
+    if f_min >= 0.5 * fs:
+        raise ValueError(f"f_min_hz must be below fs/2 = {0.5 * fs:g} Hz, got {f_min_hz!r}")
+    return n_freq, f_min, finite_positive("tol", tol)
+
+
+def _trajectory_freqs(
+    trajectory: Any, freqs_hz: Sequence[float] | None, n_harmonics: int, fs: float
+) -> np.ndarray:
+    """Return the frequencies the verdict uses (Hz): given, or the harmonics with DC."""
+    if trajectory is not None and not math.isclose(trajectory.fs_hz, fs, rel_tol=1e-9):
+        raise ValueError(
+            f"trajectory sampled at {trajectory.fs_hz:g} Hz, the loop runs at {fs:g} Hz"
+        )
+    if freqs_hz is None:
+        if trajectory is None:
+            raise ValueError("give trajectory_freqs_hz or a trajectory")
+        if trajectory.period_s is None:
+            raise ValueError("the trajectory is not periodic: give trajectory_freqs_hz")
+        freqs_hz = harmonic_freqs(1.0 / trajectory.period_s, n_harmonics, fs_hz=fs)
+    return _freq_array("trajectory_freqs_hz", freqs_hz, fs)
+
+
+def _stable_radius(T_sys: Any) -> float:
+    """Largest closed-loop pole modulus; raises if the loop is unstable."""
+    poles = np.asarray(T_sys.poles())
+    radius = float(np.max(np.abs(poles))) if poles.size else 0.0
+    if radius >= 1.0:
+        raise ValueError(
+            f"the closed loop is unstable (largest pole modulus {radius:.4g}): learning "
+            "convergence is only defined around a stable feedback loop"
+        )
+    return radius
+
+
+def _given_gains(
+    learning_gain: Any, f_traj: np.ndarray, f_grid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """L at the trajectory frequencies and on the grid from ``learning_gain``, and its source."""
+    if learning_gain is None:
+        return np.ones(f_traj.size), np.ones(f_grid.size), "fit to convergence (L = 1)"
+    if callable(learning_gain):
+        L_traj = _gain_values(learning_gain(f_traj), f_traj.size)
+        return L_traj, _gain_values(learning_gain(f_grid), f_grid.size), "given"
+    values = finite_array("learning_gain", np.atleast_1d(learning_gain), ndim=1).real
+    if values.size == 1:
+        return np.full(f_traj.size, values[0]), np.full(f_grid.size, values[0]), "given"
+    if values.size == f_traj.size:
+        return values, _interp_gain(f_grid, f_traj, values), "given"
+    raise ValueError(
+        f"learning_gain has {values.size} values; give one, or one per trajectory "
+        f"frequency ({f_traj.size})"
     )
 
 
