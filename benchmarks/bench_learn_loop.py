@@ -32,7 +32,8 @@ from piezo_opt.cli import main as cli_main
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.io import write_json
 from piezo_opt.learning import RunToRunLearner
-from piezo_opt.learning.recorded import LearningLoop, record_learn_play
+from piezo_opt.learning.loop_file import LearningLoop
+from piezo_opt.learning.recorded import record_learn_play
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 

@@ -20,9 +20,9 @@ from piezo_opt.control.pid import controller_tf
 from piezo_opt.io import RecordedRun, read_run_csv, write_run_csv
 from piezo_opt.learning import RunToRunLearner
 from piezo_opt.learning.ilc import filtered_target
+from piezo_opt.learning.loop_file import LearningLoop
 from piezo_opt.learning.recorded import (
     FEEDFORWARD_COLUMNS,
-    LearningLoop,
     periodic_run,
     read_feedforward_csv,
     record_learn_play,

@@ -9,11 +9,8 @@ from typing import Any
 
 from piezo_opt.cli.argtypes import nonnegative_int, positive_float, positive_int
 from piezo_opt.io import read_run_csv
-from piezo_opt.learning.recorded import (
-    LearningLoop,
-    learn_from_recorded,
-    write_feedforward_csv,
-)
+from piezo_opt.learning.loop_file import LearningLoop
+from piezo_opt.learning.recorded import learn_from_recorded, write_feedforward_csv
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.stage import PiezoStage
