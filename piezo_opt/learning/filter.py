@@ -387,51 +387,11 @@ def design_learning_filter(
     gam = [finite_positive("gammas", g) for g in gammas]
     if not gam:
         raise ValueError("gammas must not be empty")
-    if cutoffs_hz is None:
-        cuts = np.geomspace(fs / n, fs / 2.0, N_DEFAULT_CUTOFFS)
-    else:
-        cuts = np.array([finite_positive("cutoffs_hz", c) for c in cutoffs_hz], dtype=float)
-        if cuts.size == 0:
-            raise ValueError("cutoffs_hz must not be empty")
-    cuts = np.sort(cuts)[::-1]
-    models = list(plant_models)
-    if not models:
-        raise ValueError("plant_models must hold at least one model (the nominal first)")
-    ts = 1.0 / fs
-    ctrl = _controller_model(controller)
-    _check_discrete("controller", ctrl, ts)
-
+    cuts = _cutoff_candidates(cutoffs_hz, fs, n)
     freqs = np.arange(n // 2 + 1) * fs / n
     learned = np.arange(1, (n - 1) // 2 + 1)  # 1 … below Nyquist
-    z = np.exp(2j * np.pi * freqs[learned] / fs)
-    ps = []
-    for i, m in enumerate(models):
-        name = f"plant_models[{i}]"
-        _check_discrete(name, m, ts)
-        ps.append(_loop_ps(name, m, ctrl, z))
-    ps_hat = ps[0]
-    ratio = np.array([p / ps_hat for p in ps])  # (models, harmonics)
-
-    tried = []
-    chosen = None
-    for fc in cuts:
-        q = zero_phase_lowpass(freqs[learned], fc)
-        for g in gam:
-            per_model = q * np.abs(1.0 - g * ratio)
-            worst = float(per_model.max())
-            tried.append((float(fc), g, worst))
-            if worst <= mg:
-                chosen = (float(fc), g, per_model)
-                break
-        if chosen is not None:
-            break
-    if chosen is None:
-        best = min(tried, key=lambda t: t[2])
-        raise ValueError(
-            f"no candidate (cut-off, γ) meets the margin {mg}: the smallest maximum "
-            f"contraction over the models was {best[2]:.3g} at {best[0]:.4g} Hz, γ = {best[1]}"
-        )
-    fc, g, per_model = chosen
+    ps_hat, ratio = _loop_ratios(plant_models, controller, freqs[learned], fs)
+    fc, g, per_model, tried = _choose_cutoff_and_gamma(freqs[learned], ratio, cuts, gam, mg)
     q_all = zero_phase_lowpass(freqs, fc)
     q_all[0] = 1.0
     l_all = np.zeros(freqs.size, dtype=complex)
@@ -459,3 +419,58 @@ def design_learning_filter(
         "tried": tried,
     }
     return filt, report
+
+
+def _cutoff_candidates(cutoffs_hz: Sequence[float] | None, fs: float, n: int) -> np.ndarray:
+    """Q cut-offs to try (Hz), highest first: given, or a geometric grid fs/N … fs/2."""
+    if cutoffs_hz is None:
+        cuts = np.geomspace(fs / n, fs / 2.0, N_DEFAULT_CUTOFFS)
+    else:
+        cuts = np.array([finite_positive("cutoffs_hz", c) for c in cutoffs_hz], dtype=float)
+        if cuts.size == 0:
+            raise ValueError("cutoffs_hz must not be empty")
+    return np.sort(cuts)[::-1]
+
+
+def _loop_ratios(
+    plant_models: Sequence[Any], controller: Any, f_hz: np.ndarray, fs: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """P̂·Ŝ of the nominal model at ``f_hz`` and P·S/(P̂·Ŝ) of every model (models × f)."""
+    models = list(plant_models)
+    if not models:
+        raise ValueError("plant_models must hold at least one model (the nominal first)")
+    ts = 1.0 / fs
+    ctrl = _controller_model(controller)
+    _check_discrete("controller", ctrl, ts)
+    z = np.exp(2j * np.pi * f_hz / fs)
+    ps = []
+    for i, m in enumerate(models):
+        name = f"plant_models[{i}]"
+        _check_discrete(name, m, ts)
+        ps.append(_loop_ps(name, m, ctrl, z))
+    ps_hat = ps[0]
+    return ps_hat, np.array([p / ps_hat for p in ps])
+
+
+def _choose_cutoff_and_gamma(
+    f_hz: np.ndarray, ratio: np.ndarray, cuts: np.ndarray, gammas: list[float], margin: float
+) -> tuple[float, float, np.ndarray, list[tuple[float, float, float]]]:
+    """Pick the first (cut-off, γ), highest cut-off first, with worst contraction ≤ margin.
+
+    Returns the cut-off (Hz), γ, the contraction per model and harmonic, and every pair tried
+    with its worst contraction; raises if none meets the margin.
+    """
+    tried = []
+    for fc in cuts:
+        q = zero_phase_lowpass(f_hz, fc)
+        for g in gammas:
+            per_model = q * np.abs(1.0 - g * ratio)
+            worst = float(per_model.max())
+            tried.append((float(fc), g, worst))
+            if worst <= margin:
+                return float(fc), g, per_model, tried
+    best = min(tried, key=lambda t: t[2])
+    raise ValueError(
+        f"no candidate (cut-off, γ) meets the margin {margin}: the smallest maximum "
+        f"contraction over the models was {best[2]:.3g} at {best[0]:.4g} Hz, γ = {best[1]}"
+    )
