@@ -33,7 +33,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from piezo_opt import compiled as compiled_module
+from piezo_opt import toolchain as toolchain_module
 from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import ChunkedRunner, _bind, compile_function
 from piezo_opt.control.design import design_for_stage
@@ -109,12 +109,12 @@ def _libm_tanh_runner(fb_fun: ca.Function) -> ChunkedRunner:
 
 def _libm_minmax_runner(step: ca.Function) -> ChunkedRunner:
     """The closed-loop record loop with CasADi's ``fmin``/``fmax`` calling the C library."""
-    inline = compiled_module._INLINE_MINMAX
-    compiled_module._INLINE_MINMAX = ()
+    inline = toolchain_module._INLINE_MINMAX
+    toolchain_module._INLINE_MINMAX = ()
     try:
         return ChunkedRunner(step)
     finally:
-        compiled_module._INLINE_MINMAX = inline
+        toolchain_module._INLINE_MINMAX = inline
 
 
 def main() -> None:

@@ -89,6 +89,7 @@ from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
+from piezo_opt.toolchain import inline_minmax
 
 J = 15
 ETA = (1e-4, 1e-4, 1e-3)
@@ -394,7 +395,7 @@ def _write_casadi_code(fun: ca.Function, out: Path, precision: str, with_header:
     cg = ca.CodeGenerator("rbf_update.c", opts)
     cg.add(fun)
     cg.generate(str(out) + os.sep)
-    source = generator._comparison_minmax((out / "rbf_update.c").read_text())
+    source = inline_minmax((out / "rbf_update.c").read_text())
     if precision == "float":
         source = source.replace(
             "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"'

@@ -13,14 +13,12 @@ module turns a ``casadi.Function`` of that shape into a fast whole-run evaluator
   data move through ``Function.buffer`` views of numpy arrays, avoiding the slow
   conversion of large ``DM`` matrices.
 
-Generated code calls ``fmin``/``fmax`` through CasADi's helpers; :func:`compile_function`
-replaces their bodies by inline comparisons that give the same bits as the C library for
-every input (signed zeros and NaN included) and builds with
-``-fno-semantic-interposition``, so the compiler inlines them instead of calling through
-the PLT (a play operator is one ``fmax`` and one ``fmin``), and with ``-fno-math-errno``
-(``sqrt`` inline; no math function sets ``errno``, which nothing here reads). Neither
-changes a result bit; there is no ``-ffast-math`` and no ``-march``, so the objects give
-the same numbers on every x86-64 machine.
+The C is built by :mod:`piezo_opt.toolchain`, the one toolchain of the package (also
+that of :mod:`piezo_opt.codegen`): the compiler lookup, the flags (``-O3``, with CasADi's
+``fmin``/``fmax`` helpers made inline comparisons with the C library's bits for every
+input, signed zeros and NaN included; no ``-ffast-math`` and no ``-march``, so the objects
+give the same numbers on every x86-64 machine) and the build into the cache folder, which
+runs the compiler once per object even when several processes need it at the same time.
 
 The cache folder is ``$PIEZO_OPT_CACHE_DIR`` if set, else ``~/.cache/piezo_opt``.
 
@@ -35,11 +33,9 @@ from one task to the next.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
 import multiprocessing
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -53,6 +49,8 @@ from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
+
+from piezo_opt.toolchain import cached_shared_object, find_compiler, inline_minmax
 
 __all__ = [
     "ChunkedMap",
@@ -69,16 +67,6 @@ __all__ = [
     "worker_count",
     "worker_pool",
 ]
-
-_CFLAGS = ("-O3", "-fPIC", "-shared", "-fno-semantic-interposition", "-fno-math-errno")
-
-#: CasADi's ``fmin``/``fmax`` helpers call the C library; these bodies give the same bits
-#: for every pair of doubles (equal values, signed zeros included, return ``x``; a NaN
-#: argument returns the other one) and compile to an inline compare-and-select.
-_INLINE_MINMAX = (
-    (b"return fmax(x, y);", b"return (x >= y || y != y) ? x : y;"),
-    (b"return fmin(x, y);", b"return (x <= y || y != y) ? x : y;"),
-)
 
 
 def cache_dir() -> Path:
@@ -259,14 +247,6 @@ def run_tasks(
     return results
 
 
-def _c_compiler() -> str | None:
-    """Return the C compiler command, or None when there is none."""
-    for cand in (os.environ.get("CC"), "gcc", "cc"):
-        if cand and shutil.which(cand):
-            return cand
-    return None
-
-
 def generated_source(fun: ca.Function) -> bytes:
     """Return the C source CasADi generates for ``fun``, ``fmin``/``fmax`` made inline.
 
@@ -287,9 +267,7 @@ def generated_source(fun: ca.Function) -> bytes:
         gen.add(fun)
         gen.generate(tmp + os.sep)
         source = Path(tmp, f"{name}.c").read_bytes()
-    for old, new in _INLINE_MINMAX:
-        source = source.replace(old, new)
-    return source
+    return inline_minmax(source.decode(), strict=False).encode()
 
 
 def _shared_object(name: str, source: bytes) -> Path | None:
@@ -297,7 +275,7 @@ def _shared_object(name: str, source: bytes) -> Path | None:
 
     None when there is no C compiler or the build fails (a ``RuntimeWarning`` says why).
     """
-    cc = _c_compiler()
+    cc = find_compiler()
     if cc is None:
         warnings.warn(
             "no C compiler found (gcc/cc, or $CC): running the CasADi virtual machine, "
@@ -306,19 +284,15 @@ def _shared_object(name: str, source: bytes) -> Path | None:
             stacklevel=3,
         )
         return None
-    digest = hashlib.sha256(source + " ".join((cc, *_CFLAGS)).encode()).hexdigest()[:16]
-    so_path = cache_dir() / f"{name}_{digest}.so"
-    if not so_path.exists():
-        try:
-            _build_shared_object(cc, name, source, so_path)
-        except (OSError, subprocess.CalledProcessError) as exc:
-            warnings.warn(
-                f"compiling {name!r} failed ({exc}); running the CasADi virtual machine",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-            return None
-    return so_path
+    try:
+        return cached_shared_object(cc, name, source, cache_dir())
+    except (OSError, subprocess.CalledProcessError) as exc:
+        warnings.warn(
+            f"compiling {name!r} failed ({exc}); running the CasADi virtual machine",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
 
 
 def compile_function(fun: ca.Function, *, use_compiler: bool = True) -> ca.Function:
@@ -444,21 +418,6 @@ def compile_record(step: ca.Function) -> RecordLoop | None:
     so_path = _shared_object(f"{name}_record", generated_source(step) + loop.encode())
     work = (step.sz_iw(), step.sz_w())
     return None if so_path is None else RecordLoop(so_path, name, sizes, work)
-
-
-def _build_shared_object(cc: str, name: str, source: bytes, so_path: Path) -> None:
-    """Compile C ``source`` into ``so_path`` atomically (temp file, then rename)."""
-    so_path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=so_path.parent) as tmp:
-        c_file = Path(tmp, f"{name}.c")
-        c_file.write_bytes(source)
-        out = Path(tmp, so_path.name)
-        subprocess.run(
-            [cc, *_CFLAGS, str(c_file), "-o", str(out), "-lm"],
-            check=True,
-            capture_output=True,
-        )
-        os.replace(out, so_path)
 
 
 @dataclass

@@ -1,4 +1,7 @@
-"""Build generated C code with the system compiler (gcc/cc) into a shared library."""
+"""Build generated C code with the system compiler (gcc/cc) into a shared library.
+
+The compiler lookup and the flags are those of :mod:`piezo_opt.toolchain`.
+"""
 
 from __future__ import annotations
 
@@ -7,25 +10,12 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from piezo_opt.codegen.generator import (
-    _FEEDFORWARD,
-    _MEMORY,
-    _UPDATE,
-    DEFAULT_CFLAGS,
-    LIBRARY,
-    _manifest,
-)
+from piezo_opt.codegen.generator import LIBRARY, code_functions, read_manifest
+from piezo_opt.toolchain import CODEGEN_CFLAGS, SHARED_FLAGS, find_compiler
 
 __all__ = [
     "build",
 ]
-
-
-def _compiler(cc: str | None) -> str:
-    for cand in (cc, os.environ.get("CC"), "gcc", "cc"):
-        if cand and shutil.which(cand):
-            return cand
-    raise RuntimeError("no C compiler found (gcc/cc, or $CC)")
 
 
 def build(
@@ -63,16 +53,17 @@ def build(
         If the build fails (the compiler's messages are in the text).
     """
     out = Path(out_dir)
-    manifest = _manifest(out)
-    compiler = _compiler(cc)
-    flags = list(cflags if cflags is not None else DEFAULT_CFLAGS)
+    manifest = read_manifest(out)
+    compiler = find_compiler(cc)
+    if compiler is None:
+        raise RuntimeError("no C compiler found (gcc/cc, or $CC)")
+    flags = list(cflags if cflags is not None else CODEGEN_CFLAGS)
     if use_make and shutil.which("make"):
         cmds = [["make", "-C", str(out), f"CC={compiler}", f"CFLAGS={' '.join(flags)}"]]
     else:
-        names = (_UPDATE, _FEEDFORWARD) + ((_MEMORY,) if manifest.get("memory") else ())
-        src = [str(out / f"{n}.c") for n in names]
+        src = [str(out / f"{n}.c") for n in code_functions(manifest)]
         examples = ["main_example"] + (["memory_example"] if manifest.get("memory") else [])
-        cmds = [[compiler, *flags, "-fPIC", "-shared", "-o", str(out / LIBRARY), *src, "-lm"]]
+        cmds = [[compiler, *flags, *SHARED_FLAGS, "-o", str(out / LIBRARY), *src, "-lm"]]
         for exe in examples:
             cmds.append(
                 [compiler, *flags, "-o", str(out / exe), str(out / f"{exe}.c"), *src, "-lm"]

@@ -28,9 +28,12 @@ evaluates ``exp`` of a float in double precision: slower, docs/design.md §6). A
 cannot be loaded with ``casadi.external`` (it would return garbage): test it through a C
 harness.
 
-The ``Makefile``, ``CMakeLists.txt``, ``main_example.c`` and ``README.md`` are filled from
-the template files in ``piezo_opt/codegen/templates`` (package data). This module imports
-neither the builder nor the loader.
+The ``Makefile``, ``CMakeLists.txt``, ``main_example.c``, ``README.md`` and the headers
+``rbf_config.h``, ``rbf_params.h``, ``memory_params.h`` and ``rbf_float_math.h`` are
+filled from the template files in ``piezo_opt/codegen/templates`` (package data). The
+compiler flags and the ``fmin``/``fmax`` comparisons are those of
+:mod:`piezo_opt.toolchain`. This module imports neither the builder nor the loader; they
+use its public names (:data:`UPDATE_FUNCTION`, :func:`read_manifest`, ...).
 """
 
 from __future__ import annotations
@@ -52,6 +55,9 @@ from piezo_opt.io import atomic_write, read_json, write_json
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
+    STATUS_NONFINITE_INPUT,
+    STATUS_NONFINITE_RESULT,
+    STATUS_OK,
     feedforward_function,
     scaling_vector,
     unguarded_update_law,
@@ -61,15 +67,23 @@ from piezo_opt.models.network import RBFNetwork
 from piezo_opt.rbf.core import N_FEATURES, rbf_forward, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
+from piezo_opt.toolchain import CODEGEN_CFLAGS, inline_minmax
 
 __all__ = [
+    "DEFAULT_CFLAGS",
+    "FEEDFORWARD_FUNCTION",
     "LIBRARY",
+    "MANIFEST",
+    "MEMORY_FUNCTION",
     "PRECISIONS",
+    "UPDATE_FUNCTION",
     "GeneratedCode",
+    "code_functions",
     "generate",
     "memory_feedforward_function",
     "memory_params_header",
     "params_header",
+    "read_manifest",
 ]
 
 
@@ -81,23 +95,27 @@ PRECISIONS = ("double", "float")
 LIBRARY = "librbf.so"
 
 
-_MANIFEST = "manifest.json"
+#: File :func:`generate` writes last: what it wrote and for which model (:func:`read_manifest`).
+MANIFEST = "manifest.json"
 
 
 _MANIFEST_KIND = "rbf_codegen"
 
 
-_UPDATE = "rbf_update"
+#: Name of the generated update law: C function ``rbf_update`` in ``rbf_update.c/.h``.
+UPDATE_FUNCTION = "rbf_update"
 
 
-_FEEDFORWARD = "rbf_feedforward"
+#: Name of the generated feedforward: ``rbf_feedforward`` in ``rbf_feedforward.c/.h``.
+FEEDFORWARD_FUNCTION = "rbf_feedforward"
 
 
-_MEMORY = "memory_feedforward"
+#: Name of the generated memory feedforward (memory models only), file stem likewise.
+MEMORY_FUNCTION = "memory_feedforward"
 
 
 #: Flags of :func:`build` (and of the generated Makefile's default ``CFLAGS``).
-DEFAULT_CFLAGS = ("-O2", "-Wall", "-Wextra")
+DEFAULT_CFLAGS = CODEGEN_CFLAGS
 
 
 #: Math calls the generated code may make, and their float versions.
@@ -240,32 +258,13 @@ def _generate_function(fun: ca.Function, out_dir: Path, precision: str) -> None:
     source = c_file.read_text()
     if "#include <math.h>" not in source:
         raise RuntimeError(f"unexpected CasADi output for {name}: no '#include <math.h>'")
-    source = _hoist_tail(_inputs_from_memory(_comparison_minmax(source)))
+    source = _hoist_tail(_inputs_from_memory(inline_minmax(source)))
     if precision == "float":
         source = source.replace(
             "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"', 1
         )
         source = _float_literals(source)
     _write_text(c_file, _PRAGMA + source)
-
-
-def _comparison_minmax(source: str) -> str:
-    """Make CasADi's ``casadi_fmin``/``casadi_fmax`` helpers comparisons, not libm calls.
-
-    C's ``fmin``/``fmax`` are library calls unless ``-ffast-math`` (which would also remove
-    the NaN tests); as comparisons they compile to single min/max instructions. The results
-    differ only for NaN operands, and no output of the generated functions is computed
-    from a NaN operand of fmin/fmax (the update's guard and U_n's finiteness test replace
-    those values), so the C code gives the CasADi function's numbers.
-    """
-    for name, op in (("fmax", ">"), ("fmin", "<")):
-        helper = f"casadi_{name}(casadi_real x, casadi_real y)"
-        if helper in source:
-            body = f"  return {name}(x, y);"
-            if body not in source:
-                raise RuntimeError(f"unexpected CasADi output: no '{body.strip()}' in {helper}")
-            source = source.replace(body, f"  return x{op}y ? x : y;")
-    return source
 
 
 _BODY = re.compile(
@@ -466,21 +465,12 @@ def params_header(
         lam = np.zeros(3)
         origin = "DEMO VALUES, not a trained model: generate with a model to get real ones"
         trained = 0
-    return (
-        "/* rbf_params.h: parameters of the RBF feedforward, written by piezo_opt.codegen.\n"
-        f" * Source: {origin}.\n"
-        " * theta = [C (J x 4, row-major: c_11 c_12 c_13 c_14 c_21 ...), b (J), w (J, V)]\n"
-        " * scaling = [center (4), half_range (4)] of [r um, v um/s, a um/s^2, jerk um/s^3]\n"
-        " */\n"
-        "#ifndef RBF_PARAMS_H\n#define RBF_PARAMS_H\n\n"
-        '#include "rbf_config.h"\n\n'
-        f"#define RBF_PARAMS_TRAINED {trained}\n\n"
-        + _c_array("RBF_THETA0", theta, precision)
-        + "\n"
-        + _c_array("RBF_SCALING", scaling, precision)
-        + "\n/* regularisation of the offline fit (C, b, w), a starting point for lam */\n"
-        + _c_array("RBF_LAM_OFFLINE", lam, precision, per_line=3)
-        + "\n#endif /* RBF_PARAMS_H */\n"
+    return _template("rbf_params.h").format(
+        origin=origin,
+        trained=trained,
+        theta0=_c_array("RBF_THETA0", theta, precision),
+        scaling=_c_array("RBF_SCALING", scaling, precision),
+        lam_offline=_c_array("RBF_LAM_OFFLINE", lam, precision, per_line=3),
     )
 
 
@@ -490,7 +480,7 @@ def memory_feedforward_function(
     *,
     compress: str | None = None,
     output_bounds: tuple[float, float] = DEFAULT_OUTPUT_BOUNDS,
-    name: str = _MEMORY,
+    name: str = MEMORY_FUNCTION,
 ) -> ca.Function:
     """One sample of :meth:`MemoryRBFNetwork.feedforward`, its parameters as inputs.
 
@@ -574,34 +564,23 @@ def memory_params_header(memory: MemoryRBFNetwork, precision: str = "double") ->
     memory._check_fitted()
     tail, net = memory.tail_, memory.network_
     names = "\n".join(" *   " + line for line in textwrap.wrap(", ".join(tail.regressor_names), 84))
-    text = (
-        "/* memory_params.h: parameters of the memory feedforward, written by\n"
-        " * piezo_opt.codegen from a trained model (MemoryRBFNetwork.save JSON).\n"
-        " * MEMORY_COEF (V per regressor), regressors in this order:\n"
-        f"{names}\n"
-        " *   (rho = (r - center_um) / half_range_um, vs = speed_um_per_s, p_k the play\n"
-        " *   operator of threshold h_k um)\n"
-        " * MEMORY_THRESHOLDS = h_k (um); MEMORY_TAIL_SCALING = [center_um, half_range_um,\n"
-        " *   speed_um_per_s]\n"
-        " * residual network (MEMORY_N_HIDDEN > 0): MEMORY_THETA = [C (J x 4, row-major),\n"
-        " *   b (J), w (J, V)], MEMORY_SCALING = [center (4), half_range (4)]\n"
-        " */\n"
-        "#ifndef MEMORY_PARAMS_H\n#define MEMORY_PARAMS_H\n\n"
-        '#include "rbf_config.h"\n\n'
-        + _c_array("MEMORY_COEF", np.asarray(tail.coef), precision)
-        + "\n"
-        + _c_array("MEMORY_THRESHOLDS", np.asarray(tail.thresholds_um), precision)
-        + "\n"
-        + _c_array("MEMORY_TAIL_SCALING", np.asarray(tail.scaling), precision, per_line=3)
-    )
+    residual = ""
     if net is not None:
-        text += (
+        residual = (
             "\n"
             + _c_array("MEMORY_THETA", net.theta_, precision)
             + "\n"
             + _c_array("MEMORY_SCALING", scaling_vector(net.scaler_), precision)
         )
-    return text + "\n#endif /* MEMORY_PARAMS_H */\n"
+    return _template("memory_params.h").format(
+        regressor_names=names,
+        coef=_c_array("MEMORY_COEF", np.asarray(tail.coef), precision),
+        thresholds=_c_array("MEMORY_THRESHOLDS", np.asarray(tail.thresholds_um), precision),
+        tail_scaling=_c_array(
+            "MEMORY_TAIL_SCALING", np.asarray(tail.scaling), precision, per_line=3
+        ),
+        residual=residual,
+    )
 
 
 def _config_header(
@@ -613,33 +592,29 @@ def _config_header(
     sizes: dict[str, dict[str, int]],
     memory: MemoryRBFNetwork | None = None,
 ) -> str:
-    u, f = sizes[_UPDATE], sizes[_FEEDFORWARD]
-    return (
-        "/* rbf_config.h: sizes and constants of the generated RBF code (piezo_opt.codegen) */\n"
-        "#ifndef RBF_CONFIG_H\n#define RBF_CONFIG_H\n\n"
-        f"#ifndef casadi_real\n#define casadi_real {precision}\n#endif\n"
-        "typedef casadi_real rbf_real;\n\n"
-        f'#define RBF_PRECISION "{precision}"\n'
-        f"#define RBF_N_HIDDEN {n_hidden}            /* J */\n"
-        f"#define RBF_N_FEATURES {N_FEATURES}           /* r, v, a, jerk */\n"
-        f"#define RBF_N_THETA {6 * n_hidden}            /* 4J centres, J widths, J weights */\n"
-        f"#define RBF_N_SCALING {2 * N_FEATURES}            /* center (4), half_range (4) */\n"
-        f'#define RBF_COMPRESS "{compress}"       /* compression of scaled v, a, jerk */\n'
-        f"#define RBF_B_MIN {_c_number(width_bounds[0], precision)}\n"
-        f"#define RBF_B_MAX {_c_number(width_bounds[1], precision)}\n"
-        f"#define RBF_U_MIN_V {_c_number(output_bounds[0], precision)}\n"
-        f"#define RBF_U_MAX_V {_c_number(output_bounds[1], precision)}\n\n"
-        "/* status returned by rbf_update in res[2] */\n"
-        "#define RBF_STATUS_OK 0                /* step applied */\n"
-        "#define RBF_STATUS_NONFINITE_INPUT 1   /* NaN/inf in x, U, eta, lam: theta kept */\n"
-        "#define RBF_STATUS_NONFINITE_RESULT 2  /* NaN/inf in theta, step, U_n: theta kept */\n\n"
-        "/* static work sizes (pointer slots and work entries): no heap is used */\n"
-        f"#define RBF_UPDATE_SZ_ARG {u['sz_arg']}\n#define RBF_UPDATE_SZ_RES {u['sz_res']}\n"
-        f"#define RBF_UPDATE_SZ_IW {u['sz_iw']}\n#define RBF_UPDATE_SZ_W {u['sz_w']}\n"
-        f"#define RBF_FF_SZ_ARG {f['sz_arg']}\n#define RBF_FF_SZ_RES {f['sz_res']}\n"
-        f"#define RBF_FF_SZ_IW {f['sz_iw']}\n#define RBF_FF_SZ_W {f['sz_w']}\n\n"
-        + ("" if memory is None else _memory_config(memory, precision, sizes[_MEMORY]))
-        + "#endif /* RBF_CONFIG_H */\n"
+    fields = {
+        f"{key}_{size}": value
+        for key, name in (("update", UPDATE_FUNCTION), ("feedforward", FEEDFORWARD_FUNCTION))
+        for size, value in sizes[name].items()
+    }
+    return _template("rbf_config.h").format(
+        precision=precision,
+        n_hidden=n_hidden,
+        n_features=N_FEATURES,
+        n_theta=6 * n_hidden,
+        n_scaling=2 * N_FEATURES,
+        compress=compress,
+        b_min=_c_number(width_bounds[0], precision),
+        b_max=_c_number(width_bounds[1], precision),
+        u_min_v=_c_number(output_bounds[0], precision),
+        u_max_v=_c_number(output_bounds[1], precision),
+        status_ok=STATUS_OK,
+        status_input=STATUS_NONFINITE_INPUT,
+        status_result=STATUS_NONFINITE_RESULT,
+        memory_config=(
+            "" if memory is None else _memory_config(memory, precision, sizes[MEMORY_FUNCTION])
+        ),
+        **fields,
     )
 
 
@@ -648,33 +623,24 @@ def _memory_config(memory: MemoryRBFNetwork, precision: str, sizes: dict[str, in
     m = len(memory.tail_.thresholds_um)
     j = 0 if memory.network_ is None else memory.network_.n_hidden
     lo, hi = memory.output_bounds
-    return (
-        "/* memory feedforward (memory_feedforward.h, memory_params.h) */\n"
-        "#define RBF_HAS_MEMORY 1\n"
-        f"#define MEMORY_N_PLAY {m}             /* play operators m */\n"
-        f"#define MEMORY_N_COEF {7 + 3 * m}            /* 7 + 3m tail coefficients */\n"
-        f"#define MEMORY_N_HIDDEN {j}           /* residual nodes J (0: the tail alone) */\n"
-        f"#define MEMORY_N_THETA {6 * j}\n"
-        f"#define MEMORY_U_MIN_V {_c_number(lo, precision)}\n"
-        f"#define MEMORY_U_MAX_V {_c_number(hi, precision)}\n"
-        f"#define MEMORY_SZ_ARG {sizes['sz_arg']}\n#define MEMORY_SZ_RES {sizes['sz_res']}\n"
-        f"#define MEMORY_SZ_IW {sizes['sz_iw']}\n#define MEMORY_SZ_W {sizes['sz_w']}\n\n"
+    return _template("rbf_config_memory.h").format(
+        n_play=m,
+        n_coef=7 + 3 * m,
+        n_hidden=j,
+        n_theta=6 * j,
+        u_min_v=_c_number(lo, precision),
+        u_max_v=_c_number(hi, precision),
+        **sizes,
     )
 
 
 def _float_math_header() -> str:
-    lines = [
-        "/* rbf_float_math.h: map the double math calls of CasADi's generated code to their",
-        " * float versions (casadi_real = float alone still calls double exp, pow, ...). */",
-        "#ifndef RBF_FLOAT_MATH_H",
-        "#define RBF_FLOAT_MATH_H",
-        "#include <math.h>",
-    ]
+    """Return ``rbf_float_math.h``: a macro per math call, mapping it to its float version."""
+    defines = []
     for name, fname in _FLOAT_MATH.items():
         args = "x, y" if name in _TWO_ARGS else "x"
-        lines.append(f"#define {name}({args}) {fname}({args})")
-    lines.append("#endif /* RBF_FLOAT_MATH_H */")
-    return "\n".join(lines) + "\n"
+        defines.append(f"#define {name}({args}) {fname}({args})")
+    return _template("rbf_float_math.h").format(defines="\n".join(defines))
 
 
 def _sizes_of(fun: ca.Function) -> dict[str, int]:
@@ -721,8 +687,10 @@ _MODEL_NOTES = {
 def _template(name: str) -> str:
     """Return the text of a template file of ``piezo_opt/codegen/templates``.
 
-    The templates (``Makefile``, ``CMakeLists.txt``, ``main_example.c``, ``README.md``) are
-    :meth:`str.format` strings: ``{name}`` is a field, literal braces are doubled.
+    The templates (``Makefile``, ``CMakeLists.txt``, ``main_example.c``, ``README.md``, the
+    headers ``rbf_config.h``, ``rbf_params.h``, ``memory_params.h``, ``rbf_float_math.h``
+    and their parts) are :meth:`str.format` strings: ``{name}`` is a field, literal braces
+    are doubled.
 
     Parameters
     ----------
@@ -749,7 +717,7 @@ def _readme(
 ) -> str:
     fields = {
         f"{key}_{size}": value
-        for key, name in (("update", _UPDATE), ("feedforward", _FEEDFORWARD))
+        for key, name in (("update", UPDATE_FUNCTION), ("feedforward", FEEDFORWARD_FUNCTION))
         for size, value in sizes[name].items()
     }
     return _template("README.md").format(
@@ -765,7 +733,7 @@ def _readme(
         u_min_v=output_bounds[0],
         u_max_v=output_bounds[1],
         cflags=" ".join(DEFAULT_CFLAGS),
-        memory_section="" if memory is None else _memory_readme(memory, sizes[_MEMORY]),
+        memory_section="" if memory is None else _memory_readme(memory, sizes[MEMORY_FUNCTION]),
         **fields,
     )
 
@@ -859,21 +827,28 @@ def generate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stale = [LIBRARY, "main_example", "memory_example"]
-    for stem in (_UPDATE, _FEEDFORWARD, _MEMORY):
+    for stem in (UPDATE_FUNCTION, FEEDFORWARD_FUNCTION, MEMORY_FUNCTION):
         stale.append(f"{stem}.o")
     if memory is None:
-        stale += [f"{_MEMORY}.c", f"{_MEMORY}.h", "memory_params.h", "memory_example.c"]
+        stale += [
+            f"{MEMORY_FUNCTION}.c",
+            f"{MEMORY_FUNCTION}.h",
+            "memory_params.h",
+            "memory_example.c",
+        ]
     for name in stale:
         (out / name).unlink(missing_ok=True)  # never load a build of other sources
-    upd = unguarded_update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=_UPDATE)
-    ff = feedforward_function(n_hidden, compress=compress, output_bounds=ob, name=_FEEDFORWARD)
+    upd = unguarded_update_law(n_hidden, width_bounds=wb, output_bounds=ob, name=UPDATE_FUNCTION)
+    ff = feedforward_function(
+        n_hidden, compress=compress, output_bounds=ob, name=FEEDFORWARD_FUNCTION
+    )
     funs = [upd, ff]
     if memory is not None:
         funs.append(_memory_function(memory))
     for fun in funs:
         _generate_function(fun, out, precision)
-    c_file = out / f"{_UPDATE}.c"
-    _write_text(c_file, _guarded_entry(c_file.read_text(), _UPDATE, 6 * n_hidden))
+    c_file = out / f"{UPDATE_FUNCTION}.c"
+    _write_text(c_file, _guarded_entry(c_file.read_text(), UPDATE_FUNCTION, 6 * n_hidden))
     sizes = {fun.name(): _header_sizes(out, fun.name()) for fun in funs}
     files = [f"{fun.name()}{ext}" for fun in funs for ext in (".c", ".h")]
     texts = {
@@ -914,8 +889,8 @@ def generate(
         "casadi_version": ca.__version__,
         "files": sorted(files),
     }
-    write_json(out / _MANIFEST, manifest, kind=_MANIFEST_KIND)
-    files.append(_MANIFEST)
+    write_json(out / MANIFEST, manifest, kind=_MANIFEST_KIND)
+    files.append(MANIFEST)
     return GeneratedCode(out, tuple(files), n_hidden, precision, sizes, net is not None, info)
 
 
@@ -941,8 +916,8 @@ def _memory_make_fields(on: bool) -> dict[str, str]:
     if not on:
         return dict.fromkeys(("memory_src", "memory_hdr", "memory_exe", "memory_rule"), "")
     return {
-        "memory_src": f" {_MEMORY}.c",
-        "memory_hdr": f" {_MEMORY}.h memory_params.h",
+        "memory_src": f" {MEMORY_FUNCTION}.c",
+        "memory_hdr": f" {MEMORY_FUNCTION}.h memory_params.h",
         "memory_exe": " memory_example",
         "memory_rule": (
             "memory_example: memory_example.c $(SRC) $(HDR)\n"
@@ -956,7 +931,7 @@ def _memory_cmake_fields(on: bool) -> dict[str, str]:
     if not on:
         return {"memory_src": "", "memory_cmake": ""}
     return {
-        "memory_src": f" {_MEMORY}.c",
+        "memory_src": f" {MEMORY_FUNCTION}.c",
         "memory_cmake": (
             "add_executable(memory_example memory_example.c)\n"
             "target_link_libraries(memory_example PRIVATE rbf)\n"
@@ -964,10 +939,46 @@ def _memory_cmake_fields(on: bool) -> dict[str, str]:
     }
 
 
-def _manifest(out_dir: Path) -> dict[str, Any]:
-    path = out_dir / _MANIFEST
+def read_manifest(out_dir: str | os.PathLike) -> dict[str, Any]:
+    """Return the manifest :func:`generate` wrote into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : str or os.PathLike
+        Folder written by :func:`generate`.
+
+    Returns
+    -------
+    dict
+        Sizes, settings, ``memory`` (None, or ``{'n_play', 'n_hidden'}``) and ``files``.
+
+    Raises
+    ------
+    ValueError
+        If the folder has no manifest or it is not a codegen manifest.
+    """
+    out_dir = Path(out_dir)
+    path = out_dir / MANIFEST
     if not path.is_file():
-        raise ValueError(f"{out_dir}: no {_MANIFEST}; run codegen.generate first")
+        raise ValueError(f"{out_dir}: no {MANIFEST}; run codegen.generate first")
     return read_json(
         path, _MANIFEST_KIND, what="a piezo_opt codegen manifest", writer="`codegen.generate`"
     )
+
+
+def code_functions(manifest: dict[str, Any]) -> tuple[str, ...]:
+    """Return the generated C functions of a manifest, each in ``<name>.c/.h``.
+
+    Parameters
+    ----------
+    manifest : dict
+        From :func:`read_manifest`.
+
+    Returns
+    -------
+    tuple of str
+        :data:`UPDATE_FUNCTION`, :data:`FEEDFORWARD_FUNCTION` and, for a memory model,
+        :data:`MEMORY_FUNCTION`.
+    """
+    memory = (MEMORY_FUNCTION,) if manifest.get("memory") else ()
+    return (UPDATE_FUNCTION, FEEDFORWARD_FUNCTION, *memory)

@@ -9,11 +9,11 @@ from pathlib import Path
 import casadi as ca
 
 from piezo_opt.codegen.generator import (
-    _FEEDFORWARD,
-    _MEMORY,
-    _UPDATE,
+    FEEDFORWARD_FUNCTION,
     LIBRARY,
-    _manifest,
+    MEMORY_FUNCTION,
+    UPDATE_FUNCTION,
+    read_manifest,
 )
 
 __all__ = [
@@ -65,7 +65,7 @@ def load(out_dir: str | os.PathLike) -> LoadedCode:
         through a C harness instead) or a folder without a built library.
     """
     out = Path(out_dir)
-    manifest = _manifest(out)
+    manifest = read_manifest(out)
     if manifest.get("precision") != "double":
         raise ValueError(
             f"{out}: a {manifest.get('precision')} build cannot be loaded with "
@@ -75,8 +75,8 @@ def load(out_dir: str | os.PathLike) -> LoadedCode:
     if not lib.exists():
         raise ValueError(f"{out}: {LIBRARY} not built yet; run codegen.build first")
     return LoadedCode(
-        update=ca.external(_UPDATE, str(lib)),
-        feedforward=ca.external(_FEEDFORWARD, str(lib)),
+        update=ca.external(UPDATE_FUNCTION, str(lib)),
+        feedforward=ca.external(FEEDFORWARD_FUNCTION, str(lib)),
         library=lib,
-        memory=ca.external(_MEMORY, str(lib)) if manifest.get("memory") else None,
+        memory=ca.external(MEMORY_FUNCTION, str(lib)) if manifest.get("memory") else None,
     )
