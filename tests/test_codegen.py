@@ -15,6 +15,7 @@ from rbf_cases import network_from
 
 from piezo_opt import codegen
 from piezo_opt.cli.codegen import register as register_codegen
+from piezo_opt.compiled import compile_function
 from piezo_opt.learning.law import (
     DEFAULT_WIDTH_BOUNDS,
     STATUS_NONFINITE_INPUT,
@@ -524,3 +525,32 @@ def test_float_build_cross_compiles_for_cortex_m(built, tmp_path, target, flags)
         # soft-float helpers (__aeabi_d*) would mean double arithmetic on the FPU-less path
         assert not soft_float_double(syms), syms
         assert not syms & DOUBLE_LIBM, syms
+
+
+def test_nan_gives_the_same_bits_in_both_builds(built, model):
+    """NaN in the sample, θ (a width: the operand of the projection's fmin/fmax) or the
+    rates: ``codegen.build``, ``compile_function`` and the CasADi law agree bit for bit,
+    and the guard sees every NaN (it tests the values before they are clipped)."""
+    law = update_law(J)
+    paths = {
+        "codegen.build": codegen.load(built["double"].out_dir).update,
+        "compile_function": compile_function(law),
+    }
+    theta = model.theta_.copy()
+    x, u = _stream(1)
+    width = 4 * J + 2
+    nan_width = np.where(np.arange(6 * J) == width, np.nan, theta)
+    cases = [
+        (theta, [np.nan, 0, 0, 0], u[0], ETA, STATUS_NONFINITE_INPUT),
+        (theta, x[0], np.nan, ETA, STATUS_NONFINITE_INPUT),
+        (theta, x[0], u[0], [np.nan, 1e-3, 1e-2], STATUS_NONFINITE_INPUT),
+        (nan_width, x[0], u[0], ETA, STATUS_NONFINITE_RESULT),
+        (nan_width, x[0], np.nan, ETA, STATUS_NONFINITE_INPUT),
+    ]
+    for th, xk, uk, eta, status in cases:
+        ref = law(th, xk, uk, eta, LAM)
+        assert int(ref[2]) == status
+        for name, path in paths.items():
+            out = path(th, xk, uk, eta, LAM)
+            for got, want in zip(out, ref, strict=True):
+                assert np.array(got).tobytes() == np.array(want).tobytes(), (name, status)

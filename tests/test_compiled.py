@@ -2,6 +2,9 @@
 
 import math
 import os
+import shutil
+import subprocess
+import sys
 
 import casadi as ca
 import numpy as np
@@ -20,6 +23,7 @@ from piezo_opt.plant.dynamics import first_order_pole, mode_zoh
 from piezo_opt.plant.stage import PiezoStage, StageParams, tanh_nonnegative
 from piezo_opt.plant.whole_run import closed_loop_step, unit_noise
 from piezo_opt.signals import trajectories
+from piezo_opt.toolchain import find_compiler, inline_minmax
 
 
 @pytest.fixture(scope="module")
@@ -214,3 +218,52 @@ def test_run_tasks_gives_results_by_key_here_and_in_the_pool():
     assert sorted(seen) == sorted(here.items())
     # a call the pool cannot take (a lambda does not pickle) runs here, same result
     assert run_tasks(lambda x, k: x**k, tasks, 2) == here
+
+
+#: A process that compiles one function and prints its value at 0.5 (bits as hex).
+_COMPILE_ONE = """
+import casadi as ca
+from piezo_opt.compiled import compile_function
+x = ca.SX.sym("x")
+fun = compile_function(ca.Function("lock_probe", [x], [ca.sin(x) * ca.exp(x) + 0.25]))
+assert fun.is_a("External")
+print(float(fun(0.5)).hex())
+"""
+
+
+def test_two_processes_compiling_one_function_run_the_compiler_once(tmp_path):
+    """Both start on an empty cache; the compiler (a counting wrapper of gcc that takes a
+    second, so that both processes look for the object while it is built) runs once."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("needs gcc")
+    count = tmp_path / "builds.txt"
+    wrapper = tmp_path / "counting-cc"
+    wrapper.write_text(f'#!/bin/sh\necho build >> "{count}"\nsleep 1\nexec "{gcc}" "$@"\n')
+    wrapper.chmod(0o755)
+    env = {**os.environ, "CC": str(wrapper), "PIEZO_OPT_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-W", "error::RuntimeWarning", "-c", _COMPILE_ONE]
+    procs = [
+        subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err for _, err in outs]
+    assert count.read_text().splitlines() == ["build"]
+    values = [float.fromhex(out) for out, _ in outs]
+    assert values[0] == values[1]  # one object: the same bits
+    assert values[0] == pytest.approx(math.sin(0.5) * math.exp(0.5) + 0.25, rel=1e-15, abs=0)
+    assert len(list((tmp_path / "cache").glob("lock_probe_*.so"))) == 1
+
+
+def test_find_compiler_and_the_strict_minmax_rewrite(monkeypatch):
+    monkeypatch.setenv("CC", "no-such-compiler-here")
+    assert find_compiler("also-not-a-compiler") in (None, "gcc", "cc")
+    if shutil.which("gcc"):
+        assert find_compiler("gcc") == "gcc"
+    helper = "casadi_real casadi_fmax(casadi_real x, casadi_real y) {\n  return x;\n}\n"
+    with pytest.raises(RuntimeError, match="unexpected CasADi output"):
+        inline_minmax(helper)
+    assert inline_minmax(helper, strict=False) == helper
+    libm = helper.replace("return x;", "return fmax(x, y);")
+    assert inline_minmax(libm) == helper.replace("return x;", "return (x >= y || y != y) ? x : y;")

@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import math
 import shutil
 import subprocess
 
@@ -11,6 +12,7 @@ from cortex_m import each_target, needs_arm_gcc, soft_float_double, undefined_sy
 
 from piezo_opt import codegen
 from piezo_opt.cli.codegen import register as register_codegen
+from piezo_opt.compiled import compile_function
 from piezo_opt.learning.law import scaling_vector
 from piezo_opt.models.memory import MemoryRBFNetwork, tail_step_function
 from piezo_opt.signals import trajectories
@@ -437,3 +439,49 @@ def test_cli_codegen_with_a_memory_model(models, tmp_path, capsys):
     )
     assert args.func(args) == 2
     assert "memory RBF network" in capsys.readouterr().err
+
+
+#: Operands of the play operators' ``fmin``/``fmax``: signed zeros, NaN, infinities.
+MINMAX_VALUES = [-0.0, 0.0, 1.0, math.nan, math.inf, -math.inf]
+
+
+def _bits(outputs):
+    """The bytes of every output of a CasADi call (NaN payloads and signed zeros count)."""
+    return b"".join(np.array(v, dtype=float).tobytes() for v in outputs)
+
+
+def test_nan_in_fmin_fmax_gives_the_same_bits_in_both_builds(built, models):
+    """The play operators ``fmax(r − h, fmin(r + h, z))`` fed NaN in x, in y and in both.
+
+    The same function built by ``codegen.build`` (the generated C) and by
+    ``compile_function`` (the in-process object) must give the CasADi function's bits
+    (its virtual machine follows C99) for every pair of operands; and the C99 semantics
+    themselves: a NaN operand returns the other operand, two NaN give NaN.
+    """
+    model = models["tail"]
+    tail = model.tail_
+    m = len(tail.thresholds_um)
+    fun = codegen.memory_feedforward_function(m, 0, output_bounds=tuple(model.output_bounds))
+    paths = {
+        "codegen.build": codegen.load(built["tail", "double"].out_dir).memory,
+        "compile_function": compile_function(fun),
+    }
+    assert paths["compile_function"].is_a("External")
+    r = 0.0  # r ± h is then ±h: the operand pairs are (±h, z) exactly
+    for z0 in MINMAX_VALUES:
+        for h0 in MINMAX_VALUES:
+            z = np.full(m, 0.5)
+            h = np.array(tail.thresholds_um, dtype=float)
+            z[0], h[0] = z0, h0
+            args = ([r, 0.0, 0.0, 0.0], z, tail.coef, tail.scaling, h)
+            ref = _bits(fun(*args))
+            for name, path in paths.items():
+                assert _bits(path(*args)) == ref, (name, z0, h0)
+    # C99: NaN in y (z) returns x; NaN in x (r ± h) returns y; NaN in both gives NaN
+    z = np.full(m, 0.5)
+    for z0, h0, expected in ((math.nan, 1.0, 1.0), (0.25, math.nan, 0.25), (math.nan,) * 3):
+        z[0], h = z0, np.array(tail.thresholds_um, dtype=float)
+        h[0] = h0
+        for path in paths.values():
+            got = float(path([r, 0.0, 0.0, 0.0], z, tail.coef, tail.scaling, h)[1][0])
+            assert got == expected or (math.isnan(got) and math.isnan(expected)), (z0, h0)
