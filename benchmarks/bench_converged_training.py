@@ -53,7 +53,7 @@ from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.studies.generalisation import check_trajectories, unseen_trajectories
 from piezo_opt.studies.reproduce import prepare, settled_periods, table3_reference
-from piezo_opt.training import solve
+from piezo_opt.training.methods import LevenbergMarquardt
 from piezo_opt.training.selection import interior_groups, select_capacity
 
 LAMBDAS = (1e-10, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
@@ -62,7 +62,7 @@ FINAL = (15, 20, 30)
 LAMBDA_CB = 1e-6
 
 #: Settle test of the reference solve: (window, relative decrease) of
-#: :func:`piezo_opt.training.solve._solve_lm` instead of its default (25, 1e-4).
+#: :class:`piezo_opt.training.methods.LevenbergMarquardt` instead of its default (25, 1e-4).
 REFERENCE_SETTLE = (25, 1e-9)
 
 
@@ -120,12 +120,12 @@ def fit(data: Any, j: int, lam: float, max_iter: int, progress: Any = None) -> R
 @contextmanager
 def settle(window_rel: tuple[int, float]) -> Iterator[None]:
     """Run Levenberg–Marquardt fits with another settle test (the reference solve)."""
-    saved = solve._LM_SETTLE
-    solve._LM_SETTLE = window_rel
+    saved = LevenbergMarquardt.settle
+    LevenbergMarquardt.settle = window_rel
     try:
         yield
     finally:
-        solve._LM_SETTLE = saved
+        LevenbergMarquardt.settle = saved
 
 
 def reference_solve(data: Any, j: int, lam: float, max_iter: int) -> dict[str, Any]:

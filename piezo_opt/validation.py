@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["finite_array", "finite_positive", "positive_int"]
+__all__ = ["check_fields", "check_number", "finite_array", "finite_positive", "positive_int"]
 
 
 def positive_int(name: str, value: Any) -> int:
@@ -47,3 +48,32 @@ def finite_array(name: str, value: Any, *, ndim: int | None = None) -> np.ndarra
     if bad.size:
         raise ValueError(f"{name} has a non-finite value at flat index {bad[0]}")
     return arr
+
+
+def check_fields(owner: str, data: Any, names: Sequence[str]) -> None:
+    """Check that ``data`` is a dict with exactly the keys ``names``; name what is wrong.
+
+    ``owner`` names the object being loaded (e.g. ``"PIDGains"``) in the ``ValueError``.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{owner} must be a JSON object (dict), got {type(data).__name__}")
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise ValueError(f"{owner} is missing field(s) {', '.join(missing)}")
+    unknown = sorted(k for k in data if k not in names)
+    if unknown:
+        raise ValueError(f"{owner} has unknown field(s) {', '.join(map(str, unknown))}")
+
+
+def check_number(owner: str, name: str, value: Any, *, optional: bool = False) -> Any:
+    """Return a JSON number field as float (``None`` kept if ``optional``); refuse NaN/inf.
+
+    A bool, a non-number or a non-finite value raises ``ValueError`` naming ``owner.name``.
+    """
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
+    return float(value)

@@ -312,7 +312,7 @@ def test_theta_slices_and_unpack_match_the_old_layout():
 
 def test_node_positions_match_the_old_per_node_orders():
     from piezo_opt.rbf.core import node_positions
-    from piezo_opt.training.problem import _hessian_pattern
+    from piezo_opt.training.residuals import hessian_pattern
 
     j = 4
     old_order = [
@@ -329,7 +329,7 @@ def test_node_positions_match_the_old_per_node_orders():
         pairs += [(ci, bj) for ci in cj] + [(ci, wj) for ci in cj] + [(bj, bj), (bj, wj)]
         rows.extend(r for r, _ in pairs)
         cols.extend(c for _, c in pairs)
-    got_rows, got_cols = _hessian_pattern(j)
+    got_rows, got_cols = hessian_pattern(j)
     np.testing.assert_array_equal(got_rows, rows)
     np.testing.assert_array_equal(got_cols, cols)
 

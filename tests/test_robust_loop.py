@@ -9,8 +9,9 @@ import scipy.signal
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.damping import DampedPID
+from piezo_opt.control.discretise import tustin2
 from piezo_opt.control.loop import analyse_loop
-from piezo_opt.control.pid import PIDGains, _tustin2, controller_tf
+from piezo_opt.control.pid import PIDGains, controller_tf
 from piezo_opt.control.robust import (
     analysis_grid,
     evaluate_units,
@@ -93,7 +94,7 @@ def test_design_robust_integrator_meets_limits():
 
 
 def _ppf_block(anti_windup: bool = True) -> DampedPID:
-    b0, b1, b2, a1, a2 = _tustin2((0.0, 0.0, 1.0), (1.0, 0.5, 1.0), 2 * np.pi * 3000.0, 5e-5)
+    b0, b1, b2, a1, a2 = tustin2((0.0, 0.0, 1.0), (1.0, 0.5, 1.0), 2 * np.pi * 3000.0, 5e-5)
     g = 0.005
     gains = PIDGains(kp=0.005, ki=100.0, lowpass_hz=480.0, lowpass_order=2)
     return DampedPID(gains, (-g * b0, -g * b1, -g * b2, a1, a2), anti_windup=anti_windup)

@@ -482,6 +482,7 @@ def test_least_squares_objective_gradient_and_hessian_equal_casadi_ad():
     """The callbacks IPOPT gets (compiled per-sample terms, padded chunks) against AD."""
     import casadi as ca
 
+    from piezo_opt.training import least_squares, residuals
     from piezo_opt.training import problem as offline
 
     rng = np.random.default_rng(11)
@@ -493,10 +494,10 @@ def test_least_squares_objective_gradient_and_hessian_equal_casadi_ad():
     ref = _ad_lagrangian(x, u, x[:m], lam_diag, j)
     sigma, lam_g = 0.7, rng.normal(size=m)
     f_ref, g_ref, h_ref = (np.array(ca.DM(v)) for v in ref(theta, sigma, lam_g))
-    res = offline._Residuals(j, x, u, chunk=8)
-    state = offline._LeastSquaresState(res, lam_diag, True)
-    hess = offline._LeastSquaresHessian(state, x[:m], 4 * m, True)
-    obj = offline._Objective(state)
+    res = residuals.Residuals(j, x, u, chunk=8)
+    state = least_squares.LeastSquaresState(res, lam_diag, True)
+    hess = least_squares.LeastSquaresHessian(state, x[:m], 4 * m, True)
+    obj = least_squares.Objective(state)
     th = ca.MX.sym("theta", 6 * j)
     fg = ca.Function("fg", [th], [obj(th), ca.gradient(obj(th), th)])
     res.residuals(theta + 0.1)  # stale node outputs must not be reused

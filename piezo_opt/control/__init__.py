@@ -1,6 +1,8 @@
 """Feedback: the discrete PI(D) law, loop analysis, identification and loop design.
 
-Modules in data-flow order: :mod:`~piezo_opt.control.pid` (the law, V per µm),
+Modules in data-flow order: :mod:`~piezo_opt.control.discretise` (prewarped Tustin),
+:mod:`~piezo_opt.control.pid` (the law, V per µm),
+:mod:`~piezo_opt.control.frequency` (grids, frequency responses, bandwidth from a grid),
 :mod:`~piezo_opt.control.loop` (bandwidth in Hz, margins),
 :mod:`~piezo_opt.control.frf` (the frequency-response measurement and its one estimator),
 :mod:`~piezo_opt.control.loop_model` (the loop models fitted to a response),

@@ -28,13 +28,13 @@ import control
 import numpy as np
 
 from piezo_opt.control.pid import (
-    _FLOAT_OPS,
+    FLOAT_OPS,
     DiscretePID,
     PIDGains,
     PIDStructure,
-    _pid_law,
     controller_tf,
     law_step_function,
+    pid_law,
 )
 
 __all__ = ["DampedPID", "damping_section_tf"]
@@ -66,7 +66,7 @@ def _law(x, e, u_ff, p, structure: PIDStructure, ops):
     d = b0 * e + s1
     s1n = b1 * e - a1 * d + s2
     s2n = b2 * e - a2 * d
-    x_pid, u_pid = _pid_law(list(x[:-2]), e, u_ff + d, list(p[:n_pid]), structure, ops)
+    x_pid, u_pid = pid_law(list(x[:-2]), e, u_ff + d, list(p[:n_pid]), structure, ops)
     return [*x_pid, s1n, s2n], u_pid + d
 
 
@@ -141,7 +141,7 @@ class DampedPID:
     def step(self, e_um: float, u_ff_v: float = 0.0) -> float:
         """Advance one sample; return the unsaturated feedback command ``u_fb`` [V]."""
         self._x, u_fb = _law(self._x, float(e_um), float(u_ff_v), self._p, self._structure,
-                             _FLOAT_OPS)  # fmt: skip
+                             FLOAT_OPS)  # fmt: skip
         return float(u_fb)
 
     def params_vector(self) -> np.ndarray:

@@ -18,34 +18,23 @@ import numpy as np
 import scipy.optimize
 
 from piezo_opt.compiled import memoize
-from piezo_opt.control.loop import (
-    LoopReport,
-    _check_model,
-    _eval_at,
-    _freqresp,
-    _frequency_grid,
-    analyse_loop,
+from piezo_opt.control.frequency import (
+    bandwidth_from_grid,
+    check_model,
+    controller_freqresp_zi,
+    eval_at,
+    freqresp,
+    frequency_grid,
 )
-from piezo_opt.control.pid import (
-    STRUCTURES,
-    DiscretePID,
-    PIDGains,
-    _check_fields,
-    _check_number,
-    controller_tf,
-)
+from piezo_opt.control.loop import LoopReport, analyse_loop
+from piezo_opt.control.pid import STRUCTURES, DiscretePID, PIDGains, controller_tf
 from piezo_opt.control.robust import analysis_grid, loop_figures, ss_freqresp, variation_model_set
-from piezo_opt.control.shaping import (
-    _bandwidth_from_grid,
-    _controller_freqresp_zi,
-    _gain_limit,
-    _Limits,
-    _optimise_shape,
-)
+from piezo_opt.control.shaping import MarginLimits, gain_limit, optimise_shape
 from piezo_opt.control.structures import design_robust
 from piezo_opt.io import json_ready, load_json, write_json
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation
+from piezo_opt.validation import check_fields, check_number
 
 __all__ = [
     "FEEDBACK_DESIGN_KIND",
@@ -165,7 +154,7 @@ class FeedbackDesign:
 
         """
         names = [f.name for f in fields(cls)]
-        _check_fields("FeedbackDesign", data, names)
+        check_fields("FeedbackDesign", data, names)
         values: dict[str, Any] = {"gains": PIDGains.from_dict(data["gains"])}
         known = dict.fromkeys(STRUCTURES + VARIATION_STRUCTURES)
         if data["structure"] not in known:
@@ -183,7 +172,7 @@ class FeedbackDesign:
         values["reports"] = tuple(LoopReport.from_dict(r) for r in reports)
         for name in names:
             if name not in values:
-                number = _check_number("FeedbackDesign", name, data[name], optional=True)
+                number = check_number("FeedbackDesign", name, data[name], optional=True)
                 values[name] = math.nan if number is None else number
         return cls(**values)
 
@@ -221,14 +210,14 @@ class FeedbackDesign:
 
 def _find_resonance_hz(model: Any, omega: np.ndarray) -> float:
     ts = float(model.dt)
-    mag = np.abs(_freqresp(model, omega))
+    mag = np.abs(freqresp(model, omega))
     k = int(np.argmax(mag))
     if k == 0 or k == omega.size - 1 or mag[k] < 1.05 * mag[0]:
         raise ValueError(
             "could not locate a resonance peak of |G| in the nominal model; pass notch_hz"
         )
     res = scipy.optimize.minimize_scalar(
-        lambda w: -abs(_eval_at(model, w, ts)),
+        lambda w: -abs(eval_at(model, w, ts)),
         bounds=(omega[k - 1], omega[k + 1]),
         method="bounded",
         options={"xatol": 1e-8 * omega[k]},
@@ -244,7 +233,7 @@ class _Problem:
         g_resp: np.ndarray,
         omega: np.ndarray,
         fs_hz: float,
-        limits: _Limits,
+        limits: MarginLimits,
         base: dict[str, Any],
         variables: list[str],
         pi_zero_min_ratio: float,
@@ -285,9 +274,9 @@ class _Problem:
         if key in self._cache:
             return self._cache[key]
         g_unit = self.gains_for(theta, 1.0)
-        c = _controller_freqresp_zi(g_unit, self.zi)
+        c = controller_freqresp_zi(g_unit, self.zi)
         l0 = self.g_resp * c[None, :]
-        scale = _gain_limit(l0, self.limits)
+        scale = gain_limit(l0, self.limits)
         if not math.isfinite(scale) or scale <= 0.0:
             out = (0.0, 0.0)
         else:
@@ -313,7 +302,7 @@ class _Problem:
         ln = scale * l_nom
         with np.errstate(divide="ignore", invalid="ignore"):
             t_mag = np.abs(ln / (1.0 + ln))
-        return _bandwidth_from_grid(t_mag, self.f_hz)
+        return bandwidth_from_grid(t_mag, self.f_hz)
 
 
 def design_pid(
@@ -416,7 +405,7 @@ def design_pid(
         raise ValueError(f"fs_hz must be a finite positive sample rate, got {fs_hz!r}")
     ts = 1.0 / fs_hz
     for m in models:
-        _check_model(m, ts)
+        check_model(m, ts)
     if structure not in STRUCTURES:
         raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
     for name, val in (
@@ -439,7 +428,7 @@ def design_pid(
             f"ms_max_db must be > 0 dB (|S| <= 1 everywhere is impossible), got {ms_max_db!r}"
         )
 
-    omega = _frequency_grid(fs_hz, int(n_freq), float(f_min_hz))
+    omega = frequency_grid(fs_hz, int(n_freq), float(f_min_hz))
     with_notch = structure.endswith("notch")
     with_d = structure.startswith("pid")
 
@@ -484,11 +473,11 @@ def design_pid(
         bounds["log_flp"] = (1.0, math.log10(0.45 * nyq))
 
     g_resp = np.stack(
-        [np.append(_freqresp(m, omega), _eval_at(m, math.pi * fs_hz, ts)) for m in models]
+        [np.append(freqresp(m, omega), eval_at(m, math.pi * fs_hz, ts)) for m in models]
     )
     if not np.all(np.isfinite(g_resp)):
         raise ValueError("model frequency response is not finite on the grid (pole on |z| = 1?)")
-    margin_lim = _Limits(
+    margin_lim = MarginLimits(
         ms=10.0 ** ((ms_max_db - 0.02) / 20.0),
         pm_rad=math.radians(pm_min_deg + 0.2),
         gm=10.0 ** (-(gm_min_db + 0.05) / 20.0),
@@ -501,7 +490,7 @@ def design_pid(
         prob = _Problem(
             g_resp, omega, fs_hz, margin_lim, dict(base), variables, float(pi_zero_min_ratio)
         )
-        theta, bw = _optimise_shape(prob, grids, bounds)
+        theta, bw = optimise_shape(prob, grids, bounds)
         if bw > best[0]:
             best = (bw, prob, theta)
     best_bw, prob_opt, best_theta = best

@@ -15,14 +15,10 @@ import control
 import numpy as np
 import scipy.optimize
 
-from piezo_opt.control.pid import (
-    _SQRT_HALF,
-    PIDGains,
-    _check_fields,
-    _check_number,
-    controller_tf,
-)
+from piezo_opt.control.frequency import SQRT_HALF, check_model, eval_at, freqresp, frequency_grid
+from piezo_opt.control.pid import PIDGains, controller_tf
 from piezo_opt.io import json_ready
+from piezo_opt.validation import check_fields, check_number
 
 __all__ = [
     "LoopReport",
@@ -96,7 +92,7 @@ class LoopReport:
 
         """
         names = [f.name for f in fields(cls)]
-        _check_fields("LoopReport", data, names)
+        check_fields("LoopReport", data, names)
         values: dict[str, Any] = {}
         for name in names:
             value = data[name]
@@ -105,7 +101,7 @@ class LoopReport:
                     raise ValueError(f"LoopReport.stable must be true or false, got {value!r}")
                 values[name] = value
             else:
-                number = _check_number("LoopReport", name, value, optional=True)
+                number = check_number("LoopReport", name, value, optional=True)
                 values[name] = math.nan if number is None else number
         return cls(**values)
 
@@ -115,39 +111,6 @@ def _to_db(gain: float) -> float:
     if math.isnan(gain):
         return math.nan
     return 20.0 * math.log10(gain) if gain > 0.0 else -math.inf
-
-
-def _check_model(model: Any, ts: float | None = None) -> float:
-    if not isinstance(model, (control.TransferFunction, control.StateSpace)):
-        raise TypeError(
-            "models must be python-control TransferFunction or StateSpace objects, "
-            f"got {type(model).__name__}"
-        )
-    if model.ninputs != 1 or model.noutputs != 1:
-        raise ValueError("models must be SISO (u [V] -> y [µm])")
-    dt = model.dt
-    if dt is None or dt is True or isinstance(dt, bool) or not float(dt) > 0.0:
-        raise ValueError(f"models must be discrete-time with dt > 0, got dt={dt!r}")
-    if ts is not None and not math.isclose(float(dt), ts, rel_tol=1e-9):
-        raise ValueError(f"model dt={dt!r} s does not match Ts={ts!r} s (1/fs_hz)")
-    return float(dt)
-
-
-def _frequency_grid(fs_hz: float, n: int, f_min_hz: float) -> np.ndarray:
-    """Log grid of angular frequencies [rad/s] from f_min to just below Nyquist."""
-    f_max = 0.5 * fs_hz * (1.0 - 1e-4)
-    return 2.0 * np.pi * np.logspace(math.log10(f_min_hz), math.log10(f_max), n)
-
-
-def _freqresp(sys: Any, omega: np.ndarray) -> np.ndarray:
-    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.asarray(control.frequency_response(sys, omega).complex).reshape(-1)
-
-
-def _eval_at(sys: Any, w: float, ts: float) -> complex:
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return complex(np.asarray(sys(np.exp(1j * w * ts))).reshape(-1)[0])
 
 
 def analyse_loop(
@@ -185,26 +148,26 @@ def analyse_loop(
 
     """
     ts = gains.ts_s
-    _check_model(model, ts)
+    check_model(model, ts)
     C = controller_tf(gains)
     L = control.series(C, model)
     T = control.feedback(L, 1)
     S = control.feedback(1, L)
-    omega = _frequency_grid(gains.fs_hz, n_freq, f_min_hz)
+    omega = frequency_grid(gains.fs_hz, n_freq, f_min_hz)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         gm_def, pm_def, *_ = control.stability_margins(L, method="frd")
         gm, pm, _sm, wpc, wgc, _wms = control.stability_margins(
-            control.frd(_freqresp(L, omega), omega)
+            control.frd(freqresp(L, omega), omega)
         )
-    s_mag = np.abs(_freqresp(S, omega))
-    t_mag = np.abs(_freqresp(T, omega))
+    s_mag = np.abs(freqresp(S, omega))
+    t_mag = np.abs(freqresp(T, omega))
 
     # refined |S| peak
     k = int(np.argmax(s_mag))
     lo, hi = omega[max(k - 1, 0)], omega[min(k + 1, omega.size - 1)]
     res = scipy.optimize.minimize_scalar(
-        lambda w: -abs(_eval_at(S, w, ts)),
+        lambda w: -abs(eval_at(S, w, ts)),
         bounds=(lo, hi),
         method="bounded",
         options={"xatol": 1e-6 * omega[k]},
@@ -212,7 +175,7 @@ def analyse_loop(
     ms, w_ms = (float(-res.fun), float(res.x)) if -res.fun > s_mag[k] else (s_mag[k], omega[k])
 
     # -3 dB bandwidth of |T|
-    below = np.nonzero(t_mag < _SQRT_HALF)[0]
+    below = np.nonzero(t_mag < SQRT_HALF)[0]
     if below.size == 0:
         bw = 0.5 * gains.fs_hz
     elif below[0] == 0:
@@ -220,7 +183,7 @@ def analyse_loop(
     else:
         j = int(below[0])
         w_bw = scipy.optimize.brentq(
-            lambda w: abs(_eval_at(T, w, ts)) - _SQRT_HALF, omega[j - 1], omega[j], xtol=1e-9
+            lambda w: abs(eval_at(T, w, ts)) - SQRT_HALF, omega[j - 1], omega[j], xtol=1e-9
         )
         bw = w_bw / (2.0 * np.pi)
 

@@ -34,12 +34,8 @@ from typing import Any
 import control
 import numpy as np
 
-from piezo_opt.control.design import (
-    FeedbackDesign,
-    _controller_freqresp_zi,
-    design_for_stage,
-    stage_model_set,
-)
+from piezo_opt.control.design import FeedbackDesign, design_for_stage, stage_model_set
+from piezo_opt.control.frequency import SQRT_HALF, controller_freqresp_zi
 from piezo_opt.control.identification import LoopIdentification, identify_loop
 from piezo_opt.control.loop import analyse_loop
 from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
@@ -55,8 +51,6 @@ __all__ = [
     "design_for_plant",
     "relaxation_ladder",
 ]
-
-_SQRT_HALF = 1.0 / math.sqrt(2.0)
 
 #: Margin limits ``(GM dB, PM deg, Ms dB)`` :func:`design_black_box` relaxes to, in turn,
 #: when no structure meets the requested ones with a bandwidth above the lowest reference
@@ -203,7 +197,7 @@ def _model_check(idf: LoopIdentification, gains: PIDGains) -> tuple[float, float
     for r, fit in zip(idf.responses, idf.fits, strict=True):
         h_fit = fit.response(r.f_hz)
         zi = np.exp(-2j * np.pi * r.f_hz / idf.nominal.fs_hz)
-        loop = zi * h_fit * _controller_freqresp_zi(gains, zi)
+        loop = zi * h_fit * controller_freqresp_zi(gains, zi)
         t_mag = np.abs(loop / (1.0 + loop))
         ratio = (np.abs(r.response - h_fit) + 2.0 * r.sigma) / np.abs(h_fit) * t_mag
         k = int(np.argmax(ratio))
@@ -246,7 +240,7 @@ def _closed_loop_bandwidth(
     yp = yp - yp.mean(axis=1, keepdims=True)
     t_mag = np.abs(np.fft.rfft(yp, axis=1)[:, k].mean(axis=0) / np.fft.rfft(ms)[k])
     f = k * fs / n_per
-    below = np.nonzero(t_mag < _SQRT_HALF)[0]
+    below = np.nonzero(t_mag < SQRT_HALF)[0]
     if below.size == 0:
         return float(f[-1])
     j = int(below[0])

@@ -51,20 +51,25 @@ import casadi
 import control
 import numpy as np
 
+from piezo_opt.control.discretise import tustin1, tustin2
+from piezo_opt.validation import check_fields, check_number
+
 __all__ = [
+    "CASADI_OPS",
+    "FLOAT_OPS",
     "STRUCTURES",
     "DiscretePID",
+    "LawOps",
     "PIDGains",
     "PIDStructure",
     "controller_tf",
+    "law_step_function",
+    "pid_law",
 ]
 
 
 #: Controller structures understood by :func:`design_pid`.
 STRUCTURES: tuple[str, ...] = ("pi", "pi_notch", "pid", "pid_notch")
-
-
-_SQRT_HALF = 1.0 / math.sqrt(2.0)
 
 
 # indices of the fixed part of the parameter vector
@@ -85,29 +90,6 @@ def _check_finite(name: str, value: Any) -> float:
     if not math.isfinite(out):
         raise ValueError(f"PIDGains.{name} must be finite, got {value!r}")
     return out
-
-
-def _check_fields(owner: str, data: Any, names: Sequence[str]) -> None:
-    """Check that ``data`` is a dict with exactly the keys ``names``; name what is wrong."""
-    if not isinstance(data, dict):
-        raise ValueError(f"{owner} must be a JSON object (dict), got {type(data).__name__}")
-    missing = [n for n in names if n not in data]
-    if missing:
-        raise ValueError(f"{owner} is missing field(s) {', '.join(missing)}")
-    unknown = sorted(k for k in data if k not in names)
-    if unknown:
-        raise ValueError(f"{owner} has unknown field(s) {', '.join(map(str, unknown))}")
-
-
-def _check_number(owner: str, name: str, value: Any, *, optional: bool = False) -> Any:
-    """Return a JSON number field as float (``None`` kept if ``optional``); refuse NaN/inf."""
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{owner}.{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{owner}.{name} must be finite, got {value!r}")
-    return float(value)
 
 
 class PIDStructure(NamedTuple):
@@ -259,13 +241,13 @@ class PIDGains:
         if self.notch_hz is not None:
             w = 2.0 * math.pi * self.notch_hz
             zz, zp = self.notch_zero_damping, self.notch_width
-            out.append(_tustin2((1.0, 2.0 * zz, 1.0), (1.0, 2.0 * zp, 1.0), w, ts))
+            out.append(tustin2((1.0, 2.0 * zz, 1.0), (1.0, 2.0 * zp, 1.0), w, ts))
         if self.lowpass_hz is not None:
             w = 2.0 * math.pi * self.lowpass_hz
             if self.lowpass_order == 1:
-                out.append(_tustin1((0.0, 1.0), (1.0, 1.0), w, ts))
+                out.append(tustin1((0.0, 1.0), (1.0, 1.0), w, ts))
             else:
-                out.append(_tustin2((0.0, 0.0, 1.0), (1.0, math.sqrt(2.0), 1.0), w, ts))
+                out.append(tustin2((0.0, 0.0, 1.0), (1.0, math.sqrt(2.0), 1.0), w, ts))
         return out
 
     def derivative_coefficients(self) -> tuple[float, float]:
@@ -295,7 +277,7 @@ class PIDGains:
 
         """
         names = [f.name for f in fields(cls)]
-        _check_fields("PIDGains", data, names)
+        check_fields("PIDGains", data, names)
         values: dict[str, Any] = {}
         for name in names:
             value = data[name]
@@ -305,39 +287,8 @@ class PIDGains:
                 values[name] = value
             else:
                 optional = name in ("derivative_filter_hz", "notch_hz", "lowpass_hz")
-                values[name] = _check_number("PIDGains", name, value, optional=optional)
+                values[name] = check_number("PIDGains", name, value, optional=optional)
         return cls(**values)
-
-
-def _tustin2(
-    num: Sequence[float], den: Sequence[float], w: float, ts: float
-) -> tuple[float, float, float, float, float]:
-    """Prewarped Tustin of ``(n2 x² + n1 x + n0)/(d2 x² + d1 x + d0)``, ``x = s/w``.
-
-    ``num``/``den`` are given highest power first. Returns ``(b0, b1, b2, a1, a2)``.
-    """
-    c = 1.0 / math.tan(0.5 * w * ts)  # x = c (z − 1)/(z + 1)
-    c2 = c * c
-
-    def coeffs(p: Sequence[float]) -> tuple[float, float, float]:
-        p2, p1, p0 = p
-        return (p2 * c2 + p1 * c + p0, 2.0 * (p0 - p2 * c2), p2 * c2 - p1 * c + p0)
-
-    n0, n1, n2 = coeffs(num)
-    d0, d1, d2 = coeffs(den)
-    return (n0 / d0, n1 / d0, n2 / d0, d1 / d0, d2 / d0)
-
-
-def _tustin1(
-    num: Sequence[float], den: Sequence[float], w: float, ts: float
-) -> tuple[float, float, float]:
-    """Prewarped Tustin of ``(n1 x + n0)/(d1 x + d0)``, ``x = s/w``; returns (b0, b1, a1)."""
-    c = 1.0 / math.tan(0.5 * w * ts)
-    n1, n0 = num
-    d1, d0 = den
-    e0, e1 = n1 * c + n0, n0 - n1 * c
-    f0, f1 = d1 * c + d0, d0 - d1 * c
-    return (e0 / f0, e1 / f0, f1 / f0)
 
 
 def _section_polys(sec: tuple[float, ...]) -> tuple[list[float], list[float]]:
@@ -388,44 +339,36 @@ def controller_tf(gains: PIDGains) -> control.TransferFunction:
     return control.tf(num, den, ts)
 
 
-def _prefilter_freqresp(sections: Sequence[tuple[float, ...]], zi: np.ndarray) -> np.ndarray:
-    out = np.ones_like(zi)
-    for sec in sections:
-        if len(sec) == 5:
-            b0, b1, b2, a1, a2 = sec
-            out = out * (b0 + zi * (b1 + zi * b2)) / (1.0 + zi * (a1 + zi * a2))
-        else:
-            b0, b1, a1 = sec
-            out = out * (b0 + zi * b1) / (1.0 + zi * a1)
-    return out
-
-
 # --------------------------------------------------------------------------------------------
 # implementable controller
 # --------------------------------------------------------------------------------------------
-class _Ops(NamedTuple):
+class LawOps(NamedTuple):
+    """The branch and logic operations of a control law: Python's on floats, CasADi's on SX."""
+
     if_else: Callable[[Any, Any, Any], Any]
     logic_and: Callable[[Any, Any], Any]
     logic_or: Callable[[Any, Any], Any]
 
 
-_FLOAT_OPS = _Ops(
+#: :class:`LawOps` of the float implementation (one sample at a time in Python).
+FLOAT_OPS = LawOps(
     if_else=lambda c, a, b: a if c else b,
     logic_and=lambda a, b: a and b,
     logic_or=lambda a, b: a or b,
 )
 
 
-_CASADI_OPS = _Ops(if_else=casadi.if_else, logic_and=casadi.logic_and, logic_or=casadi.logic_or)
+#: :class:`LawOps` of the CasADi implementation (symbolic, code-generated).
+CASADI_OPS = LawOps(if_else=casadi.if_else, logic_and=casadi.logic_and, logic_or=casadi.logic_or)
 
 
-def _pid_law(
+def pid_law(
     x: Sequence[Any],
     e: Any,
     u_ff: Any,
     p: Sequence[Any],
     structure: PIDStructure,
-    ops: _Ops,
+    ops: LawOps,
 ) -> tuple[list[Any], Any]:
     """One sample of the control law; shared by the float and the CasADi implementations.
 
@@ -489,7 +432,7 @@ def law_step_function(name: str, law: Callable, n_states: int, n_params: int) ->
     p = casadi.SX.sym("p", n_params)
     xs = [xc[i] for i in range(n_states)]
     ps = [p[i] for i in range(n_params)]
-    x_next, u_fb = law(xs, e, u_ff, ps, _CASADI_OPS)
+    x_next, u_fb = law(xs, e, u_ff, ps, CASADI_OPS)
     return casadi.Function(
         name,
         [xc, e, u_ff, p],
@@ -502,7 +445,7 @@ def law_step_function(name: str, law: Callable, n_states: int, n_params: int) ->
 @lru_cache(maxsize=32)
 def _build_casadi_function(structure: PIDStructure) -> casadi.Function:
     def law(xs, e, u_ff, ps, ops):
-        return _pid_law(xs, e, u_ff, ps, structure, ops)
+        return pid_law(xs, e, u_ff, ps, structure, ops)
 
     return law_step_function("pid_step", law, structure.n_states, structure.n_params)
 
@@ -605,8 +548,8 @@ class DiscretePID:
             ``clip(u_ff_v + u_fb, u_min_v, u_max_v)``.
 
         """
-        self._x, u_fb = _pid_law(
-            self._x, float(e_um), float(u_ff_v), self._p, self._structure, _FLOAT_OPS
+        self._x, u_fb = pid_law(
+            self._x, float(e_um), float(u_ff_v), self._p, self._structure, FLOAT_OPS
         )
         return u_fb
 

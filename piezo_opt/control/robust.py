@@ -24,6 +24,7 @@ from typing import Any
 import control
 import numpy as np
 
+from piezo_opt.control.frequency import SQRT_HALF
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
 
@@ -36,8 +37,6 @@ __all__ = [
     "ss_freqresp",
     "variation_model_set",
 ]
-
-_SQRT_HALF = 1.0 / math.sqrt(2.0)
 
 #: Uniform grid size for the noise integral over [0, fs/2].
 _N_NOISE = 8000
@@ -302,7 +301,7 @@ def loop_figures(
     with np.errstate(divide="ignore", invalid="ignore"):
         s_mag = 1.0 / np.abs(1.0 + lr)
         t_mag = np.abs(lr) * s_mag
-    below = np.nonzero(t_mag < _SQRT_HALF)[0]
+    below = np.nonzero(t_mag < SQRT_HALF)[0]
     f = omega / (2.0 * np.pi)
     if below.size == 0:
         bw = float(f[-1])
@@ -311,7 +310,7 @@ def loop_figures(
     else:
         j = int(below[0])
         ya, yb = 20.0 * np.log10(t_mag[j - 1 : j + 1])
-        tgt = 20.0 * math.log10(_SQRT_HALF)
+        tgt = 20.0 * math.log10(SQRT_HALF)
         tt = (ya - tgt) / (ya - yb) if ya != yb else 0.0
         bw = float(10.0 ** (math.log10(f[j - 1]) + tt * math.log10(f[j] / f[j - 1])))
     a_cl = _closed_loop(plant, ctrl)

@@ -1,7 +1,7 @@
 """Closed-form gain limit and shape search shared by the loop designs.
 
-For a controller shape at unit scale, :func:`_gain_limit` gives the largest scale meeting
-the Ms, PM and GM limits on every model from the frequency responses; :func:`_optimise_shape`
+For a controller shape at unit scale, :func:`gain_limit` gives the largest scale meeting
+the Ms, PM and GM limits on every model from the frequency responses; :func:`optimise_shape`
 searches the shape for maximum nominal bandwidth (grid, then Nelder–Mead). Used by
 :func:`~piezo_opt.control.design.design_pid` and
 :func:`~piezo_opt.control.structures.design_robust` (docs/design.md §4).
@@ -15,24 +15,33 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 import scipy.optimize
 
-from piezo_opt.control.pid import _SQRT_HALF, PIDGains, _prefilter_freqresp
-
-__all__: list[str] = []
+__all__ = ["MarginLimits", "ShapeEvaluator", "gain_limit", "optimise_shape"]
 
 
-class _ShapeEvaluator(Protocol):
+class ShapeEvaluator(Protocol):
+    """A design problem over controller shape variables, as :func:`optimise_shape` sees it.
+
+    ``variables`` names the shape variables (``"log…"`` ones are searched in log10);
+    ``evaluate(theta)`` returns the nominal bandwidth [Hz] of the shape ``theta`` at its
+    largest admissible gain scale (0 if none), then that scale.
+    """
+
     variables: list[str]
 
-    def evaluate(self, theta: Any) -> tuple[float, float]: ...
+    def evaluate(self, theta: Any) -> tuple[float, float]:
+        """Return (nominal bandwidth [Hz], gain scale) of the shape ``theta``."""
+        ...
 
 
-class _Limits(NamedTuple):
+class MarginLimits(NamedTuple):
+    """Robustness limits of a loop design in linear units (from Ms [dB], PM [deg], GM [dB])."""
+
     ms: float  # max |S| (linear)
     pm_rad: float  # min phase margin
     gm: float  # max |L| at phase crossings (linear, < 1)
 
 
-def _gain_limit(l0: np.ndarray, lim: _Limits) -> float:
+def gain_limit(l0: np.ndarray, lim: MarginLimits) -> float:
     """Largest scale g such that g·l0 meets the Ms, PM and GM limits on the grid.
 
     ``l0`` is the loop frequency response at unit scale (rows: models, columns: grid points;
@@ -74,37 +83,8 @@ def _gain_limit(l0: np.ndarray, lim: _Limits) -> float:
     return min(g_ms, g_pm, g_gm)
 
 
-def _bandwidth_from_grid(t_mag: np.ndarray, f_hz: np.ndarray) -> float:
-    below = np.nonzero(t_mag < _SQRT_HALF)[0]
-    if below.size == 0:
-        return float(f_hz[-1])
-    j = int(below[0])
-    if j == 0:
-        return float(f_hz[0])
-    # interpolate in log f and dB
-    with np.errstate(divide="ignore"):
-        ya, yb = 20.0 * np.log10(t_mag[j - 1 : j + 1])
-    if not (math.isfinite(ya) and math.isfinite(yb)):
-        return float(f_hz[j])
-    target = 20.0 * math.log10(_SQRT_HALF)
-    t = (ya - target) / (ya - yb) if ya != yb else 0.0
-    return float(10.0 ** (math.log10(f_hz[j - 1]) + t * math.log10(f_hz[j] / f_hz[j - 1])))
-
-
-def _controller_freqresp_zi(gains: PIDGains, zi: np.ndarray) -> np.ndarray:
-    out = _prefilter_freqresp(gains.sections(), zi)
-    pid = np.full_like(zi, gains.kp)
-    one_minus = 1.0 - zi
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pid = pid + gains.ki * gains.ts_s / one_minus
-    if gains.kd > 0.0:
-        a_d, b_d = gains.derivative_coefficients()
-        pid = pid + b_d * one_minus / (1.0 - a_d * zi)
-    return out * pid
-
-
-def _optimise_shape(
-    prob: _ShapeEvaluator, grids: dict[str, np.ndarray], bounds: dict[str, tuple[float, float]]
+def optimise_shape(
+    prob: ShapeEvaluator, grids: dict[str, np.ndarray], bounds: dict[str, tuple[float, float]]
 ) -> tuple[np.ndarray, float]:
     """Grid search over the shape variables, then Nelder–Mead from the 3 best grid points."""
     variables = prob.variables

@@ -33,15 +33,11 @@ import control
 import numpy as np
 
 from piezo_opt.control.damping import DampedPID
-from piezo_opt.control.pid import DiscretePID, PIDGains, _tustin1, _tustin2, controller_tf
+from piezo_opt.control.discretise import tustin1, tustin2
+from piezo_opt.control.frequency import bandwidth_from_grid, controller_freqresp_zi
+from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
 from piezo_opt.control.robust import analysis_grid, ss_freqresp
-from piezo_opt.control.shaping import (
-    _bandwidth_from_grid,
-    _controller_freqresp_zi,
-    _gain_limit,
-    _Limits,
-    _optimise_shape,
-)
+from piezo_opt.control.shaping import MarginLimits, gain_limit, optimise_shape
 
 __all__ = ["ROBUST_STRUCTURES", "RobustDesign", "design_robust"]
 
@@ -114,13 +110,13 @@ def _damping_section(structure: str, kw: dict[str, float], ki: float, fs_hz: flo
     if structure == "pi_ppf":
         g = 10.0 ** kw["log_gr"] * ki
         w = 2.0 * math.pi * 10.0 ** kw["log_ff"]
-        b0, b1, b2, a1, a2 = _tustin2((0.0, 0.0, 1.0), (1.0, 2.0 * 10.0 ** kw["log_zf"], 1.0),
+        b0, b1, b2, a1, a2 = tustin2((0.0, 0.0, 1.0), (1.0, 2.0 * 10.0 ** kw["log_zf"], 1.0),
                                       w, ts)  # fmt: skip
         return (-g * b0, -g * b1, -g * b2, a1, a2)
     if structure == "pi_irc":
         g = kw["sign"] * 10.0 ** kw["log_gr"] * ki
         w = 2.0 * math.pi * 10.0 ** kw["log_fa"]
-        b0, b1, a1 = _tustin1((0.0, 1.0), (1.0, 1.0), w, ts)
+        b0, b1, a1 = tustin1((0.0, 1.0), (1.0, 1.0), w, ts)
         return (g * b0, g * b1, 0.0, a1, 0.0)
     return None
 
@@ -134,7 +130,7 @@ class _ShapeProblem:
         g_resp: np.ndarray,
         omega: np.ndarray,
         fs_hz: float,
-        limits: _Limits,
+        limits: MarginLimits,
         variables: list[str],
         fixed: dict[str, float],
         pi_zero_min_ratio: float = 0.1,
@@ -177,7 +173,7 @@ class _ShapeProblem:
 
     def _c_resp(self, theta: Sequence[float]) -> np.ndarray:
         gains, sec, _ = self.parts(theta, 1.0)
-        c = _controller_freqresp_zi(gains, self.zi)
+        c = controller_freqresp_zi(gains, self.zi)
         if sec is not None:
             b0, b1, b2, a1, a2 = sec
             zi = self.zi
@@ -187,7 +183,7 @@ class _ShapeProblem:
     def _bw(self, l_nom: np.ndarray, scale: float) -> float:
         ln = scale * l_nom
         with np.errstate(divide="ignore", invalid="ignore"):
-            return _bandwidth_from_grid(np.abs(ln / (1.0 + ln)), self.f_hz)
+            return bandwidth_from_grid(np.abs(ln / (1.0 + ln)), self.f_hz)
 
     def evaluate(self, theta: Sequence[float]) -> tuple[float, float]:
         """Return (nominal bandwidth [Hz], largest admissible ki) for a shape."""
@@ -195,7 +191,7 @@ class _ShapeProblem:
         if key in self._cache:
             return self._cache[key]
         l0 = self.g_resp * self._c_resp(theta)[None, :]
-        scale = _gain_limit(l0, self.limits)
+        scale = gain_limit(l0, self.limits)
         out = (0.0, 0.0)
         if math.isfinite(scale) and scale > 0.0:
             l_nom = l0[0, :-1]
@@ -342,7 +338,7 @@ def design_robust(
             for m in models
         ]
     )
-    limits = _Limits(
+    limits = MarginLimits(
         ms=10.0 ** ((ms_max_db - 0.02) / 20.0),
         pm_rad=math.radians(pm_min_deg + 0.2),
         gm=10.0 ** (-(gm_min_db + 0.05) / 20.0),
@@ -359,7 +355,7 @@ def design_robust(
         fixed = {"sign": sign} if structure == "pi_irc" else {}
         prob = _ShapeProblem(structure, g_resp, omega, fs_hz, limits, list(grids), fixed)
         if grids:
-            theta, bw = _optimise_shape(prob, grids, bounds)
+            theta, bw = optimise_shape(prob, grids, bounds)
         else:
             theta, bw = np.zeros(0), prob.evaluate(())[0]
         if bw > best[0]:

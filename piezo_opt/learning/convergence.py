@@ -69,7 +69,7 @@ import numpy as np
 from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.control.pid import DiscretePID, PIDGains, controller_tf
 from piezo_opt.io import json_ready
-from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, learning_gains
+from piezo_opt.learning.gains import at_basis, freq_array, json_list, learning_gains
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.plant.protocol import ModelledPlant
 from piezo_opt.validation import finite_array, finite_positive, positive_int
@@ -118,7 +118,7 @@ def harmonic_freqs(
 # -- the check -----------------------------------------------------------------------------
 def _json_complex(a: Any) -> dict[str, list[float | None]]:
     a = np.asarray(a, dtype=complex).ravel()
-    return {"re": _json_list(a.real), "im": _json_list(a.imag)}
+    return {"re": json_list(a.real), "im": json_list(a.imag)}
 
 
 @dataclass(frozen=True)
@@ -213,22 +213,22 @@ class ConvergenceCheck:
             "fs_hz": float(self.fs_hz),
             "tol": float(self.tol),
             "gain_source": self.gain_source,
-            "trajectory_freqs_hz": _json_list(self.trajectory_freqs_hz),
+            "trajectory_freqs_hz": json_list(self.trajectory_freqs_hz),
             "T_trajectory": _json_complex(self.T_trajectory),
             "SP_trajectory_um_per_v": _json_complex(self.SP_trajectory),
-            "L_trajectory": _json_list(self.L_trajectory),
-            "rho_trajectory": _json_list(self.rho_trajectory),
-            "freqs_hz": _json_list(self.freqs_hz),
+            "L_trajectory": json_list(self.L_trajectory),
+            "rho_trajectory": json_list(self.rho_trajectory),
+            "freqs_hz": json_list(self.freqs_hz),
             "T": _json_complex(self.T),
-            "L": _json_list(self.L),
-            "rho": _json_list(self.rho),
+            "L": json_list(self.L),
+            "rho": json_list(self.rho),
             "details": self.details,
         }
         if self.coupling is not None and self.basis_hz is not None:
-            out["basis_hz"] = _json_list(self.basis_hz)
+            out["basis_hz"] = json_list(self.basis_hz)
             out["coupling"] = {
-                "re": [_json_list(row) for row in self.coupling.real],
-                "im": [_json_list(row) for row in self.coupling.imag],
+                "re": [json_list(row) for row in self.coupling.real],
+                "im": [json_list(row) for row in self.coupling.imag],
             }
         return out
 
@@ -329,7 +329,7 @@ def _coupled_map(
     coupling: np.ndarray, basis_hz: np.ndarray, f_traj: np.ndarray, T_traj: np.ndarray
 ) -> np.ndarray:
     """Run-to-run map ``I − G diag(T)`` of the feedforward error in the harmonic basis."""
-    t_basis = _at_basis(basis_hz, f_traj, T_traj)
+    t_basis = at_basis(basis_hz, f_traj, T_traj)
     return np.eye(basis_hz.size) - coupling * t_basis[None, :]
 
 
@@ -505,7 +505,7 @@ def _trajectory_freqs(
         if trajectory.period_s is None:
             raise ValueError("the trajectory is not periodic: give trajectory_freqs_hz")
         freqs_hz = harmonic_freqs(1.0 / trajectory.period_s, n_harmonics, fs_hz=fs)
-    return _freq_array("trajectory_freqs_hz", freqs_hz, fs)
+    return freq_array("trajectory_freqs_hz", freqs_hz, fs)
 
 
 def _stable_radius(T_sys: Any) -> float:

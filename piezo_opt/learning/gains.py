@@ -72,8 +72,12 @@ from piezo_opt.validation import finite_array, finite_positive, positive_int
 __all__ = [
     "MAX_HALVINGS",
     "LearningGains",
+    "at_basis",
     "effective_learning_gain",
+    "freq_array",
+    "json_list",
     "learning_gains",
+    "two_sided_basis",
 ]
 
 
@@ -258,7 +262,8 @@ def effective_learning_gain(
 
 
 # -- frequencies and JSON (shared with the check) ------------------------------------------
-def _freq_array(name: str, freqs: Any, fs_hz: float) -> np.ndarray:
+def freq_array(name: str, freqs: Any, fs_hz: float) -> np.ndarray:
+    """Return ``freqs`` (Hz) as a finite 1-D array in [0, fs_hz/2); raise naming ``name``."""
     f = finite_array(name, np.atleast_1d(np.asarray(freqs, dtype=float)), ndim=1).real
     bad = np.flatnonzero((f < 0) | (f >= 0.5 * fs_hz))
     if bad.size:
@@ -266,19 +271,20 @@ def _freq_array(name: str, freqs: Any, fs_hz: float) -> np.ndarray:
     return f
 
 
-def _json_list(a: Any) -> list[float | None]:
+def json_list(a: Any) -> list[float | None]:
+    """Return ``a`` flattened as a JSON-ready list of floats (non-finite entries as ``None``)."""
     return json_ready(np.asarray(a, dtype=float).ravel())
 
 
 # -- gains at the harmonics of a trajectory ------------------------------------------------
-def _two_sided(freqs_hz: np.ndarray) -> np.ndarray:
+def two_sided_basis(freqs_hz: np.ndarray) -> np.ndarray:
     """Sorted basis ``[−f_n, …, −f_1, (0,) f_1, …, f_n]`` of the distinct frequencies (Hz)."""
     f = np.unique(np.asarray(freqs_hz, dtype=float))
     pos = f[f > 0]
     return np.concatenate([-pos[::-1], f[f == 0], pos])
 
 
-def _at_basis(basis_hz: np.ndarray, freqs_hz: np.ndarray, values: np.ndarray) -> np.ndarray:
+def at_basis(basis_hz: np.ndarray, freqs_hz: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Values given at freqs ≥ 0 on a two-sided basis (complex conjugate at −f)."""
     lookup = {float(f): complex(v) for f, v in zip(freqs_hz, values, strict=True)}
     out = np.array([lookup[abs(float(f))] for f in basis_hz])
@@ -333,9 +339,9 @@ class LearningGains:
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON; non-finite numbers become None)."""
         return {
-            "freqs_hz": _json_list(self.freqs_hz),
-            "L": _json_list(self.L),
-            "eta": _json_list(self.eta),
+            "freqs_hz": json_list(self.freqs_hz),
+            "L": json_list(self.L),
+            "eta": json_list(self.eta),
             "halvings": int(self.halvings),
             "accepted": bool(self.accepted),
             "epochs": int(self.epochs),
@@ -473,13 +479,13 @@ def learning_gains(
     if not isinstance(network, RBFNetwork):
         raise TypeError(f"network must be a fitted RBFNetwork, got {type(network).__name__}")
     settings = _learner_settings(learner, {"eta": eta, "epochs": epochs})
-    f = _freq_array("freqs_hz", freqs_hz, trajectory.fs_hz)
+    f = freq_array("freqs_hz", freqs_hz, trajectory.fs_hz)
     idx = learning_samples(trajectory, settings["skip_periods"], settings["samples_per_run"])
     X = trajectory.features()[idx]
     t = np.asarray(trajectory.t, dtype=float)[idx]
     theta, x = _scaled_features(network, X)
     jac = network_jacobian(theta, x)
-    basis = _two_sided(f)
+    basis = two_sided_basis(f)
     phi = np.exp(2j * np.pi * np.outer(t, basis))
     if np.linalg.matrix_rank(phi) < basis.size:
         raise ValueError(

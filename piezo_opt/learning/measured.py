@@ -19,7 +19,7 @@ import numpy as np
 from piezo_opt.closed_loop import simulate
 from piezo_opt.io import json_ready
 from piezo_opt.learning.convergence import ConvergenceCheck, convergence_check
-from piezo_opt.learning.gains import _at_basis, _freq_array, _json_list, _two_sided
+from piezo_opt.learning.gains import at_basis, freq_array, json_list, two_sided_basis
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive
@@ -127,10 +127,10 @@ def error_harmonics(
     rest_ms_um2 : float
         Mean square of the error left unexplained (µm²).
     """
-    f = _freq_array("freqs_hz", freqs_hz, result.trajectory.fs_hz)
+    f = freq_array("freqs_hz", freqs_hz, result.trajectory.fs_hz)
     if np.unique(f).size != f.size:
         raise ValueError("freqs_hz must be distinct")
-    basis = _two_sided(f)
+    basis = two_sided_basis(f)
     coef, phi, e = _window_phasors(result, basis, result.e)
     rest = e - (phi @ coef).real
     lookup = dict(zip(basis.tolist(), coef, strict=True))
@@ -161,14 +161,14 @@ def predicted_error_ratio(check: ConvergenceCheck, result: Any) -> float:
         Predicted ``e_rms^{k+1} / e_rms^k`` (dimensionless).
     """
     f = check.trajectory_freqs_hz
-    basis = check.basis_hz if check.coupling is not None else _two_sided(f)
+    basis = check.basis_hz if check.coupling is not None else two_sided_basis(f)
     e_c, phi, e = _window_phasors(result, basis, result.e)
     if check.coupling is not None:
         r_c, _, _ = _window_phasors(result, basis, np.asarray(result.u) - np.asarray(result.u_ff))
-        sp = _at_basis(basis, f, check.SP_trajectory)
+        sp = at_basis(basis, f, check.SP_trajectory)
         e_next = e_c - sp * (check.coupling @ r_c)
     else:
-        factor = 1.0 - _at_basis(basis, f, check.L_trajectory * check.T_trajectory)
+        factor = 1.0 - at_basis(basis, f, check.L_trajectory * check.T_trajectory)
         e_next = e_c * factor
     rest = e - (phi @ e_c).real
     before = float(np.mean(((phi @ e_c).real + rest) ** 2))
@@ -238,8 +238,8 @@ def compare_contraction(
             else json_ready(float(check.coupled_contraction))
         ),
         "predicted_rates": rates,
-        "measured_e_rms_um": _json_list(curve.e_rms_um),
-        "measured_ratios": _json_list(ratios),
+        "measured_e_rms_um": json_list(curve.e_rms_um),
+        "measured_ratios": json_list(ratios),
         "ratios_at_predicted_rates": int(n_same),
         "measured_verdict": verdict,
         "agree": verdict == check.verdict,

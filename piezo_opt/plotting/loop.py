@@ -10,8 +10,8 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
-from piezo_opt.control.design import FeedbackDesign, _bandwidth_from_grid
-from piezo_opt.control.loop import _check_model, _freqresp, _frequency_grid
+from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.control.frequency import bandwidth_from_grid, check_model, freqresp, frequency_grid
 from piezo_opt.control.pid import PIDGains, controller_tf
 from piezo_opt.io import save_figure
 
@@ -82,7 +82,7 @@ def plot_loop(
     if len(labels) != len(models):
         raise ValueError("labels must have one entry per model")
     ts = gains.ts_s
-    omega = _frequency_grid(gains.fs_hz, n_freq, 1.0)
+    omega = frequency_grid(gains.fs_hz, n_freq, 1.0)
     f_hz = omega / (2.0 * np.pi)
     C = controller_tf(gains)
 
@@ -93,14 +93,14 @@ def plot_loop(
     # a large model set: the nominal (first) model in colour, the others as one grey family
     many = len(models) > _MAX_LEGEND_MODELS
     for i, (model, label) in enumerate(zip(models, labels, strict=True)):
-        _check_model(model, ts)
+        check_model(model, ts)
         if many and i > 0:
             style = {"color": "0.6", "lw": 0.6, "alpha": 0.6}
             label = f"{len(models) - 1} other models of the set" if i == 1 else "_nolegend_"
         else:
             style = {"color": colors[i % len(colors)], "lw": 1.5}
         L = control.series(C, model)
-        lr = _freqresp(L, omega)
+        lr = freqresp(L, omega)
         with np.errstate(divide="ignore", invalid="ignore"):
             s_r = 1.0 / (1.0 + lr)
             t_r = lr / (1.0 + lr)
@@ -110,7 +110,7 @@ def plot_loop(
             ax_t.semilogx(f_hz, 20.0 * np.log10(np.abs(t_r)), label=label, **style)
         if many and i > 0:
             continue
-        bw_hz = _bandwidth_from_grid(np.abs(t_r), f_hz)
+        bw_hz = bandwidth_from_grid(np.abs(t_r), f_hz)
         ax_t.axvline(bw_hz, color=style["color"], ls=":", lw=1.0)
         ax_t.plot([bw_hz], [-3.0], "o", color=style["color"], ms=4)
     ax_lm.axhline(0.0, color="k", lw=0.8)

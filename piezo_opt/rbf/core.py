@@ -24,6 +24,7 @@ from piezo_opt.validation import finite_array, positive_int
 
 __all__ = [
     "FEATURE_NAMES",
+    "is_casadi",
     "network_jacobian",
     "node_positions",
     "pack_theta",
@@ -42,7 +43,8 @@ FEATURE_NAMES: tuple[str, ...] = ("r_um", "v_um_per_s", "a_um_per_s2", "jerk_um_
 N_FEATURES = 4
 
 
-def _is_casadi(x: Any) -> bool:
+def is_casadi(x: Any) -> bool:
+    """Return True if ``x`` is a CasADi matrix (SX, MX or DM): the symbolic path applies."""
     return isinstance(x, (ca.SX, ca.MX, ca.DM))
 
 
@@ -65,7 +67,7 @@ def rbf_forward(x: Any, centers: Any, widths: Any, weights: Any) -> Any:
     numpy.ndarray of shape (N,) or casadi matrix of shape (N, 1)
         Network output U_n (V).
     """
-    if _is_casadi(x) or _is_casadi(centers):
+    if is_casadi(x) or is_casadi(centers):
         n = x.shape[0]
         j = centers.shape[0]
         d2 = 0
@@ -101,7 +103,7 @@ def unpack_theta(theta: Any, n_hidden: int) -> tuple[Any, Any, Any]:
     """Split θ into (C (J×4), b (J), w (J)); numpy or CasADi."""
     j = n_hidden
     sc, sb, sw = theta_slices(j)
-    if _is_casadi(theta):
+    if is_casadi(theta):
         return ca.reshape(theta[sc], 4, j).T, theta[sb], theta[sw]
     theta = np.asarray(theta, dtype=float)
     return theta[sc].reshape(j, 4), theta[sb], theta[sw]

@@ -9,7 +9,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from piezo_opt.rbf.core import N_FEATURES, _is_casadi, check_features
+from piezo_opt.rbf.core import N_FEATURES, check_features, is_casadi
 
 __all__ = [
     "FeatureScaler",
@@ -81,7 +81,7 @@ class FeatureScaler:
 
     def transform(self, X: Any) -> Any:
         """Scale raw features ``X`` (N×4, numpy or CasADi) to the network's inputs."""
-        if _is_casadi(X):
+        if is_casadi(X):
             n = X.shape[0]
             cols = []
             for i in range(N_FEATURES):

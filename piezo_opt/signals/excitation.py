@@ -14,21 +14,19 @@ from fractions import Fraction
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from piezo_opt.signals.trajectories import (
-    _MIN_DEFAULT_DURATION_S,
-    DEFAULT_FS_HZ,
-    DEFAULT_STROKE_UM,
-    Trajectory,
-    _check_frequency,
-    _check_fs,
-    _check_in_stroke,
-    _check_nonnegative,
-    _check_stroke,
-    _finite_float,
-    _periodic_length,
-    _samples_from_duration,
-    _time_axis,
+from piezo_opt.signals.checks import (
+    MIN_DEFAULT_DURATION_S,
+    check_frequency,
+    check_fs,
+    check_in_stroke,
+    check_nonnegative,
+    check_stroke,
+    finite_float,
+    periodic_length,
+    samples_from_duration,
+    time_axis,
 )
+from piezo_opt.signals.trajectories import DEFAULT_FS_HZ, DEFAULT_STROKE_UM, Trajectory
 
 __all__ = [
     "chirp",
@@ -226,7 +224,7 @@ def multisine(
         than 2 samples.
 
     """
-    fs = _check_fs(fs_hz)
+    fs = check_fs(fs_hz)
     freqs = np.array(freqs_hz, dtype=np.float64, ndmin=1)
     amps = np.array(amplitudes_um, dtype=np.float64, ndmin=1)
     if freqs.ndim != 1 or freqs.size == 0:
@@ -236,11 +234,11 @@ def multisine(
             f"amplitudes_um has shape {amps.shape} but freqs_hz has shape {freqs.shape}"
         )
     for i, f in enumerate(freqs):
-        _check_frequency(f"freqs_hz[{i}]", float(f), fs)
+        check_frequency(f"freqs_hz[{i}]", float(f), fs)
     for i, amp in enumerate(amps):
-        _check_nonnegative(f"amplitudes_um[{i}]", float(amp))
-    offset = _finite_float("offset_um", offset_um)
-    stroke = _check_stroke(stroke_um)
+        check_nonnegative(f"amplitudes_um[{i}]", float(amp))
+    offset = finite_float("offset_um", offset_um)
+    stroke = check_stroke(stroke_um)
 
     if phases_rad is not None:
         if seed is not None:
@@ -259,16 +257,16 @@ def multisine(
 
     period = _common_period(freqs)
     if duration_s is not None:
-        n = _samples_from_duration(duration_s, fs)
+        n = samples_from_duration(duration_s, fs)
     elif period is not None:
-        n = _periodic_length(period, None, None, fs)
+        n = periodic_length(period, None, None, fs)
     else:
-        n = _samples_from_duration(max(_MIN_DEFAULT_DURATION_S, 10.0 / float(freqs.min())), fs)
+        n = samples_from_duration(max(MIN_DEFAULT_DURATION_S, 10.0 / float(freqs.min())), fs)
 
-    t = _time_axis(n, fs)
+    t = time_axis(n, fs)
     tones, v, a, jerk = _tone_sums(t, freqs, amps, phases, 3)
     r = offset + tones
-    _check_in_stroke("multisine reference", float(r.min()), float(r.max()), stroke)
+    check_in_stroke("multisine reference", float(r.min()), float(r.max()), stroke)
     return Trajectory(
         t=t,
         r=r,
@@ -341,19 +339,19 @@ def chirp(
         amplitude`` out of stroke, or fewer than 2 samples.
 
     """
-    fs = _check_fs(fs_hz)
-    f0 = _check_frequency("f0_hz", f0_hz, fs)
-    f1 = _check_frequency("f1_hz", f1_hz, fs)
-    n = _samples_from_duration(duration_s, fs)
+    fs = check_fs(fs_hz)
+    f0 = check_frequency("f0_hz", f0_hz, fs)
+    f1 = check_frequency("f1_hz", f1_hz, fs)
+    n = samples_from_duration(duration_s, fs)
     sweep = float(duration_s)
-    offset = _finite_float("offset_um", offset_um)
-    amp = _check_nonnegative("amplitude_um", amplitude_um)
+    offset = finite_float("offset_um", offset_um)
+    amp = check_nonnegative("amplitude_um", amplitude_um)
     if method not in ("linear", "logarithmic"):
         raise ValueError(f"method must be 'linear' or 'logarithmic', got {method!r}")
-    stroke = _check_stroke(stroke_um)
-    _check_in_stroke("chirp reference", offset - amp, offset + amp, stroke)
+    stroke = check_stroke(stroke_um)
+    check_in_stroke("chirp reference", offset - amp, offset + amp, stroke)
 
-    t = _time_axis(n, fs)
+    t = time_axis(n, fs)
     two_pi = 2.0 * math.pi
     if method == "linear":
         rate = (f1 - f0) / sweep  # Hz/s

@@ -13,13 +13,22 @@ the derivatives in closed form; only :func:`from_samples` uses finite difference
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from piezo_opt.sampling import JITTER_RTOL, SampleClock
+from piezo_opt.signals.checks import (
+    check_frequency,
+    check_fs,
+    check_in_stroke,
+    check_nonnegative,
+    check_stroke,
+    finite_float,
+    periodic_length,
+    time_axis,
+)
 from piezo_opt.validation import positive_int
 
 __all__ = [
@@ -46,14 +55,6 @@ DEFAULT_STROKE_UM: tuple[float, float] = (0.0, 100.0)
 
 #: Relative tolerance on the sample spacing of ``Trajectory.t``.
 _DT_RTOL = 1e-9
-
-
-#: Absolute slack (µm) granted to the analytic stroke checks for float rounding.
-_STROKE_ATOL_UM = 1e-9
-
-
-#: Minimum default length of a periodic trajectory (s).
-_MIN_DEFAULT_DURATION_S = 0.1
 
 
 _ARRAY_FIELDS = ("t", "r", "v", "a", "jerk")
@@ -111,14 +112,14 @@ class Trajectory:
     period_s: float | None = None
 
     def __post_init__(self) -> None:
-        fs = _finite_float("fs_hz", self.fs_hz)
+        fs = finite_float("fs_hz", self.fs_hz)
         if fs <= 0.0:
             raise ValueError(f"fs_hz must be positive, got {fs!r}")
         object.__setattr__(self, "fs_hz", fs)
         if not isinstance(self.name, str):
             raise ValueError(f"name must be a str, got {type(self.name).__name__}")
         if self.period_s is not None:
-            period = _finite_float("period_s", self.period_s)
+            period = finite_float("period_s", self.period_s)
             if period <= 0.0:
                 raise ValueError(f"period_s must be positive or None, got {period!r}")
             object.__setattr__(self, "period_s", period)
@@ -222,115 +223,6 @@ class Trajectory:
 
 
 # --------------------------------------------------------------------------------------
-# Argument checking helpers
-# --------------------------------------------------------------------------------------
-def _finite_float(name: str, value: object) -> float:
-    """Convert ``value`` to a finite Python float or raise ``ValueError``."""
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a real number, got bool {value!r}")
-    try:
-        x = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a real number, got {value!r}") from exc
-    if not math.isfinite(x):
-        raise ValueError(f"{name} must be finite, got {x!r}")
-    return x
-
-
-def _check_fs(fs_hz: float) -> float:
-    fs = _finite_float("fs_hz", fs_hz)
-    if fs <= 0.0:
-        raise ValueError(f"fs_hz must be positive, got {fs!r}")
-    return fs
-
-
-def _check_frequency(name: str, freq_hz: float, fs_hz: float) -> float:
-    """Check ``0 < freq_hz < fs_hz / 2`` (Hz)."""
-    f = _finite_float(name, freq_hz)
-    if f <= 0.0:
-        raise ValueError(f"{name} must be positive, got {f!r} Hz")
-    if f >= 0.5 * fs_hz:
-        raise ValueError(
-            f"{name}={f!r} Hz must be below the Nyquist frequency fs_hz/2 = "
-            f"{0.5 * fs_hz!r} Hz (fs_hz={fs_hz!r} Hz)"
-        )
-    return f
-
-
-def _check_stroke(stroke_um: Sequence[float]) -> tuple[float, float]:
-    try:
-        lo_raw, hi_raw = stroke_um
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"stroke_um must be a pair (low, high) in µm, got {stroke_um!r}") from exc
-    lo = _finite_float("stroke_um[0]", lo_raw)
-    hi = _finite_float("stroke_um[1]", hi_raw)
-    if not lo < hi:
-        raise ValueError(f"stroke_um must satisfy low < high, got ({lo!r}, {hi!r}) µm")
-    return lo, hi
-
-
-def _check_in_stroke(what: str, r_min: float, r_max: float, stroke: tuple[float, float]) -> None:
-    lo, hi = stroke
-    if r_min < lo - _STROKE_ATOL_UM or r_max > hi + _STROKE_ATOL_UM:
-        raise ValueError(
-            f"{what} spans [{r_min:.6g}, {r_max:.6g}] µm, out of stroke [{lo:.6g}, {hi:.6g}] µm"
-        )
-
-
-def _check_nonnegative(name: str, value: float) -> float:
-    x = _finite_float(name, value)
-    if x < 0.0:
-        raise ValueError(f"{name} must be non-negative, got {x!r}")
-    return x
-
-
-def _samples_from_duration(duration_s: float, fs_hz: float) -> int:
-    d = _finite_float("duration_s", duration_s)
-    if d <= 0.0:
-        raise ValueError(f"duration_s must be positive, got {d!r} s")
-    n = math.floor(d * fs_hz + 0.5)
-    if n < 2:
-        raise ValueError(
-            f"duration_s={d!r} s gives {n} samples at fs_hz={fs_hz!r} Hz; "
-            "at least 2 samples are needed"
-        )
-    return n
-
-
-def _default_n_periods(period_s: float) -> int:
-    """Whole periods covering ``max(2 * period_s, 0.1 s)``."""
-    return max(2, math.ceil(_MIN_DEFAULT_DURATION_S / period_s - 1e-9))
-
-
-def _periodic_length(
-    period_s: float, n_periods: int | None, duration_s: float | None, fs_hz: float
-) -> int:
-    """Return the number of samples of a periodic trajectory (see the constructors)."""
-    if n_periods is not None and duration_s is not None:
-        raise ValueError(
-            f"give either n_periods or duration_s, not both "
-            f"(n_periods={n_periods!r}, duration_s={duration_s!r})"
-        )
-    if duration_s is not None:
-        return _samples_from_duration(duration_s, fs_hz)
-    if n_periods is None:
-        n_periods = _default_n_periods(period_s)
-    else:
-        positive_int("n_periods", n_periods)
-    n = math.floor(int(n_periods) * period_s * fs_hz + 0.5)
-    if n < 2:
-        raise ValueError(
-            f"n_periods={n_periods!r} of period {period_s!r} s gives {n} samples at "
-            f"fs_hz={fs_hz!r} Hz; at least 2 samples are needed"
-        )
-    return n
-
-
-def _time_axis(n_samples: int, fs_hz: float) -> NDArray[np.float64]:
-    return np.arange(n_samples, dtype=np.float64) / fs_hz
-
-
-# --------------------------------------------------------------------------------------
 # Constructors
 # --------------------------------------------------------------------------------------
 def sine(
@@ -383,16 +275,16 @@ def sine(
         ``n_periods`` and ``duration_s`` given, or fewer than 2 samples.
 
     """
-    fs = _check_fs(fs_hz)
-    f = _check_frequency("freq_hz", freq_hz, fs)
-    offset = _finite_float("offset_um", offset_um)
-    amp = _check_nonnegative("amplitude_um", amplitude_um)
-    stroke = _check_stroke(stroke_um)
-    _check_in_stroke("sine reference", offset - amp, offset + amp, stroke)
+    fs = check_fs(fs_hz)
+    f = check_frequency("freq_hz", freq_hz, fs)
+    offset = finite_float("offset_um", offset_um)
+    amp = check_nonnegative("amplitude_um", amplitude_um)
+    stroke = check_stroke(stroke_um)
+    check_in_stroke("sine reference", offset - amp, offset + amp, stroke)
     period = 1.0 / f
-    n = _periodic_length(period, n_periods, duration_s, fs)
+    n = periodic_length(period, n_periods, duration_s, fs)
 
-    t = _time_axis(n, fs)
+    t = time_axis(n, fs)
     w = 2.0 * math.pi * f
     phase = w * t
     c = np.cos(phase)
@@ -502,23 +394,23 @@ def polynomial(
         ``duration_s`` given, or fewer than 2 samples.
 
     """
-    fs = _check_fs(fs_hz)
-    period = _finite_float("period_s", period_s)
+    fs = check_fs(fs_hz)
+    period = finite_float("period_s", period_s)
     if period <= 0.0:
         raise ValueError(f"period_s must be positive, got {period!r} s")
-    _check_frequency("1/period_s", 1.0 / period, fs)
-    low = _finite_float("low_um", low_um)
-    high = _finite_float("high_um", high_um)
+    check_frequency("1/period_s", 1.0 / period, fs)
+    low = finite_float("low_um", low_um)
+    high = finite_float("high_um", high_um)
     if not low < high:
         raise ValueError(f"low_um must be below high_um, got low_um={low!r}, high_um={high!r}")
-    sk = _finite_float("skew", skew)
+    sk = finite_float("skew", skew)
     if not 0.0 < sk < 1.0:
         raise ValueError(f"skew must lie in the open interval (0, 1), got {sk!r}")
-    stroke = _check_stroke(stroke_um)
-    _check_in_stroke("polynomial reference", low, high, stroke)
-    n = _periodic_length(period, n_periods, duration_s, fs)
+    stroke = check_stroke(stroke_um)
+    check_in_stroke("polynomial reference", low, high, stroke)
+    n = periodic_length(period, n_periods, duration_s, fs)
 
-    t = _time_axis(n, fs)
+    t = time_axis(n, fs)
     height = high - low
     t_rise = sk * period
     t_fall = (1.0 - sk) * period
@@ -629,22 +521,22 @@ def raster(
         stroke, both ``n_periods`` and ``duration_s`` given, or fewer than 2 samples.
 
     """
-    fs = _check_fs(fs_hz)
-    f = _check_frequency("line_rate_hz", line_rate_hz, fs)
-    offset = _finite_float("offset_um", offset_um)
-    amp = _finite_float("amplitude_um", amplitude_um)
+    fs = check_fs(fs_hz)
+    f = check_frequency("line_rate_hz", line_rate_hz, fs)
+    offset = finite_float("offset_um", offset_um)
+    amp = finite_float("amplitude_um", amplitude_um)
     if amp <= 0.0:
         raise ValueError(f"amplitude_um must be positive, got {amp!r} µm")
-    turn = _finite_float("turnaround", turnaround)
+    turn = finite_float("turnaround", turnaround)
     if not 0.0 < turn <= 1.0:
         raise ValueError(f"turnaround must lie in (0, 1], got {turn!r}")
-    stroke = _check_stroke(stroke_um)
+    stroke = check_stroke(stroke_um)
     low, high = offset - amp, offset + amp
-    _check_in_stroke("raster reference", low, high, stroke)
+    check_in_stroke("raster reference", low, high, stroke)
     period = 1.0 / f
-    n = _periodic_length(period, n_periods, duration_s, fs)
+    n = periodic_length(period, n_periods, duration_s, fs)
 
-    t = _time_axis(n, fs)
+    t = time_axis(n, fs)
     line_s = 0.5 * period
     t_turn = turn * line_s
     speed = 2.0 * amp / (line_s * (1.0 - 2.0 * (0.5 - _TURN_EXCURSION) * turn))
@@ -711,7 +603,7 @@ def central_line_mask(trajectory: Trajectory, fraction: float = 0.8) -> NDArray[
         If the trajectory is not periodic, ``fraction`` is outside (0, 1], or the mask selects
         no sample (a line of too few samples).
     """
-    frac = _finite_float("fraction", fraction)
+    frac = finite_float("fraction", fraction)
     if not 0.0 < frac <= 1.0:
         raise ValueError(f"fraction must lie in (0, 1], got {frac!r}")
     if trajectory.period_s is None:
@@ -752,10 +644,10 @@ def supercycle_periods(period_s: float, fs_hz: float, *, max_periods: int = 1000
     ValueError
         If the period or rate is not finite and positive, or no ``k ≤ max_periods`` fits.
     """
-    period = _finite_float("period_s", period_s)
+    period = finite_float("period_s", period_s)
     if period <= 0.0:
         raise ValueError(f"period_s must be positive, got {period!r} s")
-    fs = _check_fs(fs_hz)
+    fs = check_fs(fs_hz)
     positive_int("max_periods", max_periods)
     exact = period * fs
     for k in range(1, int(max_periods) + 1):
@@ -868,7 +760,7 @@ def from_samples(
     if fs_hz is None:
         fs = clock.check(jitter_rtol).fs_hz
     else:
-        fs = _check_fs(fs_hz)
+        fs = check_fs(fs_hz)
         dev = np.abs(np.diff(t_arr) * fs - 1.0)
         if not np.max(dev) <= jitter_rtol:
             k = int(np.argmax(dev))

@@ -42,7 +42,8 @@ import numpy as np
 from piezo_opt.rbf.core import check_features, check_targets, per_group, theta_slices
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.training.init import initial_theta
-from piezo_opt.training.problem import FitSettings, _Residuals
+from piezo_opt.training.problem import FitSettings
+from piezo_opt.training.residuals import Residuals
 from piezo_opt.training.solve import FitError, FitReport
 
 __all__ = [
@@ -109,7 +110,7 @@ class LossGradient:
         self.n_hidden = int(n_hidden)
         self.n_samples = int(x.shape[0])
         self.lam_diag = per_group(lambdas, self.n_hidden)
-        self._res = _Residuals(self.n_hidden, x, u)
+        self._res = Residuals(self.n_hidden, x, u)
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         """Residuals ``e = U − U_n`` (V) at θ."""
