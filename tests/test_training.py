@@ -518,7 +518,7 @@ def test_output_hessian_function_equals_casadi_hessian():
     import casadi as ca
 
     from piezo_opt.rbf.core import unpack_theta
-    from piezo_opt.training.problem import output_hessian_function
+    from piezo_opt.training.residuals import output_hessian_function
 
     j = 4
     fun, rows, cols = output_hessian_function(j)
