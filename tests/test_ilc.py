@@ -235,7 +235,8 @@ def test_learning_on_a_base_feedforward_learns_what_it_leaves(stage_loop, sine10
     assert isinstance(ff, MemoryRBFNetwork) and ff.tail_ is tail and ff.network_ is learner.network_
     by_hand = np.clip(tail.predict(sine100) + learner.network_.predict(sine100.features()), lo, hi)
     np.testing.assert_allclose(ff.feedforward(sine100), by_hand, rtol=0, atol=1e-12)
-    assert learner.get_params()["base"] == tail.to_dict()
+    assert learner.get_params()["base"] is tail
+    assert learner.curve_.settings["base"] == tail.to_dict()
 
 
 def test_a_base_needs_the_filtered_target_and_no_start_network(stage_loop, sine100):

@@ -22,7 +22,9 @@ from piezo_opt.learning.law import (
     scaling_vector,
     update_law,
 )
-from piezo_opt.learning.learner import RunToRunLearner, _per_run_descent, run_sessions
+from piezo_opt.learning.law_evaluators import per_run_descent
+from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.sessions import run_sessions
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
@@ -245,7 +247,7 @@ def test_learner_descent_is_the_per_run_law_bit_for_bit(case):
         if status != STATUS_OK:
             break
         expected = np.array(th).ravel()
-    got, got_status = _per_run_descent(J, (B_MIN, B_MAX))(
+    got, got_status = per_run_descent(J, (B_MIN, B_MAX))(
         theta, x, u, np.concatenate([eta, lam]), epochs
     )
     assert got_status == status

@@ -1,7 +1,10 @@
 """Online learning: update law, run-to-run learner and convergence check.
 
 The regularised update law of the paper's eqs. 15–21 (:mod:`~piezo_opt.learning.law`), the
-run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`, its learning curves in
+run-to-run learner of Algorithm 2 (:mod:`~piezo_opt.learning.learner`, its settings in
+:mod:`~piezo_opt.learning.settings`, the law applied to a run's samples in
+:mod:`~piezo_opt.learning.law_evaluators`, independent sessions together in
+:mod:`~piezo_opt.learning.sessions`, its learning curves in
 :mod:`~piezo_opt.learning.curve`), plain periodic ILC and the filtered learning target
 (:mod:`~piezo_opt.learning.ilc`), the effective
 learning gain of one of its sessions (:mod:`~piezo_opt.learning.gains`), the check of
@@ -41,7 +44,7 @@ from piezo_opt.learning.law import (
     unguarded_update_law,
     update_law,
 )
-from piezo_opt.learning.learner import MODES, TARGETS, RunToRunLearner
+from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.learning.measured import (
     compare_contraction,
     error_harmonics,
@@ -57,11 +60,14 @@ from piezo_opt.learning.refined import (
     held_out_tracking,
     refined_training_data,
 )
+from piezo_opt.learning.sessions import run_sessions
+from piezo_opt.learning.settings import INITS, MODES, TARGETS, LearnerSettings
 from piezo_opt.training.dataset import learning_samples
 
 __all__ = [
     "DEFAULT_OUTPUT_BOUNDS",
     "DEFAULT_WIDTH_BOUNDS",
+    "INITS",
     "MAX_HALVINGS",
     "MODES",
     "REFINE_ITERATIONS",
@@ -71,6 +77,7 @@ __all__ = [
     "TARGETS",
     "VERDICTS",
     "ConvergenceCheck",
+    "LearnerSettings",
     "LearningCurve",
     "LearningFilter",
     "LearningGains",
@@ -98,6 +105,7 @@ __all__ = [
     "predict_and_measure",
     "predicted_error_ratio",
     "refined_training_data",
+    "run_sessions",
     "run_update_law",
     "scaling_vector",
     "unguarded_update_law",

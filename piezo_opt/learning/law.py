@@ -1,4 +1,4 @@
-"""Online learning of the RBF feedforward (paper §II-C): update law and run-to-run learner.
+"""Online learning of the RBF feedforward (paper §II-C): the update law and its evaluators.
 
 The update law
 --------------
@@ -40,33 +40,12 @@ entry i non-finite.) U_n is 0 V when it is itself not finite. The finiteness tes
 (a scaled sum, see ``_all_finite``); in the generated C the law does nothing but
 arithmetic, comparisons and ``exp`` (see ``_clip``).
 
-The run-to-run learner
-----------------------
-:class:`RunToRunLearner` is the paper's Algorithm 2 on any Plant, each run simulated by
-:func:`piezo_opt.closed_loop.simulate`: run 1 with feedback only (or a given offline
-network); after each run the network learns the total control u_ff + u_fb of that run
-(features of the reference, or of the measured output) and the next run uses it. A
-trigger starts learning only when the tracking error exceeds a threshold (the paper's
-unknown-trajectory case) and a stopping rule ends it. The learning curve (e_max, e_rms per
-run, µm) comes back as a :class:`LearningCurve`.
-
-Choices, measured on the built-in stage with the designed PI + notch at 100 Hz (3 periods
-at 20 kHz, seed 0; e_rms 4.13 µm with feedback only):
-
-* per-run updates (the compiled per-run law applied 300 times to the run's samples) rather
-  than per-sample updates streamed over the run: 0.77 → 0.53 µm in runs 2–3 against 0.77
-  µm (3 passes per run, no further gain);
-* learning rates α / L_g per group from the largest eigenvalue of the group's block of the
-  Gauss–Newton matrix on the run's data (α = 0.5; the loss is checked and the rates halved
-  if it rose): no tuning per plant or trajectory, and the three groups' very different
-  curvatures (C, b, w) get rates of their own;
-* learning the total control is an ILC-like iteration, e_{i+1} ≈ S e_i: it converges
-  where the loop's sensitivity |S| < 1 and amplifies the rest, so at 100 Hz e_rms rises
-  again after run 3 (0.53, 0.57, 0.62, … 1.47 µm at run 10 without a guard; refitting
-  each run with IPOPT instead, measured with cube-root features, also diverges from run 4
-  on). The learner therefore stops when e_rms exceeds its best by ``rise_tol`` and
-  restores the best network;
-* its own feature scaling is fitted to the trajectory it learns, without compression.
+Applying the law
+----------------
+The run-to-run learner (:class:`~piezo_opt.learning.learner.RunToRunLearner`) applies the
+law to a run's samples through compiled evaluators built once per node count and bounds
+(:mod:`~piezo_opt.learning.law_evaluators`). Why the learner is built as it is, with the
+measurements behind each choice: docs/design.md §8.
 """
 
 from __future__ import annotations
@@ -96,6 +75,8 @@ __all__ = [
     "STATUS_NONFINITE_RESULT",
     "STATUS_OK",
     "auto_rates",
+    "check_bounds",
+    "check_hidden",
     "feedforward_function",
     "gradient_function",
     "numpy_update",
@@ -165,7 +146,16 @@ def _clip(v: ca.SX, lo: float, hi: float) -> ca.SX:
     return ca.fmin(ca.fmax(v, lo), hi)
 
 
-def _check_bounds(width_bounds: Sequence[float], output_bounds: Sequence[float]) -> None:
+def check_bounds(width_bounds: Sequence[float], output_bounds: Sequence[float]) -> None:
+    """Raise ``ValueError`` unless 0 < b_min < b_max (finite) and lo < hi (V, finite).
+
+    Parameters
+    ----------
+    width_bounds : (float, float)
+        [b_min, b_max] of the widths (scaled-feature units).
+    output_bounds : (float, float)
+        [lo, hi] of the network output (V).
+    """
     b_min, b_max = (float(v) for v in width_bounds)
     if not (0 < b_min < b_max and math.isfinite(b_max)):
         raise ValueError(
@@ -177,7 +167,8 @@ def _check_bounds(width_bounds: Sequence[float], output_bounds: Sequence[float])
         raise ValueError(f"output_bounds must satisfy lo < hi (V), got {tuple(output_bounds)}")
 
 
-def _check_hidden(n_hidden: int) -> int:
+def check_hidden(n_hidden: int) -> int:
+    """Return the node count J as an int; ``ValueError`` unless it is an integer >= 1."""
     if not (isinstance(n_hidden, (int, np.integer)) and n_hidden >= 1):
         raise ValueError(f"n_hidden must be a positive integer, got {n_hidden!r}")
     return int(n_hidden)
@@ -330,7 +321,7 @@ def gradient_function(n_hidden: int = 15) -> ca.Function:
         features x, target U (V), λ per group (C, b, w); ``loss`` = E_l (V²), ``grad`` =
         ∇_θ E_l, ``u_n`` the unsaturated network output (V).
     """
-    j = _check_hidden(n_hidden)
+    j = check_hidden(n_hidden)
     theta = ca.SX.sym("theta", 6 * j)
     x = ca.SX.sym("x", N_FEATURES)
     u = ca.SX.sym("u")
@@ -354,8 +345,8 @@ def _law_function(
     step: Any,
 ) -> ca.Function:
     """Build the per-sample law as an SX function, its guarded or unguarded ``step`` last."""
-    j = _check_hidden(n_hidden)
-    _check_bounds(width_bounds, output_bounds)
+    j = check_hidden(n_hidden)
+    check_bounds(width_bounds, output_bounds)
     theta = ca.SX.sym("theta", 6 * j)
     x = ca.SX.sym("x", N_FEATURES)
     u = ca.SX.sym("u")
@@ -508,8 +499,8 @@ def run_update_parts(
         ``rbf_run_step_J(theta[6J], g[6J], eta[3], lam[3], bad[2]) -> (theta_next[6J],
         status)`` with ``status`` as in :func:`update_law`.
     """
-    j = _check_hidden(n_hidden)
-    _check_bounds(width_bounds, DEFAULT_OUTPUT_BOUNDS)
+    j = check_hidden(n_hidden)
+    check_bounds(width_bounds, DEFAULT_OUTPUT_BOUNDS)
     return _sample_kernel(j), _run_step_function(j, width_bounds)
 
 
@@ -544,8 +535,8 @@ def run_update_law(
         ``(theta[6J], x[4×N], u[1×N], eta[3], lam[3]) -> (theta_next[6J], u_n[1×N],
         status)``; ``x`` holds one sample's scaled features per column.
     """
-    j = _check_hidden(n_hidden)
-    _check_bounds(width_bounds, output_bounds)
+    j = check_hidden(n_hidden)
+    check_bounds(width_bounds, output_bounds)
     if not (isinstance(n_samples, (int, np.integer)) and n_samples >= 1):
         raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
     kernel = _sample_kernel(j).map(
@@ -599,8 +590,8 @@ def feedforward_function(
         half_range (4)] of the model's :class:`~piezo_opt.rbf.scaler.FeatureScaler`; ``u_ff`` the
         saturated network output (V), ``x`` the scaled features to pass to the update law.
     """
-    j = _check_hidden(n_hidden)
-    _check_bounds(DEFAULT_WIDTH_BOUNDS, output_bounds)
+    j = check_hidden(n_hidden)
+    check_bounds(DEFAULT_WIDTH_BOUNDS, output_bounds)
     X = ca.SX.sym("X", N_FEATURES)
     scaling = ca.SX.sym("scaling", 2 * N_FEATURES)
     theta = ca.SX.sym("theta", 6 * j)
