@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from rbf_cases import known_network
 
 from piezo_opt.models.memory import (
     MEMORY_FRACTIONS,
@@ -13,8 +14,10 @@ from piezo_opt.models.memory import (
     play_features,
     residual_samples,
 )
-from piezo_opt.models.network import NotFittedError
+from piezo_opt.models.network import NotFittedError, RBFNetwork
 from piezo_opt.models.selection import select_memory_capacity
+from piezo_opt.rbf.core import pack_theta
+from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
 
 FS = 10_000.0
@@ -133,7 +136,7 @@ def test_tail_only_network_reproduces_the_tail_and_round_trips(tmp_path):
     tables = [np.clip(t + 5.0, 0.0, 10.0) for t in tables]
     model = MemoryRBFNetwork(0).fit(trajs, tables)
     assert model.network_ is None and model.fit_report_ is None
-    assert np.allclose(model.predict(trajs[0]), model.tail_.predict(trajs[0]))
+    assert np.allclose(model.predict(trajs[0].features()), model.tail_.predict(trajs[0]))
     ff = model.feedforward(trajs[1])
     assert ff.min() >= 0.0 and ff.max() <= 10.0
     path = model.save(tmp_path / "memory.json")
@@ -158,18 +161,20 @@ def test_residual_network_fits_what_the_tail_leaves(tmp_path):
 
     def sse(m):
         return sum(
-            float(np.sum((m.predict(t)[-_period(t) :] - u) ** 2))
+            float(np.sum((m.predict(t.features())[-_period(t) :] - u) ** 2))
             for t, u in zip(trajs, tables, strict=True)
         )
 
     assert sse(model) < sse(tail_only)
     again = MemoryRBFNetwork.load(model.save(tmp_path / "m.json"))
-    assert np.allclose(again.predict(trajs[0]), model.predict(trajs[0]), rtol=0, atol=1e-12)
+    assert np.allclose(
+        again.predict(trajs[0].features()), model.predict(trajs[0].features()), rtol=0, atol=1e-12
+    )
 
 
 def test_memory_network_errors():
     with pytest.raises(NotFittedError, match="not fitted"):
-        MemoryRBFNetwork().predict(_sines()[0])
+        MemoryRBFNetwork().predict(_sines()[0].features())
     with pytest.raises(ValueError, match="n_hidden"):
         MemoryRBFNetwork(-1).fit(_sines(), [np.zeros(10)] * 3)
     with pytest.raises(ValueError, match="output_bounds"):
@@ -194,7 +199,10 @@ def test_selection_scores_held_out_trajectories_and_picks_the_lowest():
     def track(model, g):
         calls.append((model.n_hidden, g))
         idx = np.arange(trajs[g].n_samples - tables[g].size, trajs[g].n_samples)
-        return float(np.sqrt(np.mean((model.predict(trajs[g])[idx] - tables[g]) ** 2))) + 1e-9
+        return (
+            float(np.sqrt(np.mean((model.predict(trajs[g].features())[idx] - tables[g]) ** 2)))
+            + 1e-9
+        )
 
     sel = select_memory_capacity(
         trajs,
@@ -228,7 +236,7 @@ class _TableRms:
 
     def __call__(self, model, g):
         n = self.tables[g].size
-        u = model.predict(self.trajs[g])[-n:]
+        u = model.predict(self.trajs[g].features())[-n:]
         return float(np.sqrt(np.mean((u - self.tables[g]) ** 2))) + 1e-9
 
 
@@ -262,3 +270,48 @@ def test_selection_errors():
         select_memory_capacity(trajs, tables, held_out=[5])
     with pytest.raises(ValueError, match="candidates"):
         select_memory_capacity(trajs, tables, candidates=(-1,))
+
+
+# -- one predict convention ------------------------------------------------------------------
+def _memory_model_with_residual():
+    """A fitted memory model: the true tail of the sines plus a known 6-node network."""
+    trajs = _sines()
+    tail, _ = _true_tail(trajs)
+    scaler = FeatureScaler.from_data(np.vstack([t.features() for t in trajs]))
+    net = RBFNetwork.from_theta(
+        pack_theta(*known_network(6)), scaler, n_hidden=6, output_bounds=(-10.0, 10.0)
+    )
+    return MemoryRBFNetwork.from_parts(tail, net)
+
+
+@pytest.mark.parametrize(
+    "traj",
+    [
+        trajectories.sine(20.0, offset_um=50.0, amplitude_um=30.0, n_periods=2, fs_hz=FS),
+        trajectories.raster(10.0, n_periods=2, fs_hz=FS),
+    ],
+    ids=["sine", "raster"],
+)
+def test_memory_predict_takes_the_features_as_the_network_does(traj):
+    model = _memory_model_with_residual()
+    X = traj.features()
+    new = model.predict(X)
+    # the old call (a Trajectory) still works, deprecated, and gives the same volts
+    with pytest.warns(DeprecationWarning, match="features"):
+        old = model.predict(traj)
+    np.testing.assert_allclose(new, old, rtol=0, atol=1e-12)
+    # what the old predict computed: the tail on the trajectory plus the network on X
+    by_parts = model.tail_.predict(traj) + model.network_.predict(X)
+    np.testing.assert_allclose(new, by_parts, rtol=0, atol=1e-12)
+    # the plays run from X[:, 0]'s first row: another start moves the tail's output
+    assert np.max(np.abs(model.predict(X[1:]) - new[1:])) > 1e-9
+    lo, hi = model.output_bounds
+    np.testing.assert_array_equal(model.feedforward(traj), np.clip(new, lo, hi))
+
+
+def test_memory_predict_rejects_features_of_the_wrong_shape():
+    model = _memory_model_with_residual()
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        model.predict(np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        model.predict(np.full((4, 4), np.nan))

@@ -126,7 +126,7 @@ def test_symbolic_memory_feedforward_is_the_python_feedforward(models, name):
     if name == "tail":  # the bounds (1, 9) V are reached: the clip is exercised
         ref = model.feedforward(REFERENCES["raster25"])
         assert ref.min() == 1.0 or ref.max() == 9.0
-        assert np.any(model.predict(REFERENCES["raster25"]) != ref)
+        assert np.any(model.predict(REFERENCES["raster25"].features()) != ref)
 
 
 def test_memory_feedforward_function_rejects_bad_arguments():

@@ -1,6 +1,9 @@
+import dataclasses
 import json
 import math
+import pickle
 
+import control
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -10,6 +13,7 @@ from rbf_cases import network_from
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.learning.curve import LearningCurve
+from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,
@@ -24,7 +28,9 @@ from piezo_opt.learning.law import (
 )
 from piezo_opt.learning.law_evaluators import per_run_descent
 from piezo_opt.learning.learner import RunToRunLearner
-from piezo_opt.learning.sessions import run_sessions
+from piezo_opt.learning.sessions import _portable, run_sessions
+from piezo_opt.learning.settings import LearnerSettings
+from piezo_opt.models.memory import MemoryTail
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, per_group, rbf_forward, unpack_theta
@@ -507,3 +513,118 @@ def test_sessions_in_two_processes_give_the_same_bits(stage_loop):
         run_sessions(sessions(), workers=0)
     with pytest.raises(ValueError, match="sessions"):
         run_sessions([(stage, pid)])
+
+
+# -- hyper-parameters ----------------------------------------------------------------------------
+def _non_default_params():
+    """A value other than the default for every hyper-parameter of RunToRunLearner."""
+    traj = trajectories.sine(100.0, n_periods=1, fs_hz=20_000.0)
+    scaler = FeatureScaler.from_data(traj.features())
+    tail = MemoryTail((1.0, 2.0), 50.0, 40.0, 1e4, (0.0, 0.1) + (0.0,) * 11)
+    return {
+        "n_hidden": (6, 12),
+        "target": "paper",
+        "loop_models": [control.ss([[0.5]], [[1.0]], [[2.0]], [[0.0]], 5e-5)],
+        "learning_filter": LearningFilter(
+            0.5, 1000.0, 20_000.0, 200, np.arange(101) * 100.0, np.ones(101), np.ones(101)
+        ),
+        "mode": "per-sample",
+        "epochs": 7,
+        "eta": (0.1, 0.01, 0.5),
+        "step_fraction": 0.25,
+        "lam": (1e-5, 0.0, 1e-4),
+        "features": "output",
+        "trigger_um": 0.5,
+        "rtol": 0.02,
+        "rise_tol": 0.3,
+        "n_runs": 4,
+        "samples_per_run": 500,
+        "skip_periods": 0,
+        "init": "zero",
+        "network": network_from(_theta(2), scaler, J),
+        "width_bounds": (0.1, 1.5),
+        "output_bounds": (-1.0, 9.0),
+        "compress": "cbrt",
+        "filter_hz": 500.0,
+        "base": tail,
+        "seed": 3,
+    }
+
+
+def test_every_hyper_parameter_round_trips_through_get_params_and_set_params():
+    defaults = RunToRunLearner().get_params()
+    values = _non_default_params()
+    assert list(defaults) == list(values) == list(LearnerSettings.names())  # all 24, in order
+    for name, value in values.items():
+        assert defaults[name] is not value, name
+        learner = RunToRunLearner(**{name: value})
+        params = learner.get_params()
+        assert params[name] is value, name  # the value given, not a summary of it
+        assert RunToRunLearner(**params).get_params() == params, name
+        other = RunToRunLearner().set_params(**params)
+        assert other.get_params() == params, name
+        assert RunToRunLearner().set_params(**{name: value}).get_params() == params, name
+    learner = RunToRunLearner(**values)
+    assert RunToRunLearner(**learner.get_params()).get_params() == learner.get_params()
+    assert RunToRunLearner().set_params(**values).get_params() == values
+    with pytest.raises(ValueError, match="unknown RunToRunLearner hyper-parameter"):
+        RunToRunLearner().set_params(n_nodes=3)
+
+
+def test_settings_are_frozen_validated_and_rebuild_the_learner():
+    learner = RunToRunLearner((6, 12), lam=[1e-5, 0.0, 1e-4], width_bounds=[0.1, 1.5], seed=2)
+    s = learner.settings
+    assert s.n_hidden == (6, 12) and s.lam == (1e-5, 0.0, 1e-4) and s.width_bounds == (0.1, 1.5)
+    assert s.candidates == (6, 12) and s.effective_output_bounds == (0.0, 10.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.epochs = 3
+    again = RunToRunLearner.from_settings(s)
+    assert again.settings == s and isinstance(again, RunToRunLearner)
+    for bad, match in [
+        ({"init": "network"}, "init"),
+        ({"mode": "batch"}, "mode"),
+        ({"n_hidden": 0}, "n_hidden"),
+        ({"epochs": 0}, "epochs"),
+        ({"eta": (1.0, -1.0, 1.0)}, "eta"),
+        ({"skip_periods": -1}, "skip_periods"),
+        ({"rtol": math.nan}, "rtol"),
+        ({"filter_hz": 0.0}, "filter_hz"),
+        ({"compress": "log"}, "compress"),
+        ({"seed": None}, "seed"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            LearnerSettings(**bad)
+        with pytest.raises(ValueError, match=match):
+            RunToRunLearner(**bad).settings  # noqa: B018 - the property validates
+    with pytest.raises(TypeError, match="LearnerSettings"):
+        RunToRunLearner.from_settings({"n_hidden": 6})
+
+
+def test_the_curve_records_the_settings_summary():
+    # the curve's plain-data record: a start network as its node count and init 'network'
+    traj = trajectories.sine(100.0, n_periods=1, fs_hz=20_000.0)
+    net = network_from(_theta(2), FeatureScaler.from_data(traj.features()), J)
+    summary = RunToRunLearner(30, network=net, lam=1e-5).settings.summary()
+    assert summary["init"] == "network" and summary["n_hidden"] == J
+    assert summary["width_bounds"] == list(net.width_bounds)
+    assert summary["output_bounds"] == list(net.output_bounds)
+    assert summary["lam"] == [1e-5] * 3
+    assert RunToRunLearner(30, network=net, init="refit").settings.summary()["n_hidden"] == 30
+    assert json.loads(json.dumps(summary)) == summary
+    assert set(summary) == set(LearnerSettings.names()) - {
+        "loop_models",
+        "learning_filter",
+        "network",
+    }
+
+
+def test_state_space_models_cross_to_a_worker_as_arrays():
+    model = control.ss([[0.5, 0.1], [0.0, 0.2]], [[1.0], [0.0]], [[2.0, 1.0]], [[0.0]], 5e-5)
+    (portable,) = _portable([model])
+    assert portable.model() is model  # here: the learner's own model
+    there = pickle.loads(pickle.dumps(portable))
+    assert there.original is None
+    rebuilt = there.model()
+    assert rebuilt is not model and rebuilt.dt == model.dt
+    for a, b in ((rebuilt.A, model.A), (rebuilt.B, model.B), (rebuilt.C, model.C)):
+        np.testing.assert_array_equal(a, b)

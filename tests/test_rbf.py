@@ -357,3 +357,20 @@ def test_rbf_jacobian_matches_ad_and_the_network_jacobian():
     fun = residual_jacobian_function(15)
     ad = np.array([np.array(fun(theta, np.append(xk, 0.0))).ravel()[1:] for xk in x])
     np.testing.assert_allclose(-ad, jac, rtol=0, atol=1e-12 * np.abs(jac).max())
+
+
+@pytest.mark.parametrize(
+    "traj",
+    [trajectories.sine(50.0, n_periods=1), trajectories.raster(10.0, n_periods=1)],
+    ids=["sine", "raster"],
+)
+def test_predict_takes_the_features_and_feedforward_the_trajectory(traj):
+    # predict(X): X (N, 4) = (r, v, a, jerk), unsaturated; feedforward(trajectory): clipped
+    X = traj.features()
+    net = network_from(pack_theta(*known_network(5)), FeatureScaler.from_data(X), 5)
+    u = net.predict(X)
+    c, b, w = known_network(5)
+    np.testing.assert_allclose(u, rbf_forward(net.scaler_.transform(X), c, b, w), rtol=1e-14)
+    np.testing.assert_array_equal(net.feedforward(traj), np.clip(u, *net.output_bounds))
+    # a memoryless network: each row's output depends on that row alone
+    np.testing.assert_allclose(net.predict(X[::-1]), u[::-1], rtol=1e-13)

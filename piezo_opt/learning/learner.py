@@ -64,7 +64,11 @@ STOP_REASONS = ("converged", "diverging", "n_runs", "not_triggered")
 
 
 def __getattr__(name: str) -> Any:
-    """Forward the names that moved to :mod:`piezo_opt.learning.sessions` (old imports)."""
+    """Forward the names that moved to :mod:`piezo_opt.learning.sessions` (old imports).
+
+    Kept until ``studies/reproduce`` imports them from there; the import is local because
+    :mod:`~piezo_opt.learning.sessions` imports this module.
+    """
     if name in ("Session", "run_sessions"):
         from piezo_opt.learning import sessions
 

@@ -21,6 +21,7 @@ a basis, like the Gaussians, with no plant parameter in it.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,6 +34,7 @@ from piezo_opt.io import load_json, write_json
 from piezo_opt.models.network import NotFittedError, RBFNetwork
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.hysteresis import play_update
+from piezo_opt.rbf.core import check_features
 from piezo_opt.training.dataset import period_phases
 from piezo_opt.validation import finite_array, positive_int
 
@@ -219,7 +221,10 @@ class MemoryTail:
 
     def regressors(self, trajectory: Any) -> np.ndarray:
         """Regressors of every sample of a trajectory, shape (N, len(coef))."""
-        X = np.asarray(trajectory.features(), dtype=float)
+        return self._feature_regressors(np.asarray(trajectory.features(), dtype=float))
+
+    def _feature_regressors(self, X: np.ndarray) -> np.ndarray:
+        """Regressors of features X (N×4) in sample order, the plays relaxed at row 0."""
         plays = play_features(X[:, 0], self.thresholds_um)
         return _regressors(X, plays, self.center_um, self.half_range_um, self.speed_um_per_s)
 
@@ -566,18 +571,47 @@ class MemoryRBFNetwork:
                 "MemoryRBFNetwork.load(path)"
             )
 
-    def predict(self, trajectory: Any) -> np.ndarray:
-        """Tail plus network on every sample of a trajectory (V), not saturated."""
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Tail plus network (V), not saturated, for raw features ``X`` in sample order.
+
+        The same convention as :meth:`RBFNetwork.predict
+        <piezo_opt.models.network.RBFNetwork.predict>`. The tail's play operators run over
+        ``X[:, 0]`` from the first row on, every operator relaxed there (its state the first
+        r), so ``X`` must be the reference's features in time order, e.g.
+        ``trajectory.features()``; :meth:`feedforward` takes the trajectory itself.
+
+        Parameters
+        ----------
+        X : numpy.ndarray, shape (N, 4)
+            Features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³), one row per sample in time
+            order. A Trajectory is still accepted (its features are used) with a
+            ``DeprecationWarning``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            ``u_tail + U_n`` (V).
+        """
         self._check_fitted()
-        u = self.tail_.predict(trajectory)
+        if callable(getattr(X, "features", None)):
+            warnings.warn(
+                "MemoryRBFNetwork.predict(trajectory) is deprecated: pass the features "
+                "predict(trajectory.features()), or use feedforward(trajectory) for the "
+                "saturated control",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            X = X.features()
+        X = check_features(X)
+        u = self.tail_._feature_regressors(X) @ np.asarray(self.tail_.coef)
         if self.network_ is not None:
-            u = u + self.network_.predict(trajectory.features())
+            u = u + self.network_.predict(X)
         return u
 
     def feedforward(self, trajectory: Any) -> np.ndarray:
         """Feedforward control for a trajectory, saturated to ``output_bounds`` (V)."""
         lo, hi = self.output_bounds
-        return np.clip(self.predict(trajectory), lo, hi)
+        return np.clip(self.predict(trajectory.features()), lo, hi)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form of the fitted model (JSON-ready)."""

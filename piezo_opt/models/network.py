@@ -81,7 +81,8 @@ class RBFNetwork:
         Lagrangian Hessian assembled from the problem's structure (JᵀJ of the residual
         Jacobian plus the block-diagonal per-node output Hessians); 'gauss-newton'
         keeps only JᵀJ (damped); 'exact' lets CasADi differentiate the whole objective
-        (about a second per iteration at N = 20,000); 'limited-memory' is IPOPT's L-BFGS.
+        (much slower per iteration on large data sets, docs/design.md §7); 'limited-memory'
+        is IPOPT's L-BFGS.
     max_iter : int, default 500
         Iteration limit of each solve (IPOPT, or Levenberg–Marquardt counting rejected
         steps; the continuation's subset, the full set, each refinement round).
@@ -90,8 +91,8 @@ class RBFNetwork:
     constraint_samples : int, default 200
         Largest number of samples carrying an explicit output-bound constraint; larger data
         sets use a subset (extremes plus an even spread), then every sample is checked and
-        violators are added. Each constrained sample adds a dense row to IPOPT's KKT system
-        (at N = 20,000: 0.42 s per iteration with 2,000 rows).
+        violators are added. Each constrained sample adds a dense row to IPOPT's KKT system,
+        so the cost per iteration grows with this number (measured: docs/design.md §7).
     n_starts : int, default 1
         Number of initialisations tried (different k-means++ seeds); the lowest SSE wins.
     seed : int, default 0
@@ -303,7 +304,14 @@ class RBFNetwork:
 
     # -- evaluation -----------------------------------------------------------------------
     def predict(self, X: np.ndarray) -> np.ndarray:
-        """Network output U_n (V) for raw features ``X`` (N×4), not saturated."""
+        """Network output U_n (V) for raw features ``X``, not saturated.
+
+        The convention of both networks (:meth:`MemoryRBFNetwork.predict
+        <piezo_opt.models.memory.MemoryRBFNetwork.predict>` too): ``X`` of shape (N, 4) holds
+        r (µm), v (µm/s), a (µm/s²), jerk (µm/s³) per sample, e.g.
+        ``trajectory.features()``; this network has no memory, so each row's output depends
+        on that row alone. :meth:`feedforward` takes a trajectory and saturates.
+        """
         self._check_fitted()
         X = check_features(X)
         return rbf_forward(self.scaler_.transform(X), self.centers_, self.widths_, self.weights_)

@@ -214,7 +214,7 @@ def _memory_fold(
         except FitError:
             return math.nan, math.nan
         idx, u = last_rows(trajs[g], tabs[g], f"table {g}")
-        e = u - model.predict(trajs[g])[idx]
+        e = u - model.predict(trajs[g].features())[idx]
         cl = float(track(model, g)) if track is not None else math.nan
     return float(e @ e) / e.size, cl
 
