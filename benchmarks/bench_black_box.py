@@ -111,7 +111,7 @@ def _reproduce_row(name: str, quick: bool) -> dict[str, Any]:
     f = f"{max(freqs):g}"
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
-        m = run_reproduce(out, plant=plant, plant_name=name, quick=quick)
+        m = run_reproduce(out, plant=plant, plant_name=name, quick=quick).to_dict()
     tab = m["table3"]
     e = {c: tab[c][f]["e_rms_um"] for c in ("PID", "IFF+FB", "ILC+FB", "OnlineRBFNN+FB")}
     return {

@@ -42,8 +42,8 @@ def main() -> None:
     t0 = time.perf_counter()
     ctx = prepare(seed=0)
     t_prepare = time.perf_counter() - t0
-    metrics = generalisation_study(ctx, n_runs=args.runs)
-    check = generalisation_study(ctx, n_runs=args.runs, check=True)
+    metrics = generalisation_study(ctx, n_runs=args.runs).to_dict()
+    check = generalisation_study(ctx, n_runs=args.runs, check=True).to_dict()
     wall = time.perf_counter() - t0
     print("Generalisation, e_rms (µm), built-in stage, seed 0")
     print(format_generalisation(metrics))

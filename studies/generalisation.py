@@ -31,7 +31,7 @@ if __name__ == "__main__":
     args = parser.parse_args()
     progress = timestamped(quiet=args.quiet)
     ctx = prepare(seed=args.seed, quick=args.quick, progress=progress)
-    metrics = generalisation_study(ctx, n_runs=args.runs, progress=progress)
+    metrics = generalisation_study(ctx, n_runs=args.runs, progress=progress).to_dict()
     print(format_generalisation(metrics))
     path = write_json(
         Path(args.out) / "generalisation.json",

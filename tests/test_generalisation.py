@@ -241,7 +241,7 @@ def test_unseen_trajectories_leave_out_the_trained_frequencies():
 # the study on the quick context
 # --------------------------------------------------------------------------------------
 def test_generalisation_on_the_quick_context(quick_context):
-    m = generalisation_study(quick_context, n_runs=2)
+    m = generalisation_study(quick_context, n_runs=2).to_dict()
     assert set(m) == {"trajectories", "targets", "ilc_runs", "line_fraction", "skipped"}
     assert m["ilc_runs"] == 2
     assert list(m["trajectories"]) == [

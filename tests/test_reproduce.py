@@ -5,9 +5,11 @@ import numpy as np
 import pytest
 
 from piezo_opt.cli import main
+from piezo_opt.closed_loop import simulate
 from piezo_opt.models.memory import MemoryRBFNetwork
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.studies import reproduce as rp
+from piezo_opt.studies.reproduce import report
 
 USER_PLANT = '''
 """A user's own stage: one play operator, a first-order lag and a 1.5 kHz mode."""
@@ -224,7 +226,7 @@ def test_load_plant_from_a_module_and_from_a_file(tmp_path, monkeypatch):
     changes sys.path."""
     import sys
 
-    from piezo_opt.studies.reproduce import load_plant
+    from piezo_opt.plant import load_plant
 
     (tmp_path / "user_stage_mod.py").write_text(USER_PLANT)
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -241,7 +243,7 @@ def test_load_plant_from_a_module_and_from_a_file(tmp_path, monkeypatch):
 
 
 def test_load_plant_errors_name_the_problem(tmp_path):
-    from piezo_opt.studies.reproduce import load_plant
+    from piezo_opt.plant import load_plant
 
     (tmp_path / "plants.py").write_text(USER_PLANT + "\nNOT_A_PLANT = 3\n")
     file = tmp_path / "plants.py"
@@ -261,15 +263,15 @@ def test_a_reference_beyond_the_slew_the_input_range_allows_is_warned():
     """A 10 Hz lag of 10 µm/V cannot follow ±40 µm at 100 Hz with ±5 V of input."""
     import control
 
-    from piezo_opt.studies.reproduce import _slew_warnings
+    from piezo_opt.studies.reproduce import slew_warnings
 
     fs = 1000.0
     lag = control.c2d(control.tf([10.0 * 2 * np.pi * 10.0], [1.0, 2 * np.pi * 10.0]), 1 / fs)
-    warnings = _slew_warnings(lag, fs, (1.0, 100.0), (0.0, 10.0), 10.0)
+    warnings = slew_warnings(lag, fs, (1.0, 100.0), (0.0, 10.0), 10.0)
     assert len(warnings) == 1
     assert warnings[0].startswith("the 100 Hz reference (±40 µm) needs about ±")
     assert "more than the ±5 V the input range allows" in warnings[0]
-    assert _slew_warnings(lag, fs, (1.0,), (0.0, 10.0), 10.0) == []
+    assert slew_warnings(lag, fs, (1.0,), (0.0, 10.0), 10.0) == []
 
 
 def test_a_plant_declares_the_span_of_its_references():
@@ -320,8 +322,8 @@ def test_online_table3_sessions_keep_the_exact_frequency(quick_context):
     f = 200.0 / 3.0
     traj = rp.table3_reference(ctx, f)
     filters = {f"{f:g}": rp.learning_filter(ctx, traj)}
-    result = rp._online_then_track(ctx, filters, (f,))(traj)
-    pid = rp.simulate(ctx.plant, traj, None, ctx.pid(), seed=ctx.seed)
+    result = rp.online_then_track(ctx, filters, (f,))(traj)
+    pid = simulate(ctx.plant, traj, None, ctx.pid(), seed=ctx.seed)
     assert 0 < result.e_rms_um < pid.e_rms_um
 
 
@@ -340,7 +342,7 @@ def test_context_keeps_the_data_its_networks_were_fitted_to(quick_context):
 
 def test_report_names_trajectories_trained_on_the_feedback_control():
     refined = {"table_source": {"sine 1 Hz": "feedback", "sine 10 Hz": "learned"}}
-    note = rp._feedback_tables_note(refined)
+    note = report._feedback_tables_note(refined)
     assert "sine 1 Hz" in note and "sine 10 Hz" not in note
-    assert rp._feedback_tables_note({"table_source": {"sine 1 Hz": "learned"}}) == ""
-    assert rp._feedback_tables_note({}) == ""  # metrics written before the source was kept
+    assert report._feedback_tables_note({"table_source": {"sine 1 Hz": "learned"}}) == ""
+    assert report._feedback_tables_note({}) == ""  # metrics written before the source was kept

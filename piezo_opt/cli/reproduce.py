@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from piezo_opt.cli.argtypes import frequency_list, positive_int
+from piezo_opt.plant.loading import load_plant
 from piezo_opt.progress import timestamped
-from piezo_opt.studies.reproduce import load_plant, run_reproduce
+from piezo_opt.studies.reproduce import run_reproduce
 
 __all__ = [
     "register",
@@ -19,7 +19,7 @@ def _run(args: argparse.Namespace) -> int:
     """Run the studies, write the report and print Table III."""
     plant = load_plant(args.plant) if args.plant else None
     progress = timestamped(quiet=args.quiet)
-    metrics = run_reproduce(
+    result = run_reproduce(
         args.out,
         plant=plant,
         plant_name=args.plant or "built-in PiezoStage",
@@ -29,14 +29,14 @@ def _run(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=progress,
     )
-    table = metrics["table3"]
+    table = result.table3.to_dict()
     width = max(18, *(len(name) + 1 for name in table))
     freqs = next(iter(table.values()))
     print(f"{'controller':<{width}}" + "".join(f"{f + ' Hz':>20}" for f in freqs))
     for name, per in table.items():
         cells = "".join(f"{m['e_max_um']:>9.4f} /{m['e_rms_um']:>8.4f}" for m in per.values())
         print(f"{name:<{width}}{cells}")
-    print(f"(e_max / e_rms in µm) wrote {Path(args.out) / 'report.md'} and metrics.json")
+    print(f"(e_max / e_rms in µm) wrote {result.report_path} and metrics.json")
     return 0
 
 

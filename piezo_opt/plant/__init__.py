@@ -8,6 +8,8 @@ Modules:
   creep and vibration built symbolically in CasADi, its parameters :class:`StageParams`;
 * :mod:`~piezo_opt.plant.variation`: the spread of the parameters (:class:`StageVariation`)
   and seeded draws of perturbed stages;
+* :mod:`~piezo_opt.plant.loading`: :func:`load_plant`, a user's Plant from ``'module:attr'``
+  or ``'path/to/file.py:attr'``;
 * :mod:`~piezo_opt.plant.characterise`: open-loop experiments on any Plant (stroke in µm,
   loop width, creep per time decade);
 * :mod:`~piezo_opt.plant.hysteresis` and :mod:`~piezo_opt.plant.dynamics`: the building
@@ -21,6 +23,7 @@ from piezo_opt.plant.characterise import (
     hysteresis_loop,
     loop_width,
 )
+from piezo_opt.plant.loading import load_plant
 from piezo_opt.plant.protocol import (
     FunctionPlant,
     ModelledPlant,
@@ -52,6 +55,7 @@ __all__ = [
     "draw_stages",
     "hysteresis_loop",
     "input_range_v",
+    "load_plant",
     "loop_width",
     "open_loop",
     "sensor_noise_um",

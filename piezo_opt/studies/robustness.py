@@ -323,7 +323,7 @@ def nominal_bundle(
         ff["IFF"][_fkey(f)] = np.asarray(ctx.baselines.iff.feedforward(traj), dtype=float)
         ff["IFF+FB"][_fkey(f)] = np.asarray(ctx.baselines.iff_fb.feedforward(traj), dtype=float)
         ff["OfflineRBFNN+FB"][_fkey(f)] = np.asarray(ctx.network.feedforward(traj), dtype=float)
-    metrics = table3_metrics(table3(ctx, config.freqs_hz))
+    metrics = table3_metrics(table3(ctx, config.freqs_hz)).to_dict()
     filters: dict[str, dict[str, Any]] = {}
     reports: dict[str, dict[str, float]] = {}
     for f in config.online_freqs_hz if config.online_runs else ():
