@@ -63,19 +63,6 @@ HIDDEN_TOLERANCE = 1.2
 STOP_REASONS = ("converged", "diverging", "n_runs", "not_triggered")
 
 
-def __getattr__(name: str) -> Any:
-    """Forward the names that moved to :mod:`piezo_opt.learning.sessions` (old imports).
-
-    Kept until ``studies/reproduce`` imports them from there; the import is local because
-    :mod:`~piezo_opt.learning.sessions` imports this module.
-    """
-    if name in ("Session", "run_sessions"):
-        from piezo_opt.learning import sessions
-
-        return getattr(sessions, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 def hidden_candidates(candidates: Sequence[int], n_phases: int) -> tuple[int, ...]:
     """Return the node counts worth trying on a period of ``n_phases`` distinct samples.
 

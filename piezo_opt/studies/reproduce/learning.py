@@ -118,7 +118,7 @@ def online_session(
     """Return the session of :func:`online_learning`, not yet run.
 
     The parameters are those of :func:`online_learning`; the session is what
-    :func:`~piezo_opt.learning.learner.run_sessions` runs (several at once on the idle CPUs).
+    :func:`~piezo_opt.learning.sessions.run_sessions` runs (several at once on the idle CPUs).
 
     Returns
     -------

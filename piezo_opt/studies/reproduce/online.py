@@ -10,7 +10,7 @@ from typing import Any
 
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.learning.ilc import PeriodicILC
-from piezo_opt.learning.learner import run_sessions
+from piezo_opt.learning.sessions import run_sessions
 from piezo_opt.studies.reproduce.context import StudyContext
 from piezo_opt.studies.reproduce.learning import Filters, filter_summary, online_session
 from piezo_opt.studies.reproduce.references import (

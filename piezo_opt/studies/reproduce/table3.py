@@ -11,7 +11,8 @@ import numpy as np
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import PeriodicILC
-from piezo_opt.learning.learner import RunToRunLearner, run_sessions
+from piezo_opt.learning.learner import RunToRunLearner
+from piezo_opt.learning.sessions import run_sessions
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.generalisation import MEMORY_ROW
@@ -180,7 +181,7 @@ def online_then_track(ctx: StudyContext, filters: Filters, freqs_hz: Sequence[fl
 
     The first call learns on the Table III sine of every frequency of ``freqs_hz`` (Hz; the
     keys of ``filters`` are their ``:g`` text, which rounds them) at once
-    (:func:`~piezo_opt.learning.learner.run_sessions`: on the idle CPUs, the same bits as one
+    (:func:`~piezo_opt.learning.sessions.run_sessions`: on the idle CPUs, the same bits as one
     session after the other).
 
     Parameters
