@@ -46,7 +46,7 @@ def _measure(robust: bool, n_units: int) -> dict:
         "sensitivity_peak_db": design.sensitivity_peak_db,
         "noise_nm_rms": units.nominal.noise_nm_rms,
         "units": units.summary(),
-        "steps": {k: v for k, v in steps.items() if k != "tail_rms_nm"},
+        "steps": {k: v for k, v in steps.to_dict().items() if k != "tail_rms_nm"},
     }
 
 

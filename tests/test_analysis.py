@@ -193,12 +193,12 @@ def test_check_predicts_contraction_and_divergence_of_the_real_learner(stage_loo
     # ρ ≤ 0.999 at DC … 500 Hz, coupled radius 0.999 -> contracts
     check, curve, cmp = predict_and_measure(stage, pid, traj, _learner(network), seed=0)
     e = curve.e_rms_um
-    print("\ndefault:", check.summary(), np.round(e, 4), cmp["predicted_first_ratio"], sep="\n")
+    print("\ndefault:", check.summary(), np.round(e, 4), cmp.predicted_first_ratio, sep="\n")
     assert check.verdict == "contracts"
     assert np.all(np.diff(e) < 0)  # e_rms falls in every run
-    assert cmp["measured_verdict"] == "contracts" and cmp["agree"]
-    assert cmp["ratios_at_predicted_rates"] == 3
-    assert cmp["predicted_first_ratio"] == pytest.approx(e[1] / e[0], abs=0.05)
+    assert cmp.measured_verdict == "contracts" and cmp.agree
+    assert cmp.ratios_at_predicted_rates == 3
+    assert cmp.predicted_first_ratio == pytest.approx(e[1] / e[0], abs=0.05)
     assert check.coupled_contraction < 1.0
 
     # 2.5× the default rates (step fraction 1.25), one epoch per run: the step overshoots
@@ -209,15 +209,15 @@ def test_check_predicts_contraction_and_divergence_of_the_real_learner(stage_loo
     big = _learner(network, epochs=1, step_fraction=1.25)
     check, curve, cmp = predict_and_measure(stage, pid, traj, big, seed=0)
     e = curve.e_rms_um
-    print("too large:", check.summary(), np.round(e, 4), cmp["predicted_first_ratio"], sep="\n")
+    print("too large:", check.summary(), np.round(e, 4), cmp.predicted_first_ratio, sep="\n")
     assert check.verdict == "diverges"
     assert check.coupled_contraction > 1.3
     assert check.details["learning_gains"]["halvings"] == 0
     assert check.details["learning_gains"]["mu_max"] > 2.0
     assert np.all(np.diff(e) > 0)  # e_rms grows in every run
-    assert cmp["measured_verdict"] == "diverges" and cmp["agree"]
-    assert cmp["ratios_at_predicted_rates"] == 3
-    assert cmp["predicted_first_ratio"] == pytest.approx(e[1] / e[0], abs=0.05)
+    assert cmp.measured_verdict == "diverges" and cmp.agree
+    assert cmp.ratios_at_predicted_rates == 3
+    assert cmp.predicted_first_ratio == pytest.approx(e[1] / e[0], abs=0.05)
 
     # η = 1000 with 300 epochs: the inner iteration blows up, the loss check halves η six
     # times and keeps θ (η 15.6 recorded); predicted L = 0 -> stalls; measured ratios 1.0
@@ -227,7 +227,7 @@ def test_check_predicts_contraction_and_divergence_of_the_real_learner(stage_loo
     assert check.details["learning_gains"]["halvings"] == MAX_HALVINGS
     assert curve.runs[0].eta == pytest.approx((1e3 / 2**MAX_HALVINGS,) * 3)
     np.testing.assert_array_equal(measured_contraction(curve), 1.0)
-    assert cmp["measured_verdict"] == "stalls" and cmp["agree"]
+    assert cmp.measured_verdict == "stalls" and cmp.agree
 
 
 def test_learning_gains_on_the_stage_network(stage_loop, start_50hz):
@@ -344,4 +344,4 @@ def test_learner_settings_outside_the_model_are_refused(stage_loop, start_50hz):
     two = RunToRunLearner(target="paper", network=network, n_runs=2, epochs=1).run(
         stage, traj, design.controller()
     )
-    assert compare_contraction(check, two)["ratios_at_predicted_rates"] == 1
+    assert compare_contraction(check, two).ratios_at_predicted_rates == 1

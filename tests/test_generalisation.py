@@ -283,7 +283,7 @@ def test_ilc_that_cannot_run_is_reported_not_applicable(quick_context):
     traj = tr.sine(1 / 0.0123456789, n_periods=3, fs_hz=quick_context.plant.fs)
     case = gen.UnseenCase("odd", traj, traj.last_period_mask(), 1, "odd period")
     m = gen.evaluate_unseen(quick_context, [case], n_runs=2)
-    e = m["trajectories"]["odd"]
+    e = m.trajectories["odd"]
     assert e["controllers"][gen.ILC_LEARNED] is None
     assert e["ilc_note"].startswith("n/a: ") and "not a whole number" in e["ilc_note"]
     assert "n/a" in gen.markdown_generalisation(m)

@@ -241,30 +241,26 @@ def test_failed_cases_do_not_break_summary_and_figures(quick_sweep, tmp_path):
     }
     rows = [failed] + [r for r in result.rows if r["case_id"] != failed_id]
     summary = summarise(rows)
-    assert summary["n_failed"] == 1 and summary["failures"] == {failed_id: failed["error"]}
-    assert summary["n_ok"] == QUICK_GRID.n_cases - 1
+    assert summary.n_failed == 1 and summary.failures == {failed_id: failed["error"]}
+    assert summary.n_ok == QUICK_GRID.n_cases - 1
     assert "failed: FitError" in format_summary(rows, summary)
     for plot in (plot_cv_sse, plot_closed_loop):
         plot(rows).savefig(tmp_path / f"{plot.__name__}.png")
         plot([failed]).savefig(tmp_path / f"{plot.__name__}_none.png")
     nothing = summarise([failed])
-    assert nothing["best_by_cv_sse"] is None and nothing["best_by_online_e_rms"] is None
-    json.dumps(nothing, allow_nan=False)
+    assert nothing.best_by_cv_sse is None and nothing.best_by_online_e_rms is None
+    json.dumps(nothing.to_dict(), allow_nan=False)
 
 
-def test_study_script_runs_quick(quick_sweep, tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
+def test_cli_sweep_hyper_resumed_prints_the_table(quick_sweep, tmp_path, capsys):
+    """``piezo-opt sweep hyper`` (the study's one front door; was studies/hyper_sweep.py)."""
+    from piezo_opt.cli import main
 
     out, _ = quick_sweep
     dest = tmp_path / "hyper"
     shutil.copytree(out, dest)
-    script = Path(__file__).resolve().parents[1] / "studies" / "hyper_sweep.py"
-    spec = importlib.util.spec_from_file_location("hyper_sweep", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
     # everything is in the journal: --resume runs no case and prints the table
-    argv = ["--out", str(dest), "--quick", "--resume", "--workers", "1", "--quiet"]
-    assert module.main(argv) == 0
+    argv = ["sweep", "hyper", "--out", str(dest), "--quick", "--resume", "--workers", "1"]
+    assert main([*argv, "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "best by final online e_rms" in text and f"{QUICK_GRID.n_cases} from the journal" in text

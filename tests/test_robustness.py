@@ -67,7 +67,7 @@ def test_unperturbed_stage_reproduces_the_nominal_errors(bundle, config):
 
 
 def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkeypatch):
-    import piezo_opt.studies.robustness as rob
+    import piezo_opt.studies.robustness.run as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     result, summary = run_robustness(tmp_path, config, workers=1)
@@ -98,24 +98,24 @@ def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkey
     d = [abs(r["predicted_first_ratio"] - r["measured_first_ratio"]) for r in paper]
     d = [v for v in d if math.isfinite(v)]
     if d:
-        assert summary["online"]["50"][PAPER_CONTROLLER]["first_ratio_abs_error_median"] == (
+        assert summary.online["50"][PAPER_CONTROLLER]["first_ratio_abs_error_median"] == (
             pytest.approx(float(np.median(d)))
         )
     for name in (ONLINE_CONTROLLER, ILC_CONTROLLER, PAPER_CONTROLLER, REJECTED_CONTROLLER):
-        s = summary["online"]["50"][name]
+        s = summary.online["50"][name]
         sel = [r for r in online if r["controller"] == name]
         stable = [r for r in sel if r["loop_stable"]]
         assert s["n"] == 3 and s["n_stable_loop"] == len(stable)
         if stable:
             assert s["halved_fraction"] == pytest.approx(np.mean([r["halved"] for r in stable]))
-    conf = summary["confusion"]
+    conf = summary.confusion
     cases = [r for r in online if r["controller"] in CONFUSION_CONTROLLERS]
-    assert conf["n"] + conf["n_excluded"] == len(cases) == 9
-    assert sum(v for row in conf["matrix"].values() for v in row.values()) == conf["n"]
-    assert set(conf["per_controller"]) <= set(CONFUSION_CONTROLLERS)
-    assert summary["learning_filter"]["50"]["gamma"] == bundle.learning_filter(50.0).gamma
+    assert conf.n + conf.n_excluded == len(cases) == 9
+    assert sum(v for row in conf.matrix.values() for v in row.values()) == conf.n
+    assert set(conf.per_controller) <= set(CONFUSION_CONTROLLERS)
+    assert summary.learning_filter["50"]["gamma"] == bundle.learning_filter(50.0).gamma
     pid = [r["e_rms_um"] for r in rows if r["controller"] == "PID" and r["freq_hz"] == 100.0]
-    s = summary["controllers"]["PID"]["100"]
+    s = summary.controllers["PID"]["100"]
     assert s["n"] == 3 and s["e_rms_um_median"] == pytest.approx(np.median(pid))
     assert s["e_rms_um_max"] == pytest.approx(max(pid))
     saved = json.loads((tmp_path / "robustness_summary.json").read_text())
@@ -126,7 +126,7 @@ def test_sweep_writes_table_summary_and_figures(bundle, config, tmp_path, monkey
 
 def test_a_stage_that_cannot_be_built_is_a_failed_row(bundle, monkeypatch, tmp_path):
     """A mode above fs/2 is not a valid stage: that case fails, the sweep completes."""
-    import piezo_opt.studies.robustness as rob
+    import piezo_opt.studies.robustness.run as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     bad = RobustnessConfig(
@@ -139,7 +139,7 @@ def test_a_stage_that_cannot_be_built_is_a_failed_row(bundle, monkeypatch, tmp_p
     result, summary = run_robustness(tmp_path, bad, workers=1)
     status = {r["case_id"]: r for r in result.rows}
     failed = [r for r in result.rows if r["status"] == "failed"]
-    assert failed and summary["n_failed"] == len({r["case_id"] for r in failed})
+    assert failed and summary.n_failed == len({r["case_id"] for r in failed})
     assert all("mode" in r["error"] for r in failed)
     assert result.n_ok + result.n_failed == 2 and len(status) == 2
 
@@ -159,7 +159,7 @@ def test_two_local_workers_and_a_dask_cluster_give_the_same_table(bundle, monkey
     """The robustness sweep itself: process pool (2 workers) and LocalCluster, same seed."""
     import distributed
 
-    import piezo_opt.studies.robustness as rob
+    import piezo_opt.studies.robustness.run as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     cfg = RobustnessConfig(n_stages=3, freqs_hz=FREQS, online_runs=0, quick=True)
@@ -243,7 +243,7 @@ def test_separate_dask_cluster_and_local_workers_give_the_same_bytes(
     The pool's processes start with two OpenBLAS threads, the cluster's workers with one:
     the sweep runs every case single-threaded, so the CSV bytes agree.
     """
-    import piezo_opt.studies.robustness as rob
+    import piezo_opt.studies.robustness.run as rob
 
     monkeypatch.setattr(rob, "nominal_bundle", lambda cfg, progress=None: bundle)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")  # inherited by the spawned pool

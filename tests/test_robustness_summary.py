@@ -90,31 +90,31 @@ def hand_rows():
 
 def test_confusion_matrix_arithmetic(hand_rows):
     c = confusion_matrix(hand_rows)
-    assert c["n"] == 14 and c["n_excluded"] == 2
-    assert c["matrix"] == {
+    assert c.n == 14 and c.n_excluded == 2
+    assert c.matrix == {
         "contracts": {"contracts": 5, "diverges": 1},
         "diverges": {"contracts": 1, "diverges": 7},
     }
-    assert c["recall"] == {"contracts": pytest.approx(5 / 6), "diverges": pytest.approx(7 / 8)}
-    assert c["balanced_accuracy"] == pytest.approx((5 / 6 + 7 / 8) / 2)
-    assert c["accuracy"] == pytest.approx(12 / 14)
-    assert c["class_fractions"] == {
+    assert c.recall == {"contracts": pytest.approx(5 / 6), "diverges": pytest.approx(7 / 8)}
+    assert c.balanced_accuracy == pytest.approx((5 / 6 + 7 / 8) / 2)
+    assert c.accuracy == pytest.approx(12 / 14)
+    assert c.class_fractions == {
         "contracts": pytest.approx(6 / 14),
         "diverges": pytest.approx(8 / 14),
     }
-    assert c["per_controller"][PAPER_CONTROLLER] == {
+    assert c.per_controller[PAPER_CONTROLLER] == {
         "contracts": {"contracts": 0, "diverges": 0},
         "diverges": {"contracts": 1, "diverges": 4},
     }
-    assert c["per_controller"][REJECTED_CONTROLLER]["diverges"]["diverges"] == 3
+    assert c.per_controller[REJECTED_CONTROLLER]["diverges"]["diverges"] == 3
 
 
 def test_confusion_matrix_with_one_measured_class_has_no_balanced_accuracy():
     c = confusion_matrix(_rows(ONLINE_CONTROLLER, "contracts", "contracts", 3))
-    assert c["recall"] == {"contracts": 1.0, "diverges": None}
-    assert c["balanced_accuracy"] is None and c["accuracy"] == 1.0
+    assert c.recall == {"contracts": 1.0, "diverges": None}
+    assert c.balanced_accuracy is None and c.accuracy == 1.0
     empty = confusion_matrix([])
-    assert empty["n"] == 0 and empty["balanced_accuracy"] is None and empty["accuracy"] is None
+    assert empty.n == 0 and empty.balanced_accuracy is None and empty.accuracy is None
 
 
 def test_confusion_matrix_rejects_an_unknown_measured_verdict():

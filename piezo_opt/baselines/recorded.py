@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ from piezo_opt.progress import task
 
 __all__ = [
     "MODEL_KINDS",
+    "RecordedIdentification",
     "identify_recorded",
     "load_model",
 ]
@@ -37,6 +39,58 @@ __all__ = [
 
 #: JSON ``kind`` of each model type.
 MODEL_KINDS: dict[str, str] = {"mpi": "mpi_model", "hammerstein": "hammerstein_model"}
+
+
+@dataclass(frozen=True)
+class RecordedIdentification:
+    """A model identified from a recorded run (:func:`identify_recorded`).
+
+    Attributes
+    ----------
+    model_type : {'mpi', 'hammerstein'}
+        The kind of model.
+    model : MPIModel or HammersteinModel
+        The identified model.
+    data : dict
+        The record fitted: ``file``, ``n_samples``, ``fs_hz`` (Hz), the timestamp jitter
+        (max and RMS, fraction of the sample period).
+    fit_rmse_um : float
+        RMSE of the model on the record fitted (µm).
+    identification : dict
+        The fit's report.
+    dynamics_data : dict or None
+        Hammerstein only: the broadband record of the linear part (``file``,
+        ``n_samples``), when one was given.
+    validation_rmse_um : float or None
+        RMSE on the validation record (µm), when one was given ...
+    validation : dict or None
+        ... and that record (``file``, ``n_samples``).
+    """
+
+    model_type: str
+    model: MPIModel | HammersteinModel
+    data: dict[str, Any]
+    fit_rmse_um: float
+    identification: dict[str, Any]
+    dynamics_data: dict[str, Any] | None = None
+    validation_rmse_um: float | None = None
+    validation: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON payload ``piezo-opt identify`` writes (:func:`load_model` reads it)."""
+        out: dict[str, Any] = {
+            "model_type": self.model_type,
+            "data": self.data,
+            "fit_rmse_um": self.fit_rmse_um,
+            "identification": self.identification,
+        }
+        if self.dynamics_data is not None:
+            out["dynamics_data"] = self.dynamics_data
+        out["model"] = self.model.to_dict()
+        if self.validation is not None:
+            out["validation_rmse_um"] = self.validation_rmse_um
+            out["validation"] = self.validation
+        return out
 
 
 def load_model(path: str | Path) -> MPIModel | HammersteinModel:
@@ -93,7 +147,7 @@ def identify_recorded(
     lowpass_hz: float | None = None,
     u_limits_v: tuple[float, float] = U_RANGE_V,
     quiet: bool = False,
-) -> dict[str, Any]:
+) -> RecordedIdentification:
     """Identify an MPI or Hammerstein model from a recorded run (CSV).
 
     Parameters
@@ -103,7 +157,7 @@ def identify_recorded(
     model : {'mpi', 'hammerstein'}, default 'mpi'
         Static hysteresis, or hysteresis followed by linear dynamics.
     validate : str or os.PathLike, optional
-        Another recorded run: the payload gets the model's RMSE on it (µm).
+        Another recorded run: the result gets the model's RMSE on it (µm).
     dynamics_data : str or os.PathLike, optional
         Hammerstein only: a broadband record for the linear part (default ``data``).
     n_play, n_dz : int, default 7, 3
@@ -119,9 +173,15 @@ def identify_recorded(
 
     Returns
     -------
-    dict
-        The JSON payload: ``model_type``, ``data``, ``fit_rmse_um``, ``identification``,
-        ``model`` and, with ``validate``, ``validation_rmse_um`` and ``validation``.
+    RecordedIdentification
+        The model, its fit RMSE (µm) and report and, with ``validate``, its validation RMSE
+        (µm); ``to_dict()`` is the JSON payload.
+
+    Raises
+    ------
+    ValueError
+        For an unknown model, bad limits, ``dynamics_data`` without a Hammerstein model, or
+        a non-finite RMSE.
     """
     if model not in MODEL_KINDS:
         raise ValueError(f"model must be one of {tuple(MODEL_KINDS)}, got {model!r}")
@@ -148,22 +208,20 @@ def identify_recorded(
     opts: dict[str, Any] = {"n_play": n_play, "n_dz": n_dz, "delay_samples": d}
     if lowpass_hz is not None:
         opts.update(lowpass_hz=lowpass_hz, fs_hz=fs)
-    payload: dict[str, Any] = {
-        "model_type": model,
-        "data": {
-            "file": str(data),
-            "n_samples": int(u.size),
-            "fs_hz": fs,
-            "timestamp_jitter_max": clock.jitter_max,
-            "timestamp_jitter_rms": clock.jitter_rms,
-        },
+    info = {
+        "file": str(data),
+        "n_samples": int(u.size),
+        "fs_hz": fs,
+        "timestamp_jitter_max": clock.jitter_max,
+        "timestamp_jitter_rms": clock.jitter_rms,
     }
+    dyn_info = None
     if model == "mpi":
         with task(f"identifying an MPI model from {u.size} samples", quiet=quiet):
             fit = identify_mpi(u, y, **opts)
         fitted: MPIModel | HammersteinModel = fit.model
-        payload["fit_rmse_um"] = fit.fit_rmse_um
-        payload["identification"] = fit.report()
+        fit_rmse = fit.fit_rmse_um
+        report = fit.report()
     else:
         with task(f"identifying a Hammerstein model from {u.size} samples", quiet=quiet):
             hfit = identify_hammerstein(
@@ -176,19 +234,28 @@ def identify_recorded(
             )
         fitted = hfit.model
         first = d
-        payload["fit_rmse_um"] = _rmse(fitted.predict(u, fs)[first:], y[first:])
-        payload["identification"] = hfit.report()
+        fit_rmse = _rmse(fitted.predict(u, fs)[first:], y[first:])
+        report = hfit.report()
         if dyn is not None:
-            payload["dynamics_data"] = {"file": str(dynamics_data), "n_samples": dyn.t_s.size}
-    payload["model"] = fitted.to_dict()
+            dyn_info = {"file": str(dynamics_data), "n_samples": dyn.t_s.size}
+    val_rmse, val_info = None, None
     if val is not None:
         if isinstance(fitted, MPIModel):
             pred = predict_delayed(fitted, val.u_v, d)
         else:
             pred = fitted.predict(val.u_v, val.fs_hz)
-        payload["validation_rmse_um"] = _rmse(pred[d:], val.y_um[d:])
-        payload["validation"] = {"file": str(validate), "n_samples": int(val.t_s.size)}
-    for key in ("fit_rmse_um", "validation_rmse_um"):
-        if key in payload and not math.isfinite(payload[key]):
+        val_rmse = _rmse(pred[d:], val.y_um[d:])
+        val_info = {"file": str(validate), "n_samples": int(val.t_s.size)}
+    for key, value in (("fit_rmse_um", fit_rmse), ("validation_rmse_um", val_rmse)):
+        if value is not None and not math.isfinite(value):
             raise ValueError(f"the identified model gives a non-finite {key}")
-    return payload
+    return RecordedIdentification(
+        model_type=model,
+        model=fitted,
+        data=info,
+        fit_rmse_um=fit_rmse,
+        identification=report,
+        dynamics_data=dyn_info,
+        validation_rmse_um=val_rmse,
+        validation=val_info,
+    )

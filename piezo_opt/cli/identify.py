@@ -19,7 +19,7 @@ __all__ = [
 def _run(args: argparse.Namespace) -> int:
     """Identify a model from a recorded run and write it as JSON; return the exit code."""
     try:
-        payload = identify_recorded(
+        result = identify_recorded(
             args.data,
             model=args.model,
             validate=args.validate,
@@ -31,13 +31,13 @@ def _run(args: argparse.Namespace) -> int:
             u_limits_v=tuple(args.u_limits_v),
             quiet=args.quiet,
         )
-        out = write_json(args.out, payload, kind=MODEL_KINDS[args.model])
+        out = write_json(args.out, result.to_dict(), kind=MODEL_KINDS[args.model])
     except (ValueError, RuntimeError, OSError) as exc:
         print(f"piezo-opt identify: error: {exc}", file=sys.stderr)
         return 2
-    text = f"{args.model} model: fit RMSE {payload['fit_rmse_um']:.4g} µm"
-    if "validation_rmse_um" in payload:
-        text += f", validation RMSE {payload['validation_rmse_um']:.4g} µm ({args.validate})"
+    text = f"{args.model} model: fit RMSE {result.fit_rmse_um:.4g} µm"
+    if result.validation_rmse_um is not None:
+        text += f", validation RMSE {result.validation_rmse_um:.4g} µm ({args.validate})"
     print(f"{text}; wrote {out}")
     return 0
 

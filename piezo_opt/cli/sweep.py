@@ -22,7 +22,7 @@ from typing import Any
 from piezo_opt.cli.argtypes import frequency_list, nonnegative_int, positive_int
 from piezo_opt.paper import TABLE3_FREQS_HZ
 from piezo_opt.progress import timestamped
-from piezo_opt.studies.hyper import run_hyper
+from piezo_opt.studies.hyper import format_summary, run_hyper
 from piezo_opt.studies.robustness import RobustnessConfig, markdown_summary, run_robustness
 from piezo_opt.sweep.runner import ProgressBar
 
@@ -64,7 +64,7 @@ def _run_robustness(args: argparse.Namespace) -> int:
 
 
 def _run_hyper(args: argparse.Namespace) -> int:
-    """Run the hyper-parameter sweep and print its counts."""
+    """Run the hyper-parameter sweep and print its table, best settings and counts."""
     result = run_hyper(
         args.out,
         seed=args.seed,
@@ -75,9 +75,11 @@ def _run_hyper(args: argparse.Namespace) -> int:
         progress=_progress(args),
         say=timestamped(quiet=args.quiet),
     )
+    print(format_summary(result.rows))
     print(
         f"{result.n_ok} cases ok, {result.n_failed} failed, {result.n_skipped} from the "
-        f"journal ({result.wall_time_s:.1f} s); wrote {Path(args.out) / 'hyper.csv'}"
+        f"journal ({result.wall_time_s:.1f} s); wrote {Path(args.out) / 'hyper.csv'}, "
+        "hyper_summary.json, hyper_cv_sse.png and hyper_closed_loop.png"
     )
     return 0
 

@@ -43,6 +43,7 @@ from piezo_opt.learning.law import (
 )
 from piezo_opt.learning.learner import MODES, TARGETS, RunToRunLearner
 from piezo_opt.learning.measured import (
+    ContractionComparison,
     compare_contraction,
     error_harmonics,
     measured_contraction,
@@ -70,6 +71,7 @@ __all__ = [
     "STATUS_OK",
     "TARGETS",
     "VERDICTS",
+    "ContractionComparison",
     "ConvergenceCheck",
     "LearningCurve",
     "LearningFilter",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from piezo_opt.models.network import RBFNetwork
 from piezo_opt.validation import finite_array, finite_positive
 
 __all__ = [
+    "ContractionComparison",
     "compare_contraction",
     "error_harmonics",
     "measured_contraction",
@@ -194,10 +196,68 @@ def _steps_at_rates(curve: Any, rates: Sequence[float] | None, n_ratios: int) ->
     return n
 
 
+@dataclass(frozen=True)
+class ContractionComparison:
+    """Predicted against measured run-to-run contraction (:func:`compare_contraction`).
+
+    Attributes
+    ----------
+    predicted_verdict : str
+        The check's verdict ('contracts', 'diverges', 'stalls').
+    contraction : float or None
+        The check's contraction ρ (-; None if not finite).
+    coupled_contraction : float or None
+        Its harmonic-coupled form (-; None if the check has none or it is not finite).
+    predicted_rates : list of float or None
+        The rates η of the check's emulated session (None if it does not know them).
+    measured_e_rms_um : list of float
+        e_rms of every run of the curve (µm).
+    measured_ratios : list of float
+        Run-to-run ratios of the curve (-).
+    ratios_at_predicted_rates : int
+        Leading ratios made at the predicted rates (0: unknown, all ratios judged).
+    measured_verdict : str
+        The verdict of the ratios judged.
+    agree : bool
+        Whether the two verdicts agree.
+    predicted_first_ratio : float or None
+        Predicted e_rms ratio of run 2 to run 1 (-; NaN if not finite), None when no run was
+        given.
+    """
+
+    predicted_verdict: str
+    contraction: float | None
+    coupled_contraction: float | None
+    predicted_rates: Any
+    measured_e_rms_um: list[float | None]
+    measured_ratios: list[float | None]
+    ratios_at_predicted_rates: int
+    measured_verdict: str
+    agree: bool
+    predicted_first_ratio: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (JSON; NaN as None); ``predicted_first_ratio`` only when computed."""
+        out = {
+            "predicted_verdict": self.predicted_verdict,
+            "contraction": self.contraction,
+            "coupled_contraction": self.coupled_contraction,
+            "predicted_rates": self.predicted_rates,
+            "measured_e_rms_um": self.measured_e_rms_um,
+            "measured_ratios": self.measured_ratios,
+            "ratios_at_predicted_rates": self.ratios_at_predicted_rates,
+            "measured_verdict": self.measured_verdict,
+            "agree": self.agree,
+        }
+        if self.predicted_first_ratio is not None:
+            out["predicted_first_ratio"] = json_ready(self.predicted_first_ratio)
+        return out
+
+
 def compare_contraction(
     check: ConvergenceCheck, curve: Any, *, result: Any = None, tol: float | None = None
-) -> dict[str, Any]:
-    """Predicted against measured run-to-run contraction, as plain data.
+) -> ContractionComparison:
+    """Predicted against measured run-to-run contraction.
 
     The check predicts the iteration at the rates of its (emulated) learning session.
     When the learner's loss check later halves η, the iteration changes; the measured
@@ -218,35 +278,32 @@ def compare_contraction(
 
     Returns
     -------
-    dict
-        ``predicted_verdict``, ``contraction``, ``coupled_contraction``,
-        ``predicted_rates``, ``measured_e_rms_um``, ``measured_ratios``,
-        ``ratios_at_predicted_rates``, ``measured_verdict``, ``agree`` and, with
-        ``result``, ``predicted_first_ratio``.
+    ContractionComparison
+        The two verdicts and their figures; with ``result``, the predicted first ratio.
     """
     ratios = measured_contraction(curve)
     rates = check.details.get("learning_gains", {}).get("eta")
     n_same = _steps_at_rates(curve, rates, ratios.size)
     judged = ratios[:n_same] if n_same else ratios
     verdict = measured_verdict(judged, check.tol if tol is None else tol)
-    out: dict[str, Any] = {
-        "predicted_verdict": check.verdict,
-        "contraction": json_ready(float(check.contraction)),
-        "coupled_contraction": (
+    return ContractionComparison(
+        predicted_verdict=check.verdict,
+        contraction=json_ready(float(check.contraction)),
+        coupled_contraction=(
             None
             if check.coupled_contraction is None
             else json_ready(float(check.coupled_contraction))
         ),
-        "predicted_rates": rates,
-        "measured_e_rms_um": _json_list(curve.e_rms_um),
-        "measured_ratios": _json_list(ratios),
-        "ratios_at_predicted_rates": int(n_same),
-        "measured_verdict": verdict,
-        "agree": verdict == check.verdict,
-    }
-    if result is not None:
-        out["predicted_first_ratio"] = json_ready(float(predicted_error_ratio(check, result)))
-    return out
+        predicted_rates=rates,
+        measured_e_rms_um=_json_list(curve.e_rms_um),
+        measured_ratios=_json_list(ratios),
+        ratios_at_predicted_rates=int(n_same),
+        measured_verdict=verdict,
+        agree=verdict == check.verdict,
+        predicted_first_ratio=(
+            None if result is None else float(predicted_error_ratio(check, result))
+        ),
+    )
 
 
 # -- prediction and measurement on a plant ------------------------------------------------------
@@ -298,7 +355,7 @@ def predict_and_measure(
     seed: int = 0,
     n_harmonics: int = 10,
     safeguard: bool = True,
-) -> tuple[ConvergenceCheck, Any, dict[str, Any]]:
+) -> tuple[ConvergenceCheck, Any, ContractionComparison]:
     """Predict a learner's run-to-run contraction, run it, and compare.
 
     Parameters
@@ -331,7 +388,7 @@ def predict_and_measure(
         The prediction for the learner's first session.
     curve : LearningCurve
         The measured session.
-    comparison : dict
+    comparison : ContractionComparison
         :func:`compare_contraction` of the two, with the predicted first ratio.
     """
     network = getattr(learner, "network", None)

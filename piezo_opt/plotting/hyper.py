@@ -1,4 +1,4 @@
-"""Figures of the hyper-parameter sweep (cross-validated SSE, closed-loop error)."""
+"""Figures of the hyper-parameter sweep and node selection (cross-validated SSE, closed loop)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from piezo_opt.sweep.rows import first_row_per_case, frequency_keys, is_finite_n
 __all__ = [
     "plot_closed_loop",
     "plot_cv_sse",
+    "plot_node_selection",
 ]
 
 
@@ -124,4 +125,42 @@ def plot_closed_loop(rows: Sequence[dict[str, Any]]) -> Figure:
     ax_bot[0].set_ylabel("e_rms (µm)")
     if ok:
         ax_bot[0].legend(fontsize=7)
+    return fig
+
+
+def plot_node_selection(sel: Any, title: str) -> Figure:
+    """Plot validation (mean ± std over folds) and training SSE per sample against nodes.
+
+    Parameters
+    ----------
+    sel : NodeSelection
+        :func:`~piezo_opt.training.selection.select_hidden_nodes` output.
+    title : str
+        Axis title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        SSE per sample (V², log axis) against the hidden nodes, the best count marked.
+    """
+    fig = Figure(figsize=(5.0, 3.4), layout="constrained")
+    ax = fig.subplots()
+    n = [s.n_hidden for s in sel.scores]
+    ax.errorbar(
+        n,
+        [s.val_sse_per_sample_mean for s in sel.scores],
+        yerr=[s.val_sse_per_sample_std for s in sel.scores],
+        fmt="o-",
+        capsize=3,
+        label=f"validation ({sel.k_folds}-fold mean ± std)",
+    )
+    ax.plot(n, [s.train_sse_per_sample_mean for s in sel.scores], "s--", label="training")
+    ax.axvline(sel.best_n_hidden, color="0.5", ls=":", label=f"best: {sel.best_n_hidden} nodes")
+    ax.set_yscale("log")
+    ax.set_xlabel("hidden nodes J")
+    ax.set_ylabel("SSE per sample (V²)")
+    ax.set_xticks(n)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
     return fig

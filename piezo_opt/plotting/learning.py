@@ -12,6 +12,7 @@ from piezo_opt.plotting.tracking import controller_color
 
 __all__ = [
     "plot_convergence",
+    "plot_convergence_panels",
     "plot_learning_curve",
 ]
 
@@ -135,3 +136,25 @@ def plot_convergence(
     if title:
         ax.set_title(title, fontsize=9)
     return ax.figure
+
+
+def plot_convergence_panels(
+    panels: Sequence[tuple[str, Mapping[str, Any], Mapping[str, Sequence[float]]]],
+) -> Figure:
+    """One :func:`plot_convergence` panel per entry, stacked.
+
+    Parameters
+    ----------
+    panels : sequence of (str, dict, dict)
+        Per panel its title, label → check and label → measured ratios.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The panels, one above the other.
+    """
+    fig = Figure(figsize=(6.4, 3.6 * len(panels)), layout="constrained")
+    axes = fig.subplots(len(panels), 1, squeeze=False)[:, 0]
+    for (title, checks, measured), ax in zip(panels, axes, strict=True):
+        plot_convergence(checks, measured, title=title, ax=ax)
+    return fig

@@ -70,7 +70,7 @@ def plot_error_distributions(
 
 
 def plot_error_vs_parameter(
-    rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], freq_hz: float | None = None
+    rows: Sequence[Mapping[str, Any]], summary: Any, freq_hz: float | None = None
 ) -> Figure:
     """e_rms (µm) against the stage parameter that matters most, one panel per controller.
 
@@ -78,17 +78,19 @@ def plot_error_vs_parameter(
     ----------
     rows : sequence of dict
         Robustness rows with the drawn stage parameters.
-    summary : dict
-        :func:`piezo_opt.studies.robustness.summarise` output (names the parameter per controller).
+    summary : RobustnessSummary or mapping
+        :func:`piezo_opt.studies.robustness.summarise` output or its plain form (names the
+        parameter per controller).
     freq_hz : float, optional
         Frequency shown (Hz); default the highest.
     """
     f = max(float(r["freq_hz"]) for r in rows) if freq_hz is None else float(freq_hz)
-    names = [n for n in summary["controllers"] if f"{f:g}" in summary["controllers"][n]]
+    controllers = summary["controllers"] if isinstance(summary, Mapping) else summary.controllers
+    names = [n for n in controllers if f"{f:g}" in controllers[n]]
     fig = Figure(figsize=(3.0 * len(names) + 0.4, 3.2), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(names)))
     for ax, name in zip(axes, names, strict=True):
-        entry = summary["controllers"][name][f"{f:g}"]
+        entry = controllers[name][f"{f:g}"]
         param = entry["most_influential_parameter"]
         sel = _by(rows, name, f)
         if param is None or not sel:

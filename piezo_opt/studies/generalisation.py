@@ -23,7 +23,7 @@ on a raster scan over the central 80 % of each line of the last period only
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,6 +47,7 @@ __all__ = [
     "OFFSET_SHIFTS",
     "RASTER_LINE_RATES_HZ",
     "UNSEEN_SINE_FREQS_HZ",
+    "GeneralisationResult",
     "UnseenCase",
     "check_trajectories",
     "evaluate_unseen",
@@ -391,6 +392,49 @@ def check_trajectories(
     return cases, skipped
 
 
+@dataclass(frozen=True)
+class GeneralisationResult:
+    """Every controller on references absent from the training (:func:`evaluate_unseen`).
+
+    Attributes
+    ----------
+    trajectories : dict
+        Per case key: ``controllers[name] = {e_rms_um, e_max_um, saturated_fraction}`` (µm;
+        saturated samples of the whole record, -) for :data:`CONTROLLERS` present and
+        ``'ILC+FB learned'`` (None with ``ilc_note`` when the ILC cannot run), ``verdicts``
+        (``offline_le_iff_fb``, ``offline_le_half_pid``, and the memory row's), ``note``,
+        ``period_samples`` and ``periods_per_cycle``.
+    targets : dict
+        Each verdict over all cases (met on every one).
+    ilc_runs : int
+        Runs of the ILC on each case.
+    line_fraction : float
+        Scored fraction of each raster line (-).
+    skipped : dict
+        ``{key: reason}`` of references left out.
+    """
+
+    trajectories: dict[str, dict[str, Any]]
+    targets: dict[str, bool]
+    ilc_runs: int
+    line_fraction: float
+    skipped: dict[str, str]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (the ``generalisation`` entry of ``metrics.json``)."""
+        return {
+            "trajectories": self.trajectories,
+            "targets": self.targets,
+            "ilc_runs": self.ilc_runs,
+            "line_fraction": self.line_fraction,
+            "skipped": self.skipped,
+        }
+
+
+def _plain(metrics: GeneralisationResult | Mapping[str, Any]) -> Mapping[str, Any]:
+    return metrics.to_dict() if isinstance(metrics, GeneralisationResult) else metrics
+
+
 def _cell(result: TrackingResult) -> dict[str, float]:
     return {
         "e_rms_um": result.e_rms_um,
@@ -406,7 +450,7 @@ def evaluate_unseen(
     n_runs: int,
     skipped: dict[str, str] | None = None,
     progress: Progress | None = None,
-) -> dict[str, Any]:
+) -> GeneralisationResult:
     """Run every controller at run 1 on each case, and ILC+FB after ``n_runs`` runs on it.
 
     Parameters
@@ -425,13 +469,9 @@ def evaluate_unseen(
 
     Returns
     -------
-    dict
-        ``trajectories[key]`` holds ``controllers[name] = {e_rms_um, e_max_um,
-        saturated_fraction}`` (saturated samples of the whole record, -) for
-        :data:`CONTROLLERS` and ``'ILC+FB learned'`` (None with
-        ``ilc_note`` when the ILC cannot run), ``verdicts`` (``offline_le_iff_fb``,
-        ``offline_le_half_pid``), ``note``, ``period_samples`` and ``periods_per_cycle``;
-        ``targets`` the verdicts over all cases; ``ilc_runs``, ``skipped``, ``line_fraction``.
+    GeneralisationResult
+        Per case the errors of every controller (µm) and the targets' verdicts; the
+        verdicts over all cases.
     """
     if not (isinstance(n_runs, (int, np.integer)) and n_runs >= 1):
         raise ValueError(f"n_runs must be a positive integer, got {n_runs!r}")
@@ -472,13 +512,13 @@ def evaluate_unseen(
         out[case.key] = entry
     names = [n for n in _VERDICT_HEADERS if out and all(n in e["verdicts"] for e in out.values())]
     targets = {name: all(e["verdicts"][name] for e in out.values()) for name in names}
-    return {
-        "trajectories": out,
-        "targets": targets,
-        "ilc_runs": int(n_runs),
-        "line_fraction": LINE_FRACTION,
-        "skipped": dict(skipped or {}),
-    }
+    return GeneralisationResult(
+        trajectories=out,
+        targets=targets,
+        ilc_runs=int(n_runs),
+        line_fraction=LINE_FRACTION,
+        skipped=dict(skipped or {}),
+    )
 
 
 def _verdicts(cells: dict[str, Any]) -> dict[str, bool]:
@@ -497,7 +537,7 @@ def _rms(cell: dict[str, float] | None) -> str:
     return "n/a" if cell is None else f"{cell['e_rms_um']:.4f}"
 
 
-def _columns(metrics: dict[str, Any]) -> list[tuple[str, str]]:
+def _columns(metrics: Mapping[str, Any]) -> list[tuple[str, str]]:
     """``(key, header)`` of the table's controller columns."""
     runs = metrics["ilc_runs"]
     present = [
@@ -510,14 +550,19 @@ def _columns(metrics: dict[str, Any]) -> list[tuple[str, str]]:
     ]
 
 
-def _verdict_names(metrics: dict[str, Any]) -> list[str]:
+def _verdict_names(metrics: Mapping[str, Any]) -> list[str]:
     """Return the verdicts every trajectory of the table has, in header order."""
     entries = list(metrics["trajectories"].values())
     return [n for n in _VERDICT_HEADERS if entries and all(n in e["verdicts"] for e in entries)]
 
 
-def markdown_generalisation(metrics: dict[str, Any]) -> str:
-    """Return the generalisation table as Markdown: e_rms (µm), the targets' verdicts."""
+def markdown_generalisation(metrics: GeneralisationResult | Mapping[str, Any]) -> str:
+    """Return the generalisation table as Markdown: e_rms (µm), the targets' verdicts.
+
+    ``metrics`` is :func:`evaluate_unseen` output or its plain form (``metrics.json``'s
+    ``generalisation`` entry).
+    """
+    metrics = _plain(metrics)
     cols, verdicts = _columns(metrics), _verdict_names(metrics)
     lines = [
         "| trajectory | "
@@ -532,8 +577,12 @@ def markdown_generalisation(metrics: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def format_generalisation(metrics: dict[str, Any]) -> str:
-    """Return the generalisation table as plain text, with the targets met / NOT met."""
+def format_generalisation(metrics: GeneralisationResult | Mapping[str, Any]) -> str:
+    """Return the generalisation table as plain text, with the targets met / NOT met.
+
+    ``metrics`` is :func:`evaluate_unseen` output or its plain form.
+    """
+    metrics = _plain(metrics)
     cols, verdicts = _columns(metrics), _verdict_names(metrics)
     width = max(len(k) for k in metrics["trajectories"]) if metrics["trajectories"] else 10
     head = f"{'trajectory':<{width}} " + " ".join(f"{h:>22}" for _, h in cols)

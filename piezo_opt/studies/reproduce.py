@@ -922,7 +922,7 @@ def generalisation_study(
         )
     runs = ctx.settings.online_runs if n_runs is None else n_runs
     _say(progress, f"generalisation: {len(cases)} unseen references (ILC+FB: {runs} runs)")
-    return evaluate_unseen(ctx, cases, n_runs=runs, skipped=skipped, progress=progress)
+    return evaluate_unseen(ctx, cases, n_runs=runs, skipped=skipped, progress=progress).to_dict()
 
 
 def table3_metrics(results: dict[str, dict[str, TrackingResult]]) -> dict[str, Any]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,81 @@ from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
 from piezo_opt.signals.trajectories import from_samples
 
-__all__ = ["compare_structures", "format_table", "saturated_step_check", "step_reference"]
+__all__ = [
+    "StepCheck",
+    "StructureComparison",
+    "compare_structures",
+    "format_table",
+    "saturated_step_check",
+    "step_reference",
+]
+
+
+@dataclass(frozen=True)
+class StepCheck:
+    """Full-stroke steps on drawn units (:func:`saturated_step_check`).
+
+    Attributes
+    ----------
+    n_units : int
+        Units stepped.
+    n_limit_cycles : int
+        Units whose tail RMS exceeds the threshold.
+    worst_tail_rms_nm : float
+        Largest tail RMS over the units (nm; NaN for no unit).
+    threshold_nm : float
+        Limit-cycle threshold (nm): the factor × the sensor noise σ.
+    tail_rms_nm : list of float
+        Per unit, the largest tail RMS over the three levels (nm).
+    """
+
+    n_units: int
+    n_limit_cycles: int
+    worst_tail_rms_nm: float
+    threshold_nm: float
+    tail_rms_nm: list[float]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data."""
+        return {
+            "n_units": self.n_units,
+            "n_limit_cycles": self.n_limit_cycles,
+            "worst_tail_rms_nm": self.worst_tail_rms_nm,
+            "threshold_nm": self.threshold_nm,
+            "tail_rms_nm": self.tail_rms_nm,
+        }
+
+
+@dataclass(frozen=True)
+class StructureComparison:
+    """Every robust structure designed, evaluated and step-tested (:func:`compare_structures`).
+
+    Attributes
+    ----------
+    rows : list of dict
+        One row per structure: the nominal and over-units figures (Hz, dB, deg, nm), the
+        design time (s), the design (plain data) and, with steps, the limit-cycle count.
+    n_models : int
+        Models of the variation model set the structures are designed over.
+    n_units : int
+        Drawn units of the evaluation.
+    seed : int
+        Seed of the draws.
+    """
+
+    rows: list[dict[str, Any]]
+    n_models: int
+    n_units: int
+    seed: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (``robust_loop.json`` holds it with NaN as None)."""
+        return {
+            "rows": self.rows,
+            "n_models": self.n_models,
+            "n_units": self.n_units,
+            "seed": self.seed,
+        }
 
 
 def step_reference(
@@ -43,7 +118,7 @@ def saturated_step_check(
     seed: int = 0,
     tail_s: float = 0.02,
     factor: float = 10.0,
-) -> dict[str, Any]:
+) -> StepCheck:
     """Run full-stroke steps (5 → 95 → 5 µm) on drawn units and detect limit cycles.
 
     A unit limit-cycles when, in the last ``tail_s`` s of any level, the true error's
@@ -51,9 +126,8 @@ def saturated_step_check(
 
     Returns
     -------
-    dict
-        ``n_units``, ``n_limit_cycles``, ``worst_tail_rms_nm``, ``threshold_nm`` and the
-        per-unit tail RMS [nm].
+    StepCheck
+        Units stepped, limit cycles, the worst and per-unit tail RMS (nm), the threshold.
     """
     variation = StageVariation() if variation is None else variation
     nominal = StageParams()
@@ -73,13 +147,13 @@ def saturated_step_check(
             worst = max(worst, float(np.sqrt(np.mean(resid**2))) * 1e3)
         tails.append(worst)
     tails_arr = np.array(tails)
-    return {
-        "n_units": int(n_units),
-        "n_limit_cycles": int(np.sum(tails_arr > threshold_nm)),
-        "worst_tail_rms_nm": float(tails_arr.max()) if tails else math.nan,
-        "threshold_nm": threshold_nm,
-        "tail_rms_nm": tails_arr.tolist(),
-    }
+    return StepCheck(
+        n_units=int(n_units),
+        n_limit_cycles=int(np.sum(tails_arr > threshold_nm)),
+        worst_tail_rms_nm=float(tails_arr.max()) if tails else math.nan,
+        threshold_nm=threshold_nm,
+        tail_rms_nm=tails_arr.tolist(),
+    )
 
 
 def compare_structures(
@@ -89,14 +163,13 @@ def compare_structures(
     n_step_units: int = 20,
     seed: int = 0,
     out: str | Path | None = None,
-) -> dict[str, Any]:
+) -> StructureComparison:
     """Design, evaluate and step-test every structure; optionally write ``robust_loop.json``.
 
     Returns
     -------
-    dict
-        ``{"rows": [...], "n_models": ..., "n_units": ...}``, one row per structure with the
-        nominal and over-units figures (Hz, dB, deg, nm).
+    StructureComparison
+        One row per structure with the nominal and over-units figures (Hz, dB, deg, nm).
     """
     models = list(variation_model_set().values())
     fs = StageParams().fs_hz
@@ -120,15 +193,15 @@ def compare_structures(
         }
         if n_step_units > 0:
             steps = saturated_step_check(design, n_units=n_step_units, seed=seed)
-            row["n_limit_cycles"] = steps["n_limit_cycles"]
-            row["n_step_units"] = steps["n_units"]
-            row["worst_tail_rms_nm"] = steps["worst_tail_rms_nm"]
+            row["n_limit_cycles"] = steps.n_limit_cycles
+            row["n_step_units"] = steps.n_units
+            row["worst_tail_rms_nm"] = steps.worst_tail_rms_nm
         rows.append(row)
-    result = {"rows": rows, "n_models": len(models), "n_units": n_units, "seed": seed}
+    result = StructureComparison(rows, len(models), n_units, seed)
     if out is not None:
         path = Path(out)
         path.mkdir(parents=True, exist_ok=True)
-        write_json(path / "robust_loop.json", _finite(result), kind="robust_loop")
+        write_json(path / "robust_loop.json", _finite(result.to_dict()), kind="robust_loop")
     return result
 
 
@@ -144,14 +217,14 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-def format_table(result: dict[str, Any]) -> str:
+def format_table(result: StructureComparison) -> str:
     """Markdown table of :func:`compare_structures` rows."""
     head = (
         "| structure | BW Hz | GM dB | PM ° | Ms dB | noise nm | stable | margins met | "
         "GM p05/worst dB | PM p05/worst ° | Ms worst dB | ζ worst | limit cycles | t s |"
     )
     lines = [head, "|" + "---|" * 14]
-    for r in result["rows"]:
+    for r in result.rows:
         lc = f"{r.get('n_limit_cycles', '-')}/{r.get('n_step_units', '-')}"
         lines.append(
             f"| {r['structure']} | {r['bandwidth_hz']:.1f} | {r['gain_margin_db']:.1f} | "

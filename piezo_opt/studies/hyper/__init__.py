@@ -50,9 +50,10 @@ from piezo_opt.studies.hyper.grid import (
     QUICK_SETTINGS,
     HyperGrid,
     HyperSettings,
+    lam_tag,
 )
 from piezo_opt.studies.hyper.run import run_hyper
-from piezo_opt.studies.hyper.summary import format_summary, summarise
+from piezo_opt.studies.hyper.summary import HyperSummary, format_summary, summarise
 
 __all__ = [
     "MAX_STEP_FRACTION",
@@ -61,11 +62,13 @@ __all__ = [
     "HyperBundle",
     "HyperGrid",
     "HyperSettings",
+    "HyperSummary",
     "build_bundle",
     "cross_validate",
     "format_summary",
     "hyper_case",
     "hyper_cases",
+    "lam_tag",
     "run_hyper",
     "summarise",
 ]

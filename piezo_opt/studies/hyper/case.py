@@ -60,7 +60,7 @@ from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.signals import trajectories
-from piezo_opt.studies.hyper.grid import HyperGrid, HyperSettings, _lam_tag
+from piezo_opt.studies.hyper.grid import HyperGrid, HyperSettings, lam_tag
 from piezo_opt.sweep.journal import Case
 from piezo_opt.training.dataset import dataset_from_runs, training_runs
 from piezo_opt.training.selection import select_hidden_nodes
@@ -166,7 +166,7 @@ def hyper_cases(grid: HyperGrid) -> list[Case]:
     """One case per (n_hidden, λ): ids ``J07-lam0``, ``J07-lam0.001``, …, params as numbers."""
     width = max(2, len(str(max(grid.n_hidden))))
     return [
-        Case(f"J{j:0{width}d}-lam{_lam_tag(lam)}", {"n_hidden": j, "lam": lam})
+        Case(f"J{j:0{width}d}-lam{lam_tag(lam)}", {"n_hidden": j, "lam": lam})
         for j in grid.n_hidden
         for lam in grid.lam
     ]

@@ -18,7 +18,14 @@ import numpy as np
 
 from piezo_opt.paper import TABLE3_FREQS_HZ
 
-__all__ = ["MAX_STEP_FRACTION", "QUICK_GRID", "QUICK_SETTINGS", "HyperGrid", "HyperSettings"]
+__all__ = [
+    "MAX_STEP_FRACTION",
+    "QUICK_GRID",
+    "QUICK_SETTINGS",
+    "HyperGrid",
+    "HyperSettings",
+    "lam_tag",
+]
 
 
 #: Upper bound (exclusive) of the online step fraction α: steps α / L_g on a quadratic
@@ -69,7 +76,11 @@ def _no_duplicates(name: str, values: tuple[Any, ...], key: Callable[[Any], Any]
         raise ValueError(f"HyperGrid.{name} has repeated values: {values!r}")
 
 
-def _lam_tag(lam: float) -> str:
+def lam_tag(lam: float) -> str:
+    """Tag of a regularisation λ in case ids and summary keys (``f"{λ:.6g}"``).
+
+    Two values of the grid with the same tag are the same λ (the grid refuses them).
+    """
     return f"{lam:.6g}"
 
 
@@ -83,10 +94,9 @@ class HyperGrid:
         Hidden nodes J, each ≥ 1 (the paper's range, eq. 2: 7–17).
     lam : sequence of float, default (0, 1e-3, 1e-1)
         Regularisation λ of eq. 15 (dimensionless; on ½ Σ e² in V², offline and online),
-        each finite and ≥ 0. Measured on the default training set (J = 15, 150 IPOPT
-        iterations): λ ≤ 1e-4 leaves the fit unchanged (training MSE 4.08e-4 → 4.13e-4
-        V²), 1e-2 raises it by 12 %, 1 five-fold, so the default spans none, mild and
-        strong (the network's own default 1e-6 is, in effect, none).
+        each finite and ≥ 0. The default spans none, mild and strong regularisation of the
+        default training set (docs/design.md §8 has the measured training MSE per λ; the
+        network's own default 1e-6 is, in effect, none).
     step_fraction : sequence of float, default (0.25, 0.5, 1.0)
         Online step fraction α (dimensionless, η_g = α / L_g, see
         :mod:`piezo_opt.studies.hyper`), each in (0, :data:`MAX_STEP_FRACTION`); the
@@ -110,7 +120,7 @@ class HyperGrid:
         lam = _float_values("lam", self.lam, 0.0, math.inf, lo_open=False)
         step = _float_values("step_fraction", self.step_fraction, 0.0, MAX_STEP_FRACTION, True)
         _no_duplicates("n_hidden", n_hidden, int)
-        _no_duplicates("lam", lam, _lam_tag)
+        _no_duplicates("lam", lam, lam_tag)
         _no_duplicates("step_fraction", step, float)
         object.__setattr__(self, "n_hidden", n_hidden)
         object.__setattr__(self, "lam", lam)

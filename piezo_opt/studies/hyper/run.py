@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import numbers
 from collections.abc import Callable
@@ -157,13 +158,13 @@ def _sweep_config(
 def _write_outputs(out: Path, result: SweepResult, config: dict, bundle: HyperBundle) -> None:
     """Write ``hyper.csv``, ``hyper_summary.json`` and the figures."""
     result.write_csv(out / "hyper.csv")
-    summary = summarise(result.rows)
-    summary.update(
+    summary = dataclasses.replace(
+        summarise(result.rows),
         wall_time_s=result.wall_time_s,
         n_resumed=result.n_skipped,
         config=json_ready(config),
         feedback_gains=bundle.gains.to_dict(),
     )
-    write_json(out / "hyper_summary.json", summary, kind=_SUMMARY_KIND)
+    write_json(out / "hyper_summary.json", summary.to_dict(), kind=_SUMMARY_KIND)
     save_figure(plot_cv_sse(result.rows), out / "hyper_cv_sse.png")
     save_figure(plot_closed_loop(result.rows), out / "hyper_closed_loop.png")

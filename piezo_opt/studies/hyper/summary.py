@@ -2,14 +2,77 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from piezo_opt.io import json_ready
-from piezo_opt.studies.hyper.grid import _lam_tag
+from piezo_opt.studies.hyper.grid import lam_tag
 from piezo_opt.sweep.rows import first_row_per_case, frequency_keys, is_finite_number, ok_rows
 
-__all__ = ["format_summary", "summarise"]
+__all__ = ["HyperSummary", "format_summary", "summarise"]
+
+
+@dataclass(frozen=True)
+class HyperSummary:
+    """Best settings and trends of a hyper-parameter table (:func:`summarise`), JSON-ready.
+
+    Attributes
+    ----------
+    n_cases, n_ok, n_failed : int
+        Cases of the table, finished and failed.
+    failures : dict
+        Case id → error of the failed cases.
+    best_by_cv_sse : dict or None
+        The (n_hidden, λ) of the lowest cross-validated SSE per sample (ties: fewer nodes,
+        smaller λ), with its CV and closed-loop figures, and the η with the lowest final
+        online e_rms at that pair; None when no case finished.
+    best_by_offline_e_rms : dict or None
+        The (n_hidden, λ) of the lowest geometric-mean offline e_rms over the frequencies
+        (µm).
+    best_by_online_e_rms : dict or None
+        The (n_hidden, λ, η) of the lowest final online e_rms at the highest frequency (µm).
+    cv_sse_by_n_hidden : dict
+        Per λ (key :func:`~piezo_opt.studies.hyper.grid.lam_tag`) the list of
+        ``[n_hidden, cv_sse_per_sample_v2, cv_sse_per_sample_std_v2]``, by n_hidden.
+    online_stop_reasons : dict
+        Count per stop reason of the online learning.
+    wall_time_s : float or None
+        Wall time of the sweep (s), set by :func:`~piezo_opt.studies.hyper.run.run_hyper`
+        (None otherwise) ...
+    n_resumed : int or None
+        ... with the cases read back from the journal ...
+    config : dict or None
+        ... the sweep's configuration ...
+    feedback_gains : dict or None
+        ... and the loop's gains.
+    """
+
+    n_cases: int
+    n_ok: int
+    n_failed: int
+    failures: dict[str, str]
+    best_by_cv_sse: dict[str, Any] | None
+    best_by_offline_e_rms: dict[str, Any] | None
+    best_by_online_e_rms: dict[str, Any] | None
+    cv_sse_by_n_hidden: dict[str, list[list[Any]]]
+    online_stop_reasons: dict[str, int]
+    wall_time_s: float | None = None
+    n_resumed: int | None = None
+    config: dict[str, Any] | None = None
+    feedback_gains: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (``hyper_summary.json``); the run fields only when set."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name in _RUN_FIELDS:
+            if out[name] is None:
+                del out[name]
+        return out
+
+
+_RUN_FIELDS = ("wall_time_s", "n_resumed", "config", "feedback_gains")
 
 
 def _argmin(rows: list[dict[str, Any]], key: str, keys: Sequence[str]) -> dict[str, Any] | None:
@@ -76,7 +139,7 @@ def _cv_sse_trend(per_case: list[dict[str, Any]]) -> dict[str, list[list[Any]]]:
     """Per λ tag, ``[n_hidden, CV SSE per sample, its std]`` by n_hidden."""
     trend: dict[str, list[list[Any]]] = {}
     for r in sorted(per_case, key=lambda r: (r["lam"], r["n_hidden"])):
-        trend.setdefault(_lam_tag(r["lam"]), []).append(
+        trend.setdefault(lam_tag(r["lam"]), []).append(
             [r["n_hidden"], r.get("cv_sse_per_sample_v2"), r.get("cv_sse_per_sample_std_v2")]
         )
     return trend
@@ -91,7 +154,7 @@ def _stop_reasons(ok: list[dict[str, Any]]) -> dict[str, int]:
     return reasons
 
 
-def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def summarise(rows: Sequence[dict[str, Any]]) -> HyperSummary:
     """Best settings and trends of a hyper-parameter table; failed rows are left out.
 
     Parameters
@@ -102,22 +165,8 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
     Returns
     -------
-    dict
-        JSON-ready (NaN as None):
-
-        * ``n_cases``, ``n_ok``, ``n_failed``, ``failures`` (case id → error);
-        * ``best_by_cv_sse``: the (n_hidden, λ) of the lowest cross-validated SSE per sample
-          (ties: fewer nodes, smaller λ), with its CV and closed-loop figures, and the η with
-          the lowest final online e_rms at that pair;
-        * ``best_by_offline_e_rms``: the (n_hidden, λ) of the lowest geometric-mean offline
-          e_rms over the frequencies (µm);
-        * ``best_by_online_e_rms``: the (n_hidden, λ, η) of the lowest final online e_rms at
-          the highest frequency (µm);
-        * ``cv_sse_by_n_hidden``: per λ (key ``f"{λ:.6g}"``) the list of
-          ``[n_hidden, cv_sse_per_sample_v2, cv_sse_per_sample_std_v2]``, by n_hidden;
-        * ``online_stop_reasons``: count per stop reason.
-
-        A best entry is None when no case finished.
+    HyperSummary
+        JSON-ready (NaN as None); a best entry is None when no case finished.
     """
     rows = list(rows)
     cases = {r["case_id"] for r in rows}
@@ -130,7 +179,7 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     best_on = _best_by_online_e_rms(ok, case_cols)
     trend = _cv_sse_trend(per_case)
     reasons = _stop_reasons(ok)
-    return json_ready(
+    plain = json_ready(
         {
             "n_cases": len(cases),
             "n_ok": len(cases) - len(failed),
@@ -143,21 +192,25 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "online_stop_reasons": reasons,
         }
     )
+    return HyperSummary(**plain)
 
 
 def _fmt(value: Any, spec: str) -> str:
     return format(value, spec) if is_finite_number(value) else "–"
 
 
-def format_summary(rows: Sequence[dict[str, Any]], summary: dict[str, Any] | None = None) -> str:
+def format_summary(
+    rows: Sequence[dict[str, Any]], summary: HyperSummary | Mapping[str, Any] | None = None
+) -> str:
     """Format the table as text, one line per (n_hidden, λ), then the best settings.
 
     Parameters
     ----------
     rows : sequence of dict
         Rows of :func:`~piezo_opt.studies.hyper.run.run_hyper`.
-    summary : dict, optional
-        :func:`summarise` of the rows (computed if not given).
+    summary : HyperSummary or mapping, optional
+        :func:`summarise` of the rows (computed if not given), or its plain form (e.g.
+        ``hyper_summary.json`` read back).
 
     Returns
     -------
@@ -166,6 +219,8 @@ def format_summary(rows: Sequence[dict[str, Any]], summary: dict[str, Any] | Non
         frequency (µm), final online e_rms per η (µm); failed cases with their error.
     """
     summary = summarise(rows) if summary is None else summary
+    if isinstance(summary, HyperSummary):
+        summary = summary.to_dict()
     ok = ok_rows(rows)
     freqs = frequency_keys(ok)
     etas = sorted({r["step_fraction"] for r in ok if "step_fraction" in r})
