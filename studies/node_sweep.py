@@ -65,8 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         features=args.features,
         seed=args.seed,
     )
-    print(format_node_sweep(sweep))
-    print(f"wrote {csv_path} and {png_path}")
+    print(f"{format_node_sweep(sweep)}; wrote {csv_path} and {png_path}")
     return 0
 
 

@@ -344,4 +344,8 @@ def test_learner_settings_outside_the_model_are_refused(stage_loop, start_50hz):
     two = RunToRunLearner(target="paper", network=network, n_runs=2, epochs=1).run(
         stage, traj, design.controller()
     )
-    assert compare_contraction(check, two).ratios_at_predicted_rates == 1
+    comparison = compare_contraction(check, two)
+    assert comparison.ratios_at_predicted_rates == 1
+    # without the run the prediction learns from, no first ratio: absent from the plain form
+    assert comparison.predicted_first_ratio is None
+    assert "predicted_first_ratio" not in comparison.to_dict()

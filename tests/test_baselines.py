@@ -338,6 +338,20 @@ def test_cli_identify_writes_model_with_rmse(
         assert loaded.linear.freq_hz == pytest.approx(2100.0, rel=0.05)
 
 
+def test_identify_recorded_returns_the_model_and_its_payload(recorded, tmp_path):
+    """The result object holds the model; ``to_dict()`` is the file ``identify`` writes."""
+    from piezo_opt.baselines.recorded import RecordedIdentification, identify_recorded
+
+    result = identify_recorded(recorded["slow"], quiet=True)
+    assert isinstance(result, RecordedIdentification) and isinstance(result.model, MPIModel)
+    assert result.validation_rmse_um is None and result.validation is None
+    plain = result.to_dict()
+    assert list(plain) == ["model_type", "data", "fit_rmse_um", "identification", "model"]
+    assert plain["model"] == result.model.to_dict() and plain["fit_rmse_um"] > 0
+    out = write_json(tmp_path / "mpi.json", plain, kind="mpi_model")
+    assert load_model(out).to_dict() == result.model.to_dict()
+
+
 def test_cli_bad_csv_gives_exit_code_2(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("t_s,r_um,u_ff_v,u_fb_v,y_um\n0,1,1,0,1\n5e-5,1,x,0,1\n1e-4,1,1,0,1\n")

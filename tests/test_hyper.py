@@ -264,3 +264,17 @@ def test_cli_sweep_hyper_resumed_prints_the_table(quick_sweep, tmp_path, capsys)
     assert main([*argv, "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "best by final online e_rms" in text and f"{QUICK_GRID.n_cases} from the journal" in text
+
+
+def test_summary_object_is_what_the_file_holds(quick_sweep):
+    """``summarise`` returns a HyperSummary; the file is its plain form plus the run's facts."""
+    from piezo_opt.studies.hyper import HyperSummary
+
+    out, result = quick_sweep
+    summary = summarise(result.rows)
+    assert isinstance(summary, HyperSummary) and summary.wall_time_s is None
+    saved = json.loads((out / "hyper_summary.json").read_text())
+    run_keys = ["wall_time_s", "n_resumed", "config", "feedback_gains"]
+    assert list(saved) == ["schema_version", "kind", *summary.to_dict(), *run_keys]
+    assert {k: saved[k] for k in summary.to_dict()} == summary.to_dict()
+    assert format_summary(result.rows, summary) == format_summary(result.rows, saved)

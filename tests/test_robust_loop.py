@@ -129,3 +129,34 @@ def test_damped_pid_compiled_and_step_paths_agree_and_anti_windup():
             blk.step(e, 0.0)
     assert blk_aw.integrator_v < 10.5
     assert blk_free.integrator_v > 50.0
+
+
+def test_compare_structures_returns_an_object_whose_plain_form_is_the_file(tmp_path):
+    """One structure, few units: the result's ``to_dict()`` is what robust_loop.json holds."""
+    import json
+
+    from piezo_opt.studies.robust_loop import (
+        StepCheck,
+        StructureComparison,
+        compare_structures,
+        format_table,
+        saturated_step_check,
+    )
+
+    result = compare_structures(("i",), n_units=3, n_step_units=1, seed=0, out=tmp_path)
+    assert isinstance(result, StructureComparison)
+    assert (result.n_units, result.seed, len(result.rows)) == (3, 0, 1)
+    saved = json.loads((tmp_path / "robust_loop.json").read_text())
+    assert saved["kind"] == "robust_loop"
+    plain = json.loads(json.dumps(result.to_dict(), default=float))
+    assert [r["structure"] for r in saved["rows"]] == ["i"]
+    assert saved["n_models"] == plain["n_models"] == result.n_models
+    assert saved["rows"][0]["n_stable"] == plain["rows"][0]["n_stable"]
+    assert "| i |" in format_table(result)
+
+    models = list(variation_model_set(n_mode=2, n_draws=0).values())
+    steps = saturated_step_check(design_robust("i", models, 20_000.0), n_units=1, seed=0)
+    assert isinstance(steps, StepCheck) and steps.n_units == 1
+    assert steps.to_dict()["tail_rms_nm"] == steps.tail_rms_nm
+    assert steps.worst_tail_rms_nm == max(steps.tail_rms_nm)
+    assert steps.n_limit_cycles == sum(t > steps.threshold_nm for t in steps.tail_rms_nm)

@@ -218,3 +218,48 @@ def test_ten_runs_by_default():
     args = build_parser().parse_args(["sweep", "robustness"])
     assert args.online_runs == 10 and args.online_freqs == [50.0, 100.0]
     assert RobustnessConfig().online_freqs_hz == (50.0, 100.0)
+
+
+# -- result objects ------------------------------------------------------------------------------
+def test_confusion_matrix_plain_form_keeps_its_keys_in_order(hand_rows):
+    c = confusion_matrix(hand_rows)
+    plain = c.to_dict()
+    assert list(plain) == [
+        "n",
+        "n_excluded",
+        "matrix",
+        "per_controller",
+        "class_fractions",
+        "recall",
+        "balanced_accuracy",
+        "accuracy",
+    ]
+    assert plain["n"] == c.n == 14 and plain["matrix"] == c.matrix
+
+
+def test_summary_object_and_its_plain_form_print_the_same_markdown(hand_rows):
+    from piezo_opt.studies.robustness import RobustnessSummary, summarise
+
+    rows = [
+        {**r, "case_id": f"stage-{i:04d}", "freq_hz": 100.0, "e_rms_um": 1.0, "e_max_um": 2.0}
+        for i, r in enumerate(hand_rows)
+    ]
+    for r in rows:  # the learning columns _online_summary reads
+        r.update(
+            e_rms_first_um=2.0,
+            max_run_ratio=0.5,
+            halved=True,
+            predicted_first_ratio=0.5,
+            measured_first_ratio=0.5,
+            loop_gain_margin_db=6.0,
+            loop_phase_margin_deg=40.0,
+        )
+    summary = summarise(rows)
+    assert isinstance(summary, RobustnessSummary)
+    plain = summary.to_dict()
+    # no bundle, no run: the optional entries are left out of the file, not written as null
+    assert "learning_filter" not in plain and "wall_time_s" not in plain
+    assert list(plain)[:5] == ["n_stages", "n_failed", "failures", "controllers", "online"]
+    assert plain["loop"] == summary.loop and summary.loop["unstable_stages"] == 1
+    assert plain["confusion"] == confusion_matrix(rows).to_dict()
+    assert markdown_summary(summary) == markdown_summary(plain)
