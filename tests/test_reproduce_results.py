@@ -53,7 +53,7 @@ def test_generalisation_result_round_trips_the_study_dict_in_its_order():
         "line_fraction": 0.8,
         "skipped": {"sine 50 Hz": "reason"},
     }
-    result = GeneralisationResult.from_dict(data)
+    result = GeneralisationResult(**data)
     assert result.to_dict() == data
     assert list(result.to_dict()) == list(data)
 

@@ -46,6 +46,7 @@ from piezo_opt.learning.law import (
 )
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.learning.measured import (
+    ContractionComparison,
     compare_contraction,
     error_harmonics,
     measured_contraction,
@@ -76,6 +77,7 @@ __all__ = [
     "STATUS_OK",
     "TARGETS",
     "VERDICTS",
+    "ContractionComparison",
     "ConvergenceCheck",
     "LearnerSettings",
     "LearningCurve",

@@ -44,7 +44,7 @@ Modules, one concern each:
 * :mod:`~.run` and :mod:`~.result`: :func:`run_reproduce` and its :class:`ReproduceResult`.
 """
 
-from piezo_opt.studies.generalisation import MEMORY_ROW
+from piezo_opt.studies.generalisation import MEMORY_ROW, GeneralisationResult
 from piezo_opt.studies.reproduce.context import StudyContext, prepare
 from piezo_opt.studies.reproduce.learning import (
     filter_summary,
@@ -77,7 +77,7 @@ from piezo_opt.studies.reproduce.table3 import (
     table3,
     table3_metrics,
 )
-from piezo_opt.studies.reproduce.unseen import GeneralisationResult, generalisation_study
+from piezo_opt.studies.reproduce.unseen import generalisation_study
 from piezo_opt.studies.reproduce.warnings import (
     saturation_warnings,
     slew_warnings,

@@ -8,9 +8,9 @@ from typing import Any
 
 from piezo_opt.closed_loop import TrackingResult
 from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.studies.generalisation import GeneralisationResult
 from piezo_opt.studies.reproduce.online import OnlineStudies
 from piezo_opt.studies.reproduce.table3 import Table3Metrics
-from piezo_opt.studies.reproduce.unseen import GeneralisationResult
 
 __all__ = [
     "ReproduceResult",

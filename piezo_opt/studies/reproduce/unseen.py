@@ -2,17 +2,16 @@
 
 The references and their scoring live in :mod:`piezo_opt.studies.generalisation`; this module
 runs them on a :class:`~piezo_opt.studies.reproduce.context.StudyContext` and returns a
-:class:`GeneralisationResult`.
+:class:`~piezo_opt.studies.generalisation.GeneralisationResult`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
 
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.studies.generalisation import (
+    GeneralisationResult,
     check_trajectories,
     evaluate_unseen,
     unseen_trajectories,
@@ -21,59 +20,7 @@ from piezo_opt.studies.reproduce.context import StudyContext
 from piezo_opt.studies.reproduce.references import settled_periods
 from piezo_opt.studies.reproduce.settings import Progress, say
 
-__all__ = [
-    "GeneralisationResult",
-    "generalisation_study",
-]
-
-
-@dataclass(frozen=True)
-class GeneralisationResult:
-    """Every controller on references the offline network never saw (e_rms, e_max in µm).
-
-    Attributes
-    ----------
-    trajectories : dict
-        Per reference key: ``controllers[name] = {e_rms_um, e_max_um, saturated_fraction}``
-        (None for ``'ILC+FB learned'`` when the ILC cannot run, with ``ilc_note``),
-        ``verdicts``, ``note``, ``period_samples``, ``periods_per_cycle``
-        (:func:`~piezo_opt.studies.generalisation.evaluate_unseen`).
-    targets : dict
-        Each verdict over all references (bool).
-    ilc_runs : int
-        Runs of the ILC on each reference.
-    line_fraction : float
-        Central fraction of a raster line the metrics cover (-).
-    skipped : dict
-        ``{key: reason}`` of the references not run.
-    """
-
-    trajectories: dict[str, Any]
-    targets: dict[str, bool]
-    ilc_runs: int
-    line_fraction: float
-    skipped: dict[str, str]
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> GeneralisationResult:
-        """Build from :func:`~piezo_opt.studies.generalisation.evaluate_unseen`'s dict."""
-        return cls(
-            data["trajectories"],
-            data["targets"],
-            data["ilc_runs"],
-            data["line_fraction"],
-            data["skipped"],
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """Return the ``generalisation`` entry of ``metrics.json``."""
-        return {
-            "trajectories": self.trajectories,
-            "targets": self.targets,
-            "ilc_runs": self.ilc_runs,
-            "line_fraction": self.line_fraction,
-            "skipped": self.skipped,
-        }
+__all__ = ["generalisation_study"]
 
 
 def generalisation_study(
@@ -125,5 +72,4 @@ def generalisation_study(
         )
     runs = ctx.settings.online_runs if n_runs is None else n_runs
     say(progress, f"generalisation: {len(cases)} unseen references (ILC+FB: {runs} runs)")
-    metrics = evaluate_unseen(ctx, cases, n_runs=runs, skipped=skipped, progress=progress)
-    return GeneralisationResult.from_dict(metrics)
+    return evaluate_unseen(ctx, cases, n_runs=runs, skipped=skipped, progress=progress)
