@@ -186,21 +186,53 @@ def test_default_loop_settles_on_the_nonlinear_stage_as_its_sensitivity_predicts
     assert res.n_saturated == 0
 
 
+def _float_leaves(d, path=""):
+    """(path, value) of every number in a nested dict/list of a design's ``to_dict()``."""
+    if isinstance(d, dict):
+        for k, v in d.items():
+            yield from _float_leaves(v, f"{path}/{k}")
+    elif isinstance(d, list):
+        for i, v in enumerate(d):
+            yield from _float_leaves(v, f"{path}[{i}]")
+    else:
+        yield path, d
+
+
 def test_design_written_by_0_1_loads_and_matches_a_fresh_design(old_design):
-    """``piezo-opt design-pid`` of 0.1 wrote tests/data/feedback_v0_1.json (robust=False)."""
+    """``piezo-opt design-pid`` of 0.1 wrote tests/data/feedback_v0_1.json (robust=False).
+
+    The design is an optimisation: its result moves in the last digits with the BLAS kernel
+    and CPU (measured against the file under OPENBLAS_CORETYPE = default / Haswell /
+    Sandybridge / Prescott: gains up to 7.3e-12 relative, margins, bandwidths and crossovers
+    up to 8.9e-11, the |S| peak's frequency up to 6.5e-9), so it is compared to 1e-8
+    (1e-6 for that frequency): a changed design moves them by far more. The margins on
+    python-control's default grid (``*_default_grid_*``, the diagnostic of why the design
+    uses its own grid) sit on a sampling artefact and swing by 100 % between kernels; they
+    are compared in kind only.
+    """
     design = old_design
     from pathlib import Path
 
     from piezo_opt.control.design import FeedbackDesign
 
     loaded = FeedbackDesign.load(Path(__file__).parent / "data" / "feedback_v0_1.json")
-    assert loaded.gains == design.gains
     assert loaded.structure == design.structure
-    assert loaded.to_dict() == design.to_dict()
+    got, want = loaded.to_dict(), design.to_dict()
+    leaves_got, leaves_want = dict(_float_leaves(got)), dict(_float_leaves(want))
+    assert leaves_got.keys() == leaves_want.keys()
+    for path, value in leaves_want.items():
+        if not isinstance(value, float) or "default_grid" in path:
+            assert type(leaves_got[path]) is type(value), path
+            if not isinstance(value, float):
+                assert leaves_got[path] == value, path
+            continue
+        rel = 1e-6 if path.endswith("sensitivity_peak_hz") else 1e-8
+        assert leaves_got[path] == pytest.approx(value, rel=rel), path
     e = 0.5 * np.sin(2 * np.pi * 50.0 * np.arange(2000) / 20_000.0)
     u_ff = np.full(e.size, 5.0)
-    np.testing.assert_array_equal(
-        loaded.controller().run(e, u_ff), design.controller().run(e, u_ff)
+    # the same law with gains 1e-11 apart: the outputs agree to far better than 1e-9 V
+    np.testing.assert_allclose(
+        loaded.controller().run(e, u_ff), design.controller().run(e, u_ff), rtol=0, atol=1e-9
     )
 
 

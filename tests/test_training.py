@@ -588,15 +588,23 @@ def above_bound():
 
 
 def test_bounds_still_violated_after_refinement_end_in_the_weights_qp(above_bound):
-    # two starts of 60 iterations: each refinement round stops at the iteration limit, and
-    # the fit used to end with "output bounds still violated after refinement"
+    # The path is certain by construction, not hoped for: an unbounded fit overshoots the
+    # 10 V bound (targets up to 12 V) and is the start of a bounded fit with max_iter=0, so
+    # IPOPT takes no step, every refinement round sees the start's violations (54 of 250
+    # samples, 1.9 V, on every OpenBLAS kernel tried) and the fit must end in the weights QP.
+    # (Two starts of 60 iterations ended there on one machine and needed no QP step on
+    # another, or under OPENBLAS_CORETYPE=Sandybridge.)
     X, U = above_bound
+    free = RBFNetwork(6, seed=0, max_iter=60, method="full", output_bounds=(-100.0, 100.0))
+    free.fit(X, U)
+    assert free.predict(X).max() > 10.5  # measured 12.0 V
     messages = []
-    net = RBFNetwork(6, seed=0, max_iter=60, n_starts=2, method="full")
-    net.fit(X, U, log=messages.append)
+    net = RBFNetwork(6, seed=0, max_iter=0, method="full")
+    net.fit(X, U, init=free, log=messages.append)
     rep = net.fit_report_
     assert_feasible(net, X, U)
     assert rep.success and rep.status == "Maximum_Iterations_Exceeded" and not rep.converged
+    assert rep.iterations == 0
     assert rep.feasibility_step == "weights-qp" and rep.violation_before_step_v > 1e-3
     assert "feasibility step weights-qp" in rep.summary()
     assert rep.to_dict()["feasibility_step"] == "weights-qp"
