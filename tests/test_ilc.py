@@ -1,9 +1,10 @@
 """Filtered run-to-run learning (docs/design.md §8): plain ILC and the network learner.
 
 Values measured on the built-in stage (seed 0, default robust loop, 100 Hz sine of 5
-periods): ILC+FB 17.08 → 0.270 µm rms in 10 runs; the network learner with the filtered
-target from PID only 17.08 → 0.277 µm; the paper's total-control target stops on its
-divergence guard (best ~3.5 µm).
+periods; the same under OPENBLAS_CORETYPE = default / Sandybridge): ILC+FB 17.20 → 0.0107 µm
+rms in 10 runs (each run × 0.37–0.60); the network learner with the filtered target from
+PID only 17.20 → 0.278 µm (stops on its 1 % rule at run 8); the paper's total-control
+target stops on its divergence guard (best 3.59 µm).
 """
 
 from __future__ import annotations
@@ -69,8 +70,9 @@ def test_plain_ilc_converges_monotonically_at_100hz(stage_loop, sine100):
     print("\nILC+FB", np.round(e, 4), ilc.filter_.gamma, ilc.filter_.q_cutoff_hz)
     assert len(curve.runs) == 10 and curve.mode == "ilc"
     assert _monotone(e)
-    assert e[-1] < 0.05 * e[0]
-    assert e[-1] < 0.4  # measured 0.270 µm
+    # measured 0.0107 µm after 10 runs (6.2e-4 of run 1): a filter or target that stops
+    # halving the error per run crosses 2×
+    assert e[-1] < 0.025
     # the check the filter was chosen by: a contraction on every model of the set
     assert ilc.filter_report_["max_contraction"] <= 0.9
     assert ilc.feedforward_.shape == (sine100.n_samples,)
@@ -86,8 +88,8 @@ def test_filtered_network_learner_is_monotone_where_the_paper_target_diverges(st
     assert filtered.settings["target"] == "filtered"
     assert _monotone(e)
     assert filtered.stop_reason != "diverging"
-    assert e[-1] < 0.05 * e[0]
-    assert e[-1] < 0.4  # measured 0.277 µm
+    # measured 0.278 µm (1.6e-2 of run 1, stopped on the 1 % rule): bound 0.4 µm, 1.4×
+    assert e[-1] < 0.4
     paper = RunToRunLearner(target="paper", n_runs=10, seed=0).run(
         stage, sine100, design.controller(), seed=0
     )
@@ -143,8 +145,14 @@ def test_candidate_node_counts_are_chosen_by_the_tracking_error_they_cost(stage_
     # the smallest J within the tolerance of the best predicted error
     expected = min(int(j) for j, e in errors.items() if e <= 1.2 * best)
     assert choice["n_hidden"] == expected == learner.network_.n_hidden
-    # measured at 100 Hz: 60 nodes carry the 21st harmonic on the mode, 15 do not
-    assert choice["n_hidden"] == 60
+    # what the choice must be: no rejected smaller candidate was within the tolerance (it
+    # could not carry the first target: measured 15 nodes 0.109 µm against 60 nodes'
+    # 0.0676, the 21st harmonic on the mode), and none kept costs more than 1.2× the best
+    chosen = choice["n_hidden"]
+    assert errors[str(chosen)] <= 1.2 * best
+    assert all(e > 1.2 * best for j, e in errors.items() if int(j) < chosen)
+    # at 100 Hz (200 samples per period) both candidates are tried at their own size
+    assert choice["candidates"] == [15, 60]
     with pytest.raises(ValueError, match="target='filtered'"):
         RunToRunLearner((15, 30), target="paper").run(stage, sine100, design.controller())
     with pytest.raises(ValueError, match="positive integer"):

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from piezo_opt.baselines.identification import identify_baselines
 from piezo_opt.cli import main
 from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.ilc import identified_loop_models
@@ -101,7 +102,7 @@ def test_fit_then_play_tracks_an_unseen_sine_on_the_stage(tables, stage_loop, tm
     assert table[:, 2].min() >= 0.0 and table[:, 2].max() <= 10.0
     # the played table is the model's feedforward of the repeated reference
     again = memory_feedforward_table(MemoryRBFNetwork.load(model), *read_reference_csv(ref))
-    np.testing.assert_array_equal(again, table)
+    np.testing.assert_array_equal(again, table)  # the same model and inputs, this process
     played = simulate(
         stage,
         unseen,
@@ -110,7 +111,14 @@ def test_fit_then_play_tracks_an_unseen_sine_on_the_stage(tables, stage_loop, tm
         seed=0,
     )
     pid = simulate(stage, unseen, None, design.controller(), seed=0)
-    assert played.e_rms_um < 0.1 * pid.e_rms_um
+    # against the strongest alternative, the inverse-MPI feedforward IFF+FB (identified on the
+    # same stage, never run on this sine either): measured 0.1205 µm against IFF+FB's 0.1385
+    # and PID's 7.26 (the same under OPENBLAS_CORETYPE = default / Sandybridge). A bound on
+    # the PID ratio alone (0.0166) IFF+FB would pass too (0.019).
+    baselines = identify_baselines(stage, seed=0, feedback=design)
+    iff_fb = simulate(stage, unseen, baselines.iff_fb, baselines.iff_fb.fb, seed=0)
+    assert played.e_rms_um < iff_fb.e_rms_um
+    assert played.e_rms_um < 0.033 * pid.e_rms_um
 
 
 def test_errors_name_the_file_and_write_nothing(tables, tmp_path, capsys):
