@@ -268,6 +268,18 @@ def test_generalisation_on_the_quick_context(quick_context):
         }
     for name in ("offline_le_iff_fb", "memory_le_iff_fb", "memory_le_half_pid"):
         assert m["targets"][name] == all(e["verdicts"][name] for e in m["trajectories"].values())
+    # the targets of docs/design.md §9 met, not only consistent. Measured (quick context,
+    # seed 0), OfflineMemoryFF+FB / IFF+FB: 70 Hz 0.1135 / 0.298 µm, 50 Hz ×0.5 +50 %
+    # 0.139 / 0.178 (the thinnest, 0.78), raster 50 Hz 0.118 / 0.254; / PID at most 0.023.
+    # OfflineRBFNN+FB is at most 0.23× PID (raster) and misses IFF+FB on all three (§9: the
+    # paper's features carry no memory), which is reported, not a target it meets.
+    assert m["targets"]["memory_le_iff_fb"] and m["targets"]["memory_le_half_pid"]
+    assert m["targets"]["offline_le_half_pid"]
+    for key, e in m["trajectories"].items():
+        cells = {c: v["e_rms_um"] for c, v in e["controllers"].items()}
+        assert cells[gen.MEMORY_ROW] < 0.9 * cells["IFF+FB"], key
+        assert cells[gen.MEMORY_ROW] < 0.05 * cells["PID"], key
+        assert cells["OfflineRBFNN+FB"] < 0.45 * cells["PID"], key
     table = gen.markdown_generalisation(m)
     assert "ILC+FB after 2 runs" in table and "| raster 50 Hz lines |" in table
     assert "Memory ≤ IFF+FB" in table

@@ -137,10 +137,24 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     assert memory.n_hidden == mem["n_hidden"]
     net = RBFNetwork.load(out / "offline_network.json")
     assert net.n_hidden == tr["n_hidden"]
-    # the filtered learners improve at 100 Hz; the paper's target is reported beside them
-    for key in ("online_100hz", "online_100hz_from_pid_only", "ilc_100hz"):
-        runs = [r["e_rms_um"] for r in m[key].values()]
-        assert runs[-1] < 0.5 * runs[0], key
+
+    # the filtered learners at 100 Hz (quick: 4 runs; the paper's target is reported beside
+    # them). Measured (seed 0, the same under OPENBLAS_CORETYPE = default / Sandybridge):
+    # ILC+FB 17.2 → 0.934 µm (0.054 of run 1), the network from PID only 17.2 → 0.942
+    # (0.055, 1.01× ILC+FB), from the memory tail 0.291 → 0.0218 (0.075). Bounds at ~2×.
+    def curve(key):
+        return [r["e_rms_um"] for r in m[key].values()]
+
+    ilc, from_pid, from_tail = (
+        curve(k) for k in ("ilc_100hz", "online_100hz_from_pid_only", "online_100hz")
+    )
+    assert ilc[-1] < 0.11 * ilc[0]
+    assert from_pid[-1] < 0.11 * from_pid[0]
+    assert from_tail[-1] < 0.15 * from_tail[0]
+    # against the strongest alternative: the network follows plain ILC from the same start,
+    # and the memory tail's start is ahead of both after the same runs
+    assert from_pid[-1] < 1.25 * ilc[-1]
+    assert from_tail[-1] < 0.5 * ilc[-1]
     # the generalisation study: references absent from the training (quick: three)
     gen = m["generalisation"]
     assert list(gen["trajectories"]) == [
@@ -169,6 +183,7 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
 def test_same_seed_gives_identical_metrics(quick, tmp_path):
     _, first = quick
     # one process here, the idle CPUs in the fixture: the same results
+    # (bit for bit: the same machine and inputs, every fit and session single-threaded BLAS)
     again = _run(tmp_path, "--freqs", "10,100", "--workers", "1")
     for key in KEYS:
         assert again[key] == first[key]
@@ -344,3 +359,44 @@ def test_report_names_trajectories_trained_on_the_feedback_control():
     assert "sine 1 Hz" in note and "sine 10 Hz" not in note
     assert rp._feedback_tables_note({"table_source": {"sine 1 Hz": "learned"}}) == ""
     assert rp._feedback_tables_note({}) == ""  # metrics written before the source was kept
+
+
+@pytest.mark.slow
+def test_full_reproduce_meets_the_generalisation_and_learning_targets(tmp_path):
+    """``piezo-opt reproduce`` (full, seed 0; ~2 min) meets the targets of docs/design.md §9.
+
+    Measured values the bounds sit on (seed 0, this machine's reference run):
+    OfflineMemoryFF+FB / IFF+FB on the nine unseen references 0.41–0.98 (the thinnest the
+    centred and +50 % half-amplitude 50 Hz sines, 0.1299 / 0.132 and 0.1387 / 0.1435 µm), at
+    most 0.023× PID; Table III OfflineMemoryFF+FB 0.0069 / 0.032 / 0.096 / 0.248 µm against
+    IFF+FB's 0.0111 / 0.065 / 0.212 / 0.554 at 1 / 10 / 50 / 100 Hz. After 10 runs at 100 Hz:
+    ILC+FB 0.0107 µm, OnlineRBFNN+FB from the memory tail 0.0078, from PID only 0.0192;
+    Table III after 10 runs ILC+FB 0.0022 / 0.0043 / 0.0066 / 0.0067 µm and OnlineRBFNN+FB
+    0.0068 / 0.0095 / 0.018 / 0.0061. Learning bounds at ~2× those.
+    """
+    assert main(["reproduce", "--quiet", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    gen = m["generalisation"]
+    assert len(gen["trajectories"]) == 9
+    assert gen["targets"]["memory_le_iff_fb"] and gen["targets"]["memory_le_half_pid"]
+    for key, e in gen["trajectories"].items():
+        cells = {c: v["e_rms_um"] for c, v in e["controllers"].items() if v}
+        assert cells["OfflineMemoryFF+FB"] <= cells["IFF+FB"], key
+        assert cells["OfflineMemoryFF+FB"] <= 0.5 * cells["PID"], key
+        # learning on the reference itself (ILC+FB after the study's runs) goes further
+        assert cells["ILC+FB learned"] < cells["OfflineMemoryFF+FB"], key
+    t3 = {c: {f: v["e_rms_um"] for f, v in per.items()} for c, per in m["table3"].items()}
+    for f in ("1", "10", "50", "100"):
+        assert t3["OfflineMemoryFF+FB"][f] < 0.8 * t3["IFF+FB"][f], f
+        assert t3["OfflineRBFNN+FB"][f] < t3["IFF+FB"][f], f  # measured 0.46–0.84×
+    for f, bound in (("1", 0.0045), ("10", 0.009), ("50", 0.013), ("100", 0.013)):
+        assert t3["ILC+FB"][f] < bound, f
+    for f, bound in (("1", 0.014), ("10", 0.019), ("50", 0.036), ("100", 0.012)):
+        assert t3["OnlineRBFNN+FB"][f] < bound, f
+
+    def last(key):
+        return list(m[key].values())[-1]["e_rms_um"]
+
+    assert last("ilc_100hz") < 0.021
+    assert last("online_100hz") < 0.016
+    assert last("online_100hz_from_pid_only") < 0.038
