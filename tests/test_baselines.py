@@ -400,8 +400,9 @@ def test_iff_fb_beats_pid_and_iff_is_accurate_at_1hz(baselines, stage):
     # the feedforward object runs in closed_loop.simulate directly, beside its feedback
     iff_fb = simulate(stage, traj10, baselines.iff_fb, baselines.iff_fb.fb)
     assert iff_fb.n_saturated == 0
-    # measured: IFF+FB 0.022 µm, PID 0.395 µm RMS at 10 Hz
-    assert iff_fb.e_rms_um < 0.5 * pid.e_rms_um
+    # measured (default loop, seed 0; the same under OPENBLAS_CORETYPE = default /
+    # Sandybridge): IFF+FB 0.0651 µm, PID 2.514 µm RMS at 10 Hz (0.026×): bound at 2×
+    assert iff_fb.e_rms_um < 0.052 * pid.e_rms_um
     iff = simulate(stage, trajectories.sine(1.0), baselines.iff)
     assert iff.u_fb.max() == 0.0
     assert iff.e_rms_um < 0.3  # measured 0.19 µm RMS (creep is not modelled)

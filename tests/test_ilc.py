@@ -165,7 +165,11 @@ def test_a_black_box_plant_gets_its_loop_identified_for_the_filter(stage_loop, s
     ilc = PeriodicILC(3)
     curve = ilc.run(box, sine100, design.controller(), seed=0)
     assert ilc.filter_report_["max_contraction"] <= 0.9
-    assert curve.e_rms_um[2] < 0.5 * curve.e_rms_um[0]
+    # measured 11.3 µm → 1.13e-7 µm after one learning run (the same on the default and
+    # Sandybridge kernels): the identified 15 µm/V makes L the plant's exact inverse, so the
+    # error falls to the identification's precision; a filter off by 1 % would leave 1e-2
+    assert curve.e_rms_um[1] < 1e-6 * curve.e_rms_um[0]
+    assert curve.e_rms_um[2] < 1e-6 * curve.e_rms_um[0]
 
 
 def test_plain_ilc_guard_restores_the_best_table_outside_the_check(stage_loop, sine100):
@@ -236,7 +240,9 @@ def test_learning_on_a_base_feedforward_learns_what_it_leaves(stage_loop, sine10
         stage, sine100, np.clip(tail.predict(sine100), lo, hi), design.controller(), seed=0
     )
     assert e[0] == pytest.approx(alone.e_rms_um, rel=1e-12)
-    assert e[-1] < 0.5 * e[0]
+    # measured 2.69 → 1.15 → 0.539 → 0.336 µm (0.125 of run 1; the same on the default and
+    # Sandybridge kernels): bound at 2×
+    assert e[-1] < 0.25 * e[0]
     # the residual network's bounds are symmetric; the session's feedforward adds the base
     assert learner.network_.output_bounds == (-10.0, 10.0)
     ff = learner.feedforward_
