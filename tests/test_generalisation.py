@@ -137,7 +137,8 @@ def test_ilc_learns_on_a_supercycle(quick_context):
     filt, _ = filter_for_trajectory(cycle, ctx.learning_models, ctx.pid())
     assert filt.n_period == 2000
     curve = PeriodicILC(3, learning_filter=filt).run(ctx.plant, cycle, ctx.pid(), seed=0)
-    assert curve.e_rms_um[-1] < 0.5 * curve.e_rms_um[0]
+    # measured 14.1 → 5.98 → 2.42 µm (0.17 of run 1, γ = 0.5 halving it per run): bound at 2×
+    assert curve.e_rms_um[-1] < 0.35 * curve.e_rms_um[0]
 
 
 # --------------------------------------------------------------------------------------

@@ -363,7 +363,7 @@ def test_report_names_trajectories_trained_on_the_feedback_control():
 
 @pytest.mark.slow
 def test_full_reproduce_meets_the_generalisation_and_learning_targets(tmp_path):
-    """``piezo-opt reproduce`` (full, seed 0; ~2 min) meets the targets of docs/design.md §9.
+    """``piezo-opt reproduce`` (the full run, seed 0) meets the targets of docs/design.md §9.
 
     Measured values the bounds sit on (seed 0, this machine's reference run):
     OfflineMemoryFF+FB / IFF+FB on the nine unseen references 0.41–0.98 (the thinnest the
