@@ -67,7 +67,7 @@ def test_version(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
     assert exc.value.code == 0
-    assert capsys.readouterr().out == "piezo-opt 0.2.0\n"
+    assert capsys.readouterr().out == "piezo-opt 0.3.0\n"
 
 
 def test_python_dash_m_runs_the_command_line():

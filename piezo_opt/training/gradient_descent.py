@@ -57,13 +57,9 @@ __all__ = [
 ]
 
 
-#: Default per-sample step sizes (η1 centres, η2 widths, η3 weights), measured on the
-#: default training set (closed-loop PID runs at 1, 10, 50, 100 Hz, 20,000 samples,
-#: 15 nodes, 'asinh' features): the largest values on a grid of factors of 2 for which the
-#: fixed-step SSE decreases at every one of 2,000 iterations (4203 → 346 V²). Doubling any
-#: one of them makes the SSE rise at some iterations (2η1: from iteration 12, jumps up to
-#: 124 %; 2η2: from iteration 5; 2η3: from iteration 99); halving all three is slower
-#: (SSE 1388 V² after 300 iterations against 918 V²).
+#: Default per-sample step sizes (η1 centres, η2 widths, η3 weights): the largest values on
+#: a grid of factors of 2 for which the fixed-step SSE of the default training set decreases
+#: at every one of 2,000 iterations (how they were measured: docs/design.md §7).
 DEFAULT_LEARNING_RATES: tuple[float, float, float] = (0.04, 0.01, 0.25)
 
 
