@@ -18,18 +18,21 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from piezo_opt.closed_loop import TrackingResult, simulate
-from piezo_opt.control.identification import identify_loop
+from piezo_opt.control.identification import LoopIdentification, identify_loop
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter, loop_ps
-from piezo_opt.plant.protocol import input_range_v
+from piezo_opt.learning.harmonic import DriftCompensation, HarmonicLearning, HarmonicSettings
+from piezo_opt.plant.protocol import input_range_v, sensor_noise_um
+from piezo_opt.seeding import run_seed
 
 __all__ = [
+    "ILC_METHODS",
     "LEARNING_MODE_SHIFT",
     "PeriodicILC",
     "filter_for_trajectory",
@@ -90,6 +93,10 @@ def period_samples(trajectory: Any) -> int:
 #: The loop design covers much more (unit-to-unit spread, load), which would keep Q below the
 #: mode; the learning filter is for the unit it was identified on.
 LEARNING_MODE_SHIFT = 0.01
+
+
+#: Learning rules of :class:`PeriodicILC`.
+ILC_METHODS = ("harmonic", "filter")
 
 
 def identified_loop_models(
@@ -259,40 +266,66 @@ def tile_period(period_values: np.ndarray, n_samples: int) -> np.ndarray:
 
 
 class PeriodicILC:
-    """Plain periodic ILC of ``u_ff`` with feedback (``ILC+FB``), through the learning filter.
+    """Plain periodic ILC of ``u_ff`` with feedback (``ILC+FB``).
 
     Run 1 uses feedback only (or ``u_ff0``); after each run the feedforward table of one
-    period becomes :func:`filtered_target` of that run, repeated over the record. No
-    network: this is the model-based learning a control engineer would try, the reference
-    the learned network is judged against. A run worse than the best so far by more than
-    ``rise_tol`` stops learning and restores the best run's table for the remaining runs
-    (a filter used on a plant outside its check, e.g. identified on another unit, grows the
-    error by ~3× per run).
+    period is learned from that run and repeated over the record. No network: this is the
+    model-based learning a control engineer would try, the reference the learned network is
+    judged against. Every run draws its own sensor noise (:func:`~piezo_opt.seeding.run_seed`
+    of the session's seed and the run), as a real sensor does.
+
+    Two learning rules (``method``):
+
+    - ``'harmonic'`` (the default): noise-aware learning per harmonic with a contraction
+      monitor that refits the loop's mode from the runs when the error grows
+      (:class:`~piezo_opt.learning.harmonic.HarmonicLearning`), plus the ramp that cancels the
+      scored period's mean error (:class:`~piezo_opt.learning.harmonic.DriftCompensation`),
+      over the loop identified on the plant (or ``loop``);
+    - ``'filter'``: the fixed filter :func:`filtered_target` of ``learning_filter`` or of the
+      filter designed over ``loop_models`` (docs/design.md §8).
+
+    A run worse than run 1 by more than ``rise_tol`` (``'harmonic'``) or than the best run
+    so far (``'filter'``) stops learning and restores the best run's table for the remaining
+    runs.
 
     Parameters
     ----------
     n_runs : int, default 10
         Runs in the session (run 1 included); the feedforward after the last run is
         ``feedforward_``.
+    method : {'harmonic', 'filter'}, default 'harmonic'
+        The learning rule.
+    loop : LoopIdentification, optional
+        ``'harmonic'``: the identified loop; default identified on the plant
+        (:func:`~piezo_opt.control.identification.identify_loop` with the mode shift
+        :data:`LEARNING_MODE_SHIFT`).
+    noise_um : float, optional
+        ``'harmonic'``: σ of the sensor noise (µm); default the plant's ``sensor_noise_um``,
+        else the noise the identification measured.
+    harmonic : HarmonicSettings, optional
+        ``'harmonic'``: the rule's settings.
+    drift : bool, default True
+        ``'harmonic'``: learn the ramp of :class:`~piezo_opt.learning.harmonic.DriftCompensation`.
     loop_models : sequence of control.LTI, optional
-        Models u (V) → y (µm) of the loop, nominal first; default identified on the plant
-        (:func:`identified_loop_models`).
+        ``'filter'``: models u (V) → y (µm) of the loop, nominal first; default identified on
+        the plant (:func:`identified_loop_models`).
     learning_filter : LearningFilter, optional
-        Use this filter instead of designing one from ``loop_models``.
+        ``'filter'``: use this filter instead of designing one from ``loop_models``.
     gammas : sequence of float, default (1.0, 0.5)
-        Candidate learning gains γ (-).
+        ``'filter'``: candidate learning gains γ (-).
     margin : float, default 0.9
-        Largest allowed predicted contraction (-).
+        ``'filter'``: largest allowed predicted contraction (-).
     rise_tol : float or None, default 0.1
-        Divergence guard (-): stop when e_rms exceeds the best run's by this fraction; None
-        learns after every run whatever happens.
+        Divergence guard (-); None learns after every run whatever happens.
 
     Attributes
     ----------
     feedforward_ : numpy.ndarray
         The learned feedforward over the trajectory (V).
-    filter_ : LearningFilter
-        The filter used; ``filter_report_`` its design report (None when given).
+    filter_ : LearningFilter or None
+        ``'filter'``: the filter used; ``filter_report_`` its design report (None when given).
+    learning_ : HarmonicLearning or None
+        ``'harmonic'``: the per-harmonic learning after the session (its monitor's events).
     curve_ : LearningCurve
         e_max, e_rms per run (µm).
     last_result_ : TrackingResult
@@ -303,6 +336,11 @@ class PeriodicILC:
         self,
         n_runs: int = 10,
         *,
+        method: str = "harmonic",
+        loop: LoopIdentification | None = None,
+        noise_um: float | None = None,
+        harmonic: HarmonicSettings | None = None,
+        drift: bool = True,
         loop_models: Sequence[Any] | None = None,
         learning_filter: LearningFilter | None = None,
         gammas: Sequence[float] = (1.0, 0.5),
@@ -310,6 +348,11 @@ class PeriodicILC:
         rise_tol: float | None = 0.1,
     ) -> None:
         self.n_runs = n_runs
+        self.method = method
+        self.loop = loop
+        self.noise_um = noise_um
+        self.harmonic = harmonic
+        self.drift = drift
         self.loop_models = loop_models
         self.learning_filter = learning_filter
         self.gammas = gammas
@@ -334,11 +377,12 @@ class PeriodicILC:
         trajectory : Trajectory
             Periodic reference.
         feedback : Feedback
-            The feedback law the filter was designed with (e.g. ``design.controller()``).
+            The feedback law the learning was designed with (e.g. ``design.controller()``).
         u_ff0 : numpy.ndarray, optional
             Feedforward of run 1 (V, one value per sample); default zero.
         seed : int, optional
-            Noise seed of every run.
+            The session's seed: run ``k`` draws its noise from
+            :func:`~piezo_opt.seeding.run_seed` ``(seed, k)``.
 
         Returns
         -------
@@ -347,21 +391,26 @@ class PeriodicILC:
         """
         if not (isinstance(self.n_runs, (int, np.integer)) and self.n_runs >= 1):
             raise ValueError(f"n_runs must be a positive integer, got {self.n_runs!r}")
+        if self.method not in ILC_METHODS:
+            raise ValueError(f"method must be one of {ILC_METHODS}, got {self.method!r}")
         t0 = time.perf_counter()
-        filt, report = self._filter(plant, trajectory, feedback)
         u_range = input_range_v(plant)
         u_ff = np.zeros(trajectory.n_samples) if u_ff0 is None else np.asarray(u_ff0, float)
+        rule = self._rule(plant, trajectory, feedback, u_ff)
         records = []
         best = (math.inf, 0, u_ff)
+        first = math.inf
         stopped, reason = None, "n_runs"
         for k in range(1, self.n_runs + 1):
-            res = simulate(plant, trajectory, u_ff, feedback, seed=seed)
+            res = simulate(plant, trajectory, u_ff, feedback, seed=run_seed(seed, k))
             self.last_result_ = res
             e_rms = res.e_rms_um
+            first = e_rms if k == 1 else first
             if e_rms < best[0]:
                 best = (e_rms, k, u_ff)
             tol = self.rise_tol
-            if stopped is None and tol is not None and e_rms > (1 + tol) * best[0]:
+            ref = first if self.method == "harmonic" else best[0]
+            if stopped is None and tol is not None and e_rms > (1 + tol) * ref:
                 stopped, reason, u_ff = k, "diverging", best[2]
             learned = stopped is None
             records.append(
@@ -376,10 +425,8 @@ class PeriodicILC:
                 )
             )
             if learned:
-                nxt = filtered_target(filt, res, u_range_v=u_range)
-                u_ff = tile_period(nxt, trajectory.n_samples)
+                u_ff = np.clip(rule(res), *u_range)
         self.feedforward_ = u_ff
-        self.filter_, self.filter_report_ = filt, report
         self.curve_ = LearningCurve(
             runs=tuple(records),
             trajectory=getattr(trajectory, "name", ""),
@@ -390,15 +437,72 @@ class PeriodicILC:
             stop_reason=reason,
             best_run=int(np.argmin([r.e_rms_um for r in records]) + 1),
             wall_time_s=time.perf_counter() - t0,
-            settings={
-                "n_runs": int(self.n_runs),
-                "gamma": filt.gamma,
-                "q_cutoff_hz": filt.q_cutoff_hz,
-                "margin": float(self.margin),
-                "rise_tol": self.rise_tol,
-            },
+            settings=self._settings(),
         )
         return self.curve_
+
+    def _settings(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "n_runs": int(self.n_runs),
+            "method": self.method,
+            "rise_tol": self.rise_tol,
+        }
+        if self.method == "filter":
+            out.update(
+                gamma=self.filter_.gamma,
+                q_cutoff_hz=self.filter_.q_cutoff_hz,
+                margin=float(self.margin),
+            )
+        else:
+            out.update(self.learning_.report(), drift=bool(self.drift))
+        return out
+
+    def _rule(
+        self, plant: Any, trajectory: Any, feedback: Any, u_ff0: np.ndarray
+    ) -> Callable[[TrackingResult], np.ndarray]:
+        """Build the learning rule: a run's result → the next feedforward over the record (V)."""
+        n_rec = trajectory.n_samples
+        u_range = input_range_v(plant)
+        if self.method == "filter":
+            filt, report = self._filter(plant, trajectory, feedback)
+            self.filter_, self.filter_report_, self.learning_ = filt, report, None
+
+            def by_filter(res: TrackingResult) -> np.ndarray:
+                return tile_period(filtered_target(filt, res, u_range_v=u_range), n_rec)
+
+            return by_filter
+        n = period_samples(trajectory)
+        loop = (
+            self.loop
+            if self.loop is not None
+            else identify_loop(plant, min_mode_shift=LEARNING_MODE_SHIFT)
+        )
+        sigma = self.noise_um
+        if sigma is None:
+            sigma = sensor_noise_um(plant)
+        if sigma is None or sigma <= 0.0:
+            sigma = float(loop.step.noise_um)
+        learning = HarmonicLearning(
+            loop, feedback, trajectory.fs_hz, n, sigma, settings=self.harmonic
+        )
+        drift = (
+            DriftCompensation(loop.nominal.model(), feedback, n_rec, trajectory.fs_hz, n)
+            if self.drift
+            else None
+        )
+        self.filter_, self.filter_report_, self.learning_ = None, None, learning
+        state = {"ramp": np.zeros(n_rec)}
+
+        def by_harmonic(res: TrackingResult) -> np.ndarray:
+            table = np.asarray(res.u_ff, dtype=float)[-n:] - state["ramp"][-n:]
+            e = np.asarray(res.e_measured, dtype=float)
+            nxt = learning.step(table, e[-n:], res.e_rms_um)
+            nxt = nxt + float(np.mean(np.asarray(res.u_fb, dtype=float)[-n:]))
+            if drift is not None:
+                state["ramp"] = drift.step(e)
+            return tile_period(nxt, n_rec) + state["ramp"]
+
+        return by_harmonic
 
     def _filter(
         self, plant: Any, trajectory: Any, feedback: Any
