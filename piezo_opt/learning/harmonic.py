@@ -58,6 +58,9 @@ __all__ = [
     "noise_floor_um",
 ]
 
+#: Runs over which the mean test of a harmonic not learning yet keeps its false-alarm rate.
+MEAN_TEST_RUNS = 50
+
 #: Candidate learning gains γ per harmonic, largest first: each harmonic takes the largest
 #: one its model set certifies.
 HARMONIC_GAMMAS: tuple[float, ...] = (1.0, 0.85, 0.7, 0.5, 0.35, 0.25)
@@ -290,6 +293,10 @@ class HarmonicLearning:
         self._design(loop)
         m = self.learned.size
         self.enter_snr = math.log(m / self.settings.false_alarm)
+        # the mean test is repeated every run: its false alarms over a long session too
+        self.enter_snr_mean = math.log(m * MEAN_TEST_RUNS / self.settings.false_alarm)
+        self._sum = np.zeros(m, dtype=complex)
+        self._count = np.zeros(m)
         self.active = np.zeros(m, dtype=bool)
         self._quiet_runs = np.zeros(m)
         self._hist: _History | None = None
@@ -356,16 +363,38 @@ class HarmonicLearning:
         elif prev is not None:
             self._refine(e_k, spec_u[self.learned], prev)
         self._hist = _History(e_k.copy(), spec_u[self.learned].copy(), float(e_rms_um), table)
-        spec_u[self.learned] += self._gains(e_k) * e_k / self.ps
+        gain, e_used = self._gains(e_k)
+        spec_u[self.learned] += gain * e_used / self.ps
         return np.fft.irfft(spec_u, n=n)
 
-    def _gains(self, e_k: np.ndarray) -> np.ndarray:
+    def _gains(self, e_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return each harmonic's gain and the error it learns from.
+
+        A harmonic not learning yet keeps the mean of its error over the runs since it was
+        last changed (its table is the same, so only the noise differs): a small error that
+        repeats enters once the mean is significant, and learns from that mean.
+        """
+        self._sum += e_k
+        self._count += 1.0
+        mean = self._sum / self._count
+        can = self.gain_max > 0
         snr = np.abs(e_k) ** 2 / self.variance
-        self.active |= (snr > self.enter_snr) & (self.gain_max > 0)
+        snr_mean = self._count * np.abs(mean) ** 2 / self.variance
+        by_mean = ~self.active & can & (snr_mean > self.enter_snr_mean) & (snr <= self.enter_snr)
+        self.active |= (snr > self.enter_snr) & can
         fast = snr > self.settings.fast_snr
         self._quiet_runs = np.where(fast, 0.0, self._quiet_runs + 1.0)
         g = np.where(fast, self.gain_max, np.minimum(self.gain_max, 1.0 / (self._quiet_runs + 1)))
-        return np.where(self.active, g, 0.0)
+        g = np.where(self.active, g, 0.0)
+        e_used = e_k.copy()
+        if by_mean.any():
+            self.active |= by_mean
+            g = np.where(by_mean, self.gain_max * (1.0 - 1.0 / snr_mean), g)
+            e_used = np.where(by_mean, mean, e_used)
+        # an active harmonic's table changes every run: its mean starts again
+        self._sum = np.where(self.active, 0.0, self._sum)
+        self._count = np.where(self.active, 0.0, self._count)
+        return g, e_used
 
     def _refine(self, e_k: np.ndarray, u_k: np.ndarray, prev: _History) -> None:
         """Secant refinement of ``P·S`` where a change of the error is far above the noise."""

@@ -293,8 +293,9 @@ class PeriodicILC:
     n_runs : int, default 10
         Runs in the session (run 1 included); the feedforward after the last run is
         ``feedforward_``.
-    method : {'harmonic', 'filter'}, default 'harmonic'
-        The learning rule.
+    method : {'harmonic', 'filter'}, optional
+        The learning rule; default ``'filter'`` when ``learning_filter`` or ``loop_models``
+        is given, else ``'harmonic'``.
     loop : LoopIdentification, optional
         ``'harmonic'``: the identified loop; default identified on the plant
         (:func:`~piezo_opt.control.identification.identify_loop` with the mode shift
@@ -336,7 +337,7 @@ class PeriodicILC:
         self,
         n_runs: int = 10,
         *,
-        method: str = "harmonic",
+        method: str | None = None,
         loop: LoopIdentification | None = None,
         noise_um: float | None = None,
         harmonic: HarmonicSettings | None = None,
@@ -348,6 +349,9 @@ class PeriodicILC:
         rise_tol: float | None = 0.1,
     ) -> None:
         self.n_runs = n_runs
+        if method is None:
+            given = learning_filter is not None or loop_models is not None
+            method = "filter" if given else "harmonic"
         self.method = method
         self.loop = loop
         self.noise_um = noise_um
@@ -393,6 +397,13 @@ class PeriodicILC:
             raise ValueError(f"n_runs must be a positive integer, got {self.n_runs!r}")
         if self.method not in ILC_METHODS:
             raise ValueError(f"method must be one of {ILC_METHODS}, got {self.method!r}")
+        if self.method == "harmonic" and (
+            self.learning_filter is not None or self.loop_models is not None
+        ):
+            raise ValueError(
+                "learning_filter and loop_models belong to method='filter'; "
+                "method='harmonic' takes loop= (a LoopIdentification)"
+            )
         t0 = time.perf_counter()
         u_range = input_range_v(plant)
         u_ff = np.zeros(trajectory.n_samples) if u_ff0 is None else np.asarray(u_ff0, float)
