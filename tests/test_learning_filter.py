@@ -251,7 +251,7 @@ def test_bad_models_raise():
 
 def test_state_space_response_is_python_controls_own_fallback_bit_for_bit():
     # the batched solve gives what python-control's point-by-point fallback gives
-    from piezo_opt.learning.filter import _response
+    from piezo_opt.learning.filter import response_at
 
     ss = control.ss(plant(900.0, 0.03))
     assert ss.nstates >= 2
@@ -260,13 +260,13 @@ def test_state_space_response_is_python_controls_own_fallback_bit_for_bit():
     expected = np.array(
         [(ss.C @ np.linalg.solve(zk * np.eye(m) - ss.A, ss.B) + ss.D)[0, 0] for zk in z]
     )
-    got = _response(ss, z)
+    got = response_at(ss, z)
     assert got.tobytes() == expected.tobytes()
     # transfer functions go through python-control as they are
     tf = plant()
-    np.testing.assert_array_equal(_response(tf, z), np.atleast_1d(tf(z)))
+    np.testing.assert_array_equal(response_at(tf, z), np.atleast_1d(tf(z)))
     # a point on a pole (zI − A exactly singular): python-control's own handling
     diag = control.ss(np.diag([0.5, 0.25]), [[1.0], [1.0]], [[1.0, 1.0]], [[0.0]], TS)
     with pytest.warns(RuntimeWarning, match="singular"):
-        at_pole = _response(diag, np.array([0.5 + 0j, -0.5 + 0j]))
+        at_pole = response_at(diag, np.array([0.5 + 0j, -0.5 + 0j]))
     assert not np.isfinite(at_pole[0]) and at_pole[1] == pytest.approx(1 / -1.0 + 1 / -0.75)

@@ -47,7 +47,14 @@ import numpy as np
 from piezo_opt.control.pid import PIDGains, controller_tf
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
-__all__ = ["LearningFilter", "design_learning_filter", "loop_ps", "zero_phase_lowpass"]
+__all__ = [
+    "LearningFilter",
+    "controller_model",
+    "design_learning_filter",
+    "loop_ps",
+    "response_at",
+    "zero_phase_lowpass",
+]
 
 #: Number of log-spaced candidate cut-offs (Hz) between the fundamental and fs/2 by default.
 N_DEFAULT_CUTOFFS = 24
@@ -229,7 +236,11 @@ class LearningFilter:
         }
 
 
-def _controller_model(controller: Any) -> Any:
+def controller_model(controller: Any) -> Any:
+    """Return the feedback law as a discrete python-control LTI (e µm → u V).
+
+    Takes an LTI, ``PIDGains``, or an object with ``transfer_function()`` or ``.gains``.
+    """
     if callable(getattr(controller, "transfer_function", None)):
         return controller.transfer_function()
     if isinstance(controller, PIDGains):
@@ -257,7 +268,7 @@ def _check_discrete(name: str, sys: Any, ts: float) -> None:
         raise ValueError(f"{name} has dt={dt!r} s, expected 1/fs_hz = {ts!r} s")
 
 
-def _response(sys: Any, z: np.ndarray) -> np.ndarray:
+def response_at(sys: Any, z: np.ndarray) -> np.ndarray:
     """Return a SISO model's response at the points ``z`` (1-D complex array).
 
     A state-space model is evaluated as python-control's own fallback does it, point by
@@ -279,8 +290,8 @@ def _response(sys: Any, z: np.ndarray) -> np.ndarray:
 
 def _loop_ps(name: str, plant: Any, ctrl: Any, z: np.ndarray) -> np.ndarray:
     """``P·S = P/(1 + P·C)`` at the points ``z`` (µm/V), checked finite and stable."""
-    p = _response(plant, z)
-    c = _response(ctrl, z)
+    p = response_at(plant, z)
+    c = response_at(ctrl, z)
     with np.errstate(all="ignore"):
         ps = p / (1.0 + p * c)
     if not np.all(np.isfinite(ps)):
@@ -315,7 +326,7 @@ def loop_ps(plant_model: Any, controller: Any, freqs_hz: np.ndarray, fs_hz: floa
         For a bad model or controller, a non-finite or zero ``P·S`` or an unstable loop.
     """
     ts = 1.0 / finite_positive("fs_hz", fs_hz)
-    ctrl = _controller_model(controller)
+    ctrl = controller_model(controller)
     _check_discrete("controller", ctrl, ts)
     _check_discrete("plant_model", plant_model, ts)
     z = np.exp(2j * np.pi * finite_array("freqs_hz", freqs_hz, ndim=1) * ts)
@@ -440,7 +451,7 @@ def _loop_ratios(
     if not models:
         raise ValueError("plant_models must hold at least one model (the nominal first)")
     ts = 1.0 / fs
-    ctrl = _controller_model(controller)
+    ctrl = controller_model(controller)
     _check_discrete("controller", ctrl, ts)
     z = np.exp(2j * np.pi * f_hz / fs)
     ps = []

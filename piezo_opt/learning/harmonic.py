@@ -46,7 +46,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from piezo_opt.control.identification import LoopIdentification
-from piezo_opt.learning.filter import _controller_model, _response
+from piezo_opt.learning.filter import controller_model, response_at
 from piezo_opt.validation import finite_array, finite_positive, positive_int
 
 __all__ = [
@@ -175,7 +175,7 @@ def _loop_responses(
     """``P·S`` of every model (models × points) and ``S`` of the first at ``z``."""
     ps, s0 = [], None
     for m in models:
-        p = _response(m, z)
+        p = response_at(m, z)
         s = 1.0 / (1.0 + p * c)
         ps.append(p * s)
         s0 = s if s0 is None else s0
@@ -209,8 +209,8 @@ def noise_floor_um(
     fs = finite_positive("fs_hz", fs_hz)
     f = np.fft.fftfreq(n, 1.0 / fs)
     z = np.exp(2j * np.pi * f / fs)
-    p = _response(plant_model, z)
-    pc = p * _response(_controller_model(controller), z)
+    p = response_at(plant_model, z)
+    pc = p * response_at(controller_model(controller), z)
     t = pc / (1.0 + pc)
     return float(noise_um) * float(np.sqrt(np.mean(np.abs(t) ** 2)))
 
@@ -285,11 +285,11 @@ class HarmonicLearning:
             raise ValueError(f"n_period must be at least 4 samples, got {self.n_period}")
         self.noise_um = finite_positive("noise_um", noise_um)
         self.loop = loop
-        self._ctrl = _controller_model(controller)
+        self._ctrl = controller_model(controller)
         self.learned = np.arange(1, (self.n_period - 1) // 2 + 1)
         self.freqs_hz = self.learned * self.fs_hz / self.n_period
         self._z = np.exp(2j * np.pi * self.freqs_hz / self.fs_hz)
-        self._c = _response(self._ctrl, self._z)
+        self._c = response_at(self._ctrl, self._z)
         self._design(loop)
         m = self.learned.size
         self.enter_snr = math.log(m / self.settings.false_alarm)
@@ -411,9 +411,7 @@ class HarmonicLearning:
         self.ps = np.where(ok, g, self.ps)
         self.n_secants += int(ok.sum())
 
-    def _grown(
-        self, e_k: np.ndarray, prev: _History | None, e_rms_um: float
-    ) -> np.ndarray | None:
+    def _grown(self, e_k: np.ndarray, prev: _History | None, e_rms_um: float) -> np.ndarray | None:
         """Return the harmonics that grew beyond the noise in a run that grew, else None.
 
         A run grows when its e_rms exceeds the previous run's by ``growth_tol``; it counts
@@ -430,9 +428,7 @@ class HarmonicLearning:
         )
         return grown if grown.any() else None
 
-    def _monitor(
-        self, e_k: np.ndarray, u_k: np.ndarray, prev: _History, grown: np.ndarray
-    ) -> None:
+    def _monitor(self, e_k: np.ndarray, u_k: np.ndarray, prev: _History, grown: np.ndarray) -> None:
         """Act on a run that grew: refit the mode from the secants, else halve the grown gains."""
         grown_hz = tuple(float(f) for f in self.freqs_hz[grown])
         fit = self._refit_mode(e_k - prev.e, u_k - prev.u)
@@ -532,7 +528,7 @@ class DriftCompensation:
         self.gain = finite_positive("gain", gain)
         t = np.arange(n) / finite_positive("fs_hz", fs_hz)
         self.shape = t / t[-1] if n > 1 else np.zeros(n)
-        ps = control.feedback(plant_model, _controller_model(controller))
+        ps = control.feedback(plant_model, controller_model(controller))
         y = control.forced_response(ps, T=t, U=self.shape).outputs
         self.sensitivity_um_per_v = float(np.mean(np.asarray(y)[-self.n_period :]))
         self.alpha_v = 0.0
