@@ -61,6 +61,12 @@ __all__ = [
 #: Runs over which the mean test of a harmonic not learning yet keeps its false-alarm rate.
 MEAN_TEST_RUNS = 50
 
+#: Two consecutive secants of one harmonic agree when they differ by less than this (-).
+SECANT_PAIR_AGREEMENT = 0.3
+
+#: A pair of agreeing secants may move a harmonic's estimate this many times (or 1/this) (-).
+SECANT_PAIR_RANGE = 3.0
+
 #: Candidate learning gains γ per harmonic, largest first: each harmonic takes the largest
 #: one its model set certifies.
 HARMONIC_GAMMAS: tuple[float, ...] = (1.0, 0.85, 0.7, 0.5, 0.35, 0.25)
@@ -295,6 +301,8 @@ class HarmonicLearning:
         self.enter_snr = math.log(m / self.settings.false_alarm)
         # the mean test is repeated every run: its false alarms over a long session too
         self.enter_snr_mean = math.log(m * MEAN_TEST_RUNS / self.settings.false_alarm)
+        self._g_prev = np.full(m, np.nan, dtype=complex)
+        self._cand_prev = np.zeros(m, dtype=bool)
         self._sum = np.zeros(m, dtype=complex)
         self._count = np.zeros(m)
         self.active = np.zeros(m, dtype=bool)
@@ -397,19 +405,41 @@ class HarmonicLearning:
         return g, e_used
 
     def _refine(self, e_k: np.ndarray, u_k: np.ndarray, prev: _History) -> None:
-        """Secant refinement of ``P·S`` where a change of the error is far above the noise."""
+        """Refine ``P·S`` by secants ``−ΔE_k/ΔU_k`` of changes far above the noise.
+
+        Two ways in: one secant of a change above ``secant_snr`` (in noise variances) within
+        ``secant_trust`` of the estimate, or two consecutive secants of changes above a tenth
+        of it that agree within :data:`SECANT_PAIR_AGREEMENT` (their mean; up to
+        :data:`SECANT_PAIR_RANGE` times away from the estimate: hysteresis can make the
+        large-signal response at a harmonic that far from the small-signal model's). Either
+        way the harmonic's own table change must drive the change of its error.
+        """
         d_e, d_u = e_k - prev.e, u_k - prev.u
+        snr = np.abs(d_e) ** 2 / self.variance
         with np.errstate(all="ignore"):
             g = -d_e / d_u
+            drive = np.abs(self.ps * d_u)
             ok = (
                 self.active
-                & (np.abs(d_e) ** 2 > self.settings.secant_snr * self.variance)
+                & (snr > self.settings.secant_snr)
                 & np.isfinite(g)
                 & (np.abs(g / self.ps - 1.0) < self.settings.secant_trust)
-                & (np.abs(self.ps * d_u) > 0.5 * np.abs(d_e))
+                & (drive > 0.5 * np.abs(d_e))
             )
-        self.ps = np.where(ok, g, self.ps)
-        self.n_secants += int(ok.sum())
+            cand = (
+                self.active
+                & (snr > 0.1 * self.settings.secant_snr)
+                & np.isfinite(g)
+                & (np.abs(np.log(np.abs(g / self.ps))) < math.log(SECANT_PAIR_RANGE))
+                & (drive > 0.3 * np.abs(d_e))
+            )
+            agree = np.abs(g / self._g_prev - 1.0) < SECANT_PAIR_AGREEMENT
+            pair = cand & self._cand_prev & agree & ~ok
+            paired = np.where(pair, 0.5 * (g + self._g_prev), self.ps)
+        self.ps = np.where(ok, g, paired)
+        self._g_prev = np.where(cand, g, self._g_prev)
+        self._cand_prev = cand
+        self.n_secants += int(ok.sum() + pair.sum())
 
     def _grown(self, e_k: np.ndarray, prev: _History | None, e_rms_um: float) -> np.ndarray | None:
         """Return the harmonics that grew beyond the noise in a run that grew, else None.

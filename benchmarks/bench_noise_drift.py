@@ -1,0 +1,74 @@
+"""Learning on an honest stage: fresh noise every run, mode steps and a ramp after identification.
+
+Run: ``python benchmarks/bench_noise_drift.py [--runs 10] [--drift-runs 20] [--out DIR]``
+(default ``benchmarks/results``). Prints the tables and writes ``bench_noise_drift.json``.
+
+Workload: :func:`piezo_opt.studies.noise_drift.noise_drift_study` on the built-in stage,
+seed 0: the loop identified once (mode set ±1 %), plain ILC+FB at every Table III frequency
+with fresh noise every run, scored on a realisation no run saw, beside the floor |T|·σ and
+the fixed filter of release 0.2 (``method='filter'``); at 100 Hz the mode stepped by −5, +5,
+−10, +10 % after identification, and a ramp of −10 % over 50 runs. Targets of the issue:
+1 Hz ≤ 1.0 nm, 100 Hz ≤ 2.5 nm, every frequency within 5× its floor; ±5 % steps ≤ 1.5× the
+undrifted unit after 10 runs, ±10 % ≤ 5× after 10 and ≤ 1.5× after 20; no run above run 1;
+the ramp ≤ 3× the undrifted unit at every run after run 10.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+from piezo_opt.io import write_json
+from piezo_opt.studies.noise_drift import noise_drift_study
+
+
+def _nm(v: float) -> str:
+    return f"{1e3 * v:.3f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=10, help="runs per Table III session")
+    parser.add_argument("--drift-runs", type=int, default=20, help="runs per mode-step session")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args()
+    t0 = time.perf_counter()
+    res = noise_drift_study(n_runs=args.runs, drift_runs=args.drift_runs)
+    wall = time.perf_counter() - t0
+    print("Table III, ILC+FB with fresh noise every run (true e_rms, nm)")
+    print(f"{'f Hz':>6} {'floor':>8} {'harmonic':>9} {'x floor':>8} {'fixed filter':>13}")
+    for r in res.rows:
+        ratio = r.harmonic_scored_um / r.floor_um
+        print(
+            f"{r.freq_hz:>6g} {_nm(r.floor_um):>8} {_nm(r.harmonic_scored_um):>9} "
+            f"{ratio:>8.2f} {_nm(r.filter_scored_um):>13}"
+        )
+    undrifted = next(r for r in res.rows if r.freq_hz == res.drift_freq_hz).harmonic_scored_um
+    print(
+        f"\nDrift at {res.drift_freq_hz:g} Hz (undrifted unit after {args.runs} runs: "
+        f"{_nm(undrifted)} nm)"
+    )
+    for c in res.cases:
+        after10 = c.runs_um[10] if len(c.runs_um) > 10 else c.scored_um
+        worst = max(c.runs_um[1:]) / c.runs_um[0]
+        refits = [round(e["mode_hz"], 1) for e in c.events if e["action"] == "mode refit"]
+        print(
+            f"  {c.name:<30} run 11 {_nm(after10):>8} nm ({after10 / undrifted:.2f}x), final "
+            f"{_nm(c.scored_um)} nm ({c.scored_um / undrifted:.2f}x), max run/run 1 "
+            f"{worst:.3f}, refits {refits}"
+        )
+    out = Path(args.out)
+    data = {
+        "benchmark": "bench_noise_drift",
+        "python": platform.python_version(),
+        "wall_time_s": wall,
+        **res.to_dict(),
+    }
+    write_json(out / "bench_noise_drift.json", data, kind="bench_noise_drift")
+    print(f"wall {wall:.1f} s; wrote {out / 'bench_noise_drift.json'}")
+
+
+if __name__ == "__main__":
+    main()
