@@ -64,7 +64,7 @@ def test_filtered_target_is_the_filter_update_plus_the_feedback_dc(stage_loop, s
 
 def test_plain_ilc_converges_monotonically_at_100hz(stage_loop, sine100):
     stage, design = stage_loop
-    ilc = PeriodicILC(10)
+    ilc = PeriodicILC(10, method="filter")
     curve = ilc.run(stage, sine100, design.controller(), seed=0)
     e = curve.e_rms_um
     print("\nILC+FB", np.round(e, 4), ilc.filter_.gamma, ilc.filter_.q_cutoff_hz)
@@ -162,7 +162,7 @@ def test_candidate_node_counts_are_chosen_by_the_tracking_error_they_cost(stage_
 def test_a_black_box_plant_gets_its_loop_identified_for_the_filter(stage_loop, sine100):
     stage, design = stage_loop
     box = FunctionPlant(lambda u: 15.0 * u, fs=stage.fs)  # 15 µm/V, no dynamics
-    ilc = PeriodicILC(3)
+    ilc = PeriodicILC(3, method="filter")
     curve = ilc.run(box, sine100, design.controller(), seed=0)
     assert ilc.filter_report_["max_contraction"] <= 0.9
     # measured 11.3 µm → 1.13e-7 µm after one learning run (the same on the default and

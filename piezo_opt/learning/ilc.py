@@ -318,6 +318,11 @@ class PeriodicILC:
         ``'filter'``: largest allowed predicted contraction (-).
     rise_tol : float or None, default 0.1
         Divergence guard (-); None learns after every run whatever happens.
+    fresh_noise : bool, default True
+        Draw each run's sensor noise from :func:`~piezo_opt.seeding.run_seed` of the
+        session's seed and the run (a real sensor); False gives every run the session's seed,
+        the one realisation release 0.2's studies learned on (``reproduce`` keeps it for its
+        fixed-filter rows until they move to the harmonic rule; docs/design.md §8).
 
     Attributes
     ----------
@@ -347,8 +352,10 @@ class PeriodicILC:
         gammas: Sequence[float] = (1.0, 0.5),
         margin: float = 0.9,
         rise_tol: float | None = 0.1,
+        fresh_noise: bool = True,
     ) -> None:
         self.n_runs = n_runs
+        self.fresh_noise = fresh_noise
         if method is None:
             given = learning_filter is not None or loop_models is not None
             method = "filter" if given else "harmonic"
@@ -386,7 +393,8 @@ class PeriodicILC:
             Feedforward of run 1 (V, one value per sample); default zero.
         seed : int, optional
             The session's seed: run ``k`` draws its noise from
-            :func:`~piezo_opt.seeding.run_seed` ``(seed, k)``.
+            :func:`~piezo_opt.seeding.run_seed` ``(seed, k)`` (``fresh_noise``), else every
+            run from ``seed``.
 
         Returns
         -------
@@ -413,7 +421,8 @@ class PeriodicILC:
         first = math.inf
         stopped, reason = None, "n_runs"
         for k in range(1, self.n_runs + 1):
-            res = simulate(plant, trajectory, u_ff, feedback, seed=run_seed(seed, k))
+            run_noise = run_seed(seed, k) if self.fresh_noise else seed
+            res = simulate(plant, trajectory, u_ff, feedback, seed=run_noise)
             self.last_result_ = res
             e_rms = res.e_rms_um
             first = e_rms if k == 1 else first
@@ -457,6 +466,7 @@ class PeriodicILC:
             "n_runs": int(self.n_runs),
             "method": self.method,
             "rise_tol": self.rise_tol,
+            "fresh_noise": bool(self.fresh_noise),
         }
         if self.method == "filter":
             out.update(

@@ -208,7 +208,7 @@ def refined_training_data(
                 f"trajectory {traj.name!r} holds {traj.n_samples / n:.3g} periods; at least two "
                 "are needed (the first is the transient)"
             )
-        ilc = PeriodicILC(n_it, learning_filter=filt)
+        ilc = PeriodicILC(n_it, learning_filter=filt, fresh_noise=False)
         curve = ilc.run(plant, traj, feedback, seed=seed)
         final = simulate(plant, traj, ilc.feedforward_, feedback, seed=seed)
         curves.append((*(float(e) for e in curve.e_rms_um), float(final.e_rms_um)))

@@ -501,7 +501,7 @@ def evaluate_unseen(
         }
         try:
             filt, _ = filter_for_trajectory(traj, loop_models, ctx.pid())
-            ilc = PeriodicILC(n_runs, learning_filter=filt)
+            ilc = PeriodicILC(n_runs, learning_filter=filt, fresh_noise=False)
             ilc.run(plant, traj, ctx.pid(), seed=seed)
             cells[ILC_LEARNED] = _cell(track(ilc.feedforward_))
         except ValueError as exc:

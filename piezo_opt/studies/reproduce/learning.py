@@ -160,6 +160,8 @@ def plain_ilc(
     ilc : PeriodicILC
         The learner (``feedforward_``, ``filter_``, ``filter_report_``).
     """
-    ilc = PeriodicILC(n_runs, loop_models=ctx.learning_models or ctx.models or None)
+    ilc = PeriodicILC(
+        n_runs, loop_models=ctx.learning_models or ctx.models or None, fresh_noise=False
+    )
     curve = ilc.run(ctx.plant, trajectory, ctx.pid(), seed=ctx.seed)
     return curve, ilc

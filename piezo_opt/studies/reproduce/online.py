@@ -187,7 +187,7 @@ def online_studies(
     learners = dict(zip(keys, run_sessions(jobs, workers=ctx.workers), strict=True))
     learner_poly = learners.pop("polynomial")
     curves = {key: lrn.curve_ for key, lrn in learners.items()}
-    ilc = PeriodicILC(n_runs, learning_filter=filt)
+    ilc = PeriodicILC(n_runs, learning_filter=filt, fresh_noise=False)
     curves["ilc_100hz"] = ilc.run(plant, sine, ctx.pid(), seed=ctx.seed)
     return OnlineStudies(
         freq_hz=freq_hz,

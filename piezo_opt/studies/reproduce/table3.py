@@ -169,7 +169,11 @@ def ilc_then_track(ctx: StudyContext, filters: Filters) -> Runner:
     """
 
     def run(traj: trajectories.Trajectory) -> TrackingResult:
-        ilc = PeriodicILC(ctx.settings.online_runs, learning_filter=_for_period(filters, traj))
+        ilc = PeriodicILC(
+            ctx.settings.online_runs,
+            learning_filter=_for_period(filters, traj),
+            fresh_noise=False,  # release 0.2's protocol (docs/design.md §8)
+        )
         ilc.run(ctx.plant, traj, ctx.pid(), seed=ctx.seed)
         return simulate(ctx.plant, traj, ilc.feedforward_, ctx.pid(), seed=ctx.seed)
 

@@ -182,7 +182,7 @@ def _online_rows(
             curve = learner.run(stage, traj, bundle.design.controller(), seed=config.seed)
             predicted = _filter_prediction(flt, models, gains)
             rows.append(_learning_row(name, f, curve, predicted, flt))
-        ilc = PeriodicILC(config.online_runs, learning_filter=filt)
+        ilc = PeriodicILC(config.online_runs, learning_filter=filt, fresh_noise=False)
         curve = ilc.run(stage, traj, bundle.design.controller(), seed=config.seed)
         predicted = _filter_prediction(filt, models, gains)
         rows.append(_learning_row(ILC_CONTROLLER, f, curve, predicted, filt))
