@@ -21,7 +21,19 @@ import time
 from pathlib import Path
 
 from piezo_opt.io import write_json
-from piezo_opt.studies.noise_drift import noise_drift_study
+from piezo_opt.plant.stage import StageParams
+from piezo_opt.studies.noise_drift import NoiseDriftResult, noise_drift_study
+
+#: A second unit, fixed before anything was measured on it (the rule was designed on the
+#: built-in stage): a lower, better damped mode, twice the sensor noise, more creep and rate
+#: dependence.
+SECOND_UNIT = StageParams(
+    mode_freq_hz=1650.0,
+    mode_damping=0.035,
+    sensor_noise_um=0.005,
+    creep_gamma=0.02,
+    rate_gain=0.4,
+)
 
 
 def _nm(v: float) -> str:
@@ -35,8 +47,35 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     t0 = time.perf_counter()
-    res = noise_drift_study(n_runs=args.runs, drift_runs=args.drift_runs)
+    units = {
+        "built-in stage": noise_drift_study(n_runs=args.runs, drift_runs=args.drift_runs),
+        "second unit": noise_drift_study(
+            params=SECOND_UNIT, n_runs=args.runs, drift_runs=args.drift_runs
+        ),
+    }
     wall = time.perf_counter() - t0
+    for name, res in units.items():
+        _print(name, res, args.runs)
+    out = Path(args.out)
+    data = {
+        "benchmark": "bench_noise_drift",
+        "python": platform.python_version(),
+        "wall_time_s": wall,
+        "units": {name: res.to_dict() for name, res in units.items()},
+        "second_unit": {
+            "mode_freq_hz": SECOND_UNIT.mode_freq_hz,
+            "mode_damping": SECOND_UNIT.mode_damping,
+            "sensor_noise_um": SECOND_UNIT.sensor_noise_um,
+            "creep_gamma": SECOND_UNIT.creep_gamma,
+            "rate_gain": SECOND_UNIT.rate_gain,
+        },
+    }
+    write_json(out / "bench_noise_drift.json", data, kind="bench_noise_drift")
+    print(f"wall {wall:.1f} s; wrote {out / 'bench_noise_drift.json'}")
+
+
+def _print(name: str, res: NoiseDriftResult, n_runs: int) -> None:
+    print(f"== {name}")
     print("Table III, ILC+FB with fresh noise every run (true e_rms, nm)")
     print(f"{'f Hz':>6} {'floor':>8} {'harmonic':>9} {'x floor':>8} {'fixed filter':>13}")
     for r in res.rows:
@@ -47,7 +86,7 @@ def main() -> None:
         )
     undrifted = next(r for r in res.rows if r.freq_hz == res.drift_freq_hz).harmonic_scored_um
     print(
-        f"\nDrift at {res.drift_freq_hz:g} Hz (undrifted unit after {args.runs} runs: "
+        f"\nDrift at {res.drift_freq_hz:g} Hz (undrifted unit after {n_runs} runs: "
         f"{_nm(undrifted)} nm)"
     )
     for c in res.cases:
@@ -59,15 +98,6 @@ def main() -> None:
             f"{_nm(c.scored_um)} nm ({c.scored_um / undrifted:.2f}x), max run/run 1 "
             f"{worst:.3f}, refits {refits}"
         )
-    out = Path(args.out)
-    data = {
-        "benchmark": "bench_noise_drift",
-        "python": platform.python_version(),
-        "wall_time_s": wall,
-        **res.to_dict(),
-    }
-    write_json(out / "bench_noise_drift.json", data, kind="bench_noise_drift")
-    print(f"wall {wall:.1f} s; wrote {out / 'bench_noise_drift.json'}")
 
 
 if __name__ == "__main__":
