@@ -51,6 +51,19 @@ class RunRecord:
     eta: tuple[float, float, float] | None = None
     status: int | None = None
 
+    @classmethod
+    def of_run(cls, run: int, result: Any, *, learned: bool = False) -> RunRecord:
+        """Return the record of run ``run`` from its TrackingResult (µm, saturated samples)."""
+        return cls(
+            run=run,
+            e_max_um=result.e_max_um,
+            e_rms_um=result.e_rms_um,
+            e_max_measured_um=result.e_max_measured_um,
+            e_rms_measured_um=result.e_rms_measured_um,
+            n_saturated=int(result.n_saturated),
+            learned=learned,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (JSON)."""
         out = dict(self.__dict__)

@@ -433,17 +433,7 @@ class PeriodicILC:
             if stopped is None and tol is not None and e_rms > (1 + tol) * ref:
                 stopped, reason, u_ff = k, "diverging", best[2]
             learned = stopped is None
-            records.append(
-                RunRecord(
-                    run=k,
-                    e_max_um=res.e_max_um,
-                    e_rms_um=e_rms,
-                    e_max_measured_um=res.e_max_measured_um,
-                    e_rms_measured_um=res.e_rms_measured_um,
-                    n_saturated=int(res.n_saturated),
-                    learned=learned,
-                )
-            )
+            records.append(RunRecord.of_run(k, res, learned=learned))
             if learned:
                 u_ff = np.clip(rule(res), *u_range)
         self.feedforward_ = u_ff

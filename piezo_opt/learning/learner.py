@@ -478,14 +478,7 @@ def _after_run(state: _SessionState, res: Any, k: int) -> RunRecord:
     """Record run k, update trigger and stopping rule, learn from it if still learning."""
     s = state.settings
     e_rms = res.e_rms_um
-    rec = RunRecord(
-        run=k,
-        e_max_um=res.e_max_um,
-        e_rms_um=e_rms,
-        e_max_measured_um=res.e_max_measured_um,
-        e_rms_measured_um=res.e_rms_measured_um,
-        n_saturated=int(res.n_saturated),
-    )
+    rec = RunRecord.of_run(k, res)
     if e_rms < state.best[0]:
         theta = None if state.theta is None else state.theta.copy()
         state.best = (e_rms, k, theta, state.scaler)
