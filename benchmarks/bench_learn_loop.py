@@ -75,7 +75,12 @@ def main() -> None:
                 stage, traj, design.controller(), learn, work / f"{f:g}Hz", n_runs=args.runs, seed=0
             )
             cli = [r.e_rms_um for r in runs]
-            learner = RunToRunLearner(n_runs=args.runs, seed=0, loop_models=list(loop.plant_models))
+            learner = RunToRunLearner(
+                n_runs=args.runs,
+                seed=0,
+                loop_models=list(loop.plant_models),
+                fresh_noise=False,  # the recorded runs reuse seed 0
+            )
             curve = learner.run(stage, traj, design.controller(), seed=0)
             ref = curve.e_rms_um.tolist()
             results[f"{f:g}"] = {

@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, period_samples
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
+from piezo_opt.learning.periodic import period_samples
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories as tr
 from piezo_opt.studies import generalisation as gen

@@ -17,16 +17,13 @@ import pytest
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import stage_model_set
 from piezo_opt.learning import PeriodicILC, RunToRunLearner, filter_for_trajectory
-from piezo_opt.learning.ilc import (
-    filtered_target,
-    identified_loop_models,
-    period_samples,
-    tile_period,
-)
+from piezo_opt.learning.ilc import filtered_target, identified_loop_models
 from piezo_opt.learning.learner import hidden_candidates
+from piezo_opt.learning.periodic import period_samples, tile_period
 from piezo_opt.models.memory import MemoryRBFNetwork, MemoryTail
 from piezo_opt.plant.protocol import FunctionPlant
 from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.seeding import run_seed
 from piezo_opt.signals import trajectories
 
 
@@ -237,7 +234,11 @@ def test_learning_on_a_base_feedforward_learns_what_it_leaves(stage_loop, sine10
     # run 1 plays the base alone, saturated to the stage's input range
     lo, hi = stage.u_range_v
     alone = simulate(
-        stage, sine100, np.clip(tail.predict(sine100), lo, hi), design.controller(), seed=0
+        stage,
+        sine100,
+        np.clip(tail.predict(sine100), lo, hi),
+        design.controller(),
+        seed=run_seed(0, 1),  # run 1's own noise
     )
     assert e[0] == pytest.approx(alone.e_rms_um, rel=1e-12)
     # measured 2.69 → 1.15 → 0.539 → 0.336 µm (0.125 of run 1; the same on the default and

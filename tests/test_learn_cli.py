@@ -126,7 +126,10 @@ def test_one_step_is_the_in_process_learners_step(files, stage_loop, sine100, tm
     loop = LearningLoop.load(files / "loop.json")
     out, table = tmp_path / "next.json", tmp_path / "next_ff.csv"
     assert _learn(files / "run.csv", files / "loop.json", out, "--table", str(table)) == 0
-    session = RunToRunLearner(n_runs=1, seed=0, loop_models=list(loop.plant_models))
+    # the recorded run's noise (seed 0), on purpose: the in-process run is the recorded one
+    session = RunToRunLearner(
+        n_runs=1, seed=0, loop_models=list(loop.plant_models), fresh_noise=False
+    )
     session.run(stage, sine100, design.controller(), seed=0)
     got = read_feedforward_csv(table)
     assert _rows(table)[0] == [c for c, _ in FEEDFORWARD_COLUMNS]

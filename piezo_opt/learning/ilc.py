@@ -24,11 +24,12 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.closed_loop import TrackingResult, simulate
-from piezo_opt.control.identification import LoopIdentification, identify_loop
+from piezo_opt.control.identification import identify_loop
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter, loop_ps
-from piezo_opt.learning.harmonic import DriftCompensation, HarmonicLearning, HarmonicSettings
-from piezo_opt.plant.protocol import input_range_v, sensor_noise_um
+from piezo_opt.learning.harmonic import HarmonicRule
+from piezo_opt.learning.periodic import period_samples, tile_period
+from piezo_opt.plant.protocol import input_range_v
 from piezo_opt.seeding import run_seed
 
 __all__ = [
@@ -38,53 +39,8 @@ __all__ = [
     "filter_for_trajectory",
     "filtered_target",
     "identified_loop_models",
-    "period_samples",
     "predicted_contraction",
-    "tile_period",
 ]
-
-
-def period_samples(trajectory: Any) -> int:
-    """Return the samples in one period of a periodic trajectory.
-
-    Parameters
-    ----------
-    trajectory : Trajectory
-        A periodic reference (``period_s`` set) sampled at ``fs_hz`` (Hz).
-
-    Returns
-    -------
-    int
-        ``period_s · fs_hz``, at least 4.
-
-    Raises
-    ------
-    ValueError
-        If the trajectory is not periodic, its period is not a whole number of samples
-        (within 1e-6 of a sample), shorter than 4 samples or longer than the record.
-    """
-    period = getattr(trajectory, "period_s", None)
-    if period is None:
-        raise ValueError(
-            "filtered learning needs a periodic reference (period_s set); "
-            f"{getattr(trajectory, 'name', 'the trajectory')!r} is not periodic"
-        )
-    exact = float(period) * float(trajectory.fs_hz)
-    n = round(exact)
-    if not math.isclose(exact, n, rel_tol=0.0, abs_tol=1e-6):
-        raise ValueError(
-            f"the reference's period ({period:g} s at {trajectory.fs_hz:g} Hz) is "
-            f"{exact:.6g} samples, not a whole number: choose a frequency that divides "
-            "the sample rate, or learn over the supercycle of whole samples "
-            "(signals.trajectories.supercycle)"
-        )
-    if n < 4:
-        raise ValueError(f"the reference's period is {n} samples; at least 4 are needed")
-    if n > trajectory.n_samples:
-        raise ValueError(
-            f"the record ({trajectory.n_samples} samples) is shorter than one period ({n})"
-        )
-    return n
 
 
 #: Smallest relative mode-frequency uncertainty (±) the model set of an identified loop covers
@@ -244,27 +200,6 @@ def filtered_target(
     return nxt
 
 
-def tile_period(period_values: np.ndarray, n_samples: int) -> np.ndarray:
-    """Repeat one period over a record so that its last period equals ``period_values``.
-
-    Parameters
-    ----------
-    period_values : numpy.ndarray
-        One period, ``n`` samples.
-    n_samples : int
-        Length of the record.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``n_samples`` values, ``out[j] = period_values[(j − (n_samples − n)) mod n]``.
-    """
-    p = np.asarray(period_values, dtype=float)
-    n = p.size
-    idx = (np.arange(n_samples) - (n_samples - n)) % n
-    return p[idx]
-
-
 class PeriodicILC:
     """Plain periodic ILC of ``u_ff`` with feedback (``ILC+FB``).
 
@@ -280,7 +215,8 @@ class PeriodicILC:
       monitor that refits the loop's mode from the runs when the error grows
       (:class:`~piezo_opt.learning.harmonic.HarmonicLearning`), plus the ramp that cancels the
       scored period's mean error (:class:`~piezo_opt.learning.harmonic.DriftCompensation`),
-      over the loop identified on the plant (or ``loop``);
+      as ``rule`` says (:class:`~piezo_opt.learning.harmonic.HarmonicRule`: over the loop
+      identified on the plant unless it gives one);
     - ``'filter'``: the fixed filter :func:`filtered_target` of ``learning_filter`` or of the
       filter designed over ``loop_models`` (docs/design.md §8).
 
@@ -296,17 +232,9 @@ class PeriodicILC:
     method : {'harmonic', 'filter'}, optional
         The learning rule; default ``'filter'`` when ``learning_filter`` or ``loop_models``
         is given, else ``'harmonic'``.
-    loop : LoopIdentification, optional
-        ``'harmonic'``: the identified loop; default identified on the plant
-        (:func:`~piezo_opt.control.identification.identify_loop` with the mode shift
-        :data:`LEARNING_MODE_SHIFT`).
-    noise_um : float, optional
-        ``'harmonic'``: σ of the sensor noise (µm); default the plant's ``sensor_noise_um``,
-        else the noise the identification measured.
-    harmonic : HarmonicSettings, optional
-        ``'harmonic'``: the rule's settings.
-    drift : bool, default True
-        ``'harmonic'``: learn the ramp of :class:`~piezo_opt.learning.harmonic.DriftCompensation`.
+    rule : HarmonicRule, optional
+        ``'harmonic'``: the loop, σ, settings and ramp of the rule; default
+        ``HarmonicRule()`` (everything from the plant).
     loop_models : sequence of control.LTI, optional
         ``'filter'``: models u (V) → y (µm) of the loop, nominal first; default identified on
         the plant (:func:`identified_loop_models`).
@@ -343,10 +271,7 @@ class PeriodicILC:
         n_runs: int = 10,
         *,
         method: str | None = None,
-        loop: LoopIdentification | None = None,
-        noise_um: float | None = None,
-        harmonic: HarmonicSettings | None = None,
-        drift: bool = True,
+        rule: HarmonicRule | None = None,
         loop_models: Sequence[Any] | None = None,
         learning_filter: LearningFilter | None = None,
         gammas: Sequence[float] = (1.0, 0.5),
@@ -360,10 +285,7 @@ class PeriodicILC:
             given = learning_filter is not None or loop_models is not None
             method = "filter" if given else "harmonic"
         self.method = method
-        self.loop = loop
-        self.noise_um = noise_um
-        self.harmonic = harmonic
-        self.drift = drift
+        self.rule = rule
         self.loop_models = loop_models
         self.learning_filter = learning_filter
         self.gammas = gammas
@@ -465,7 +387,7 @@ class PeriodicILC:
                 margin=float(self.margin),
             )
         else:
-            out.update(self.learning_.report(), drift=bool(self.drift))
+            out.update(self.session_.report())
         return out
 
     def _rule(
@@ -482,36 +404,13 @@ class PeriodicILC:
                 return tile_period(filtered_target(filt, res, u_range_v=u_range), n_rec)
 
             return by_filter
-        n = period_samples(trajectory)
-        loop = (
-            self.loop
-            if self.loop is not None
-            else identify_loop(plant, min_mode_shift=LEARNING_MODE_SHIFT)
-        )
-        sigma = self.noise_um
-        if sigma is None:
-            sigma = sensor_noise_um(plant)
-        if sigma is None or sigma <= 0.0:
-            sigma = float(loop.step.noise_um)
-        learning = HarmonicLearning(
-            loop, feedback, trajectory.fs_hz, n, sigma, settings=self.harmonic
-        )
-        drift = (
-            DriftCompensation(loop.nominal.model(), feedback, n_rec, trajectory.fs_hz, n)
-            if self.drift
-            else None
-        )
-        self.filter_, self.filter_report_, self.learning_ = None, None, learning
-        state = {"ramp": np.zeros(n_rec)}
+        rule = self.rule if self.rule is not None else HarmonicRule()
+        session = rule.start(plant, trajectory, feedback)
+        self.filter_, self.filter_report_, self.learning_ = None, None, session.learning
+        self.session_ = session
 
         def by_harmonic(res: TrackingResult) -> np.ndarray:
-            table = np.asarray(res.u_ff, dtype=float)[-n:] - state["ramp"][-n:]
-            e = np.asarray(res.e_measured, dtype=float)
-            nxt = learning.step(table, e[-n:], res.e_rms_um)
-            nxt = nxt + float(np.mean(np.asarray(res.u_fb, dtype=float)[-n:]))
-            if drift is not None:
-                state["ramp"] = drift.step(e)
-            return tile_period(nxt, n_rec) + state["ramp"]
+            return tile_period(session.next_table(res), n_rec) + session.ramp_v
 
         return by_harmonic
 

@@ -28,14 +28,10 @@ from piezo_opt.blas import single_threaded_blas
 from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter
-from piezo_opt.learning.ilc import (
-    filter_for_trajectory,
-    filtered_target,
-    identified_loop_models,
-    period_samples,
-    tile_period,
-)
+from piezo_opt.learning.harmonic import HarmonicRule, HarmonicSession
+from piezo_opt.learning.ilc import filter_for_trajectory, filtered_target, identified_loop_models
 from piezo_opt.learning.law_evaluators import learn_samples
+from piezo_opt.learning.periodic import period_samples, tile_period
 from piezo_opt.learning.settings import INITS, MODES, TARGETS, LearnerSettings
 from piezo_opt.models.memory import MemoryRBFNetwork, MemoryTail
 from piezo_opt.models.network import RBFNetwork
@@ -43,6 +39,7 @@ from piezo_opt.paper import U_RANGE_V
 from piezo_opt.plant.protocol import input_range_v
 from piezo_opt.rbf.core import rbf_forward, theta_slices, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.seeding import run_seed
 from piezo_opt.training.dataset import Dataset
 from piezo_opt.training.init import initial_theta
 
@@ -123,6 +120,9 @@ class _SessionState:
     hidden_choice: dict[str, Any] | None = None
     base_u: np.ndarray | None = None
     base_features: np.ndarray | None = None
+    session: HarmonicSession | None = None
+    features: np.ndarray | None = None
+    first_rms: float | None = None
 
 
 class RunToRunLearner:
@@ -157,8 +157,8 @@ class RunToRunLearner:
         ``mode``, ``epochs``, ``eta``, ``step_fraction``, ``lam``, ``features``,
         ``trigger_um`` (µm), ``rtol``, ``rise_tol``, ``n_runs``, ``samples_per_run``,
         ``skip_periods``, ``init``, ``network``, ``width_bounds``, ``output_bounds`` (V),
-        ``compress``, ``filter_hz`` (Hz), ``base``, ``seed``. Their meaning and units are
-        documented there.
+        ``compress``, ``filter_hz`` (Hz), ``base``, ``rule``, ``fresh_noise``, ``seed``. Their
+        meaning and units are documented there.
 
     Attributes
     ----------
@@ -168,6 +168,10 @@ class RunToRunLearner:
     feedforward_ : RBFNetwork, MemoryRBFNetwork or None
         What the session's feedforward is: ``network_``, or with ``base`` the
         :class:`~piezo_opt.models.memory.MemoryRBFNetwork` of ``base`` and ``network_``.
+    ramp_v_ : numpy.ndarray or None
+        With the noise-aware target, the ramp over the record the next run adds to
+        ``feedforward_`` (V, :class:`~piezo_opt.learning.harmonic.DriftCompensation`); else
+        None.
     curve_ : LearningCurve
         The learning curve of the last session.
     last_result_ : TrackingResult
@@ -200,6 +204,8 @@ class RunToRunLearner:
         compress: str = "linear",
         filter_hz: float = 1000.0,
         base: MemoryTail | None = None,
+        rule: HarmonicRule | None = None,
+        fresh_noise: bool = True,
         seed: int = 0,
     ) -> None:
         self.n_hidden = n_hidden
@@ -225,6 +231,8 @@ class RunToRunLearner:
         self.compress = compress
         self.filter_hz = filter_hz
         self.base = base
+        self.rule = rule
+        self.fresh_noise = fresh_noise
         self.seed = seed
 
     # -- hyper-parameters -------------------------------------------------------------------
@@ -317,17 +325,25 @@ class RunToRunLearner:
         t_start = time.perf_counter()
         state = _start(s, trajectory)
         if s.target == "filtered":
-            state.filter = _filter(s, plant, trajectory, feedback)
             state.u_range_v = input_range_v(plant)
+            if s.learning_filter is not None or s.loop_models is not None:
+                state.filter = _filter(s, plant, trajectory, feedback)
+            else:
+                if feedback is None:
+                    raise ValueError("target='filtered' needs the feedback the loop closes")
+                rule = s.rule if s.rule is not None else HarmonicRule()
+                state.session = rule.start(plant, trajectory, feedback, seed=s.seed)
         records: list[RunRecord] = []
         for k in range(1, s.n_runs + 1):
-            res = simulate(plant, trajectory, _run_feedforward(state), feedback, seed=seed)
+            noise = run_seed(seed, k) if s.fresh_noise else seed
+            res = simulate(plant, trajectory, _run_feedforward(state), feedback, seed=noise)
             records.append(_after_run(state, res, k))
             self.last_result_ = res
         if state.triggered is None:
             state.reason = "not_triggered"
         self.network_ = _final_network(state)
         self.feedforward_ = _combined(s, self.network_)
+        self.ramp_v_ = None if state.session is None else state.session.ramp_v.copy()
         self.curve_ = LearningCurve(
             runs=tuple(records),
             trajectory=getattr(trajectory, "name", ""),
@@ -423,6 +439,7 @@ def _start(s: LearnerSettings, trajectory: Any) -> _SessionState:
         refit_pending=s.network is not None and s.init == "refit",
         base_u=base_u,
         base_features=None if base_u is None else trajectory.features(),
+        features=trajectory.features(),
     )
 
 
@@ -451,19 +468,28 @@ def _summary(state: _SessionState) -> dict[str, Any]:
     if state.filter is not None:
         settings["filter_gamma"] = float(state.filter.gamma)
         settings["filter_q_cutoff_hz"] = float(state.filter.q_cutoff_hz)
+    if state.session is not None:
+        settings["harmonic"] = state.session.report()
+    if state.settings.fresh_noise:
+        settings["fresh_noise"] = True
     if state.hidden_choice is not None:
         settings["hidden_choice"] = state.hidden_choice
     return settings
 
 
 def _run_feedforward(state: _SessionState) -> Any:
-    """Feedforward of the next run: the network, or ``base`` plus it (V)."""
+    """Feedforward of the next run: the network, or ``base`` plus it, plus the ramp (V)."""
     s = state.settings
     net = None if state.theta is None else _make_network(s, state.theta, state.scaler)
-    if state.base_u is None:
+    ramp = None if state.session is None else state.session.ramp_v
+    if state.base_u is None and (ramp is None or not ramp.any()):
         return net
+    u = np.zeros(state.features.shape[0]) if state.base_u is None else state.base_u
+    if net is not None:
+        u = u + net.predict(state.features)
+    if ramp is not None:
+        u = u + ramp
     lo, hi = state.u_range_v or U_RANGE_V
-    u = state.base_u if net is None else state.base_u + net.predict(state.base_features)
     return np.clip(u, lo, hi)
 
 
@@ -487,7 +513,11 @@ def _after_run(state: _SessionState, res: Any, k: int) -> RunRecord:
     if state.stopped is not None or not state.active:
         return rec
     last = state.last_learned_rms
-    if last is not None and e_rms > (1 + s.rise_tol) * state.best[0]:
+    state.first_rms = e_rms if state.first_rms is None else state.first_rms
+    # the noise-aware target's monitor undoes a run that grew; the guard is for runs worse
+    # than run 1 (the fixed filter's: worse than the best run)
+    ref = state.first_rms if state.session is not None else state.best[0]
+    if last is not None and e_rms > (1 + s.rise_tol) * ref:
         state.stopped, state.reason = k, "diverging"
         state.theta = None if state.best[2] is None else state.best[2].copy()
         state.scaler = state.best[3]
@@ -543,7 +573,7 @@ def _choose_hidden(
     samples) is reduced to that many, one node per phase: the largest network the
     period can tell apart, which carries any table of one period (plain ILC's).
     """
-    filt = state.filter
+    filt = state.filter if state.filter is not None else state.session
     n = filt.n_period
     x_period = state.scaler.transform(res.trajectory.features()[-n:])
     ps = filt.loop_model
@@ -587,8 +617,11 @@ def _dataset(state: _SessionState, res: Any) -> Any:
     """Return the run's learning samples: the filtered target (minus ``base``) or the paper's."""
     s = state.settings
     u_v = None
-    if state.filter is not None:
-        nxt = filtered_target(state.filter, res, u_range_v=state.u_range_v)
+    if state.filter is not None or state.session is not None:
+        if state.filter is not None:
+            nxt = filtered_target(state.filter, res, u_range_v=state.u_range_v)
+        else:
+            nxt = state.session.next_table(res)
         state.last_target = nxt
         u_v = tile_period(nxt, res.u.size)
         if state.base_u is not None:

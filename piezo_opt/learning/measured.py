@@ -337,7 +337,7 @@ def warm_start(
     result : TrackingResult
         A closed-loop run with that network (the next run of the session).
     """
-    first = RunToRunLearner(target="paper", n_runs=1, epochs=epochs, seed=seed)
+    first = RunToRunLearner(target="paper", n_runs=1, epochs=epochs, seed=seed, fresh_noise=False)
     first.run(plant, trajectory, feedback, seed=seed)
     if first.network_ is None:
         raise RuntimeError("the first run did not produce a network")

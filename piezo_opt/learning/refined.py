@@ -21,7 +21,8 @@ import numpy as np
 
 from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.filter import LearningFilter
-from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, period_samples
+from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
+from piezo_opt.learning.periodic import period_samples
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.training.dataset import FEATURE_SOURCES, Dataset, period_phases
 from piezo_opt.validation import positive_int

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.learning.filter import LearningFilter
+from piezo_opt.learning.harmonic import HarmonicRule
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,
@@ -129,6 +130,14 @@ class LearnerSettings:
         A fixed feedforward the network adds to (target 'filtered', no start ``network``):
         every run plays ``base + U_n`` (saturated to the plant's input range) and the network
         learns the target minus ``base`` (docs/design.md §9). Run 1 plays ``base`` alone.
+    rule : HarmonicRule, optional
+        Target 'filtered' without ``loop_models`` or ``learning_filter``: the noise-aware
+        rule's loop, σ, settings and ramp (docs/design.md §8); default ``HarmonicRule()``
+        (the loop identified on the plant). With ``loop_models`` or ``learning_filter`` the
+        fixed filter of :func:`~piezo_opt.learning.ilc.filter_for_trajectory` is the target.
+    fresh_noise : bool, default True
+        Draw each run's sensor noise from :func:`~piezo_opt.seeding.run_seed` of the session's
+        seed and the run; False gives every run the session's seed (release 0.2's protocol).
     seed : int, default 0
         Seed of the initialisation (and of the identified loop models).
 
@@ -162,6 +171,8 @@ class LearnerSettings:
     compress: str = "linear"
     filter_hz: float = 1000.0
     base: MemoryTail | None = None
+    rule: HarmonicRule | None = None
+    fresh_noise: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -302,6 +313,16 @@ def _check_structure(s: LearnerSettings) -> None:
             )
     if s.features not in FEATURES:
         raise ValueError(f"features must be 'reference' or 'output', got {s.features!r}")
+    if s.rule is not None:
+        if not isinstance(s.rule, HarmonicRule):
+            raise TypeError(f"rule must be a HarmonicRule, got {type(s.rule).__name__}")
+        if s.loop_models is not None or s.learning_filter is not None:
+            raise ValueError(
+                "rule (the noise-aware target) and loop_models / learning_filter (the fixed "
+                "filter) are two targets: give one"
+            )
+    if not isinstance(s.fresh_noise, (bool, np.bool_)):
+        raise ValueError(f"fresh_noise must be True or False, got {s.fresh_noise!r}")
     if s.compress not in COMPRESSIONS:
         raise ValueError(f"compress must be one of {COMPRESSIONS}, got {s.compress!r}")
 

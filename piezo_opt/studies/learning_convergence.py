@@ -218,6 +218,7 @@ def learning_convergence(
         network, _ = warm_start(stage, traj, pid, seed=seed)
         for name, settings in CASES.items():
             learner = RunToRunLearner(
+                fresh_noise=False,  # release 0.2's protocol: one noise realisation
                 target="paper",
                 network=network,
                 n_runs=runs,

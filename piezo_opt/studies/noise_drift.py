@@ -24,8 +24,9 @@ from typing import Any
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.identification import identify_loop
-from piezo_opt.learning.harmonic import noise_floor_um
-from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT, PeriodicILC, period_samples
+from piezo_opt.learning.harmonic import HarmonicRule, noise_floor_um
+from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT, PeriodicILC
+from piezo_opt.learning.periodic import period_samples
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.drift import DriftingStage, StageDrift
 from piezo_opt.plant.stage import PiezoStage, StageParams
@@ -154,12 +155,13 @@ def noise_drift_study(
     stage = PiezoStage(base, seed=seed)
     fb = design_for_stage(stage).controller()
     loop = identify_loop(stage, seed=seed, min_mode_shift=LEARNING_MODE_SHIFT)
+    rule = HarmonicRule(loop=loop)
     sigma = stage.params.sensor_noise_um
     rows = []
     for f in freqs_hz:
         traj = _sine(stage.fs, f)
         floor = noise_floor_um(loop.nominal.model(), fb, stage.fs, period_samples(traj), sigma)
-        _, runs, scored = _session(stage, traj, fb, seed, n_runs, loop=loop)
+        _, runs, scored = _session(stage, traj, fb, seed, n_runs, rule=rule)
         models = list(loop.models().values())
         _, _, fixed = _session(stage, traj, fb, seed, n_runs, method="filter", loop_models=models)
         rows.append(NoiseRow(float(f), floor, runs, scored, fixed))
@@ -176,7 +178,7 @@ def noise_drift_study(
         )
     for name, drift, runs_n in drifts:
         plant = DriftingStage(base, drift, seed=seed)
-        ilc, runs, scored = _session(plant, traj, fb, seed, runs_n, loop=loop)
+        ilc, runs, scored = _session(plant, traj, fb, seed, runs_n, rule=rule)
         events = tuple(e.to_dict() for e in ilc.learning_.events)
         cases.append(DriftCase(name, drift, runs, scored, events))
     settings = {

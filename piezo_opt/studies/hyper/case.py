@@ -294,6 +294,7 @@ def hyper_case(bundle: HyperBundle, case: Case) -> list[dict[str, Any]]:
     rows = []
     for alpha in bundle.step_fractions:
         learner = RunToRunLearner(
+            fresh_noise=False,  # release 0.2's protocol: one noise realisation
             target="paper",
             network=net,
             n_runs=s.online_runs,

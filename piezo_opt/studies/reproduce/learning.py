@@ -132,6 +132,7 @@ def online_session(
     base = ctx.memory_network.tail_ if memory and from_offline and target == "filtered" else None
     refit = from_offline and target == "filtered" and base is None
     learner = RunToRunLearner(
+        fresh_noise=False,  # release 0.2's protocol: one noise realisation
         # the paper's learner keeps the offline network's size
         n_hidden=ctx.settings.online_hidden if target == "filtered" else ctx.network.n_hidden,
         target=target,

@@ -171,6 +171,7 @@ def _online_rows(
             filters.append((REJECTED_CONTROLLER, filt.with_gamma(REJECTED_GAMMA)))
         for name, flt in filters:
             learner = RunToRunLearner(
+                fresh_noise=False,  # release 0.2's protocol: one noise realisation
                 target="filtered",
                 learning_filter=flt,
                 network=bundle.network_model(),
@@ -203,6 +204,7 @@ def _paper_row(
     """
     f = 1.0 / traj.period_s
     learner = RunToRunLearner(
+        fresh_noise=False,  # release 0.2's protocol: one noise realisation
         target="paper",
         network=bundle.network_model(),
         n_runs=config.online_runs,
