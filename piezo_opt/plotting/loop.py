@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from typing import Any
 
 import control
 import matplotlib
@@ -68,12 +69,7 @@ def plot_loop(
         Figure with four axes: |L| [dB], ∠L [deg], |S| [dB], |T| [dB] versus frequency [Hz].
 
     """
-    if isinstance(design_or_gains, FeedbackDesign):
-        gains = design_or_gains.gains
-    else:
-        gains = design_or_gains
-    if not isinstance(gains, PIDGains):
-        raise TypeError("design_or_gains must be a FeedbackDesign or PIDGains")
+    gains = _gains_of(design_or_gains)
     if isinstance(models, (control.TransferFunction, control.StateSpace)):
         models = [models]
     models = list(models)
@@ -81,38 +77,92 @@ def plot_loop(
         labels = [f"model {i}" for i in range(len(models))]
     if len(labels) != len(models):
         raise ValueError("labels must have one entry per model")
-    ts = gains.ts_s
     omega = frequency_grid(gains.fs_hz, n_freq, 1.0)
     f_hz = omega / (2.0 * np.pi)
     C = controller_tf(gains)
 
     fig = Figure(figsize=(11.0, 7.5), layout="constrained")
     ax = fig.subplots(2, 2, sharex=True)
-    (ax_lm, ax_s), (ax_lp, ax_t) = ax
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key().get("color", ["C0"])
     # a large model set: the nominal (first) model in colour, the others as one grey family
     many = len(models) > _MAX_LEGEND_MODELS
     for i, (model, label) in enumerate(zip(models, labels, strict=True)):
-        check_model(model, ts)
+        check_model(model, gains.ts_s)
         if many and i > 0:
             style = {"color": "0.6", "lw": 0.6, "alpha": 0.6}
             label = f"{len(models) - 1} other models of the set" if i == 1 else "_nolegend_"
         else:
             style = {"color": colors[i % len(colors)], "lw": 1.5}
-        L = control.series(C, model)
-        lr = freqresp(L, omega)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_r = 1.0 / (1.0 + lr)
-            t_r = lr / (1.0 + lr)
-            ax_lm.semilogx(f_hz, 20.0 * np.log10(np.abs(lr)), label=label, **style)
-            ax_lp.semilogx(f_hz, np.degrees(np.unwrap(np.angle(lr))), label=label, **style)
-            ax_s.semilogx(f_hz, 20.0 * np.log10(np.abs(s_r)), label=label, **style)
-            ax_t.semilogx(f_hz, 20.0 * np.log10(np.abs(t_r)), label=label, **style)
-        if many and i > 0:
-            continue
-        bw_hz = bandwidth_from_grid(np.abs(t_r), f_hz)
-        ax_t.axvline(bw_hz, color=style["color"], ls=":", lw=1.0)
-        ax_t.plot([bw_hz], [-3.0], "o", color=style["color"], ms=4)
+        lr = _loop_response(control.series(C, model), omega)
+        _plot_model(ax, f_hz, lr, label, style, mark_bandwidth=not (many and i > 0))
+    _decorate(ax, f_hz, ms_max_db)
+    if path is not None:
+        save_figure(fig, path)
+    return fig
+
+
+def _gains_of(design_or_gains: FeedbackDesign | PIDGains) -> PIDGains:
+    """Return the controller of a design (or the gains themselves); TypeError otherwise."""
+    if isinstance(design_or_gains, FeedbackDesign):
+        gains = design_or_gains.gains
+    else:
+        gains = design_or_gains
+    if not isinstance(gains, PIDGains):
+        raise TypeError("design_or_gains must be a FeedbackDesign or PIDGains")
+    return gains
+
+
+def _loop_response(
+    loop: control.TransferFunction | control.StateSpace, omega: np.ndarray
+) -> np.ndarray:
+    """Return the response of ``L = C·G`` on ``omega`` [rad/s]: one batched solve for all points.
+
+    The same operations as python-control's per-frequency evaluation of a state-space model
+    (``C (zI − A)⁻¹ B + D`` at ``z = e^{jωT}``), stacked into one call of
+    :func:`numpy.linalg.solve`; transfer functions, models with fewer than two states and a
+    pole on the grid (a singular ``zI − A``) go through :func:`freqresp`.
+    """
+    if not isinstance(loop, control.StateSpace) or loop.nstates < 2:
+        return freqresp(loop, omega)
+    a, b, c, d = (np.asarray(m, dtype=float) for m in (loop.A, loop.B, loop.C, loop.D))
+    z = np.exp(1j * omega * loop.dt)
+    n = a.shape[0]
+    lhs = z[:, None, None] * np.eye(n)[None] - a[None]
+    try:
+        x = np.linalg.solve(lhs, np.broadcast_to(b, (z.size, n, b.shape[1])))
+    except np.linalg.LinAlgError:
+        return freqresp(loop, omega)
+    return (c @ x + d)[:, 0, 0]
+
+
+def _plot_model(
+    ax: np.ndarray,
+    f_hz: np.ndarray,
+    lr: np.ndarray,
+    label: str,
+    style: dict[str, Any],
+    *,
+    mark_bandwidth: bool,
+) -> None:
+    """Draw one model's |L|, ∠L, |S|, |T| (and, if asked, its −3 dB bandwidth mark)."""
+    (ax_lm, ax_s), (ax_lp, ax_t) = ax
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_r = 1.0 / (1.0 + lr)
+        t_r = lr / (1.0 + lr)
+        ax_lm.semilogx(f_hz, 20.0 * np.log10(np.abs(lr)), label=label, **style)
+        ax_lp.semilogx(f_hz, np.degrees(np.unwrap(np.angle(lr))), label=label, **style)
+        ax_s.semilogx(f_hz, 20.0 * np.log10(np.abs(s_r)), label=label, **style)
+        ax_t.semilogx(f_hz, 20.0 * np.log10(np.abs(t_r)), label=label, **style)
+    if not mark_bandwidth:
+        return
+    bw_hz = bandwidth_from_grid(np.abs(t_r), f_hz)
+    ax_t.axvline(bw_hz, color=style["color"], ls=":", lw=1.0)
+    ax_t.plot([bw_hz], [-3.0], "o", color=style["color"], ms=4)
+
+
+def _decorate(ax: np.ndarray, f_hz: np.ndarray, ms_max_db: float) -> None:
+    """Draw the reference lines, labels, limits, grids and legends of the four axes."""
+    (ax_lm, ax_s), (ax_lp, ax_t) = ax
     ax_lm.axhline(0.0, color="k", lw=0.8)
     ax_lp.axhline(-180.0, color="k", lw=0.8)
     ax_s.axhline(ms_max_db, color="r", ls="--", lw=1.0, label=f"Ms limit {ms_max_db:g} dB")
@@ -127,6 +177,3 @@ def plot_loop(
         a.grid(True, which="both", alpha=0.3)
         a.legend(fontsize="small")
         a.set_xlim(f_hz[0], f_hz[-1])
-    if path is not None:
-        save_figure(fig, path)
-    return fig
