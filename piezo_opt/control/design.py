@@ -7,10 +7,8 @@ for a black-box plant is :mod:`piezo_opt.control.loop_design`.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Any
 
 import control
@@ -18,6 +16,11 @@ import numpy as np
 import scipy.optimize
 
 from piezo_opt.compiled import memoize
+from piezo_opt.control.feedback_design import (
+    FEEDBACK_DESIGN_KIND,
+    VARIATION_STRUCTURES,
+    FeedbackDesign,
+)
 from piezo_opt.control.frequency import (
     bandwidth_from_grid,
     check_model,
@@ -27,14 +30,12 @@ from piezo_opt.control.frequency import (
     frequency_grid,
 )
 from piezo_opt.control.loop import LoopReport, analyse_loop
-from piezo_opt.control.pid import STRUCTURES, DiscretePID, PIDGains, controller_tf
+from piezo_opt.control.pid import STRUCTURES, PIDGains, controller_tf
 from piezo_opt.control.robust import analysis_grid, loop_figures, ss_freqresp, variation_model_set
 from piezo_opt.control.shaping import MarginLimits, gain_limit, optimise_shape
 from piezo_opt.control.structures import design_robust
-from piezo_opt.io import json_ready, load_json, write_json
 from piezo_opt.plant.stage import PiezoStage, StageParams
 from piezo_opt.plant.variation import StageVariation
-from piezo_opt.validation import check_fields, check_number
 
 __all__ = [
     "FEEDBACK_DESIGN_KIND",
@@ -46,166 +47,8 @@ __all__ = [
     "design_pid",
 ]
 
-#: ``kind`` of a saved :class:`FeedbackDesign` file.
-FEEDBACK_DESIGN_KIND = "feedback_design"
-
-
-# --------------------------------------------------------------------------------------------
-# design
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FeedbackDesign:
-    """Result of :func:`design_pid` or :func:`design_over_variation`: gains and figures.
-
-    The figures are python-control's (:func:`analyse_loop`).
-
-    Attributes
-    ----------
-    gains : PIDGains
-        Designed controller.
-    structure : str
-        Structure name (one of :data:`STRUCTURES` for :func:`design_pid`, of
-        :data:`VARIATION_STRUCTURES` for :func:`design_over_variation`).
-    bandwidth_hz, gain_margin_db, phase_margin_deg, sensitivity_peak_db, crossover_hz : float
-        Figures on the nominal model (first model) [Hz, dB, deg, dB, Hz].
-    worst_bandwidth_hz, worst_gain_margin_db, worst_phase_margin_deg : float
-        Worst case (minimum) over all models [Hz, dB, deg].
-    worst_sensitivity_peak_db : float
-        Worst case (maximum) |S| peak over all models [dB].
-    stable : bool
-        Closed loop stable on every model.
-    reports : tuple of LoopReport
-        Per-model reports: for :func:`design_pid` in the order of the models passed, for
-        :func:`design_over_variation` the nominal model and the set's binding models.
-
-    """
-
-    gains: PIDGains
-    structure: str
-    bandwidth_hz: float
-    gain_margin_db: float
-    phase_margin_deg: float
-    sensitivity_peak_db: float
-    crossover_hz: float
-    worst_bandwidth_hz: float
-    worst_gain_margin_db: float
-    worst_phase_margin_deg: float
-    worst_sensitivity_peak_db: float
-    stable: bool
-    reports: tuple[LoopReport, ...]
-
-    def to_dict(self) -> dict[str, Any]:
-        """Return a JSON-ready dictionary (plain floats; non-finite numbers become ``None``)."""
-        out: dict[str, Any] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "gains":
-                out[f.name] = value.to_dict()
-            elif f.name == "reports":
-                out[f.name] = [r.to_dict() for r in value]
-            else:
-                out[f.name] = json_ready(value)
-        return out
-
-    @classmethod
-    def from_reports(
-        cls, gains: PIDGains, structure: str, reports: tuple[LoopReport, ...]
-    ) -> FeedbackDesign:
-        """Assemble a design from its python-control reports (nominal model first).
-
-        The figures are the nominal report's; the ``worst_*`` figures are the minimum (the
-        |S| peak: the maximum) over all reports; ``stable`` says whether every loop is.
-        """
-        nominal = reports[0]
-        return cls(
-            gains=gains,
-            structure=structure,
-            bandwidth_hz=nominal.bandwidth_hz,
-            gain_margin_db=nominal.gain_margin_db,
-            phase_margin_deg=nominal.phase_margin_deg,
-            sensitivity_peak_db=nominal.sensitivity_peak_db,
-            crossover_hz=nominal.crossover_hz,
-            worst_bandwidth_hz=min(r.bandwidth_hz for r in reports),
-            worst_gain_margin_db=min(r.gain_margin_db for r in reports),
-            worst_phase_margin_deg=min(r.phase_margin_deg for r in reports),
-            worst_sensitivity_peak_db=max(r.sensitivity_peak_db for r in reports),
-            stable=all(r.stable for r in reports),
-            reports=reports,
-        )
-
-    def controller(self, *, anti_windup: bool = True) -> DiscretePID:
-        """Return a new :class:`DiscretePID` with the designed gains."""
-        return DiscretePID(self.gains, anti_windup=anti_windup)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> FeedbackDesign:
-        """Rebuild a design from :meth:`to_dict` output.
-
-        Every field must be present (and no other): ``gains`` as for
-        :meth:`PIDGains.from_dict`, ``structure`` one of :data:`STRUCTURES` or
-        :data:`VARIATION_STRUCTURES`, the figures
-        finite numbers or ``None`` (a non-finite figure, loaded as NaN), ``stable`` a boolean
-        and ``reports`` a non-empty list of :meth:`LoopReport.from_dict` dictionaries.
-
-        Raises
-        ------
-        ValueError
-            Naming the missing, unknown or invalid field.
-
-        """
-        names = [f.name for f in fields(cls)]
-        check_fields("FeedbackDesign", data, names)
-        values: dict[str, Any] = {"gains": PIDGains.from_dict(data["gains"])}
-        known = dict.fromkeys(STRUCTURES + VARIATION_STRUCTURES)
-        if data["structure"] not in known:
-            raise ValueError(
-                f"FeedbackDesign.structure must be one of {', '.join(known)}, "
-                f"got {data['structure']!r}"
-            )
-        values["structure"] = data["structure"]
-        if not isinstance(data["stable"], bool):
-            raise ValueError(f"FeedbackDesign.stable must be true or false, got {data['stable']!r}")
-        values["stable"] = data["stable"]
-        reports = data["reports"]
-        if not isinstance(reports, list) or not reports:
-            raise ValueError(f"FeedbackDesign.reports must be a non-empty list, got {reports!r}")
-        values["reports"] = tuple(LoopReport.from_dict(r) for r in reports)
-        for name in names:
-            if name not in values:
-                number = check_number("FeedbackDesign", name, data[name], optional=True)
-                values[name] = math.nan if number is None else number
-        return cls(**values)
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the design as JSON (kind ``'feedback_design'``, schema version), atomically."""
-        return write_json(path, self.to_dict(), kind=FEEDBACK_DESIGN_KIND)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> FeedbackDesign:
-        """Read a design written by :meth:`save` (or ``piezo-opt design-pid``).
-
-        Raises
-        ------
-        ValueError
-            If the file is not JSON, has another schema version or kind, or an invalid or
-            missing field; the message names the file and the problem.
-        OSError
-            If the file cannot be read.
-
-        """
-
-        def build(data: dict[str, Any]) -> FeedbackDesign:
-            data.pop("schema_version")
-            data.pop("kind")
-            return cls.from_dict(data)
-
-        return load_json(
-            path,
-            FEEDBACK_DESIGN_KIND,
-            build,
-            what="a feedback design",
-            writer="`piezo-opt design-pid`",
-        )
+# FEEDBACK_DESIGN_KIND, VARIATION_STRUCTURES and FeedbackDesign live in
+# piezo_opt.control.feedback_design and stay importable from here.
 
 
 def _find_resonance_hz(model: Any, omega: np.ndarray) -> float:
@@ -395,6 +238,44 @@ def design_pid(
         If no gains satisfy the constraints on all models.
 
     """
+    models, ts = _pid_models(models, fs_hz)
+    fs_hz = float(fs_hz)
+    _check_pid_limits(structure, gm_min_db, pm_min_deg, ms_max_db, min_bandwidth_hz)
+    omega = frequency_grid(fs_hz, int(n_freq), float(f_min_hz))
+    shape = _shape_space(
+        models[0],
+        omega,
+        fs_hz,
+        structure,
+        notch_hz=notch_hz,
+        notch_width=notch_width,
+        notch_depth_db=notch_depth_db,
+        lowpass_hz=lowpass_hz,
+        lowpass_order=lowpass_order,
+        pi_zero_min_ratio=pi_zero_min_ratio,
+        u_min_v=u_min_v,
+        u_max_v=u_max_v,
+    )
+    g_resp = np.stack(
+        [np.append(freqresp(m, omega), eval_at(m, math.pi * fs_hz, ts)) for m in models]
+    )
+    if not np.all(np.isfinite(g_resp)):
+        raise ValueError("model frequency response is not finite on the grid (pole on |z| = 1?)")
+    limits = (gm_min_db, pm_min_deg, ms_max_db)
+    prob, theta = _best_shape(g_resp, omega, fs_hz, limits, shape, float(pi_zero_min_ratio))
+    gains, reports = _verified_gains(prob, theta, models, limits)
+    nominal = reports[0]
+    if nominal.bandwidth_hz < min_bandwidth_hz:
+        raise RuntimeError(
+            f"design_pid: constraints infeasible for min_bandwidth_hz={min_bandwidth_hz} Hz: "
+            f"the best design meeting GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg and "
+            f"Ms <= {ms_max_db} dB on all models reaches only {nominal.bandwidth_hz:.3g} Hz"
+        )
+    return FeedbackDesign.from_reports(gains, structure, reports)
+
+
+def _pid_models(models: Any, fs_hz: float) -> tuple[list[Any], float]:
+    """Return the models of :func:`design_pid` as a checked list and the sample period [s]."""
     if isinstance(models, (control.TransferFunction, control.StateSpace)):
         models = [models]
     models = list(models)
@@ -406,6 +287,17 @@ def design_pid(
     ts = 1.0 / fs_hz
     for m in models:
         check_model(m, ts)
+    return models, ts
+
+
+def _check_pid_limits(
+    structure: str,
+    gm_min_db: float,
+    pm_min_deg: float,
+    ms_max_db: float,
+    min_bandwidth_hz: float,
+) -> None:
+    """Check the structure and the margin limits of :func:`design_pid` (ValueError)."""
     if structure not in STRUCTURES:
         raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
     for name, val in (
@@ -428,10 +320,39 @@ def design_pid(
             f"ms_max_db must be > 0 dB (|S| <= 1 everywhere is impossible), got {ms_max_db!r}"
         )
 
-    omega = frequency_grid(fs_hz, int(n_freq), float(f_min_hz))
+
+@dataclass(frozen=True)
+class _ShapeSpace:
+    """The fixed settings, start grids and bounds of the shape search of :func:`design_pid`."""
+
+    base: dict[str, Any]
+    grids: dict[str, np.ndarray]
+    bounds: dict[str, tuple[float, float]]
+    tune_lowpass: bool
+
+
+def _shape_space(
+    nominal: Any,
+    omega: np.ndarray,
+    fs_hz: float,
+    structure: str,
+    *,
+    notch_hz: float | None,
+    notch_width: float | None,
+    notch_depth_db: float | None,
+    lowpass_hz: float | str | None,
+    lowpass_order: int,
+    pi_zero_min_ratio: float,
+    u_min_v: float,
+    u_max_v: float,
+) -> _ShapeSpace:
+    """Return the shape variables of ``structure``: fixed settings, grids and bounds.
+
+    The notch frequency defaults to the resonance of the ``nominal`` model on ``omega``
+    [rad/s]; the fixed settings are checked by building :class:`PIDGains` from them.
+    """
     with_notch = structure.endswith("notch")
     with_d = structure.startswith("pid")
-
     if not (math.isfinite(float(pi_zero_min_ratio)) and pi_zero_min_ratio >= 0.0):
         raise ValueError(f"pi_zero_min_ratio must be finite and >= 0, got {pi_zero_min_ratio!r}")
     tune_lowpass = isinstance(lowpass_hz, str)
@@ -446,51 +367,74 @@ def design_pid(
             base["lowpass_hz"] = lowpass_hz
     # shape variables and their grids / bounds
     nyq = 0.5 * fs_hz
+    top = math.log10(0.45 * nyq)
     n_fi = 13 if with_d else 25
-    grids: dict[str, np.ndarray] = {"log_fi": np.linspace(0.0, math.log10(0.45 * nyq), n_fi)}
-    bounds: dict[str, tuple[float, float]] = {"log_fi": (-1.0, math.log10(0.45 * nyq))}
+    grids: dict[str, np.ndarray] = {"log_fi": np.linspace(0.0, top, n_fi)}
+    bounds: dict[str, tuple[float, float]] = {"log_fi": (-1.0, top)}
     if with_notch:
         if notch_hz is None:
-            notch_hz = _find_resonance_hz(models[0], omega)
+            notch_hz = _find_resonance_hz(nominal, omega)
         base["notch_hz"] = float(notch_hz)
-        if notch_width is None:
-            grids["log_zp"] = np.linspace(-1.5, 0.3, 7)
-            bounds["log_zp"] = (-2.0, 0.3)
-        else:
-            base["notch_width"] = float(notch_width)
-        if notch_depth_db is None:
-            grids["notch_depth_db"] = np.array([10.0, 20.0, 35.0, 60.0])
-            bounds["notch_depth_db"] = (0.0, 60.0)
-        else:
-            base["notch_depth_db"] = float(notch_depth_db)
+        _notch_shape(base, grids, bounds, notch_width, notch_depth_db)
     if with_d:
-        grids["log_fd"] = np.linspace(1.0, math.log10(0.45 * nyq), 8)
-        bounds["log_fd"] = (0.5, math.log10(0.45 * nyq))
+        grids["log_fd"] = np.linspace(1.0, top, 8)
+        bounds["log_fd"] = (0.5, top)
     # validate the fixed settings early (clear field names)
     PIDGains(kp=0.0, ki=1.0, fs_hz=fs_hz, **base)
     if tune_lowpass:
-        grids["log_flp"] = np.linspace(math.log10(50.0), math.log10(0.45 * nyq), 8)
-        bounds["log_flp"] = (1.0, math.log10(0.45 * nyq))
+        grids["log_flp"] = np.linspace(math.log10(50.0), top, 8)
+        bounds["log_flp"] = (1.0, top)
+    return _ShapeSpace(base, grids, bounds, tune_lowpass)
 
-    g_resp = np.stack(
-        [np.append(freqresp(m, omega), eval_at(m, math.pi * fs_hz, ts)) for m in models]
-    )
-    if not np.all(np.isfinite(g_resp)):
-        raise ValueError("model frequency response is not finite on the grid (pole on |z| = 1?)")
+
+def _notch_shape(
+    base: dict[str, Any],
+    grids: dict[str, np.ndarray],
+    bounds: dict[str, tuple[float, float]],
+    notch_width: float | None,
+    notch_depth_db: float | None,
+) -> None:
+    """Add the notch width and depth to the fixed settings (if given) or the search (if not)."""
+    if notch_width is None:
+        grids["log_zp"] = np.linspace(-1.5, 0.3, 7)
+        bounds["log_zp"] = (-2.0, 0.3)
+    else:
+        base["notch_width"] = float(notch_width)
+    if notch_depth_db is None:
+        grids["notch_depth_db"] = np.array([10.0, 20.0, 35.0, 60.0])
+        bounds["notch_depth_db"] = (0.0, 60.0)
+    else:
+        base["notch_depth_db"] = float(notch_depth_db)
+
+
+def _best_shape(
+    g_resp: np.ndarray,
+    omega: np.ndarray,
+    fs_hz: float,
+    limits: tuple[float, float, float],
+    shape: _ShapeSpace,
+    pi_zero_min_ratio: float,
+) -> tuple[_Problem, np.ndarray]:
+    """Search the shape of the highest nominal bandwidth under ``limits`` (GM dB, PM deg, Ms dB).
+
+    With a tuned low-pass the design without low-pass is searched as well; the better one
+    is returned with its problem. RuntimeError if no shape meets the limits.
+    """
+    gm_min_db, pm_min_deg, ms_max_db = limits
     margin_lim = MarginLimits(
         ms=10.0 ** ((ms_max_db - 0.02) / 20.0),
         pm_rad=math.radians(pm_min_deg + 0.2),
         gm=10.0 ** (-(gm_min_db + 0.05) / 20.0),
     )
-    variable_sets = [list(grids)]
-    if tune_lowpass:  # also try the design without low-pass
-        variable_sets.append([v for v in grids if v != "log_flp"])
+    variable_sets = [list(shape.grids)]
+    if shape.tune_lowpass:  # also try the design without low-pass
+        variable_sets.append([v for v in shape.grids if v != "log_flp"])
     best: tuple[float, _Problem | None, np.ndarray | None] = (0.0, None, None)
     for variables in variable_sets:
         prob = _Problem(
-            g_resp, omega, fs_hz, margin_lim, dict(base), variables, float(pi_zero_min_ratio)
+            g_resp, omega, fs_hz, margin_lim, dict(shape.base), variables, pi_zero_min_ratio
         )
-        theta, bw = optimise_shape(prob, grids, bounds)
+        theta, bw = optimise_shape(prob, shape.grids, shape.bounds)
         if bw > best[0]:
             best = (bw, prob, theta)
     best_bw, prob_opt, best_theta = best
@@ -499,12 +443,24 @@ def design_pid(
             "design_pid: no gains satisfy the constraints on all models "
             f"(GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB)"
         )
-    prob = prob_opt
-    _, scale = prob.evaluate(best_theta)
+    return prob_opt, best_theta
 
-    # verification with python-control; back off the scale if needed
+
+def _verified_gains(
+    prob: _Problem,
+    theta: np.ndarray,
+    models: Sequence[Any],
+    limits: tuple[float, float, float],
+) -> tuple[PIDGains, tuple[LoopReport, ...]]:
+    """Check the gains of shape ``theta`` with python-control, backing off the scale by 1 %.
+
+    Returns the gains and the reports of every model once all meet ``limits`` (GM dB,
+    PM deg, Ms dB) and are stable; RuntimeError after 40 steps.
+    """
+    gm_min_db, pm_min_deg, ms_max_db = limits
+    _, scale = prob.evaluate(theta)
     for _ in range(40):
-        gains = prob.gains_for(best_theta, scale)
+        gains = prob.gains_for(theta, scale)
         reports = tuple(analyse_loop(m, gains) for m in models)
         ok = all(
             r.stable
@@ -514,21 +470,12 @@ def design_pid(
             for r in reports
         )
         if ok:
-            break
+            return gains, reports
         scale *= 0.99
-    else:
-        raise RuntimeError(
-            "design_pid: could not verify a design meeting the constraints on all models "
-            f"(GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB, stable)"
-        )
-    nominal = reports[0]
-    if nominal.bandwidth_hz < min_bandwidth_hz:
-        raise RuntimeError(
-            f"design_pid: constraints infeasible for min_bandwidth_hz={min_bandwidth_hz} Hz: "
-            f"the best design meeting GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg and "
-            f"Ms <= {ms_max_db} dB on all models reaches only {nominal.bandwidth_hz:.3g} Hz"
-        )
-    return FeedbackDesign.from_reports(gains, structure, reports)
+    raise RuntimeError(
+        "design_pid: could not verify a design meeting the constraints on all models "
+        f"(GM >= {gm_min_db} dB, PM >= {pm_min_deg} deg, Ms <= {ms_max_db} dB, stable)"
+    )
 
 
 def design_for_stage(stage: PiezoStage, *, robust: bool = True, **kwargs: Any) -> FeedbackDesign:
@@ -592,9 +539,6 @@ def stage_model_set(stage: PiezoStage, *, robust: bool = True) -> dict[str, Any]
 #: Default structure of :func:`design_over_variation` (PI + moderate notch + 2nd-order
 #: low-pass, see :mod:`piezo_opt.control.structures`).
 STAGE_STRUCTURE = "pi_notch_lowpass"
-
-#: Structures :func:`design_over_variation` accepts (those without a parallel damping loop).
-VARIATION_STRUCTURES: tuple[str, ...] = ("i", "pi", "pi_lowpass", "pi_notch", "pi_notch_lowpass")
 
 # Start points of the shape search of the default design (one notch shape; the refinement
 # moves it): the full grids of design_robust reach the same loop within 1 % in bandwidth

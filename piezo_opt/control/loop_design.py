@@ -334,7 +334,7 @@ def design_black_box(
     t0 = time.perf_counter()
     idf = identify_loop(plant, seed=seed, min_mode_shift=min_mode_shift)
     fs = plant.fs
-    lo, hi = input_range_v(plant)
+    u_range = input_range_v(plant)
     models = idf.models()
     model_list = list(models.values())
     nom = idf.nominal
@@ -342,41 +342,120 @@ def design_black_box(
     band = _band_guess_hz(model_list[0], fs)
     if structures is None:
         structures = ["i", "pi", "pi_lowpass"] + (["pi_notch"] if nom.modes else [])
+    f_ref, f_min = _reference_band(plant, idf, reference_freqs_hz)
+    ladder = relaxation_ladder(gm_min_db, pm_min_deg, ms_max_db)
+    if not relax:
+        ladder = ladder[:1]
+    search = _StructureSearch(model_list, fs, list(structures), u_range, mode_hz, band, f_min)
+    choice = _climb_ladder(search, ladder, f_ref, nom.describe())
+    t_design = time.perf_counter() - t0
+    reason, warnings = _choice_text(choice, len(ladder) - 1, len(models))
+    check, measured, t_check = _check_on_plant(plant, idf, choice, seed, bandwidth_tolerance)
+    return BlackBoxDesign(
+        design=choice.design,
+        structure=choice.structure,
+        reason=reason,
+        candidates=choice.candidates,
+        identification=idf,
+        models=models,
+        model_check=check,
+        measured_bandwidth_hz=measured,
+        design_time_s=t_design - idf.plant_time_s,
+        plant_time_s=idf.plant_time_s,
+        check_time_s=t_check,
+        margin_limits=choice.limits,
+        relaxation_step=choice.step,
+        warnings=warnings,
+    )
+
+
+def _reference_band(
+    plant: Plant, idf: LoopIdentification, reference_freqs_hz: Sequence[float] | None
+) -> tuple[float, float]:
+    """Return the lowest reference frequency (0 without references) and the grid start (Hz)."""
     refs = reference_freqs_hz
     if refs is None:
         refs = getattr(plant, "reference_freqs_hz", None)
     f_ref = min(refs) if refs else 0.0
     f_min = 0.5 if not refs else min(0.5, 0.2 * f_ref)
     f_min = min(f_min, 0.5 * float(idf.responses[0].f_hz[0]))
-    ladder = relaxation_ladder(gm_min_db, pm_min_deg, ms_max_db)
-    if not relax:
-        ladder = ladder[:1]
-    history: list[str] = []  # why each step before the chosen one failed
-    best: tuple[float, str, tuple[float, float, float], FeedbackDesign] | None = None
-    for limits in ladder:
+    return f_ref, f_min
+
+
+@dataclass(frozen=True)
+class _StructureSearch:
+    """What every step of the margin ladder designs the candidate structures over."""
+
+    models: list[control.StateSpace]
+    fs: float
+    structures: list[str]
+    u_range: tuple[float, float]
+    mode_hz: float | None
+    band_hz: float
+    f_min_hz: float
+
+    def candidates(
+        self, limits: tuple[float, float, float]
+    ) -> tuple[dict[str, float | str], dict[str, RobustDesign]]:
+        """Design every structure under ``limits``: bandwidths (or failures) and designs."""
         candidates: dict[str, float | str] = {}
         designs: dict[str, RobustDesign] = {}
-        for st in structures:
+        for st in self.structures:
             try:
-                d = design_robust(st, model_list, fs, gm_min_db=limits[0], pm_min_deg=limits[1],
-                                  ms_max_db=limits[2], mode_hz=mode_hz, band_hz=band,
-                                  f_min_hz=f_min)  # fmt: skip
+                d = design_robust(st, self.models, self.fs, gm_min_db=limits[0],
+                                  pm_min_deg=limits[1], ms_max_db=limits[2],
+                                  mode_hz=self.mode_hz, band_hz=self.band_hz,
+                                  f_min_hz=self.f_min_hz)  # fmt: skip
             except (RuntimeError, ValueError) as exc:
                 candidates[st] = f"failed: {exc}"
                 continue
             candidates[st] = d.bandwidth_hz
             designs[st] = d
+        return candidates, designs
+
+
+@dataclass(frozen=True)
+class _Choice:
+    """The step of the margin ladder used and the structure chosen there."""
+
+    limits: tuple[float, float, float]
+    step: int
+    structure: str
+    design: FeedbackDesign
+    candidates: dict[str, float | str]
+    history: tuple[str, ...]  # why each step before this one failed
+
+
+def _climb_ladder(
+    search: _StructureSearch,
+    ladder: list[tuple[float, float, float]],
+    f_ref: float,
+    model_text: str,
+) -> _Choice:
+    """Try the margin steps in turn; return the first whose loop reaches ``f_ref`` (Hz).
+
+    At each step the highest nominal bandwidth wins (a simpler structure within 5 % of it
+    is preferred) and is verified on every model. RuntimeError (naming the best loop) when
+    no step works.
+    """
+    lo, hi = search.u_range
+    history: list[str] = []
+    best: tuple[float, str, tuple[float, float, float], FeedbackDesign] | None = None
+    for limits in ladder:
+        candidates, designs = search.candidates(limits)
         if not designs:
             history.append(f"{_limits_text(limits)}: no structure meets them")
             continue
         best_bw = max(d.bandwidth_hz for d in designs.values())
         chosen = next(
-            s for s in structures if s in designs and designs[s].bandwidth_hz >= 0.95 * best_bw
+            s
+            for s in search.structures
+            if s in designs and designs[s].bandwidth_hz >= 0.95 * best_bw
         )
         robust = designs[chosen]
         robust = replace(robust, gains=replace(robust.gains, u_min_v=lo, u_max_v=hi))
         try:
-            design = _feedback_design(robust, model_list, limits)
+            design = _feedback_design(robust, search.models, limits)
         except RuntimeError as exc:
             history.append(f"{_limits_text(limits)}: {exc}")
             continue
@@ -389,75 +468,91 @@ def design_black_box(
                 f"frequency {f_ref:g} Hz"
             )
             continue
-        break
-    else:
-        tried = "; ".join(history)
-        if best is None:
-            raise RuntimeError(
-                f"no loop structure meets the margins on the identified models "
-                f"({nom.describe()}) at any step down to the floor "
-                f"{_limits_text(ladder[-1])}: {tried}"
-            )
-        bw, st_best, lim_best, d_best = best
-        raise RuntimeError(
-            f"no loop meets the margins with a bandwidth above the lowest reference frequency "
-            f"at any step down to the floor {_limits_text(ladder[-1])} on the identified models "
-            f"({nom.describe()}): the best loop ({st_best}, {bw:.3g} Hz under "
-            f"{_limits_text(lim_best)}, reaching GM {d_best.worst_gain_margin_db:.3g} dB, "
-            f"PM {d_best.worst_phase_margin_deg:.3g} deg, "
-            f"Ms {d_best.worst_sensitivity_peak_db:.3g} dB) is slower than the lowest "
-            f"reference frequency {f_ref:g} Hz"
+        step = ladder.index(limits)
+        return _Choice(limits, step, chosen, design, candidates, tuple(history))
+    raise _ladder_failure(best, history, ladder, f_ref, model_text)
+
+
+def _ladder_failure(
+    best: tuple[float, str, tuple[float, float, float], FeedbackDesign] | None,
+    history: list[str],
+    ladder: list[tuple[float, float, float]],
+    f_ref: float,
+    model_text: str,
+) -> RuntimeError:
+    """Return the error saying why no step of the ladder gave a loop (and the best one)."""
+    tried = "; ".join(history)
+    if best is None:
+        return RuntimeError(
+            f"no loop structure meets the margins on the identified models "
+            f"({model_text}) at any step down to the floor "
+            f"{_limits_text(ladder[-1])}: {tried}"
         )
-    i_step = ladder.index(limits)
-    t_design = time.perf_counter() - t0
+    bw, st_best, lim_best, d_best = best
+    return RuntimeError(
+        f"no loop meets the margins with a bandwidth above the lowest reference frequency "
+        f"at any step down to the floor {_limits_text(ladder[-1])} on the identified models "
+        f"({model_text}): the best loop ({st_best}, {bw:.3g} Hz under "
+        f"{_limits_text(lim_best)}, reaching GM {d_best.worst_gain_margin_db:.3g} dB, "
+        f"PM {d_best.worst_phase_margin_deg:.3g} deg, "
+        f"Ms {d_best.worst_sensitivity_peak_db:.3g} dB) is slower than the lowest "
+        f"reference frequency {f_ref:g} Hz"
+    )
+
+
+def _choice_text(choice: _Choice, n_steps: int, n_models: int) -> tuple[str, tuple[str, ...]]:
+    """Return the ``reason`` of the choice and the ``warnings`` (a relaxed margin step)."""
     others = ", ".join(
-        f"{s} {v:.3g} Hz" if isinstance(v, float) else f"{s} failed" for s, v in candidates.items()
+        f"{s} {v:.3g} Hz" if isinstance(v, float) else f"{s} failed"
+        for s, v in choice.candidates.items()
     )
     reason = (
-        f"{chosen}: the highest nominal bandwidth ({design.bandwidth_hz:.3g} Hz) meeting "
-        f"{_limits_text(limits)} on all {len(models)} identified models (a simpler structure "
-        f"within 5 % is preferred; candidates: {others})"
+        f"{choice.structure}: the highest nominal bandwidth ({choice.design.bandwidth_hz:.3g} "
+        f"Hz) meeting {_limits_text(choice.limits)} on all {n_models} identified models (a "
+        f"simpler structure within 5 % is preferred; candidates: {others})"
     )
     warnings: tuple[str, ...] = ()
-    if i_step > 0:
+    if choice.step > 0:
         note = (
-            f"the loop margins were relaxed to step {i_step} of {len(ladder) - 1} "
-            f"({_limits_text(limits)}) because the requested ones could not be met: "
-            + "; ".join(history)
+            f"the loop margins were relaxed to step {choice.step} of {n_steps} "
+            f"({_limits_text(choice.limits)}) because the requested ones could not be met: "
+            + "; ".join(choice.history)
         )
         reason = f"{reason}; {note}"
         warnings = (note,)
+    return reason, warnings
+
+
+def _check_on_plant(
+    plant: Plant,
+    idf: LoopIdentification,
+    choice: _Choice,
+    seed: int | None,
+    bandwidth_tolerance: float,
+) -> tuple[float, float, float]:
+    """Check the chosen loop on the plant's data and in closed loop on the plant.
+
+    Returns the model check, the measured bandwidth (Hz) and the measurement's wall time
+    (s); RuntimeError if the model does not explain the data where the loop acts or the
+    measured bandwidth is off by more than ``bandwidth_tolerance``.
+    """
+    design = choice.design
     check, f_check = _model_check(idf, design.gains)
     if check >= 1.0:
         raise RuntimeError(
-            f"the identified model ({nom.describe()}) does not explain the plant where the "
-            f"loop acts: (|ΔP| + 2σ)/|P̂|·|T̂| = {check:.3g} >= 1 at {f_check:.4g} Hz"
+            f"the identified model ({idf.nominal.describe()}) does not explain the plant where "
+            f"the loop acts: (|ΔP| + 2σ)/|P̂|·|T̂| = {check:.3g} >= 1 at {f_check:.4g} Hz"
         )
     t1 = time.perf_counter()
     measured = _closed_loop_bandwidth(plant, design.gains, idf, design.bandwidth_hz, seed)
     t_check = time.perf_counter() - t1
     if abs(measured / design.bandwidth_hz - 1.0) > bandwidth_tolerance:
         raise RuntimeError(
-            f"the {chosen} loop's bandwidth measured on the plant ({measured:.3g} Hz) differs "
-            f"from the designed {design.bandwidth_hz:.3g} Hz by more than "
+            f"the {choice.structure} loop's bandwidth measured on the plant ({measured:.3g} Hz) "
+            f"differs from the designed {design.bandwidth_hz:.3g} Hz by more than "
             f"{100 * bandwidth_tolerance:.0f} %"
         )
-    return BlackBoxDesign(
-        design=design,
-        structure=chosen,
-        reason=reason,
-        candidates=candidates,
-        identification=idf,
-        models=models,
-        model_check=check,
-        measured_bandwidth_hz=measured,
-        design_time_s=t_design - idf.plant_time_s,
-        plant_time_s=idf.plant_time_s,
-        check_time_s=t_check,
-        margin_limits=limits,
-        relaxation_step=i_step,
-        warnings=warnings,
-    )
+    return check, measured, t_check
 
 
 def design_for_plant(
