@@ -76,7 +76,7 @@ import casadi as ca
 import numpy as np
 
 from piezo_opt import codegen
-from piezo_opt.codegen import generator
+from piezo_opt.codegen import csource
 from piezo_opt.io import write_json
 from piezo_opt.learning.law import (
     feedforward_function,
@@ -400,8 +400,8 @@ def _write_casadi_code(fun: ca.Function, out: Path, precision: str, with_header:
         source = source.replace(
             "#include <math.h>", '#include <math.h>\n#include "rbf_float_math.h"'
         )
-        source = generator._float_literals(source)
-    (out / "rbf_update.c").write_text(generator._PRAGMA + source)
+        source = csource.float_literals(source)
+    (out / "rbf_update.c").write_text(csource.PRAGMA + source)
 
 
 HAND_C = r"""

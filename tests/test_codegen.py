@@ -15,6 +15,9 @@ from rbf_cases import network_from
 
 from piezo_opt import codegen
 from piezo_opt.cli.codegen import register as register_codegen
+from piezo_opt.codegen import csource
+from piezo_opt.codegen import memory as codegen_memory
+from piezo_opt.codegen import text as codegen_text
 from piezo_opt.compiled import compile_function
 from piezo_opt.learning.law import (
     DEFAULT_WIDTH_BOUNDS,
@@ -451,8 +454,10 @@ def test_float_makefile_and_readme_differ_only_where_the_precision_does(tmp_path
     assert "This is the **float** build" in readme and "{" not in readme
 
 
-def test_generator_imports_neither_builder_nor_loader():
-    source = Path(codegen.generator.__file__).read_text()
+@pytest.mark.parametrize("module", [codegen.generator, csource, codegen_memory, codegen_text])
+def test_generator_imports_neither_builder_nor_loader(module):
+    """The generating modules import neither the builder nor the loader."""
+    source = Path(module.__file__).read_text()
     imported = set()
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.ImportFrom):
@@ -460,7 +465,9 @@ def test_generator_imports_neither_builder_nor_loader():
         elif isinstance(node, ast.Import):
             imported.update(alias.name for alias in node.names)
     assert not {"piezo_opt.codegen.builder", "piezo_opt.codegen.loader"} & imported
-    assert not any(m and m.startswith("piezo_opt.codegen") for m in imported)
+    generating = {f"piezo_opt.codegen.{name}" for name in ("csource", "memory", "text")}
+    codegen_modules = {m for m in imported if m and m.startswith("piezo_opt.codegen.")}
+    assert codegen_modules <= generating
 
 
 def test_update_law_is_the_ad_gradient_step_to_round_off(model):

@@ -9,11 +9,10 @@ from piezo_opt.codegen.generator import (
     PRECISIONS,
     GeneratedCode,
     generate,
-    memory_feedforward_function,
-    memory_params_header,
     params_header,
 )
 from piezo_opt.codegen.loader import LoadedCode, load
+from piezo_opt.codegen.memory import memory_feedforward_function, memory_params_header
 
 __all__ = [
     "LIBRARY",
