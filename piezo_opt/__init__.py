@@ -38,7 +38,7 @@ _EXPORTS = {
     "Plant": "piezo_opt.plant.protocol",
     "RBFNetwork": "piezo_opt.models.network",
     "RunToRunLearner": "piezo_opt.learning.learner",
-    "StageParams": "piezo_opt.plant.stage",
+    "StageParams": "piezo_opt.plant.params",
     "StageVariation": "piezo_opt.plant.variation",
     "TrackingResult": "piezo_opt.closed_loop",
     "Trajectory": "piezo_opt.signals.trajectories",
@@ -88,8 +88,9 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from piezo_opt.learning.convergence import convergence_check
     from piezo_opt.learning.learner import RunToRunLearner
     from piezo_opt.models.network import RBFNetwork
+    from piezo_opt.plant.params import StageParams
     from piezo_opt.plant.protocol import FunctionPlant, Plant
-    from piezo_opt.plant.stage import PiezoStage, StageParams
+    from piezo_opt.plant.stage import PiezoStage
     from piezo_opt.plant.variation import StageVariation
     from piezo_opt.signals.trajectories import Trajectory, polynomial, sine
     from piezo_opt.studies.reproduce import run_reproduce

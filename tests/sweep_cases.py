@@ -51,7 +51,8 @@ def stage_case(variation, seed, ki, case):
     """
     from piezo_opt.closed_loop import simulate
     from piezo_opt.control.pid import DiscretePID, PIDGains
-    from piezo_opt.plant.stage import PiezoStage, StageParams
+    from piezo_opt.plant.params import StageParams
+    from piezo_opt.plant.stage import PiezoStage
     from piezo_opt.plant.variation import draw_stage
     from piezo_opt.signals import trajectories
 

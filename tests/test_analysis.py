@@ -25,7 +25,8 @@ from piezo_opt.learning.measured import (
     predicted_error_ratio,
     warm_start,
 )
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_convergence
 from piezo_opt.rbf.core import network_jacobian, rbf_forward, unpack_theta
 from piezo_opt.signals import trajectories

@@ -31,8 +31,9 @@ from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.io import RecordedRun, write_json, write_run_csv
 from piezo_opt.plant.dynamics import mode_zoh
 from piezo_opt.plant.hysteresis import mpi_response
+from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.protocol import FunctionPlant
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 
 FS = 20_000.0

@@ -20,7 +20,8 @@ from piezo_opt.compiled import (
 )
 from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.plant.dynamics import first_order_pole, mode_zoh
-from piezo_opt.plant.stage import PiezoStage, StageParams, tanh_nonnegative
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage, tanh_nonnegative
 from piezo_opt.plant.whole_run import closed_loop_step, unit_noise
 from piezo_opt.signals import trajectories
 from piezo_opt.toolchain import find_compiler, inline_minmax

@@ -76,8 +76,8 @@ def test_open_loop_plant_simulates_and_refuses_to_step():
 
 
 def test_input_range_of_a_plant():
+    from piezo_opt.plant.params import StageParams
     from piezo_opt.plant.protocol import input_range_v
-    from piezo_opt.plant.stage import StageParams
 
     assert input_range_v(PiezoStage()) == (0.0, 10.0)
     assert input_range_v(PiezoStage(StageParams(u_min_v=-2.0, u_max_v=8.0))) == (-2.0, 8.0)

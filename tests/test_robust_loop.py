@@ -20,7 +20,8 @@ from piezo_opt.control.robust import (
     variation_model_set,
 )
 from piezo_opt.control.structures import design_robust
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation, draw_stage
 from piezo_opt.studies.robust_loop import step_reference
 

@@ -6,8 +6,9 @@ import pytest
 
 from piezo_opt.control.frf import measure_response, resonance_hz
 from piezo_opt.plant.characterise import creep_per_decade, hysteresis_loop
+from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.protocol import FunctionPlant
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.stage import PiezoStage
 
 FS = 20_000.0
 

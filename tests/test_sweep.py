@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import sweep_cases
 
-from piezo_opt.plant.stage import StageParams
+from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.variation import StageVariation, draw_stage
 from piezo_opt.sweep.journal import Case, read_journal
 from piezo_opt.sweep.results import read_sweep_csv

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation, draw_stage, draw_stages
 
 NOMINAL = StageParams()

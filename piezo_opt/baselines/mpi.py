@@ -210,7 +210,7 @@ class MPIModel:
 
         Parameters
         ----------
-        params : piezo_opt.plant.stage.StageParams
+        params : piezo_opt.plant.params.StageParams
             Stage parameters; the rate dependence, creep and dynamics are not included.
 
         Returns

@@ -32,7 +32,8 @@ from piezo_opt.control.robust import analysis_grid, loop_figures, ss_freqresp, v
 from piezo_opt.control.shaping import MarginLimits, gain_limit, optimise_shape
 from piezo_opt.control.structures import design_robust
 from piezo_opt.io import json_ready, load_json, write_json
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation
 from piezo_opt.validation import check_fields, check_number
 

@@ -25,7 +25,8 @@ import control
 import numpy as np
 
 from piezo_opt.control.frequency import SQRT_HALF
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation, draw_stage
 
 __all__ = [

@@ -5,7 +5,9 @@ Modules:
 * :mod:`~piezo_opt.plant.protocol`: the :class:`Plant` protocol (``fs`` in Hz, ``reset``,
   ``step(u) -> y``), adapters for plain functions and :func:`open_loop`;
 * :mod:`~piezo_opt.plant.stage`: the built-in stage (:class:`PiezoStage`) with hysteresis,
-  creep and vibration built symbolically in CasADi, its parameters :class:`StageParams`;
+  creep and vibration built symbolically in CasADi;
+* :mod:`~piezo_opt.plant.params`: its parameters :class:`StageParams` (validation, vector
+  layout);
 * :mod:`~piezo_opt.plant.variation`: the spread of the parameters (:class:`StageVariation`)
   and seeded draws of perturbed stages;
 * :mod:`~piezo_opt.plant.loading`: :func:`load_plant`, a user's Plant from ``'module:attr'``
@@ -24,6 +26,7 @@ from piezo_opt.plant.characterise import (
     loop_width,
 )
 from piezo_opt.plant.loading import load_plant
+from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.protocol import (
     FunctionPlant,
     ModelledPlant,
@@ -35,7 +38,7 @@ from piezo_opt.plant.protocol import (
     open_loop,
     sensor_noise_um,
 )
-from piezo_opt.plant.stage import PiezoStage, StageParams, StageResponse
+from piezo_opt.plant.stage import PiezoStage, StageResponse
 from piezo_opt.plant.variation import StageVariation, draw_stage, draw_stages
 
 __all__ = [

@@ -84,7 +84,7 @@ class ModelledPlant(Plant, Protocol):
     """A plant that knows its own model: parameters, linear model, stroke.
 
     The built-in :class:`~piezo_opt.plant.stage.PiezoStage` (``params`` a
-    :class:`~piezo_opt.plant.stage.StageParams`, with its unit variation): its feedback loop
+    :class:`~piezo_opt.plant.params.StageParams`, with its unit variation): its feedback loop
     is designed from that model (:func:`piezo_opt.control.design.design_for_stage`) instead of
     identified on the plant as a black box.
     """

@@ -1,7 +1,7 @@
 """Unit-to-unit variation of the built-in stage: random but reproducible perturbed stages.
 
 A :class:`StageVariation` describes how far a stage off the production line may differ from
-the nominal :class:`~piezo_opt.plant.stage.StageParams`; :func:`draw_stage` draws one such stage,
+the nominal :class:`~piezo_opt.plant.params.StageParams`; :func:`draw_stage` draws one such stage,
 deterministically from ``(seed, index)`` alone, so stage 17 of a study is the same stage
 whether it is drawn first, last, alone or on another machine.
 
@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 
 __all__ = [
     "StageVariation",
@@ -67,7 +68,7 @@ class StageVariation:
     """Ranges of the unit-to-unit variation of a piezo stage, validated on construction.
 
     Every range is a pair ``(lo, hi)`` with ``lo <= hi``; ``lo == hi`` fixes the quantity.
-    Factors multiply the nominal value of :class:`~piezo_opt.plant.stage.StageParams`.
+    Factors multiply the nominal value of :class:`~piezo_opt.plant.params.StageParams`.
 
     Parameters
     ----------

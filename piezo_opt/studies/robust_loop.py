@@ -20,7 +20,8 @@ from piezo_opt.closed_loop import simulate
 from piezo_opt.control.robust import evaluate_units, variation_model_set
 from piezo_opt.control.structures import ROBUST_STRUCTURES, RobustDesign, design_robust
 from piezo_opt.io import write_json
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation, draw_stage
 from piezo_opt.signals.trajectories import from_samples
 

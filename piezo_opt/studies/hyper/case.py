@@ -58,7 +58,8 @@ from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.pid import DiscretePID, PIDGains
 from piezo_opt.learning.learner import RunToRunLearner
 from piezo_opt.models.network import RBFNetwork
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.hyper.grid import HyperGrid, HyperSettings, lam_tag
 from piezo_opt.sweep.journal import Case

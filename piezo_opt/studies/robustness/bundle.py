@@ -14,7 +14,7 @@ from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.learning.filter import LearningFilter
 from piezo_opt.learning.ilc import filter_for_trajectory
 from piezo_opt.models.network import RBFNetwork
-from piezo_opt.plant.stage import StageParams
+from piezo_opt.plant.params import StageParams
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.reproduce import prepare, table3, table3_metrics
 from piezo_opt.studies.robustness.config import FIXED_FEEDFORWARD, RobustnessConfig, freq_key
