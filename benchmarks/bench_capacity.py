@@ -13,7 +13,7 @@ the features). Each fold of the cross-validation holds out one frequency
 samples per frequency, ``--max-iter`` IPOPT iterations per fit, over 7, 10, 15, 20, 30, 45
 and 60 nodes and the asinh and linear scalings: the validation SSE per sample (V²) per
 held-out frequency, the choice on every fold and on the interior folds only (the frequencies
-whose features lie inside the others' range, :func:`~piezo_opt.training.selection.interior_groups`:
+whose features lie inside the others' range, :func:`~piezo_opt.training.folds.interior_groups`:
 the rule of ``reproduce``). Then, for the best candidate of each scaling and for the paper's
 4-15-1, the networks of the folds are run once with the PID on the frequency they did not
 see (e_rms, µm). With ``--closed-loop`` every asinh candidate is also fitted to the full data
@@ -39,7 +39,8 @@ from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.studies.reproduce import reference_sine
-from piezo_opt.training.selection import CAPACITY_CANDIDATES, interior_groups, select_capacity
+from piezo_opt.training.folds import interior_groups
+from piezo_opt.training.selection import CAPACITY_CANDIDATES, select_capacity
 
 
 def _curve(plant, pid, trajs, data, names, args) -> dict:

@@ -53,8 +53,9 @@ from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.studies.generalisation import check_trajectories, unseen_trajectories
 from piezo_opt.studies.reproduce import prepare, settled_periods, table3_reference
+from piezo_opt.training.folds import interior_groups
 from piezo_opt.training.methods import LevenbergMarquardt
-from piezo_opt.training.selection import interior_groups, select_capacity
+from piezo_opt.training.selection import select_capacity
 
 LAMBDAS = (1e-10, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
 CANDIDATES = (7, 10, 15, 20, 30, 45)

@@ -17,19 +17,14 @@ from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.rbf.core import pack_theta, rbf_forward
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
+from piezo_opt.training.folds import group_folds, interior_groups, kfold_indices
 from piezo_opt.training.gradient_descent import (
     DEFAULT_LEARNING_RATES,
     LossGradient,
     fit_gradient_descent,
 )
 from piezo_opt.training.init import initial_theta
-from piezo_opt.training.selection import (
-    group_folds,
-    interior_groups,
-    kfold_indices,
-    select_capacity,
-    select_hidden_nodes,
-)
+from piezo_opt.training.selection import select_capacity, select_hidden_nodes
 from piezo_opt.training.solve import FitError, FitInterrupted
 
 ROOT = Path(__file__).resolve().parents[1]

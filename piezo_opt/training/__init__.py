@@ -11,6 +11,7 @@ from piezo_opt.training.dataset import (
     output_features,
     training_runs,
 )
+from piezo_opt.training.folds import group_folds, interior_groups, kfold_indices
 from piezo_opt.training.gradient_descent import (
     DEFAULT_LEARNING_RATES,
     STEP_RULES,
@@ -26,9 +27,6 @@ from piezo_opt.training.selection import (
     CandidateScore,
     CapacitySelection,
     NodeSelection,
-    group_folds,
-    interior_groups,
-    kfold_indices,
     select_capacity,
     select_hidden_nodes,
 )

@@ -158,7 +158,7 @@ class Dataset:
         Number of runs the samples were taken from.
     groups : numpy.ndarray of int, shape (N,), optional
         The trajectory (run) each sample comes from, for cross-validation on held-out
-        trajectories (:func:`~piezo_opt.training.selection.group_folds`); None: one group.
+        trajectories (:func:`~piezo_opt.training.folds.group_folds`); None: one group.
     """
 
     X: np.ndarray

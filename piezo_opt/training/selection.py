@@ -12,9 +12,11 @@ folds of different sizes compare. Folds are a seeded random partition of the sam
 fold mostly tests interpolation between them; ``shuffle=False`` uses contiguous blocks
 instead, a harder test of generalisation (a block may hold a whole part of a period).
 With ``groups`` (one label per sample, e.g. the trajectory it was recorded on) each fold
-holds out one whole group (:func:`group_folds`): the network is scored on a trajectory it
-never saw, the test of what it carries to new references. :func:`select_capacity` runs that
-selection for several feature scalings and picks the node count and the scaling together.
+holds out one whole group (:func:`~piezo_opt.training.folds.group_folds`): the network is
+scored on a trajectory it never saw, the test of what it carries to new references.
+:func:`select_capacity` runs that selection for several feature scalings and picks the node
+count and the scaling together. The folds and the runner of the fold fits are
+:mod:`piezo_opt.training.folds`.
 """
 
 from __future__ import annotations
@@ -29,21 +31,16 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.blas import single_threaded_blas
-from piezo_opt.compiled import run_tasks, worker_count
 from piezo_opt.io import atomic_write
-from piezo_opt.rbf.core import check_features, check_targets, rbf_forward, unpack_theta
-from piezo_opt.rbf.scaler import FeatureScaler
+from piezo_opt.rbf.core import check_features, check_targets
+from piezo_opt.training.folds import FoldFit, FoldRunner, validation_folds
 from piezo_opt.training.problem import FitSettings
-from piezo_opt.training.solve import FitError, FitReport, fit_nlp
+from piezo_opt.training.solve import FitReport
 
 __all__ = [
     "CandidateScore",
     "CapacitySelection",
     "NodeSelection",
-    "group_folds",
-    "interior_groups",
-    "kfold_indices",
     "select_capacity",
     "select_hidden_nodes",
 ]
@@ -51,111 +48,6 @@ __all__ = [
 
 #: Node counts of the paper's range (eq. 2, text: 7–17).
 PAPER_CANDIDATES = tuple(range(7, 18))
-
-
-def kfold_indices(
-    n_samples: int, k_folds: int, *, seed: int = 0, shuffle: bool = True
-) -> list[np.ndarray]:
-    """Split sample indices into ``k_folds`` disjoint validation folds.
-
-    Parameters
-    ----------
-    n_samples : int
-        Number of samples N.
-    k_folds : int
-        Number of folds, 2 ≤ k ≤ N.
-    seed : int, default 0
-        Seed of the permutation (``shuffle=True``); the same seed gives the same folds.
-    shuffle : bool, default True
-        Random folds; False gives contiguous blocks in sample order.
-
-    Returns
-    -------
-    list of numpy.ndarray
-        Sorted validation indices of each fold; together they cover 0…N−1 once, and their
-        sizes differ by at most one.
-    """
-    if not (isinstance(k_folds, (int, np.integer)) and 2 <= k_folds <= n_samples):
-        raise ValueError(f"k_folds must be an integer in [2, N = {n_samples}], got {k_folds!r}")
-    order = np.random.default_rng(seed).permutation(n_samples) if shuffle else np.arange(n_samples)
-    return [np.sort(part) for part in np.array_split(order, int(k_folds))]
-
-
-def group_folds(groups: Any, n_samples: int | None = None) -> tuple[list[np.ndarray], list[Any]]:
-    """Split sample indices into leave-one-group-out validation folds.
-
-    Parameters
-    ----------
-    groups : array_like, shape (N,)
-        One label per sample (integers or strings), e.g. the index of the trajectory the
-        sample was recorded on.
-    n_samples : int, optional
-        Number of samples N the labels must cover (checked when given).
-
-    Returns
-    -------
-    folds : list of numpy.ndarray
-        Sorted validation indices of each fold: fold ``i`` holds every sample of the ``i``-th
-        label in sorted order, so the folds are disjoint and cover 0…N−1 once.
-    labels : list
-        The label each fold holds out.
-
-    Raises
-    ------
-    ValueError
-        If ``groups`` is not one-dimensional, does not have ``n_samples`` entries, holds a
-        NaN, or has fewer than two distinct labels.
-    """
-    g = np.asarray(groups)
-    if g.ndim != 1:
-        raise ValueError(f"groups must be one label per sample (1-D), got shape {g.shape}")
-    if n_samples is not None and g.size != n_samples:
-        raise ValueError(f"groups must have one label per sample ({n_samples}), got {g.size}")
-    if g.dtype.kind == "f" and not np.all(np.isfinite(g)):
-        raise ValueError("groups must not contain NaN or inf")
-    labels, inverse = np.unique(g, return_inverse=True)
-    if labels.size < 2:
-        raise ValueError(
-            f"groups must hold at least two distinct labels to hold one out, got {labels.size}"
-        )
-    folds = [np.flatnonzero(inverse == i) for i in range(labels.size)]
-    return folds, [lab.item() for lab in labels]
-
-
-def interior_groups(X: np.ndarray, groups: Any) -> list[Any]:
-    """Return the groups whose features lie inside the range of the other groups' features.
-
-    A held-out group with a feature outside the per-feature [min, max] of the others (the
-    fastest sine of a training set, say) tests extrapolation, which a Gaussian RBF network
-    does not do at any size: its validation error measures how the basis decays, not what the
-    network carries to a new trajectory between the ones it saw.
-
-    Parameters
-    ----------
-    X : numpy.ndarray, shape (N, 4)
-        Raw features r (µm), v (µm/s), a (µm/s²), jerk (µm/s³).
-    groups : array_like, shape (N,)
-        One label per sample (see :func:`group_folds`).
-
-    Returns
-    -------
-    list
-        The interior labels, in sorted order (possibly empty); a feature may reach the
-        others' extremes to 1e-9 of its range.
-    """
-    X = check_features(X)
-    folds, labels = group_folds(groups, X.shape[0])
-    tol = 1e-9 * (X.max(axis=0) - X.min(axis=0))  # round-off of the same value
-    out = []
-    for fold, label in zip(folds, labels, strict=True):
-        rest = np.ones(X.shape[0], dtype=bool)
-        rest[fold] = False
-        inside = (X[fold].min(axis=0) >= X[rest].min(axis=0) - tol) & (
-            X[fold].max(axis=0) <= X[rest].max(axis=0) + tol
-        )
-        if np.all(inside):
-            out.append(label)
-    return out
 
 
 @dataclass(frozen=True)
@@ -372,9 +264,11 @@ def select_hidden_nodes(
     t0 = time.perf_counter()
     X = check_features(X)
     U = check_targets(U, X.shape[0])
-    cands, folds, fold_labels = _folds(X, candidates, k_folds, groups, held_out, seed, shuffle)
+    cands, folds, fold_labels = validation_folds(
+        X, candidates, k_folds, groups, held_out, seed, shuffle
+    )
     fit_settings = _fit_settings(fit_settings, seed)
-    runner = _FoldRunner(workers, len(cands) * len(folds))
+    runner = FoldRunner(workers, len(cands) * len(folds))
     scores = _scores(runner, X, U, cands, folds, fit_settings, compress, progress)
     return _selection(scores, folds, seed, shuffle, X.shape[0], t0, fold_labels, compress)
 
@@ -386,45 +280,8 @@ def _fit_settings(fit_settings: dict[str, Any], seed: int) -> dict[str, Any]:
     return {"seed": seed, **fit_settings}
 
 
-def _folds(
-    X: np.ndarray,
-    candidates: Iterable[int],
-    k_folds: int | None,
-    groups: Any,
-    held_out: Sequence[Any] | None,
-    seed: int,
-    shuffle: bool,
-) -> tuple[list[int], list[np.ndarray], tuple[Any, ...] | None]:
-    """Return the checked candidates, the validation folds and their held-out labels."""
-    cands = [int(c) for c in candidates]
-    if not cands or any(c < 1 for c in cands):
-        raise ValueError(f"candidates must be positive node counts, got {cands}")
-    if held_out is not None and groups is None:
-        raise ValueError("held_out needs groups")
-    if groups is None:
-        folds = kfold_indices(
-            X.shape[0], 5 if k_folds is None else k_folds, seed=seed, shuffle=shuffle
-        )
-        return cands, folds, None
-    folds, labels = group_folds(groups, X.shape[0])
-    if held_out is not None:
-        unknown = [h for h in held_out if h not in labels]
-        if unknown or not held_out:
-            raise ValueError(
-                f"held_out must name some of the groups {labels}, got {list(held_out)}"
-            )
-        folds = [f for f, lab in zip(folds, labels, strict=True) if lab in held_out]
-        labels = [lab for lab in labels if lab in held_out]
-    if k_folds is not None and k_folds != len(folds):
-        raise ValueError(f"k_folds = {k_folds} but groups hold {len(folds)} labels (one fold each)")
-    return cands, folds, tuple(labels)
-
-
-_Fit = tuple[float, float, FitReport | None, float]
-
-
 def _scores(
-    runner: _FoldRunner,
+    runner: FoldRunner,
     X: np.ndarray,
     U: np.ndarray,
     cands: Sequence[int],
@@ -440,70 +297,12 @@ def _scores(
         for f, val_idx in enumerate(folds)
     }
 
-    def done(key: tuple[int, int], fit: _Fit) -> None:
+    def done(key: tuple[int, int], fit: FoldFit) -> None:
         if progress is not None:
             progress(key[0], key[1], fit[2])
 
     fits = runner.run(X, U, tasks, compress, done)
     return [_candidate_score(j, [fits[j, f] for f in range(len(folds))]) for j in cands]
-
-
-class _FoldRunner:
-    """Runs fold fits in this process (one worker) or in the process-wide worker pool.
-
-    ``run`` submits the fits with the most nodes first (the longest ones: the pool's
-    processes finish at nearly the same time) and collects the results by key, so they do
-    not depend on the order the fits finish in.
-    """
-
-    def __init__(self, workers: int | None, n_fits: int) -> None:
-        self.workers = worker_count(workers, n_fits)
-
-    def run(
-        self,
-        X: np.ndarray,
-        U: np.ndarray,
-        tasks: dict[Any, tuple[np.ndarray, FitSettings]],
-        compress: str,
-        done: Callable[[Any, _Fit], None],
-    ) -> dict[Any, _Fit]:
-        """Fit every task ``key: (val_idx, settings)``; ``done(key, fit)`` as each finishes."""
-        # in the pool the fits with the most nodes first; here in the order given
-        order = list(tasks)
-        if self.workers > 1:
-            order.sort(key=lambda k: -tasks[k][1].n_hidden)
-        calls = {k: (X, U, tasks[k][0], tasks[k][1], compress) for k in order}
-        return run_tasks(_fit_fold, calls, self.workers, done)
-
-
-def _fit_fold(
-    X: np.ndarray, U: np.ndarray, val_idx: np.ndarray, settings: FitSettings, compress: str
-) -> _Fit:
-    """Fit on the samples outside ``val_idx``, score on it.
-
-    Returns (validation SSE per sample, training SSE per sample (V²), report, fit time (s));
-    NaN scores and no report if the fit failed. Runs with one BLAS thread: the same bits in
-    this process and in a pool's.
-    """
-    with single_threaded_blas():
-        return _fit_fold_here(X, U, val_idx, settings, compress)
-
-
-def _fit_fold_here(
-    X: np.ndarray, U: np.ndarray, val_idx: np.ndarray, settings: FitSettings, compress: str
-) -> _Fit:
-    """:func:`_fit_fold` with the BLAS settings as they are."""
-    train_idx = np.setdiff1d(np.arange(X.shape[0]), val_idx, assume_unique=True)
-    t_fit = time.perf_counter()
-    scaler = FeatureScaler.from_data(X[train_idx], compress)
-    try:
-        theta, report = fit_nlp(settings, scaler.transform(X[train_idx]), U[train_idx])
-    except FitError:
-        return math.nan, math.nan, None, time.perf_counter() - t_fit
-    fit_time = time.perf_counter() - t_fit
-    c, b, w = unpack_theta(theta, settings.n_hidden)
-    e_val = U[val_idx] - rbf_forward(scaler.transform(X[val_idx]), c, b, w)
-    return float(e_val @ e_val) / val_idx.size, report.sse / train_idx.size, report, fit_time
 
 
 def _candidate_score(
@@ -708,10 +507,12 @@ def select_capacity(
         raise ValueError("compressions must name at least one feature scaling")
     X = check_features(X)
     U = check_targets(U, X.shape[0])
-    cands, folds, fold_labels = _folds(X, candidates, k_folds, groups, held_out, seed, True)
+    cands, folds, fold_labels = validation_folds(
+        X, candidates, k_folds, groups, held_out, seed, True
+    )
     settings = _fit_settings(fit_settings, seed)
     selections = []
-    runner = _FoldRunner(workers, len(comps) * len(cands) * len(folds))
+    runner = FoldRunner(workers, len(comps) * len(cands) * len(folds))
     for comp in comps:
         t_comp = time.perf_counter()
         report = None if progress is None else _tagged(progress, comp)

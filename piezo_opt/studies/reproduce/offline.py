@@ -26,7 +26,8 @@ from piezo_opt.signals import trajectories
 from piezo_opt.studies.reproduce.references import loop_settled_periods, reference_sine
 from piezo_opt.studies.reproduce.settings import Progress, ReproduceSettings, say
 from piezo_opt.training.dataset import Dataset
-from piezo_opt.training.selection import interior_groups, select_capacity
+from piezo_opt.training.folds import interior_groups
+from piezo_opt.training.selection import select_capacity
 
 __all__ = [
     "OfflineTraining",
@@ -91,7 +92,7 @@ def train_offline(
     The training trajectories are the Table III sines (as Table III runs them); the
     cross-validation holds out one frequency at a time on an even spread of
     ``settings.cv_samples_per_freq`` samples of each — the frequencies whose features lie
-    inside the others' range (:func:`~piezo_opt.training.selection.interior_groups`; all if
+    inside the others' range (:func:`~piezo_opt.training.folds.interior_groups`; all if
     none does) — and the held-out networks of the chosen candidate and of the paper's size
     are run once on the frequency they did not see (with the PID).
 
