@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from piezo_opt import signals as tr
 from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory, period_samples
 from piezo_opt.plant.stage import PiezoStage
-from piezo_opt.signals import trajectories as tr
 from piezo_opt.studies import generalisation as gen
 from piezo_opt.studies.reproduce import generalisation_study
 

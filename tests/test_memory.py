@@ -19,6 +19,7 @@ from piezo_opt.models.selection import select_memory_capacity
 from piezo_opt.rbf.core import pack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
+from piezo_opt.signals.raster_scan import raster
 
 FS = 10_000.0
 
@@ -288,7 +289,7 @@ def _memory_model_with_residual():
     "traj",
     [
         trajectories.sine(20.0, offset_um=50.0, amplitude_um=30.0, n_periods=2, fs_hz=FS),
-        trajectories.raster(10.0, n_periods=2, fs_hz=FS),
+        raster(10.0, n_periods=2, fs_hz=FS),
     ],
     ids=["sine", "raster"],
 )

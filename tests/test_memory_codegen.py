@@ -16,6 +16,7 @@ from piezo_opt.compiled import compile_function
 from piezo_opt.learning.law import scaling_vector
 from piezo_opt.models.memory import MemoryRBFNetwork, tail_step_function
 from piezo_opt.signals import trajectories
+from piezo_opt.signals.raster_scan import raster
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
@@ -53,7 +54,7 @@ def models():
 #: The references run through the C code: a 50 Hz sine of 3 periods and a raster.
 REFERENCES = {
     "sine50": trajectories.sine(50.0, n_periods=3),
-    "raster25": trajectories.raster(25.0, n_periods=2),
+    "raster25": raster(25.0, n_periods=2),
 }
 
 

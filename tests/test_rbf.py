@@ -9,6 +9,7 @@ from piezo_opt.models.network import NotFittedError, RBFNetwork
 from piezo_opt.rbf.core import pack_theta, rbf_forward, unpack_theta
 from piezo_opt.rbf.scaler import FeatureScaler
 from piezo_opt.signals import trajectories
+from piezo_opt.signals.raster_scan import raster
 from piezo_opt.training.problem import residual_jacobian_function
 from piezo_opt.training.solve import FitError
 
@@ -361,7 +362,7 @@ def test_rbf_jacobian_matches_ad_and_the_network_jacobian():
 
 @pytest.mark.parametrize(
     "traj",
-    [trajectories.sine(50.0, n_periods=1), trajectories.raster(10.0, n_periods=1)],
+    [trajectories.sine(50.0, n_periods=1), raster(10.0, n_periods=1)],
     ids=["sine", "raster"],
 )
 def test_predict_takes_the_features_and_feedforward_the_trajectory(traj):

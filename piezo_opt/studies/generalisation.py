@@ -18,7 +18,7 @@ The targets (docs/design.md §9): on every unseen trajectory the offline feedfor
 at most IFF+FB's and at most half the PID's; each offline row gets its verdicts. Metrics are
 over the last period (the last supercycle of a period that is not a whole number of samples);
 on a raster scan over the central 80 % of each line of the last period only
-(:func:`~piezo_opt.signals.trajectories.central_line_mask`).
+(:func:`~piezo_opt.signals.raster_scan.central_line_mask`).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from piezo_opt.learning.ilc import PeriodicILC, filter_for_trajectory
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.protocol import Plant, reference_range_um
 from piezo_opt.signals import trajectories
+from piezo_opt.signals.raster_scan import central_line_mask, raster
 from piezo_opt.signals.trajectories import Trajectory
 
 __all__ = [
@@ -63,7 +64,8 @@ Progress = Callable[[str], None]
 #: Sine frequencies (Hz) absent from the Table III training (1, 10, 50, 100 Hz).
 UNSEEN_SINE_FREQS_HZ: tuple[float, ...] = (3.0, 30.0, 70.0)
 
-#: Raster line rates (Hz, trace/retrace pairs per second, :func:`~trajectories.raster`).
+#: Raster line rates (Hz, trace/retrace pairs per second,
+#: :func:`~piezo_opt.signals.raster_scan.raster`).
 RASTER_LINE_RATES_HZ: tuple[float, ...] = (10.0, 50.0)
 
 #: Amplitudes of the sine variants, × the Table III amplitude (half the reference range).
@@ -159,7 +161,7 @@ def _periodic_case(
     traj = trajectories.supercycle(build(k * periods(1.0 / (k * period_s))))
     window = traj.last_period_mask()
     if lines:
-        window = window & trajectories.central_line_mask(traj, LINE_FRACTION)
+        window = window & central_line_mask(traj, LINE_FRACTION)
     if k > 1:
         n = round(traj.period_s * fs_hz)
         note += f"; supercycle of {k} periods ({n} samples)"
@@ -229,7 +231,7 @@ def _raster_case(plant: Plant, rate_hz: float, periods: Callable[[float], int]) 
     lo, hi, full = _full_range(plant)
     return _periodic_case(
         f"raster {rate_hz:g} Hz lines",
-        lambda n: trajectories.raster(
+        lambda n: raster(
             rate_hz,
             offset_um=0.5 * (lo + hi),
             amplitude_um=0.5 * (hi - lo),
@@ -302,9 +304,9 @@ def unseen_trajectories(
     * the sine variants of :func:`sine_variants` at :func:`mid_frequency` of ``freqs_hz``;
     * the 4th-order polynomial profile of Fig. 9 (period ``2 / max(freqs_hz)``, over the
       reference range);
-    * raster scans (:func:`~trajectories.raster`, 10 % of each line in turnarounds) at
-      :data:`RASTER_LINE_RATES_HZ` lines over the reference range, scored on the central
-      :data:`LINE_FRACTION` of each line.
+    * raster scans (:func:`~piezo_opt.signals.raster_scan.raster`, 10 % of each line in
+      turnarounds) at :data:`RASTER_LINE_RATES_HZ` lines over the reference range, scored on
+      the central :data:`LINE_FRACTION` of each line.
 
     Quick mode keeps the 70 Hz sine (a supercycle), the variant at the upper offset and the
     50 Hz raster.
