@@ -25,7 +25,7 @@ import numpy as np
 from piezo_opt.baselines.hammerstein import HammersteinModel, identify_hammerstein
 from piezo_opt.baselines.mpi import MPIModel
 from piezo_opt.baselines.mpi_fit import identify_mpi, predict_delayed
-from piezo_opt.io import read_json, read_run_csv
+from piezo_opt.io import RecordedRun, read_json, read_run_csv
 from piezo_opt.paper import U_RANGE_V
 from piezo_opt.progress import task
 
@@ -188,23 +188,8 @@ def identify_recorded(
     limits = tuple(u_limits_v or U_RANGE_V)
     if not limits[0] < limits[1]:
         raise ValueError(f"--u-limits-v must be LOW HIGH with LOW < HIGH, got {limits}")
-    with task(f"reading {data}", quiet=quiet):
-        run = read_run_csv(data, u_limits_v=limits)
-    clock = run.clock
-    if not quiet:
-        print(f"  {clock.describe()}", file=sys.stderr, flush=True)
-    val = None
-    if validate is not None:
-        with task(f"reading {validate}", quiet=quiet):
-            val = read_run_csv(validate, u_limits_v=limits)
-    dyn = None
-    if dynamics_data is not None:
-        if model != "hammerstein":
-            raise ValueError("--dynamics-data is only used with --model hammerstein")
-        with task(f"reading {dynamics_data}", quiet=quiet):
-            dyn = read_run_csv(dynamics_data, u_limits_v=limits)
-    u, y, fs = run.u_v, run.y_um, run.fs_hz
-    d = delay_samples
+    run, val, dyn = _read_runs(data, validate, dynamics_data, model, limits, quiet)
+    u, fs, d = run.u_v, run.fs_hz, delay_samples
     opts: dict[str, Any] = {"n_play": n_play, "n_dz": n_dz, "delay_samples": d}
     if lowpass_hz is not None:
         opts.update(lowpass_hz=lowpass_hz, fs_hz=fs)
@@ -212,39 +197,16 @@ def identify_recorded(
         "file": str(data),
         "n_samples": int(u.size),
         "fs_hz": fs,
-        "timestamp_jitter_max": clock.jitter_max,
-        "timestamp_jitter_rms": clock.jitter_rms,
+        "timestamp_jitter_max": run.clock.jitter_max,
+        "timestamp_jitter_rms": run.clock.jitter_rms,
     }
+    fitted, fit_rmse, report = _fit(model, run, dyn, opts, quiet)
     dyn_info = None
-    if model == "mpi":
-        with task(f"identifying an MPI model from {u.size} samples", quiet=quiet):
-            fit = identify_mpi(u, y, **opts)
-        fitted: MPIModel | HammersteinModel = fit.model
-        fit_rmse = fit.fit_rmse_um
-        report = fit.report()
-    else:
-        with task(f"identifying a Hammerstein model from {u.size} samples", quiet=quiet):
-            hfit = identify_hammerstein(
-                u,
-                y,
-                fs,
-                u_dynamic_v=None if dyn is None else dyn.u_v,
-                y_dynamic_um=None if dyn is None else dyn.y_um,
-                **opts,
-            )
-        fitted = hfit.model
-        first = d
-        fit_rmse = _rmse(fitted.predict(u, fs)[first:], y[first:])
-        report = hfit.report()
-        if dyn is not None:
-            dyn_info = {"file": str(dynamics_data), "n_samples": dyn.t_s.size}
+    if dyn is not None:
+        dyn_info = {"file": str(dynamics_data), "n_samples": dyn.t_s.size}
     val_rmse, val_info = None, None
     if val is not None:
-        if isinstance(fitted, MPIModel):
-            pred = predict_delayed(fitted, val.u_v, d)
-        else:
-            pred = fitted.predict(val.u_v, val.fs_hz)
-        val_rmse = _rmse(pred[d:], val.y_um[d:])
+        val_rmse = _validation_rmse(fitted, val, d)
         val_info = {"file": str(validate), "n_samples": int(val.t_s.size)}
     for key, value in (("fit_rmse_um", fit_rmse), ("validation_rmse_um", val_rmse)):
         if value is not None and not math.isfinite(value):
@@ -259,3 +221,67 @@ def identify_recorded(
         validation_rmse_um=val_rmse,
         validation=val_info,
     )
+
+
+def _read_runs(
+    data: str | os.PathLike,
+    validate: str | os.PathLike | None,
+    dynamics_data: str | os.PathLike | None,
+    model: str,
+    limits: tuple[float, ...],
+    quiet: bool,
+) -> tuple[RecordedRun, RecordedRun | None, RecordedRun | None]:
+    """Read the identification run, the validation run and the dynamics run (if given)."""
+    with task(f"reading {data}", quiet=quiet):
+        run = read_run_csv(data, u_limits_v=limits)
+    if not quiet:
+        print(f"  {run.clock.describe()}", file=sys.stderr, flush=True)
+    val = None
+    if validate is not None:
+        with task(f"reading {validate}", quiet=quiet):
+            val = read_run_csv(validate, u_limits_v=limits)
+    dyn = None
+    if dynamics_data is not None:
+        if model != "hammerstein":
+            raise ValueError("--dynamics-data is only used with --model hammerstein")
+        with task(f"reading {dynamics_data}", quiet=quiet):
+            dyn = read_run_csv(dynamics_data, u_limits_v=limits)
+    return run, val, dyn
+
+
+def _fit(
+    model: str,
+    run: RecordedRun,
+    dyn: RecordedRun | None,
+    opts: dict[str, Any],
+    quiet: bool,
+) -> tuple[MPIModel | HammersteinModel, float, dict[str, Any]]:
+    """Identify the model on ``run``: the model, its fit RMSE (µm) and its report."""
+    u, y, fs = run.u_v, run.y_um, run.fs_hz
+    if model == "mpi":
+        with task(f"identifying an MPI model from {u.size} samples", quiet=quiet):
+            fit = identify_mpi(u, y, **opts)
+        return fit.model, fit.fit_rmse_um, fit.report()
+    with task(f"identifying a Hammerstein model from {u.size} samples", quiet=quiet):
+        hfit = identify_hammerstein(
+            u,
+            y,
+            fs,
+            u_dynamic_v=None if dyn is None else dyn.u_v,
+            y_dynamic_um=None if dyn is None else dyn.y_um,
+            **opts,
+        )
+    first = opts["delay_samples"]
+    fit_rmse = _rmse(hfit.model.predict(u, fs)[first:], y[first:])
+    return hfit.model, fit_rmse, hfit.report()
+
+
+def _validation_rmse(
+    fitted: MPIModel | HammersteinModel, val: RecordedRun, delay_samples: int
+) -> float:
+    """Return the model's RMSE on the validation run (µm), the first samples left out."""
+    if isinstance(fitted, MPIModel):
+        pred = predict_delayed(fitted, val.u_v, delay_samples)
+    else:
+        pred = fitted.predict(val.u_v, val.fs_hz)
+    return _rmse(pred[delay_samples:], val.y_um[delay_samples:])
