@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from piezo_opt.io import write_json
-from piezo_opt.plant.stage import StageParams
+from piezo_opt.plant.params import StageParams
 from piezo_opt.studies.noise_drift import NoiseDriftResult, noise_drift_study
 
 #: A second unit, fixed before anything was measured on it (the rule was designed on the

@@ -25,7 +25,8 @@ from piezo_opt.learning.measured import (
     predicted_error_ratio,
     warm_start,
 )
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plotting.learning import plot_convergence
 from piezo_opt.rbf.core import network_jacobian, rbf_forward, unpack_theta
 from piezo_opt.signals import trajectories
@@ -174,9 +175,18 @@ def start_50hz(stage_loop):
 
 
 def _learner(network, **kwargs):
-    # the divergence guard and the convergence stop off: the iteration as it is
+    # the divergence guard and the convergence stop off: the iteration as it is; one noise
+    # realisation for every run (fresh_noise=False), on purpose: the check predicts the
+    # deterministic iteration, and a stalled learner must measure ratios of exactly 1
     return RunToRunLearner(
-        target="paper", network=network, n_runs=4, rise_tol=1e9, rtol=0.0, seed=0, **kwargs
+        target="paper",
+        network=network,
+        n_runs=4,
+        rise_tol=1e9,
+        rtol=0.0,
+        seed=0,
+        fresh_noise=False,
+        **kwargs,
     )
 
 

@@ -27,7 +27,8 @@ from piezo_opt.learning.harmonic import (
 from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT, PeriodicILC
 from piezo_opt.paper import table3_periods
 from piezo_opt.plant.drift import DriftingStage, StageDrift
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.seeding import run_seed, scoring_seed
 from piezo_opt.signals import trajectories
 

@@ -34,7 +34,8 @@ from piezo_opt.control.pid import STRUCTURES, PIDGains, controller_tf
 from piezo_opt.control.robust import analysis_grid, loop_figures, ss_freqresp, variation_model_set
 from piezo_opt.control.shaping import MarginLimits, gain_limit, optimise_shape
 from piezo_opt.control.structures import design_robust
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation
 
 __all__ = [

@@ -430,33 +430,18 @@ def convergence_check(
         if trajectory is None:
             raise ValueError("network needs the trajectory it learns (trajectory=...)")
         gains = learning_gains(
-            network,
-            trajectory,
-            f_traj,
-            learner=learner,
-            eta=eta,
-            epochs=epochs,
-            result=result,
-            safeguard=safeguard,
-        )
-        L_traj = gains.L
+            network, trajectory, f_traj, learner=learner, eta=eta, epochs=epochs,
+            result=result, safeguard=safeguard,
+        )  # fmt: skip
+        L_traj, basis, coupling, source = gains.L, gains.basis_hz, gains.coupling, "network"
         L_grid = _interp_gain(f_grid, f_traj, L_traj)
-        basis, coupling = gains.basis_hz, gains.coupling
-        source = "network"
         details["learning_gains"] = gains.to_dict()
     else:
         L_traj, L_grid, source = _given_gains(learning_gain, f_traj, f_grid)
     with np.errstate(invalid="ignore", over="ignore"):
         rho_grid = np.abs(1.0 - L_grid * T_grid)
         rho_traj = np.abs(1.0 - L_traj * T_traj)
-    coupled = None
-    moduli = rho_traj
-    if coupling is not None and basis is not None:
-        if np.all(np.isfinite(coupling)):
-            moduli = np.abs(np.linalg.eigvals(_coupled_map(coupling, basis, f_traj, T_traj)))
-        else:  # the inner iteration overflowed (no safeguard): divergence beyond doubt
-            moduli = np.array([math.inf])
-        coupled = float(np.max(moduli))
+    moduli, coupled = _coupled_moduli(rho_traj, coupling, basis, f_traj, T_traj)
     return ConvergenceCheck(
         freqs_hz=f_grid,
         T=T_grid,
@@ -478,6 +463,23 @@ def convergence_check(
         coupling=coupling,
         details=details,
     )
+
+
+def _coupled_moduli(
+    rho_traj: np.ndarray,
+    coupling: np.ndarray | None,
+    basis: np.ndarray | None,
+    f_traj: np.ndarray,
+    T_traj: np.ndarray,
+) -> tuple[np.ndarray, float | None]:
+    """Moduli the verdict reads (the coupled map's eigenvalues with a network) and their max."""
+    if coupling is None or basis is None:
+        return rho_traj, None
+    if np.all(np.isfinite(coupling)):
+        moduli = np.abs(np.linalg.eigvals(_coupled_map(coupling, basis, f_traj, T_traj)))
+    else:  # the inner iteration overflowed (no safeguard): divergence beyond doubt
+        moduli = np.array([math.inf])
+    return moduli, float(np.max(moduli))
 
 
 def _grid_settings(n_freq: int, f_min_hz: float, tol: float, fs: float) -> tuple[int, float, float]:

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 
 __all__ = ["DriftingStage", "StageDrift"]
 

@@ -29,7 +29,8 @@ from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT, PeriodicILC
 from piezo_opt.learning.periodic import period_samples
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.drift import DriftingStage, StageDrift
-from piezo_opt.plant.stage import PiezoStage, StageParams
+from piezo_opt.plant.params import StageParams
+from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.seeding import scoring_seed
 from piezo_opt.signals import trajectories
 
