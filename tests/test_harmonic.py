@@ -10,6 +10,7 @@ the fixed filter (floor |T|·σ 0.44 nm); 100 Hz 1.84 nm after 10 runs; with the
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -31,6 +32,7 @@ from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.seeding import run_seed, scoring_seed
 from piezo_opt.signals import trajectories
+from piezo_opt.studies.noise_drift import drift_sweep
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +110,7 @@ def test_a_mode_step_after_identification_is_refitted_and_converges(loop, shift)
         replace(stage.params, mode_freq_hz=stage.params.mode_freq_hz * (1 + shift)), seed=0
     )
     ilc, runs, scored = _session(drifted, _sine(stage, 100.0), fb, ident, 12)
-    refits = [e for e in ilc.learning_.events if e.action == "mode refit"]
+    refits = [e for e in ilc.learning_.events if e.action.startswith("mode refit")]
     assert refits, "the monitor did not refit the mode of the drifted stage"
     true_mode = stage.params.mode_freq_hz * (1 + shift)
     assert refits[0].mode_hz == pytest.approx(true_mode, rel=0.01)  # measured within 0.2 %
@@ -171,3 +173,12 @@ def test_a_noise_only_error_learns_nothing(loop):
     # the false-alarm threshold keeps every noise-only harmonic out (5 runs × 99 harmonics)
     assert hl.active.sum() <= 1
     assert np.ptp(table) < 1e-3  # V
+
+
+def test_drawn_units_with_a_random_mode_step_all_halve_their_error():
+    # measured on 40 units: all halve, none diverges, run 10 median 4.0 nm, worst 75 nm
+    sweep = drift_sweep(3, workers=1, seed=1)
+    assert len(sweep.units) == 3
+    assert all(abs(u.mode_step) <= 0.05 for u in sweep.units)
+    assert sweep.halved_fraction == 1.0 and sweep.n_diverged == 0
+    assert json.loads(json.dumps(sweep.to_dict()))["n_diverged"] == 0

@@ -153,7 +153,8 @@ class MonitorEvent:
     grown_hz : tuple of float
         Harmonics whose error grew beyond the noise (Hz).
     action : str
-        ``'mode refit'`` or ``'gains halved'``.
+        ``'mode refit'``, ``'gains halved'`` (the harmonics that grew away from the mode take
+        their secant and half their gain) or both, joined by ``' + '``.
     mode_hz, zeta : float or None
         The refitted mode (Hz) and damping, for a refit.
     n_secants : int
@@ -463,17 +464,44 @@ class HarmonicLearning:
         return grown if grown.any() else None
 
     def _monitor(self, e_k: np.ndarray, u_k: np.ndarray, prev: _History, grown: np.ndarray) -> None:
-        """Act on a run that grew: refit the mode from the secants, else halve the grown gains."""
+        """Act on a run that grew, by where it grew.
+
+        Harmonics that grew near the mode (within ``mode_window``) refit the mode from the
+        secants there and redesign the gains. Without that refit, every harmonic that grew
+        learns at half its gain from then on. (Taking the grown harmonics' own secants as
+        their response instead was tried: hysteresis couples the harmonics, those secants
+        carry the other harmonics' changes, and a second unit's slow mode ramp then diverged.)
+        """
+        d_e, d_u = e_k - prev.e, u_k - prev.u
+        near = self._near_mode()
+        actions = []
+        fit = self._refit_mode(d_e, d_u) if (grown & near).any() else None
+        if fit is not None:
+            f_n, zeta, n_used = fit
+            self.loop = _refitted(self.loop, f_n, zeta)
+            self._design(self.loop)
+            actions.append("mode refit")
+        # a refit mode explains the run: the other harmonics that grew were driven by it
+        # (hysteresis couples them), and their secants would say so, not their own response
+        far = grown if fit is None else np.zeros_like(grown)
+        if far.any():
+            self.gain_max = np.where(far, 0.5 * self.gain_max, self.gain_max)
+            actions.append("gains halved")
         grown_hz = tuple(float(f) for f in self.freqs_hz[grown])
-        fit = self._refit_mode(e_k - prev.e, u_k - prev.u)
         if fit is None:
-            self.gain_max = np.where(grown, 0.5 * self.gain_max, self.gain_max)
-            self.events.append(MonitorEvent(self.runs, grown_hz, "gains halved"))
-            return
-        f_n, zeta, n_used = fit
-        self.loop = _refitted(self.loop, f_n, zeta)
-        self._design(self.loop)
-        self.events.append(MonitorEvent(self.runs, grown_hz, "mode refit", f_n, zeta, n_used))
+            self.events.append(MonitorEvent(self.runs, grown_hz, " + ".join(actions)))
+        else:
+            f_n, zeta, n_used = fit
+            self.events.append(
+                MonitorEvent(self.runs, grown_hz, " + ".join(actions), f_n, zeta, n_used)
+            )
+
+    def _near_mode(self) -> np.ndarray:
+        """Harmonics within ``mode_window`` of the loop model's mode (none without a mode)."""
+        nom = self.loop.nominal
+        if not nom.modes:
+            return np.zeros(self.learned.size, dtype=bool)
+        return np.abs(self.freqs_hz / nom.modes[0][0] - 1.0) < self.settings.mode_window
 
     def _refit_mode(self, d_e: np.ndarray, d_u: np.ndarray) -> tuple[float, float, int] | None:
         """``(f_n, ζ, harmonics used)`` of the mode fitted to the secants near it, or None."""

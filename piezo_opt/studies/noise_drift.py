@@ -21,7 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from piezo_opt.closed_loop import simulate
+from piezo_opt.compiled import run_tasks, worker_count
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.identification import identify_loop
 from piezo_opt.learning.harmonic import HarmonicRule, noise_floor_um
@@ -31,10 +34,20 @@ from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.drift import DriftingStage, StageDrift
 from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.plant.variation import StageVariation, draw_stages
 from piezo_opt.seeding import scoring_seed
 from piezo_opt.signals import trajectories
 
-__all__ = ["DriftCase", "NoiseDriftResult", "NoiseRow", "noise_drift_study"]
+__all__ = [
+    "DriftCase",
+    "DriftSweep",
+    "NoiseDriftResult",
+    "NoiseRow",
+    "SweepUnit",
+    "drift_sweep",
+    "noise_drift_study",
+    "sweep_unit",
+]
 
 
 @dataclass(frozen=True)
@@ -191,3 +204,143 @@ def noise_drift_study(
         "sensor_noise_um": sigma,
     }
     return NoiseDriftResult(tuple(rows), float(drift_freq_hz), tuple(cases), settings)
+
+
+@dataclass(frozen=True)
+class SweepUnit:
+    """One drawn unit of :func:`drift_sweep`: its mode, its step and its learning curve (µm)."""
+
+    index: int
+    mode_hz: float
+    mode_step: float
+    runs_um: tuple[float, ...]
+    n_events: int
+
+    @property
+    def halved(self) -> bool:
+        """Whether the last run's e_rms is at most half run 1's."""
+        return self.runs_um[-1] <= 0.5 * self.runs_um[0]
+
+    @property
+    def diverged(self) -> bool:
+        """Whether some run's e_rms exceeds twice run 1's."""
+        return max(self.runs_um) > 2.0 * self.runs_um[0]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form."""
+        return {
+            "index": self.index,
+            "mode_hz": self.mode_hz,
+            "mode_step": self.mode_step,
+            "runs_um": list(self.runs_um),
+            "n_events": self.n_events,
+            "halved": self.halved,
+            "diverged": self.diverged,
+        }
+
+
+@dataclass(frozen=True)
+class DriftSweep:
+    """Learning on drawn units whose mode stepped after their identification."""
+
+    units: tuple[SweepUnit, ...]
+    freq_hz: float
+    n_runs: int
+    max_step: float
+    seed: int
+
+    @property
+    def halved_fraction(self) -> float:
+        """Fraction of units whose last run is at most half their run 1 (-)."""
+        return sum(u.halved for u in self.units) / max(len(self.units), 1)
+
+    @property
+    def n_diverged(self) -> int:
+        """Units with a run above twice their run 1."""
+        return sum(u.diverged for u in self.units)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form."""
+        return {
+            "freq_hz": self.freq_hz,
+            "n_runs": self.n_runs,
+            "max_step": self.max_step,
+            "seed": self.seed,
+            "halved_fraction": self.halved_fraction,
+            "n_diverged": self.n_diverged,
+            "units": [u.to_dict() for u in self.units],
+        }
+
+
+def sweep_unit(
+    index: int, params: StageParams, step: float, feedback: Any, freq_hz: float, n_runs: int,
+    seed: int,
+) -> SweepUnit:  # fmt: skip
+    """Identify one unit's loop, step its mode by ``step`` and learn ``n_runs`` runs.
+
+    The loop is identified on the unit as drawn (mode set ±1 %); the unit's mode then moves
+    by ``step`` (relative) and plain ILC+FB learns the Table III sine at ``freq_hz`` (from
+    10 µm to 90 µm or 90 % of the unit's stroke, whichever is lower) with fresh noise every
+    run (µm).
+    """
+    unit = PiezoStage(params, seed=seed)
+    loop = identify_loop(unit, seed=seed, min_mode_shift=LEARNING_MODE_SHIFT)
+    plant = DriftingStage(params, StageDrift(mode_step=step), seed=seed)
+    # the Table III sine within the unit's reach: a unit whose stroke falls short of 90 µm
+    # (the variation draws strokes from ~86 µm) runs 10 µm to 90 % of its stroke
+    top = min(90.0, 0.9 * unit.stroke_um())
+    traj = trajectories.sine(
+        freq_hz,
+        offset_um=0.5 * (10.0 + top),
+        amplitude_um=0.5 * (top - 10.0),
+        n_periods=table3_periods(freq_hz),
+        fs_hz=unit.fs,
+    )
+    ilc, runs, _ = _session(plant, traj, feedback, seed, n_runs, rule=HarmonicRule(loop=loop))
+    return SweepUnit(index, params.mode_freq_hz, step, runs, len(ilc.learning_.events))
+
+
+def drift_sweep(
+    n_units: int = 200,
+    *,
+    freq_hz: float = 100.0,
+    n_runs: int = 10,
+    max_step: float = 0.05,
+    seed: int = 0,
+    workers: int | None = 1,
+    variation: StageVariation | None = None,
+) -> DriftSweep:
+    """Learn on ``n_units`` drawn units whose mode steps after identification.
+
+    Each unit is drawn from ``variation`` (default the built-in stage's unit variation,
+    :func:`~piezo_opt.plant.variation.draw_stages`), runs the feedback loop designed once on
+    the nominal stage (``design_for_stage``: robust over the variation), has its own loop
+    identified, then its mode moves by a step drawn uniformly in ±``max_step``
+    (``default_rng([seed, index])``) and :func:`sweep_unit` learns on it.
+
+    Parameters
+    ----------
+    n_units : int, default 200
+        Units drawn.
+    freq_hz : float, default 100
+        Reference frequency (Hz).
+    n_runs : int, default 10
+        Runs per unit.
+    max_step : float, default 0.05
+        Largest relative mode step.
+    seed : int, default 0
+        The study's seed.
+    workers : int or None, default 1
+        Processes (:func:`~piezo_opt.compiled.run_tasks`); None the idle CPUs.
+    variation : StageVariation, optional
+        The unit variation.
+    """
+    variation = variation if variation is not None else StageVariation()
+    feedback = design_for_stage(PiezoStage(seed=seed)).controller()
+    tasks = {}
+    for i, (params, _) in enumerate(draw_stages(variation, n_units, seed)):
+        step = float(np.random.default_rng([seed, i]).uniform(-max_step, max_step))
+        tasks[i] = (i, params, step, feedback, freq_hz, n_runs, seed)
+    results = run_tasks(sweep_unit, tasks, worker_count(workers, len(tasks)))
+    units = tuple(results[i] for i in range(n_units))
+    return DriftSweep(units, float(freq_hz), int(n_runs), float(max_step), int(seed))
