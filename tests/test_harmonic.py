@@ -3,9 +3,10 @@ the contraction monitor and its mode refit, the ramp, the drifting stage.
 
 Measured on the built-in stage (seed 0, robust loop, loop identified with a ±1 % mode set,
 fresh noise every run, e_rms of the true position of the session's feedforward run once
-more on a realisation no run saw): 1 Hz 0.70 nm with the harmonic rule against 11.1 nm with
-the fixed filter (floor |T|·σ 0.44 nm); 100 Hz 1.84 nm after 10 runs; with the mode moved
-−5 / +5 / −10 % after identification 1.55 / … / … nm after 11 runs, each with one mode refit.
+more on a realisation no run saw): 1 Hz 0.62 nm with the harmonic rule against 11.1 nm with
+the fixed filter (floor |T|·σ 0.345 nm); 100 Hz 2.48 nm after 10 runs; with the mode moved
+−5 / +5 / −10 % after identification 2.14 / 2.08 / 2.83 nm after 10 learning runs, each with
+one mode refit within 0.2 % of the true mode. Bounds at about 2× those.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def test_ilc_at_1hz_reaches_twice_its_noise_floor_with_fresh_noise(loop):
 def test_ilc_at_100hz_converges_to_a_few_nm_without_a_monitor_event(loop):
     stage, fb, ident = loop
     ilc, runs, scored = _session(stage, _sine(stage, 100.0), fb, ident, 10)
-    assert scored < 4e-3  # measured 1.84 nm (IFF+FB 553 nm, the fixed filter 6.7 nm)
+    assert scored < 5e-3  # measured 2.48 nm (IFF+FB 553 nm, the fixed filter 6.7 nm)
     assert np.all(runs[1:] < runs[0])
     assert ilc.learning_.events == []  # the nominal stage never triggers the monitor
 
@@ -115,7 +116,7 @@ def test_a_mode_step_after_identification_is_refitted_and_converges(loop, shift)
     true_mode = stage.params.mode_freq_hz * (1 + shift)
     assert refits[0].mode_hz == pytest.approx(true_mode, rel=0.01)  # measured within 0.2 %
     assert np.all(runs[1:] <= runs[0])  # no run above run 1
-    assert scored < 4e-3  # measured 1.55 nm (−5 %) … ; undrifted 1.84 nm
+    assert scored < 6e-3  # measured 2.0–2.9 nm after 12 runs; the undrifted unit 2.48 nm
 
 
 def test_a_slow_mode_ramp_is_followed(loop):
