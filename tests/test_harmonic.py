@@ -116,7 +116,7 @@ def test_a_mode_step_after_identification_is_refitted_and_converges(loop, shift)
     true_mode = stage.params.mode_freq_hz * (1 + shift)
     assert refits[0].mode_hz == pytest.approx(true_mode, rel=0.01)  # measured within 0.2 %
     assert np.all(runs[1:] <= runs[0])  # no run above run 1
-    assert scored < 6e-3  # measured 2.0–2.9 nm after 12 runs; the undrifted unit 2.48 nm
+    assert scored < 4e-3  # measured 1.61 / 1.67 / 2.07 nm after 12 runs; undrifted 2.48 nm (10)
 
 
 def test_a_slow_mode_ramp_is_followed(loop):
