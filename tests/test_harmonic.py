@@ -20,12 +20,8 @@ import pytest
 from piezo_opt.closed_loop import simulate
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.identification import identify_loop
-from piezo_opt.learning.harmonic import (
-    HarmonicLearning,
-    HarmonicRule,
-    HarmonicSettings,
-    noise_floor_um,
-)
+from piezo_opt.learning.harmonic import HarmonicLearning, HarmonicSettings, noise_floor_um
+from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT, PeriodicILC
 from piezo_opt.paper import table3_periods
 from piezo_opt.plant.drift import DriftingStage, StageDrift

@@ -13,7 +13,7 @@ from rbf_cases import network_from
 from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.curve import LearningCurve
 from piezo_opt.learning.filter import LearningFilter
-from piezo_opt.learning.harmonic import HarmonicRule
+from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.learning.law import (
     STATUS_NONFINITE_INPUT,

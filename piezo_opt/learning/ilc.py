@@ -27,7 +27,7 @@ from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.control.identification import identify_loop
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter, design_learning_filter, loop_ps
-from piezo_opt.learning.harmonic import HarmonicRule
+from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.periodic import period_samples, tile_period
 from piezo_opt.plant.protocol import input_range_v
 from piezo_opt.seeding import run_seed
@@ -214,8 +214,8 @@ class PeriodicILC:
     - ``'harmonic'`` (the default): noise-aware learning per harmonic with a contraction
       monitor that refits the loop's mode from the runs when the error grows
       (:class:`~piezo_opt.learning.harmonic.HarmonicLearning`), plus the ramp that cancels the
-      scored period's mean error (:class:`~piezo_opt.learning.harmonic.DriftCompensation`),
-      as ``rule`` says (:class:`~piezo_opt.learning.harmonic.HarmonicRule`: over the loop
+      scored period's mean error (:class:`~piezo_opt.learning.harmonic_session.DriftCompensation`),
+      as ``rule`` says (:class:`~piezo_opt.learning.harmonic_session.HarmonicRule`: over the loop
       identified on the plant unless it gives one);
     - ``'filter'``: the fixed filter :func:`filtered_target` of ``learning_filter`` or of the
       filter designed over ``loop_models`` (docs/design.md §8).

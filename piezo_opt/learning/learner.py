@@ -28,7 +28,7 @@ from piezo_opt.blas import single_threaded_blas
 from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.curve import LearningCurve, RunRecord
 from piezo_opt.learning.filter import LearningFilter
-from piezo_opt.learning.harmonic import HarmonicRule, HarmonicSession
+from piezo_opt.learning.harmonic_session import HarmonicRule, HarmonicSession
 from piezo_opt.learning.ilc import filter_for_trajectory, filtered_target, identified_loop_models
 from piezo_opt.learning.law_evaluators import learn_samples
 from piezo_opt.learning.periodic import period_samples, tile_period
@@ -170,7 +170,7 @@ class RunToRunLearner:
         :class:`~piezo_opt.models.memory.MemoryRBFNetwork` of ``base`` and ``network_``.
     ramp_v_ : numpy.ndarray or None
         With the noise-aware target, the ramp over the record the next run adds to
-        ``feedforward_`` (V, :class:`~piezo_opt.learning.harmonic.DriftCompensation`); else
+        ``feedforward_`` (V, :class:`~piezo_opt.learning.harmonic_session.DriftCompensation`); else
         None.
     curve_ : LearningCurve
         The learning curve of the last session.

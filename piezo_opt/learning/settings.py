@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from piezo_opt.learning.filter import LearningFilter
-from piezo_opt.learning.harmonic import HarmonicRule
+from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.law import (
     DEFAULT_OUTPUT_BOUNDS,
     DEFAULT_WIDTH_BOUNDS,

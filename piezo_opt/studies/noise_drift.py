@@ -27,7 +27,8 @@ from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import run_tasks, worker_count
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.identification import identify_loop
-from piezo_opt.learning.harmonic import HarmonicRule, noise_floor_um
+from piezo_opt.learning.harmonic import noise_floor_um
+from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT, PeriodicILC
 from piezo_opt.learning.periodic import period_samples
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
