@@ -79,10 +79,6 @@ class DriftCompensation:
             self.alpha_v += self.gain * mean_e / s
         return self.alpha_v * self.shape
 
-    def ramp(self) -> np.ndarray:
-        """Return the current ramp over the record (V)."""
-        return self.alpha_v * self.shape
-
 
 @dataclass(frozen=True)
 class HarmonicRule:

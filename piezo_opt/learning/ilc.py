@@ -260,6 +260,8 @@ class PeriodicILC:
         ``'filter'``: the filter used; ``filter_report_`` its design report (None when given).
     learning_ : HarmonicLearning or None
         ``'harmonic'``: the per-harmonic learning after the session (its monitor's events).
+    session_ : HarmonicSession or None
+        ``'harmonic'``: the session (the learning, the ramp ``ramp_v`` of the last run).
     curve_ : LearningCurve
         e_max, e_rms per run (µm).
     last_result_ : TrackingResult
@@ -332,12 +334,12 @@ class PeriodicILC:
         ):
             raise ValueError(
                 "learning_filter and loop_models belong to method='filter'; "
-                "method='harmonic' takes loop= (a LoopIdentification)"
+                "method='harmonic' takes rule=HarmonicRule(loop=...)"
             )
         t0 = time.perf_counter()
         u_range = input_range_v(plant)
         u_ff = np.zeros(trajectory.n_samples) if u_ff0 is None else np.asarray(u_ff0, float)
-        rule = self._rule(plant, trajectory, feedback, u_ff)
+        rule = self._rule(plant, trajectory, feedback)
         records = []
         best = (math.inf, 0, u_ff)
         first = math.inf
@@ -391,7 +393,7 @@ class PeriodicILC:
         return out
 
     def _rule(
-        self, plant: Any, trajectory: Any, feedback: Any, u_ff0: np.ndarray
+        self, plant: Any, trajectory: Any, feedback: Any
     ) -> Callable[[TrackingResult], np.ndarray]:
         """Build the learning rule: a run's result → the next feedforward over the record (V)."""
         n_rec = trajectory.n_samples
@@ -399,6 +401,7 @@ class PeriodicILC:
         if self.method == "filter":
             filt, report = self._filter(plant, trajectory, feedback)
             self.filter_, self.filter_report_, self.learning_ = filt, report, None
+            self.session_ = None
 
             def by_filter(res: TrackingResult) -> np.ndarray:
                 return tile_period(filtered_target(filt, res, u_range_v=u_range), n_rec)
