@@ -5,7 +5,9 @@ a whole record in one call of a compiled record loop (docs/design.md §3): the s
 one-sample loop of :func:`closed_loop_step` (the stage's step and the feedback law's CasADi
 function), compiled once per model structure and feedback function
 (:func:`closed_loop_runner`), driven by the reference, the feedforward and the unit sensor
-noise of :func:`unit_noise`. :func:`piezo_opt.closed_loop.simulate` takes this path on any
+noise of :func:`unit_noise`. ``stage`` is the built-in stage (it reads its ``n_states``,
+``params``, ``run_step_function`` and ``use_compiler``; this module does not import it, which
+imports this one). :func:`piezo_opt.closed_loop.simulate` takes this path on any
 plant that offers ``run_closed_loop`` (:class:`~piezo_opt.plant.protocol.WholeRunPlant`).
 """
 
@@ -15,20 +17,17 @@ import functools
 import hashlib
 import numbers
 from collections import OrderedDict
-from typing import TYPE_CHECKING
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from piezo_opt.compiled import ChunkedRunner, memoize
 
-if TYPE_CHECKING:
-    from piezo_opt.plant.stage import PiezoStage
-
 __all__ = ["closed_loop_runner", "closed_loop_step", "unit_noise"]
 
 
-def closed_loop_step(stage: PiezoStage, fb_fun: ca.Function) -> ca.Function:
+def closed_loop_step(stage: Any, fb_fun: ca.Function) -> ca.Function:
     """Symbolic one-sample closed loop: ``(xs, w=[r, u_ff, noise], p) -> (xs_next, out)``.
 
     ``xs = [stage state, controller state, y_meas]``; ``out = [y_meas, y_true, u_fb, u,
@@ -62,7 +61,7 @@ def _function_digest(fun: ca.Function) -> str:
     return hashlib.sha256(fun.serialize().encode()).hexdigest()
 
 
-def closed_loop_runner(stage: PiezoStage, fb_fun: ca.Function) -> ChunkedRunner:
+def closed_loop_runner(stage: Any, fb_fun: ca.Function) -> ChunkedRunner:
     """Build (once per model structure) the compiled closed-loop runner."""
     key = (stage.params.structure, _function_digest(fb_fun), stage.use_compiler)
     return memoize(

@@ -45,7 +45,12 @@ Modules, one concern each:
 """
 
 from piezo_opt.studies.generalisation import MEMORY_ROW, GeneralisationResult
-from piezo_opt.studies.reproduce.context import StudyContext, prepare
+from piezo_opt.studies.reproduce.context import (
+    StudyContext,
+    prepare,
+    settled_periods,
+    table3_reference,
+)
 from piezo_opt.studies.reproduce.learning import (
     filter_summary,
     learning_filter,
@@ -59,8 +64,6 @@ from piezo_opt.studies.reproduce.references import (
     loop_settled_periods,
     reference_polynomial,
     reference_sine,
-    settled_periods,
-    table3_reference,
 )
 from piezo_opt.studies.reproduce.report import write_report
 from piezo_opt.studies.reproduce.result import ReproduceResult

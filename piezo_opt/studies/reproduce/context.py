@@ -17,7 +17,7 @@ from piezo_opt.control.loop_design import design_black_box, design_for_plant
 from piezo_opt.learning.ilc import identified_loop_models
 from piezo_opt.models.memory import MemoryRBFNetwork
 from piezo_opt.models.network import RBFNetwork
-from piezo_opt.paper import TABLE3_FREQS_HZ
+from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
 from piezo_opt.plant.protocol import (
     ModelledPlant,
     Plant,
@@ -26,7 +26,9 @@ from piezo_opt.plant.protocol import (
     reference_range_um,
 )
 from piezo_opt.plant.stage import PiezoStage
+from piezo_opt.signals import trajectories
 from piezo_opt.studies.reproduce.offline import train_offline
+from piezo_opt.studies.reproduce.references import loop_settled_periods, reference_sine
 from piezo_opt.studies.reproduce.settings import Progress, ReproduceSettings, say
 from piezo_opt.studies.reproduce.warnings import slew_warnings, stroke_warnings
 from piezo_opt.training.dataset import Dataset
@@ -34,6 +36,8 @@ from piezo_opt.training.dataset import Dataset
 __all__ = [
     "StudyContext",
     "prepare",
+    "settled_periods",
+    "table3_reference",
 ]
 
 
@@ -239,3 +243,24 @@ def _say_loop(progress: Progress | None, loop: _Loop) -> None:
     )
     for text in loop.warnings:
         say(progress, f"  warning: {text}")
+
+
+def settled_periods(ctx: StudyContext, freq_hz: float, at_least: int) -> int:
+    """Return the whole periods a reference at ``freq_hz`` (Hz) needs on the study's plant.
+
+    At least ``at_least`` periods; on a black-box plant also two settling times of its
+    identified step response plus one period, so that the last period — the one the metrics
+    and the learning use — is in periodic steady state (a lightly damped low mode rings for
+    seconds). The built-in stage settles in milliseconds: ``at_least`` is what it gets.
+    """
+    return loop_settled_periods(ctx.loop, freq_hz, at_least)
+
+
+def table3_reference(ctx: StudyContext, freq_hz: float) -> trajectories.Trajectory:
+    """Return the Table III sine at ``freq_hz`` (Hz), settled on the study's plant.
+
+    :func:`~piezo_opt.paper.table3_periods` periods, or more (:func:`settled_periods`).
+    """
+    return reference_sine(
+        ctx.plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, table3_periods(freq_hz))
+    )

@@ -11,13 +11,9 @@ from typing import Any
 from piezo_opt.closed_loop import TrackingResult, simulate
 from piezo_opt.learning.ilc import PeriodicILC
 from piezo_opt.learning.sessions import run_sessions
-from piezo_opt.studies.reproduce.context import StudyContext
+from piezo_opt.studies.reproduce.context import StudyContext, settled_periods
 from piezo_opt.studies.reproduce.learning import Filters, filter_summary, online_session
-from piezo_opt.studies.reproduce.references import (
-    reference_polynomial,
-    reference_sine,
-    settled_periods,
-)
+from piezo_opt.studies.reproduce.references import reference_polynomial, reference_sine
 from piezo_opt.studies.reproduce.settings import Progress, say
 from piezo_opt.studies.reproduce.table3 import metrics_of
 

@@ -3,21 +3,15 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from piezo_opt.paper import table3_periods
 from piezo_opt.plant.protocol import Plant, reference_range_um
 from piezo_opt.signals import trajectories
-
-if TYPE_CHECKING:
-    from piezo_opt.studies.reproduce.context import StudyContext
 
 __all__ = [
     "loop_settled_periods",
     "reference_polynomial",
     "reference_sine",
-    "settled_periods",
-    "table3_reference",
 ]
 
 
@@ -54,19 +48,11 @@ def reference_polynomial(plant: Plant, period_s: float, n_periods: int) -> traje
     )
 
 
-def settled_periods(ctx: StudyContext, freq_hz: float, at_least: int) -> int:
-    """Return the whole periods a reference at ``freq_hz`` (Hz) needs on the study's plant.
-
-    At least ``at_least`` periods; on a black-box plant also two settling times of its
-    identified step response plus one period, so that the last period — the one the metrics
-    and the learning use — is in periodic steady state (a lightly damped low mode rings for
-    seconds). The built-in stage settles in milliseconds: ``at_least`` is what it gets.
-    """
-    return loop_settled_periods(ctx.loop, freq_hz, at_least)
-
-
 def loop_settled_periods(loop: dict[str, Any], freq_hz: float, at_least: int) -> int:
-    """:func:`settled_periods` from the loop report (``StudyContext.loop``) alone.
+    """Return the whole periods a reference needs, from a loop report alone.
+
+    :func:`~piezo_opt.studies.reproduce.context.settled_periods` on the loop report
+    (``StudyContext.loop``).
 
     Parameters
     ----------
@@ -87,13 +73,3 @@ def loop_settled_periods(loop: dict[str, Any], freq_hz: float, at_least: int) ->
     if settling_s <= 0.0:
         return int(at_least)
     return max(int(at_least), math.ceil((2.0 * settling_s + 1.0 / freq_hz) * freq_hz - 1e-9))
-
-
-def table3_reference(ctx: StudyContext, freq_hz: float) -> trajectories.Trajectory:
-    """Return the Table III sine at ``freq_hz`` (Hz), settled on the study's plant.
-
-    :func:`~piezo_opt.paper.table3_periods` periods, or more (:func:`settled_periods`).
-    """
-    return reference_sine(
-        ctx.plant, freq_hz, n_periods=settled_periods(ctx, freq_hz, table3_periods(freq_hz))
-    )

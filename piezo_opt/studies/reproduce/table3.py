@@ -16,9 +16,8 @@ from piezo_opt.learning.sessions import run_sessions
 from piezo_opt.paper import PAPER_TABLE3, TABLE3_FREQS_HZ
 from piezo_opt.signals import trajectories
 from piezo_opt.studies.generalisation import MEMORY_ROW
-from piezo_opt.studies.reproduce.context import StudyContext
+from piezo_opt.studies.reproduce.context import StudyContext, table3_reference
 from piezo_opt.studies.reproduce.learning import Filters, online_learning, online_session
-from piezo_opt.studies.reproduce.references import table3_reference
 
 __all__ = [
     "PAPER_NETWORK_ROW",

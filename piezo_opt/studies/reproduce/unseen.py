@@ -16,8 +16,7 @@ from piezo_opt.studies.generalisation import (
     evaluate_unseen,
     unseen_trajectories,
 )
-from piezo_opt.studies.reproduce.context import StudyContext
-from piezo_opt.studies.reproduce.references import settled_periods
+from piezo_opt.studies.reproduce.context import StudyContext, settled_periods
 from piezo_opt.studies.reproduce.settings import Progress, say
 
 __all__ = ["generalisation_study"]
@@ -34,7 +33,7 @@ def generalisation_study(
     """Track references the offline network never saw, at run 1, with every controller.
 
     The references of :func:`~piezo_opt.studies.generalisation.unseen_trajectories` (fewer in
-    quick mode), each run for :func:`~piezo_opt.studies.reproduce.references.settled_periods`
+    quick mode), each run for :func:`~piezo_opt.studies.reproduce.context.settled_periods`
     cycles (at least 2 covering 0.1 s), are scored by
     :func:`~piezo_opt.studies.generalisation.evaluate_unseen`: PID, IFF+FB, OfflineRBFNN+FB
     and ILC+FB at run 1, ILC+FB after ``n_runs`` runs (default ``settings.online_runs``) on
