@@ -109,6 +109,16 @@ def test_reproduce_quick_writes_report_metrics_and_figures(quick):
     for filt in m["learning_filter"].values():
         assert filt["max_contraction"] <= 0.9 and filt["gamma"] > 0 and filt["q_cutoff_hz"] > 0
     assert "Learning filter" in report and "ILC+FB" in report
+    # ILC+FB with fresh noise every run, beside the floor |T|·σ: the noise-aware rule stays
+    # above the floor it cannot beat and below the fixed filter, which learns every run's
+    # noise (full run, 10 runs: 2.5 / 6.7 nm at 100 Hz, 0.89 / 19 nm at 10 Hz)
+    fresh = m["table3_fresh_noise"]
+    assert set(fresh["rows"]) == {"10", "100"} and fresh["noise_um"] == 0.0025
+    for key, row in fresh["rows"].items():
+        assert 0.3e-3 < row["floor_um"] < 0.4e-3, key
+        assert row["harmonic_e_rms_um"] > 0.8 * row["floor_um"], key
+    assert fresh["rows"]["10"]["harmonic_e_rms_um"] < 0.5 * fresh["rows"]["10"]["filter_e_rms_um"]
+    assert "## ILC+FB with fresh noise every run" in report
     # the offline network: refined data, its size chosen from the grid by held-out frequencies
     tr = m["training"]
     cap = tr["capacity"]

@@ -9,6 +9,7 @@ from piezo_opt.studies.reproduce import (
     Table3Metrics,
     table3_metrics,
 )
+from piezo_opt.studies.reproduce.noise import FreshNoiseTable
 
 METRICS_KEYS = [
     "table3",
@@ -18,6 +19,7 @@ METRICS_KEYS = [
     "unknown_trajectory",
     "online_settings",
     "generalisation",
+    "table3_fresh_noise",
     "feedback",
     "warnings",
     "training",
@@ -69,6 +71,7 @@ def _result(loop_design):
         saturated_fraction={"PID": {"10": 0.0}},
         online=online,
         generalisation=GeneralisationResult({}, {}, 1, 0.8, {}),
+        fresh_noise=FreshNoiseTable({"10": {"floor_um": 3e-4}}, 10, 0.0025),
         feedback=SimpleNamespace(to_dict=lambda: {"bandwidth_hz": 300.0}),
         loop_design=loop_design,
         warnings=("w",),
@@ -87,7 +90,7 @@ def test_reproduce_result_gives_metrics_json_keys_in_order():
     assert d["warnings"] == ["w"] and d["freqs_hz"] == [10.0]
     assert isinstance(d["freqs_hz"][0], float)
     with_loop = list(_result({"reason": "PI"}).to_dict())
-    assert with_loop == [*METRICS_KEYS[:8], "loop_design", *METRICS_KEYS[8:]]
+    assert with_loop == [*METRICS_KEYS[:9], "loop_design", *METRICS_KEYS[9:]]
     r = _result({})
     assert r.metrics_path == Path("out") / "metrics.json"
     assert r.report_path == Path("out") / "report.md"

@@ -58,6 +58,7 @@ from piezo_opt.studies.reproduce.learning import (
     online_session,
     plain_ilc,
 )
+from piezo_opt.studies.reproduce.noise import FreshNoiseTable, fresh_noise_table
 from piezo_opt.studies.reproduce.offline import OfflineTraining, train_offline
 from piezo_opt.studies.reproduce.online import OnlineStudies, online_studies
 from piezo_opt.studies.reproduce.references import (
@@ -92,6 +93,7 @@ __all__ = [
     "MODEL_FILES",
     "PAPER_NETWORK_ROW",
     "QUICK",
+    "FreshNoiseTable",
     "GeneralisationResult",
     "OfflineTraining",
     "OnlineStudies",
@@ -100,6 +102,7 @@ __all__ = [
     "StudyContext",
     "Table3Metrics",
     "filter_summary",
+    "fresh_noise_table",
     "generalisation_study",
     "ilc_then_track",
     "learning_filter",

@@ -13,8 +13,9 @@ from typing import Any
 from piezo_opt.baselines.identification import Baselines, identify_baselines
 from piezo_opt.compiled import worker_count
 from piezo_opt.control.design import FeedbackDesign
+from piezo_opt.control.identification import LoopIdentification, identify_loop
 from piezo_opt.control.loop_design import design_black_box, design_for_plant
-from piezo_opt.learning.ilc import identified_loop_models
+from piezo_opt.learning.ilc import LEARNING_MODE_SHIFT
 from piezo_opt.models.memory import MemoryRBFNetwork
 from piezo_opt.models.network import RBFNetwork
 from piezo_opt.paper import TABLE3_FREQS_HZ, table3_periods
@@ -85,6 +86,9 @@ class StudyContext:
     dataset : Dataset or None
         The refined offline training data the networks were fitted to (features, targets V,
         one group per training frequency).
+    learning_loop : LoopIdentification or None
+        The identification behind ``learning_models`` (its nominal fit, slopes, measured
+        noise): what the noise-aware learning rule refits (docs/design.md §8).
     """
 
     plant: Plant
@@ -102,6 +106,7 @@ class StudyContext:
     memory_network: MemoryRBFNetwork | None = None
     workers: int | None = None
     dataset: Dataset | None = None
+    learning_loop: LoopIdentification | None = None
 
     def pid(self) -> Any:
         """Return a fresh instance of the designed feedback controller."""
@@ -172,7 +177,8 @@ def prepare(
         static_duration_s=settings.static_duration_s,
     )
     say(progress, "identifying the loop for the learning filter")
-    learning_models = identified_loop_models(plant, seed=seed)
+    learning_loop = identify_loop(plant, seed=seed, min_mode_shift=LEARNING_MODE_SHIFT)
+    learning_models = list(learning_loop.models().values())
     offline = train_offline(
         plant,
         loop.design,
@@ -200,6 +206,7 @@ def prepare(
         offline.memory_network,
         workers,
         offline.dataset,
+        learning_loop,
     )
 
 

@@ -56,6 +56,7 @@ def write_report(ctx: StudyContext, result: ReproduceResult, plant_name: str) ->
         markdown_table3(metrics["table3"]),
         "",
         *_learning_filter_lines(metrics),
+        *_fresh_noise_lines(metrics),
         *_learning_curve_lines(
             metrics, "Online learning at the highest frequency (Fig. 8), e_rms (µm)", FIG8_COLUMNS
         ),
@@ -67,6 +68,32 @@ def write_report(ctx: StudyContext, result: ReproduceResult, plant_name: str) ->
     ]
     text = "\n".join(lines)
     return atomic_write(result.report_path, lambda fh: fh.write(text.encode()))
+
+
+def _fresh_noise_lines(metrics: dict[str, Any]) -> list[str]:
+    """ILC+FB with fresh noise every run beside the predicted floor |T|·σ (nm)."""
+    fresh = metrics.get("table3_fresh_noise")
+    if not fresh:
+        return []
+    lines = [
+        "## ILC+FB with fresh noise every run (true e_rms, nm)",
+        "",
+        f"The Table III rows above give every learning run of a session one noise realisation "
+        f"(release 0.2's protocol). Here every run draws its own sensor noise (σ = "
+        f"{1e3 * fresh['noise_um']:.3g} nm) and the table after {fresh['n_runs']} runs is "
+        "scored on a realisation no run saw; the floor is what sensor noise alone leaves "
+        "through the loop, |T|·σ (docs/design.md §8).",
+        "",
+        "| f (Hz) | floor \\|T\\|·σ | noise-aware rule | × floor | fixed filter (the rows above) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for key, row in fresh["rows"].items():
+        floor, ilc = row["floor_um"], row["harmonic_e_rms_um"]
+        lines.append(
+            f"| {key} | {1e3 * floor:.3g} | {1e3 * ilc:.3g} | {ilc / floor:.2f} | "
+            f"{1e3 * row['filter_e_rms_um']:.3g} |"
+        )
+    return [*lines, ""]
 
 
 def _loop_lines(ctx: StudyContext, plant_name: str) -> list[str]:

@@ -9,6 +9,7 @@ from typing import Any
 from piezo_opt.closed_loop import TrackingResult
 from piezo_opt.control.design import FeedbackDesign
 from piezo_opt.studies.generalisation import GeneralisationResult
+from piezo_opt.studies.reproduce.noise import FreshNoiseTable
 from piezo_opt.studies.reproduce.online import OnlineStudies
 from piezo_opt.studies.reproduce.table3 import Table3Metrics
 
@@ -38,6 +39,8 @@ class ReproduceResult:
         Figs. 8 and 9: learning curves (e_max, e_rms µm per run) and their settings.
     generalisation : GeneralisationResult
         The references absent from the training (µm, verdicts).
+    fresh_noise : FreshNoiseTable
+        ILC+FB with fresh noise every run beside the noise floor (µm).
     feedback : FeedbackDesign
         The designed loop (bandwidth Hz, margins dB / deg).
     loop_design : dict
@@ -70,6 +73,7 @@ class ReproduceResult:
     saturated_fraction: dict[str, dict[str, float]]
     online: OnlineStudies
     generalisation: GeneralisationResult
+    fresh_noise: FreshNoiseTable
     feedback: FeedbackDesign
     loop_design: dict[str, Any]
     warnings: tuple[str, ...]
@@ -100,6 +104,7 @@ class ReproduceResult:
             "saturated_fraction": self.saturated_fraction,
             **self.online.to_dict(),
             "generalisation": self.generalisation.to_dict(),
+            "table3_fresh_noise": self.fresh_noise.to_dict(),
             "feedback": self.feedback.to_dict(),
         }
         if self.loop_design:

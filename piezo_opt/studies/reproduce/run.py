@@ -17,6 +17,7 @@ from piezo_opt.plant.protocol import Plant
 from piezo_opt.studies.reproduce.context import StudyContext, prepare
 from piezo_opt.studies.reproduce.figures import online_figures, table3_figures
 from piezo_opt.studies.reproduce.learning import Filters, filter_summary, learning_filter
+from piezo_opt.studies.reproduce.noise import fresh_noise_table
 from piezo_opt.studies.reproduce.online import online_studies
 from piezo_opt.studies.reproduce.references import reference_sine
 from piezo_opt.studies.reproduce.report import write_report
@@ -101,7 +102,7 @@ def _studies(
     progress: Progress | None,
     timings: dict[str, float],
 ) -> ReproduceResult:
-    """Table III, the online and generalisation studies, figures and models, in that order."""
+    """Table III (and with fresh noise), the online and generalisation studies, figures, models."""
     with _timed(timings, "table3"):
         say(progress, "Table III: every controller at every frequency")
         filters: Filters = {
@@ -113,6 +114,8 @@ def _studies(
         }
         results = table3(ctx, freqs_hz, extra=extra)
         saturated = saturated_fractions(results)
+    with _timed(timings, "fresh_noise"):
+        fresh = fresh_noise_table(ctx, freqs_hz, filters, progress=progress)
     with _timed(timings, "online"):
         online = online_studies(
             ctx,
@@ -133,6 +136,7 @@ def _studies(
         saturated_fraction=saturated,
         online=online,
         generalisation=generalisation,
+        fresh_noise=fresh,
         feedback=ctx.design,
         loop_design=ctx.loop,
         warnings=(*ctx.warnings, *saturation_warnings(saturated)),
