@@ -179,3 +179,15 @@ def test_drawn_units_with_a_random_mode_step_all_halve_their_error():
     assert all(abs(u.mode_step) <= 0.05 for u in sweep.units)
     assert sweep.halved_fraction == 1.0 and sweep.n_diverged == 0
     assert json.loads(json.dumps(sweep.to_dict()))["n_diverged"] == 0
+
+
+def test_the_noise_floor_takes_an_integrating_controller():
+    import control
+
+    ts = 1e-3
+    plant = control.tf([0.5], [1.0, -0.5], ts)  # a first-order lag, DC gain 1 µm/V
+    integral = control.tf([0.2, 0.0], [1.0, -1.0], ts)  # infinite at DC, where T = 1
+    floor = noise_floor_um(plant, integral, 1.0 / ts, 100, 0.01)
+    assert np.isfinite(floor)
+    # T = 1 at DC alone already gives σ/√N; |T| ≤ 1.6 everywhere for this loop
+    assert 0.01 / np.sqrt(100) < floor < 0.016

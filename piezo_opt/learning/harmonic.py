@@ -39,6 +39,7 @@ error through the loop model's response to the ramp.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -216,8 +217,12 @@ def noise_floor_um(
     f = np.fft.fftfreq(n, 1.0 / fs)
     z = np.exp(2j * np.pi * f / fs)
     p = response_at(plant_model, z)
-    pc = p * response_at(controller_model(controller), z)
-    t = pc / (1.0 + pc)
+    # an integrator is infinite at DC, where T = 1: python-control warns, T does not need it
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        c = response_at(controller_model(controller), z)
+        pc = p * c
+        t = np.where(np.isfinite(pc), pc / (1.0 + pc), 1.0)
     return float(noise_um) * float(np.sqrt(np.mean(np.abs(t) ** 2)))
 
 
