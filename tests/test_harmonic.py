@@ -28,8 +28,8 @@ from piezo_opt.plant.drift import DriftingStage, StageDrift
 from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.seeding import run_seed, scoring_seed
-from piezo_opt.signals import trajectories
 from piezo_opt.studies.noise_drift import drift_sweep
+from piezo_opt.studies.reproduce.references import reference_sine
 
 
 @pytest.fixture(scope="module")
@@ -41,16 +41,17 @@ def loop():
 
 
 def _sine(stage, f):
-    return trajectories.sine(
-        f, offset_um=50.0, amplitude_um=40.0, n_periods=table3_periods(f), fs_hz=stage.fs
-    )
+    return reference_sine(stage, f, n_periods=table3_periods(f))
 
 
 def _session(plant, traj, fb, ident, n_runs, **kw):
     ilc = PeriodicILC(n_runs, rule=HarmonicRule(loop=ident), **kw)
     curve = ilc.run(plant, traj, fb, seed=0)
-    scored = simulate(plant, traj, ilc.feedforward_, fb, seed=scoring_seed(0))
-    return ilc, np.array([r.e_rms_um for r in curve.runs]), scored.e_rms_um
+    return (
+        ilc,
+        np.array([r.e_rms_um for r in curve.runs]),
+        ilc.score(plant, traj, fb, seed=0).e_rms_um,
+    )
 
 
 def test_run_seeds_are_fresh_and_reproducible():
@@ -88,7 +89,7 @@ def test_ilc_at_1hz_reaches_twice_its_noise_floor_with_fresh_noise(loop):
     # the fixed filter (Q open to Nyquist) learns the noise of every run: 11 nm
     fixed = PeriodicILC(10, method="filter", loop_models=list(ident.models().values()))
     fixed.run(stage, traj, fb, seed=0)
-    fixed_scored = simulate(stage, traj, fixed.feedforward_, fb, seed=scoring_seed(0)).e_rms_um
+    fixed_scored = fixed.score(stage, traj, fb, seed=0).e_rms_um
     assert fixed_scored > 5.0 * harmonic
 
 

@@ -30,7 +30,7 @@ from piezo_opt.learning.filter import LearningFilter, design_learning_filter, lo
 from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.periodic import period_samples, tile_period
 from piezo_opt.plant.protocol import input_range_v
-from piezo_opt.seeding import run_seed
+from piezo_opt.seeding import run_seed, scoring_seed
 
 __all__ = [
     "ILC_METHODS",
@@ -374,6 +374,16 @@ class PeriodicILC:
             settings=self._settings(),
         )
         return self.curve_
+
+    def score(
+        self, plant: Any, trajectory: Any, feedback: Any, *, seed: int | None = None
+    ) -> TrackingResult:
+        """Track the learned table once more, on noise no learning run of the session saw.
+
+        The run after :meth:`run` with the same ``seed``: ``feedforward_`` played with the
+        noise of :func:`~piezo_opt.seeding.scoring_seed` ``(seed)``, the session's score.
+        """
+        return simulate(plant, trajectory, self.feedforward_, feedback, seed=scoring_seed(seed))
 
     def _settings(self) -> dict[str, Any]:
         out: dict[str, Any] = {

@@ -136,8 +136,7 @@ class DriftingStage(PiezoStage):
 
     def reset(self, seed: int | None = None) -> None:
         """Start the next run (step path): move to its parameters, then reset."""
-        if hasattr(self, "drift"):
-            self._next_run()
+        self._next_run()
         super().reset(seed)
 
     def run_closed_loop(

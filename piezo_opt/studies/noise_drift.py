@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from piezo_opt.closed_loop import simulate
 from piezo_opt.compiled import run_tasks, worker_count
 from piezo_opt.control.design import design_for_stage
 from piezo_opt.control.identification import identify_loop
@@ -36,8 +35,8 @@ from piezo_opt.plant.drift import DriftingStage, StageDrift
 from piezo_opt.plant.params import StageParams
 from piezo_opt.plant.stage import PiezoStage
 from piezo_opt.plant.variation import StageVariation, draw_stages
-from piezo_opt.seeding import scoring_seed
 from piezo_opt.signals import trajectories
+from piezo_opt.studies.reproduce.references import reference_sine
 
 __all__ = [
     "DriftCase",
@@ -112,18 +111,12 @@ class NoiseDriftResult:
         }
 
 
-def _sine(fs_hz: float, freq_hz: float) -> trajectories.Trajectory:
-    return trajectories.sine(
-        freq_hz, offset_um=50.0, amplitude_um=40.0, n_periods=table3_periods(freq_hz), fs_hz=fs_hz
-    )
-
-
 def _session(
     plant: Any, traj: Any, fb: Any, seed: int, n_runs: int, **kw: Any
 ) -> tuple[PeriodicILC, tuple[float, ...], float]:
     ilc = PeriodicILC(n_runs, **kw)
     curve = ilc.run(plant, traj, fb, seed=seed)
-    scored = simulate(plant, traj, ilc.feedforward_, fb, seed=scoring_seed(seed)).e_rms_um
+    scored = ilc.score(plant, traj, fb, seed=seed).e_rms_um
     return ilc, tuple(r.e_rms_um for r in curve.runs), float(scored)
 
 
@@ -174,13 +167,13 @@ def noise_drift_study(
     sigma = stage.params.sensor_noise_um
     rows = []
     for f in freqs_hz:
-        traj = _sine(stage.fs, f)
+        traj = reference_sine(stage, f, n_periods=table3_periods(f))
         floor = noise_floor_um(loop.nominal.model(), fb, stage.fs, period_samples(traj), sigma)
         _, runs, scored = _session(stage, traj, fb, seed, n_runs, rule=rule)
         models = list(loop.models().values())
         _, _, fixed = _session(stage, traj, fb, seed, n_runs, method="filter", loop_models=models)
         rows.append(NoiseRow(float(f), floor, runs, scored, fixed))
-    traj = _sine(stage.fs, drift_freq_hz)
+    traj = reference_sine(stage, drift_freq_hz, n_periods=table3_periods(drift_freq_hz))
     cases = []
     drifts = [(f"mode step {s:+.0%}", StageDrift(mode_step=s), drift_runs) for s in mode_steps]
     if ramp:

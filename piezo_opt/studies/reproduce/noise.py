@@ -16,13 +16,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from piezo_opt.closed_loop import simulate
 from piezo_opt.learning.harmonic import noise_floor_um
 from piezo_opt.learning.harmonic_session import HarmonicRule
 from piezo_opt.learning.ilc import PeriodicILC
 from piezo_opt.learning.periodic import period_samples
 from piezo_opt.plant.protocol import sensor_noise_um
-from piezo_opt.seeding import scoring_seed
 from piezo_opt.studies.reproduce.context import StudyContext, table3_reference
 from piezo_opt.studies.reproduce.learning import Filters
 from piezo_opt.studies.reproduce.settings import Progress, say
@@ -114,5 +112,4 @@ def fresh_noise_table(
 def _scored(ctx: StudyContext, traj: Any, ilc: PeriodicILC) -> tuple[Any, PeriodicILC]:
     """Learn a session with fresh noise; track its table once more on unseen noise."""
     ilc.run(ctx.plant, traj, ctx.pid(), seed=ctx.seed)
-    scored = simulate(ctx.plant, traj, ilc.feedforward_, ctx.pid(), seed=scoring_seed(ctx.seed))
-    return scored, ilc
+    return ilc.score(ctx.plant, traj, ctx.pid(), seed=ctx.seed), ilc
